@@ -1,0 +1,1 @@
+"""The ``afmtune`` command line: a thin dispatcher over afmcore, server and frontend."""

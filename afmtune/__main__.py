@@ -1,0 +1,3 @@
+from afmtune.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,55 @@
+"""``afmtune`` console script.
+
+Each subcommand lives in ``afmtune/commands/<name>.py`` and exposes
+``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only when their
+command runs, so ``afmtune reproduce`` never imports the web stack.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS: dict[str, str] = {
+    "reproduce": "Reproduce the paper's §3.1 numbers and Table 1 (model or --twin)",
+    "fit": "Fit a rational model to a measured FRF CSV",
+    "serve": "Start the API, the live scanner and the dashboard",
+    "ui": "Start the dashboard alone against a running API",
+    "bridge": "Start the hardware bridge daemon",
+}
+
+
+def _load(name: str):
+    return importlib.import_module(f"afmtune.commands.{name}")
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="afmtune", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, help_text in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if only is None or only == name:
+            try:
+                _load(name).add_arguments(p)
+            except ModuleNotFoundError as exc:  # command not installed in this build
+                p.set_defaults(_missing=str(exc))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    first = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(only=first if first in COMMANDS else None)
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 2
+    if getattr(args, "_missing", None):
+        print(f"afmtune {args.command}: not available ({args._missing})", file=sys.stderr)
+        return 2
+    return int(_load(args.command).run(args) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
