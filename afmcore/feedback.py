@@ -166,4 +166,6 @@ def paper_pid() -> PidParams:
 
 def paper_design(kc: float = 1.0, notch_enabled: bool = True) -> ControllerDesign:
     """The paper's controller: K_C = 1 with the notch, or K_C = 0.00685 without."""
-    return ControllerDesign(kc=kc, pid=paper_pid(), notch=paper_notch(), notch_enabled=notch_enabled)
+    return ControllerDesign(
+        kc=kc, pid=paper_pid(), notch=paper_notch(), notch_enabled=notch_enabled
+    )

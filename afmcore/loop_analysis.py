@@ -113,7 +113,9 @@ class LoopAnalysis:
             "gain_crossovers": [c.to_dict() for c in self.gain_crossovers],
             "closed_loop_dc_gain": fin(self.closed_loop_dc_gain),
             "bandwidth_hz": fin(self.bandwidth_hz),
-            "closed_loop_poles_hz": [[float(p.real), float(p.imag)] for p in self.closed_loop_poles_hz],
+            "closed_loop_poles_hz": [
+                [float(p.real), float(p.imag)] for p in self.closed_loop_poles_hz
+            ],
             "notes": list(self.notes),
         }
         if include_arrays:
@@ -360,8 +362,7 @@ def analyze_open_loop(
         notes.append("no K_C > 0 stabilizes this loop")
 
     pcs = [
-        Crossover(float(f), float(20 * np.log10(k / kc)))
-        for f, k in zip(pc_f, pc_k, strict=True)
+        Crossover(float(f), float(20 * np.log10(k / kc))) for f, k in zip(pc_f, pc_k, strict=True)
     ]
     w_gc = _gain_crossovers_rad(shape, kc, grid_w)
     gcs = []

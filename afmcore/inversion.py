@@ -1,0 +1,154 @@
+"""Optimal-inverse feedforward for periodic trajectories (§3.2, Eqs. 7–11).
+
+For a periodic desired trajectory x_d sampled over one period, the optimal inverse is
+computed bin by bin on the FFT grid (the jω axis), so it is non-causal and periodic and
+stays well defined for non-minimum-phase models:
+
+    u_opt(jω) = G*(jω)Q(ω) / [R(ω) + G*(jω)Q(ω)G(jω)] · x_d(jω)        (Eq. 9)
+    x_opt(jω) = G(jω)·u_opt(jω)                                          (Eq. 10)
+    x̂_ref     = 0.053 · x_opt                                            (Fig. 3)
+
+The paper's weights (§4.2): R = 0, Q = 1 for f ≤ 650 Hz; R = 1, Q = 0 above.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from afmcore.models import PAPER_REFERENCE_SCALE, ZpkModel
+from afmcore.validation import (
+    check_finite_array,
+    check_nonnegative,
+    check_positive,
+)
+
+__all__ = ["InversionWeights", "InverseResult", "optimal_inverse", "dc_gain_input"]
+
+
+@dataclass(frozen=True)
+class InversionWeights:
+    """Frequency-dependent weights R(ω) (input energy) and Q(ω) (tracking error), Eq. 8.
+
+    Below ``cutoff_hz`` the weights are (R, Q) = (``r_low``, ``q_low``), above it
+    (``r_high``, ``q_high``). ``transition_hz`` > 0 blends the two with a raised cosine
+    centred on the cutoff (smooth transition); 0 is the paper's hard switch.
+    ``cutoff_hz = inf`` inverts at every frequency (exact inversion when r_low = 0, Eq. 7).
+    """
+
+    cutoff_hz: float = 650.0
+    transition_hz: float = 0.0
+    r_low: float = 0.0
+    q_low: float = 1.0
+    r_high: float = 1.0
+    q_high: float = 0.0
+
+    def __post_init__(self) -> None:
+        c = self.cutoff_hz
+        if not (isinstance(c, int | float) and (c > 0)) or c != c:
+            raise ValueError(f"cutoff_hz: must be > 0 (inf allowed), got {c}")
+        check_nonnegative(self.transition_hz, "transition_hz")
+        for name in ("r_low", "q_low", "r_high", "q_high"):
+            check_nonnegative(getattr(self, name), name)
+        if self.q_low == 0 and self.r_low == 0:
+            raise ValueError("r_low, q_low: both zero makes R + G*QG = 0")
+        if self.q_high == 0 and self.r_high == 0:
+            raise ValueError("r_high, q_high: both zero makes R + G*QG = 0")
+
+    @classmethod
+    def exact(cls) -> InversionWeights:
+        """R = 0, Q = 1 everywhere: u_opt = G⁻¹ x_d (Eq. 7, Remark 2)."""
+        return cls(cutoff_hz=float("inf"))
+
+    def evaluate(self, freq_hz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """R(f) and Q(f) on the grid ``freq_hz`` (Hz, ≥ 0)."""
+        f = np.abs(np.asarray(freq_hz, dtype=float))
+        if self.transition_hz > 0 and np.isfinite(self.cutoff_hz):
+            lo = self.cutoff_hz - self.transition_hz / 2
+            x = np.clip((f - lo) / self.transition_hz, 0.0, 1.0)
+            blend = 0.5 - 0.5 * np.cos(np.pi * x)  # 0 below, 1 above
+        else:
+            blend = (f > self.cutoff_hz).astype(float)
+        r = self.r_low + (self.r_high - self.r_low) * blend
+        q = self.q_low + (self.q_high - self.q_low) * blend
+        return r, q
+
+    def to_dict(self) -> dict:
+        d = dict(self.__dict__)
+        if not np.isfinite(d["cutoff_hz"]):
+            d["cutoff_hz"] = None
+        return d
+
+
+@dataclass(frozen=True)
+class InverseResult:
+    """Output of :func:`optimal_inverse` over one period of ``n`` samples."""
+
+    sample_rate_hz: float
+    x_d_um: np.ndarray
+    u_opt_v: np.ndarray
+    x_opt_um: np.ndarray
+    x_ref_v: np.ndarray
+    freq_hz: np.ndarray
+    g_opt: np.ndarray
+    weights: InversionWeights
+
+    @property
+    def t_s(self) -> np.ndarray:
+        return np.arange(len(self.x_d_um)) / self.sample_rate_hz
+
+
+def optimal_inverse(
+    x_d_um,
+    sample_rate_hz: float,
+    g_position: ZpkModel,
+    weights: InversionWeights | None = None,
+    reference_scale: float = PAPER_REFERENCE_SCALE,
+) -> InverseResult:
+    """Optimal inverse input u_opt (V) and trajectory x_opt (µm) for one period of x_d.
+
+    ``x_d_um`` is one period of the desired position, uniformly sampled at
+    ``sample_rate_hz``; ``g_position`` is G_x (drive V → µm, Eq. 4). Returns u_opt
+    (Eq. 9), x_opt (Eq. 10) and x̂_ref = ``reference_scale``·x_opt (Fig. 3).
+    """
+    x_d = check_finite_array(x_d_um, "x_d_um", ndim=1, min_len=4).astype(float)
+    fs = check_positive(sample_rate_hz, "sample_rate_hz")
+    check_positive(reference_scale, "reference_scale")
+    if not isinstance(g_position, ZpkModel):
+        raise ValueError("g_position: expected a ZpkModel")
+    weights = weights or InversionWeights()
+    n = len(x_d)
+    f = np.fft.rfftfreq(n, 1.0 / fs)
+    g = g_position.freqresp(f)
+    r, q = weights.evaluate(f)
+    den = r + q * np.abs(g) ** 2
+    tiny = np.finfo(float).tiny * 1e10
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g_opt = np.where(den > tiny, np.conj(g) * q / den, 0.0)
+    if not np.all(np.isfinite(g_opt)):
+        raise ValueError("g_position: model response is not finite on the FFT grid")
+    xd_f = np.fft.rfft(x_d)
+    u_opt = np.fft.irfft(g_opt * xd_f, n=n)
+    x_opt = np.fft.irfft(g * g_opt * xd_f, n=n)
+    return InverseResult(
+        sample_rate_hz=fs,
+        x_d_um=x_d,
+        u_opt_v=u_opt,
+        x_opt_um=x_opt,
+        x_ref_v=reference_scale * x_opt,
+        freq_hz=f,
+        g_opt=g_opt,
+        weights=weights,
+    )
+
+
+def dc_gain_input(x_opt_um, g_position: ZpkModel) -> np.ndarray:
+    """The DC-gain baseline u_DC = x_opt / k (Eq. 11), k = G_x(0) in µm/V."""
+    x = check_finite_array(x_opt_um, "x_opt_um", min_len=1).astype(float)
+    if not isinstance(g_position, ZpkModel):
+        raise ValueError("g_position: expected a ZpkModel")
+    k = g_position.dc_gain()
+    if not (abs(k) > 0):
+        raise ValueError("g_position: DC gain is zero")
+    return x / k

@@ -1,0 +1,46 @@
+"""``afmtune reproduce``: the paper's numbers from the model (default) or the digital twin."""
+
+from __future__ import annotations
+
+import json
+import math
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument(
+        "--twin", action="store_true", help="run Tables 1-2 and Figs. 5-6 on the digital twin"
+    )
+    p.add_argument(
+        "--out", metavar="DIR", help="(with --twin) write images (PNG) and tables (CSV/JSON)"
+    )
+    p.add_argument(
+        "--fast", action="store_true", help="(with --twin) fewer image lines, for a quick look"
+    )
+
+
+def _clean(o):
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_clean(v) for v in o]
+    return o
+
+
+def run(args) -> int:
+    if args.twin:
+        from afmcore.twin.reproduce_twin import format_twin_report, run_twin_reproduction
+
+        report = run_twin_reproduction(out_dir=args.out, fast=args.fast)
+        print(json.dumps(_clean(report), indent=2) if args.json else format_twin_report(report))
+        return 0
+    if args.out:
+        print("afmtune reproduce: --out needs --twin")
+        return 2
+    from afmcore.reproduce import format_report, model_reproduction
+
+    report = model_reproduction()
+    print(json.dumps(_clean(report), indent=2) if args.json else format_report(report))
+    return 0
