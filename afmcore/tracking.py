@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from afmcore.feedback import ControllerDesign
-from afmcore.inversion import InversionWeights, InverseResult, dc_gain_input, optimal_inverse
+from afmcore.inversion import InverseResult, InversionWeights, dc_gain_input, optimal_inverse
 from afmcore.metrics import TrackingMetrics, tracking_metrics
 from afmcore.models import ScannerProfile
 from afmcore.trajectory import triangle_wave
