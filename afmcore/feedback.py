@@ -91,10 +91,11 @@ class PidParams:
     def model(self) -> ZpkModel:
         num, den = self.tf_coefficients()
         num = np.trim_zeros(num, "f")
+        # poles are known in closed form: −2πp_i and a double pole at −2πσ
         return ZpkModel(
             gain=num[0] / den[0],
             zeros_hz=np.roots(num) / TWO_PI if len(num) > 1 else [],
-            poles_hz=np.roots(den) / TWO_PI,
+            poles_hz=[-self.pi_hz, -self.sigma_hz, -self.sigma_hz],
         )
 
     def freqresp(self, freq_hz) -> np.ndarray:

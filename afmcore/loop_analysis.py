@@ -15,6 +15,7 @@ poles themselves. The result is the exact set of stabilizing K_C intervals.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -132,8 +133,20 @@ class LoopAnalysis:
 # --- polynomial helpers (scaled variable σ = s/ω₀) ---------------------------------------
 
 
+_POLY_CACHE: list = [None, None]  # last (shape, polys): one analysis asks several times
+
+
 def _scaled_polys(shape: ZpkModel) -> tuple[np.ndarray, np.ndarray]:
     """N(σ), D(σ) of the loop shape in the scaled variable σ = s/ω₀ (real coefficients)."""
+    cached_shape, cached = _POLY_CACHE
+    if cached_shape is shape:
+        return cached
+    polys = _scaled_polys_uncached(shape)
+    _POLY_CACHE[:] = [shape, polys]
+    return polys
+
+
+def _scaled_polys_uncached(shape: ZpkModel) -> tuple[np.ndarray, np.ndarray]:
     z = shape.zeros_rad / _W0
     p = shape.poles_rad / _W0
     c = shape.gain * _W0 ** (len(z) - len(p))
@@ -166,13 +179,22 @@ def _is_stable(num, den, k: float) -> bool:
     return bool(np.max(r.real) < -_STABILITY_TOL * scale)
 
 
-def _shape_response_rad(shape: ZpkModel, w: np.ndarray | float) -> np.ndarray:
+def _shape_response_rad(shape: ZpkModel, w: np.ndarray | float) -> np.ndarray | complex:
+    """shape(jω) in the well-conditioned product form (ω in rad/s)."""
+    if np.ndim(w) == 0:  # scalar path for root polishing: plain complex arithmetic
+        s = 1j * float(w)
+        v = complex(shape.gain)
+        for z in shape.zeros_rad.tolist():
+            v *= s - z
+        for p in shape.poles_rad.tolist():
+            v /= s - p
+        return v
     s = 1j * np.asarray(w, dtype=float)
-    out = np.full(np.shape(s), shape.gain, dtype=complex)
+    out = np.full(s.shape, shape.gain, dtype=complex)
     for z in shape.zeros_rad:
-        out = out * (s - z)
+        out *= s - z
     for p in shape.poles_rad:
-        out = out / (s - p)
+        out /= s - p
     return out
 
 
@@ -191,7 +213,7 @@ def _phase_crossover_freqs_rad(shape: ZpkModel, grid_w: np.ndarray | None = None
 
     def f(w):
         v = _shape_response_rad(shape, w)
-        return float(np.imag(v) / np.abs(v))
+        return v.imag / abs(v)
 
     polished = [0.0]
     for w in cands[1:]:
@@ -227,8 +249,8 @@ def stable_gain_intervals(shape: ZpkModel, grid_w: np.ndarray | None = None):
     """
     num, den = _scaled_polys(shape)
     w_pc = _phase_crossover_freqs_rad(shape, grid_w)
-    vals = _shape_response_rad(shape, w_pc)
     with np.errstate(divide="ignore", invalid="ignore"):
+        vals = _shape_response_rad(shape, w_pc)
         k_cand = -1.0 / vals.real
     ok = np.isfinite(k_cand) & (k_cand > 0) & (np.abs(vals.imag) <= 1e-6 * np.abs(vals) + 1e-300)
     w_pc, k_cand = w_pc[ok], k_cand[ok]
@@ -267,7 +289,7 @@ def _gain_crossovers_rad(shape: ZpkModel, k: float, grid_w: np.ndarray | None) -
     out: list[float] = []
 
     def g(w):
-        return float(np.log(k * np.abs(_shape_response_rad(shape, w))))
+        return math.log(k * abs(_shape_response_rad(shape, w)))
 
     if len(p) > 1:
         roots = np.roots(p)
@@ -376,7 +398,8 @@ def analyze_open_loop(
     else:
         pm_deg, pm_f = np.inf, None
 
-    l0 = kc * _shape_response_rad(shape, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l0 = kc * _shape_response_rad(shape, np.zeros(1))[0]
     t0 = complex(l0 / (1 + l0)) if np.isfinite(l0) else 1.0 + 0j
     if not np.isfinite(l0):
         notes.append("loop has an integrator: closed-loop DC gain is 1")
