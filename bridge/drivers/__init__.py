@@ -1,0 +1,1 @@
+"""DAQ drivers for the bridge daemon. ``base.DaqDriver`` is the interface a driver implements."""

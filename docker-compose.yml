@@ -1,0 +1,36 @@
+# docker compose up — the dashboard (API + UI) driving the bridge's simulated scanner.
+# Set AFM_API_TOKEN in your shell or an .env file next to this file.
+services:
+  bridge:
+    build: .
+    image: afmtune:latest
+    command: ["afmtune", "bridge", "--host", "0.0.0.0", "--port", "7700", "--device", "sim"]
+    expose:
+      - "7700"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7700), 2).close()"]
+      interval: 15s
+      timeout: 3s
+      retries: 3
+    restart: unless-stopped
+
+  dashboard:
+    build: .
+    image: afmtune:latest
+    command: ["afmtune", "serve", "--host", "0.0.0.0", "--port", "8000", "--ui-port", "8080",
+              "--scanner", "bridge://bridge:7700", "--data-dir", "/data"]
+    environment:
+      AFM_API_TOKEN: ${AFM_API_TOKEN:?set AFM_API_TOKEN}
+      AFM_ALLOWED_ORIGINS: ${AFM_ALLOWED_ORIGINS:-http://localhost:8080}
+    ports:
+      - "127.0.0.1:8000:8000"
+      - "127.0.0.1:8080:8080"
+    volumes:
+      - afmtune-data:/data
+    depends_on:
+      bridge:
+        condition: service_started
+    restart: unless-stopped
+
+volumes:
+  afmtune-data:
