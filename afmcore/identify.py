@@ -1,0 +1,812 @@
+"""System identification of the scanner: measure an FRF and fit the paper's model form.
+
+§2.3 obtains G_x̂ (Eq. 1) by curve-fitting a measured frequency response and judges the
+fit with the relative magnitude and phase errors
+
+    E_mag(jω) = ||G_mea(jω)| − |G_mod(jω)|| / |G_mea(jω)|               (Eq. 2)
+    E_pha(jω) = (∠G_mea(jω) − ∠G_mod(jω)) / ∠G_mea(jω)                  (Eq. 3)
+
+This module provides
+
+* excitation signals — :func:`multisine` (random-phase, periodic) and :func:`swept_sine`;
+* FRF estimators — :func:`estimate_frf_h1` (Welch H1 = S_uy/S_uu with coherence) and
+  :func:`frf_at_lines` (periodic multisine, FFT bins, averaged over periods);
+* :func:`fit_model` — a rational fit with a chosen number of poles and zeros:
+  Sanathanan–Koerner (SK) iterations on a frequency-scaled polynomial basis, then a
+  nonlinear least-squares refinement of the log-complex error with the poles and zeros
+  parameterized as real quadratic (and one linear) factors, so that they stay in
+  complex-conjugate pairs and the poles stay stable. The result carries Eq. 2 and Eq. 3.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import optimize, signal
+
+from afmcore.frf_io import Frf
+from afmcore.models import ZpkModel
+from afmcore.units import TWO_PI
+from afmcore.validation import (
+    check_finite_array,
+    check_int,
+    check_positive,
+)
+
+__all__ = [
+    "Excitation",
+    "multisine",
+    "swept_sine",
+    "estimate_frf_h1",
+    "frf_at_lines",
+    "FitResult",
+    "fit_model",
+    "fit_errors",
+    "PHASE_EPS_RAD",
+]
+
+#: |∠G_mea| below this (rad) makes Eq. 3 a division by ~0: E_pha is reported as NaN there.
+PHASE_EPS_RAD = 1e-6
+
+
+def _rng(rng) -> np.random.Generator:
+    if rng is None:
+        return np.random.default_rng(0)
+    if isinstance(rng, np.random.Generator):
+        return rng
+    if isinstance(rng, int | np.integer) and not isinstance(rng, bool):
+        return np.random.default_rng(int(rng))
+    raise ValueError(f"rng: expected a numpy Generator or an int seed, got {type(rng).__name__}")
+
+
+# --- excitation -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Excitation:
+    """An excitation record: time ``t_s``, drive ``u`` (V), and what it excites.
+
+    ``freq_hz`` holds the excited FFT lines of a multisine (``None`` for a sweep);
+    ``period_samples``/``n_periods`` describe the periodic structure (a sweep is one
+    period of its full length). ``band_hz`` is the excited band.
+    """
+
+    t_s: np.ndarray
+    u: np.ndarray
+    sample_rate_hz: float
+    period_samples: int
+    n_periods: int
+    band_hz: tuple[float, float]
+    freq_hz: np.ndarray | None = None
+    kind: str = "multisine"
+
+
+def multisine(
+    sample_rate_hz: float,
+    period_samples: int,
+    fmin_hz: float,
+    fmax_hz: float,
+    *,
+    n_periods: int = 1,
+    amplitude: float = 1.0,
+    n_lines: int | None = None,
+    rng: np.random.Generator | int | None = None,
+) -> Excitation:
+    """Random-phase periodic multisine with a flat amplitude spectrum.
+
+    The excited lines are the FFT bins ``k·fs/period_samples`` in [``fmin_hz``,
+    ``fmax_hz``]; with ``n_lines`` only about that many log-spaced bins are kept (finer
+    resolution at low frequency, fewer lines at the top). Phases are drawn uniformly
+    from ``rng`` (a ``numpy.random.Generator`` or an int seed; ``None`` means seed 0, so
+    the signal is reproducible). The record is ``n_periods`` repetitions scaled so that
+    max |u| = ``amplitude``.
+    """
+    fs = check_positive(sample_rate_hz, "sample_rate_hz")
+    P = check_int(period_samples, "period_samples", 4, 2**26)
+    fmin = check_positive(fmin_hz, "fmin_hz")
+    fmax = check_positive(fmax_hz, "fmax_hz")
+    n_periods = check_int(n_periods, "n_periods", 1, 10**6)
+    amp = check_positive(amplitude, "amplitude")
+    if not (fmin < fmax):
+        raise ValueError(f"fmax_hz: must be > fmin_hz ({fmin}), got {fmax}")
+    if not (fmax < fs / 2):
+        raise ValueError(f"fmax_hz: must be below the Nyquist frequency {fs / 2}, got {fmax}")
+    df = fs / P
+    kmin = max(1, math.ceil(fmin / df - 1e-9))
+    kmax = min(P // 2 - 1, math.floor(fmax / df + 1e-9))
+    if kmax < kmin:
+        raise ValueError(
+            f"period_samples: resolution {df:g} Hz leaves no FFT line in [{fmin}, {fmax}] Hz"
+        )
+    k = np.arange(kmin, kmax + 1)
+    if n_lines is not None:
+        n_lines = check_int(n_lines, "n_lines", 1, 10**7)
+        if n_lines < len(k):
+            k = np.unique(np.round(np.geomspace(kmin, kmax, n_lines)).astype(int))
+    g = _rng(rng)
+    X = np.zeros(P // 2 + 1, dtype=complex)
+    X[k] = np.exp(1j * g.uniform(0, TWO_PI, size=k.size))
+    one = np.fft.irfft(X, n=P)
+    one *= amp / np.max(np.abs(one))
+    u = np.tile(one, n_periods)
+    return Excitation(
+        t_s=np.arange(u.size) / fs,
+        u=u,
+        sample_rate_hz=fs,
+        period_samples=P,
+        n_periods=n_periods,
+        band_hz=(float(k[0] * df), float(k[-1] * df)),
+        freq_hz=k * df,
+        kind="multisine",
+    )
+
+
+def swept_sine(
+    sample_rate_hz: float,
+    duration_s: float,
+    f0_hz: float,
+    f1_hz: float,
+    *,
+    amplitude: float = 1.0,
+    method: str = "logarithmic",
+    rng: np.random.Generator | int | None = None,
+) -> Excitation:
+    """Sine sweep (chirp) from ``f0_hz`` to ``f1_hz`` over ``duration_s``.
+
+    ``method`` is passed to :func:`scipy.signal.chirp` (``"logarithmic"`` or
+    ``"linear"``). The initial phase is drawn from ``rng`` (Generator or int seed;
+    ``None`` means seed 0). Analyse the response with :func:`estimate_frf_h1`.
+    """
+    fs = check_positive(sample_rate_hz, "sample_rate_hz")
+    T = check_positive(duration_s, "duration_s")
+    f0 = check_positive(f0_hz, "f0_hz")
+    f1 = check_positive(f1_hz, "f1_hz")
+    amp = check_positive(amplitude, "amplitude")
+    if method not in ("logarithmic", "linear"):
+        raise ValueError(f"method: must be 'logarithmic' or 'linear', got {method!r}")
+    if not (max(f0, f1) < fs / 2):
+        raise ValueError(f"f1_hz: must be below the Nyquist frequency {fs / 2}")
+    if f0 == f1:
+        raise ValueError("f1_hz: must differ from f0_hz")
+    n = int(round(T * fs))
+    if n < 4:
+        raise ValueError(f"duration_s: gives only {n} samples at {fs} Hz")
+    t = np.arange(n) / fs
+    phi = float(_rng(rng).uniform(0, 360.0))
+    u = amp * signal.chirp(t, f0=f0, t1=t[-1], f1=f1, method=method, phi=phi)
+    return Excitation(
+        t_s=t,
+        u=u,
+        sample_rate_hz=fs,
+        period_samples=n,
+        n_periods=1,
+        band_hz=(min(f0, f1), max(f0, f1)),
+        freq_hz=None,
+        kind="swept_sine",
+    )
+
+
+# --- FRF estimation ---------------------------------------------------------------------
+def _check_signals(u, y) -> tuple[np.ndarray, np.ndarray]:
+    u = check_finite_array(u, "u", ndim=1, min_len=8).astype(float)
+    y = check_finite_array(y, "y", ndim=1, min_len=8).astype(float)
+    if u.size != y.size:
+        raise ValueError(f"y: length {y.size} does not match u length {u.size}")
+    return u, y
+
+
+def estimate_frf_h1(
+    u,
+    y,
+    sample_rate_hz: float,
+    nperseg: int | None = None,
+    window: str = "hann",
+) -> Frf:
+    """Welch H1 estimate H1(f) = S_uy(f) / S_uu(f), with the coherence γ²(f).
+
+    ``S_uu`` from :func:`scipy.signal.welch`, ``S_uy`` from :func:`scipy.signal.csd`
+    (conj(U)·Y), ``γ² = |S_uy|² / (S_uu S_yy)`` from :func:`scipy.signal.coherence`,
+    all with the same ``window``, ``nperseg`` (default: record/8, at least 256, at most
+    the record) and 50 % overlap. H1 is unbiased by output noise; where γ² is low
+    (little excitation, much noise) the estimate is unreliable. The DC bin and bins
+    without input power are dropped.
+    """
+    u, y = _check_signals(u, y)
+    fs = check_positive(sample_rate_hz, "sample_rate_hz")
+    if nperseg is None:
+        nperseg = int(min(u.size, max(256, u.size // 8)))
+    nperseg = check_int(nperseg, "nperseg", 8, u.size)
+    if not isinstance(window, str):
+        raise ValueError(f"window: expected a window name, got {type(window).__name__}")
+    kw = dict(fs=fs, window=window, nperseg=nperseg, noverlap=nperseg // 2)
+    f, s_uu = signal.welch(u, **kw)
+    _, s_uy = signal.csd(u, y, **kw)
+    _, coh = signal.coherence(u, y, **kw)
+    keep = (f > 0) & (s_uu > 1e-300) & np.isfinite(s_uy) & np.isfinite(coh)
+    if not np.any(keep):
+        raise ValueError("u: has no power at any non-zero frequency")
+    return Frf(f[keep], s_uy[keep] / s_uu[keep], np.clip(coh[keep], 0.0, 1.0))
+
+
+def frf_at_lines(
+    u,
+    y,
+    sample_rate_hz: float,
+    freqs,
+    *,
+    period_samples: int | None = None,
+    skip_periods: int = 0,
+) -> Frf:
+    """FRF of a periodic (multisine) test at its excited FFT lines ``freqs`` (Hz).
+
+    The record is cut into periods of ``period_samples`` (default: the whole record is
+    one period), the first ``skip_periods`` are dropped (transients), and per period
+    G_p(f) = Y_p(f)/U_p(f) at the bins k = f·period_samples/fs. The returned response
+    is ΣY_p/ΣU_p (averaged spectra); with two or more periods the coherence is
+    |Σ conj(U_p)Y_p|² / (Σ|U_p|² Σ|Y_p|²). Every frequency must be an FFT bin.
+    """
+    u, y = _check_signals(u, y)
+    fs = check_positive(sample_rate_hz, "sample_rate_hz")
+    freqs = check_finite_array(freqs, "freqs", ndim=1, min_len=1).astype(float)
+    P = u.size if period_samples is None else check_int(period_samples, "period_samples", 4, u.size)
+    n_per = u.size // P
+    skip = check_int(skip_periods, "skip_periods", 0, n_per - 1)
+    k_float = freqs * P / fs
+    k = np.round(k_float).astype(int)
+    bad = (np.abs(k_float - k) > 1e-6 * np.maximum(1, k)) | (k < 1) | (k >= P // 2 + 1)
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"freqs: {freqs[i]} Hz at index {i} is not an FFT line k·{fs / P:g} Hz "
+            f"(0 < k ≤ {P // 2})"
+        )
+    if np.any(np.diff(freqs) <= 0):
+        raise ValueError("freqs: must be strictly increasing")
+    U = np.fft.rfft(u[skip * P : n_per * P].reshape(-1, P), axis=1)[:, k]
+    Y = np.fft.rfft(y[skip * P : n_per * P].reshape(-1, P), axis=1)[:, k]
+    su = U.sum(axis=0)
+    if np.any(np.abs(su) == 0):
+        i = int(np.flatnonzero(np.abs(su) == 0)[0])
+        raise ValueError(f"freqs: no input power at {freqs[i]} Hz (index {i})")
+    resp = Y.sum(axis=0) / su
+    coh = None
+    if U.shape[0] >= 2:
+        num = np.abs(np.sum(np.conj(U) * Y, axis=0)) ** 2
+        den = np.sum(np.abs(U) ** 2, axis=0) * np.sum(np.abs(Y) ** 2, axis=0)
+        coh = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+    return Frf(freqs, resp, coh)
+
+
+# --- error measures (Eqs. 2-3) ------------------------------------------------------------
+def fit_errors(g_mea: np.ndarray, g_mod: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Relative magnitude and phase errors of §2.3.
+
+    * ``e_mag`` = ||G_mea| − |G_mod|| / |G_mea|  (Eq. 2);
+    * ``e_pha`` = (∠G_mea − ∠G_mod) / ∠G_mea     (Eq. 3).
+
+    Phases are unwrapped along the frequency axis: ∠G_mea is ``np.unwrap`` of the
+    measured phase (its first point in (−π, π]); the difference ∠G_mea − ∠G_mod is the
+    unwrapped phase of G_mea/G_mod (first point in (−π, π]), so a constant 2π offset
+    between the two unwrapped curves does not count but a missed resonance does. Where
+    |∠G_mea| < :data:`PHASE_EPS_RAD` Eq. 3 divides by ~0 and ``e_pha`` is NaN (as it is
+    where G_mea = 0 for ``e_mag``). Eq. 3 is large wherever the measured phase is near
+    0, even for a good fit; judge the fit by ``e_mag`` there.
+    """
+    g_mea = np.asarray(g_mea, dtype=complex)
+    g_mod = np.asarray(g_mod, dtype=complex)
+    a_mea = np.abs(g_mea)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e_mag = np.where(a_mea > 0, np.abs(a_mea - np.abs(g_mod)) / a_mea, np.nan)
+        ph_mea = np.unwrap(np.angle(g_mea))
+        ph_diff = np.unwrap(np.angle(g_mea / g_mod))
+        e_pha = np.where(np.abs(ph_mea) >= PHASE_EPS_RAD, ph_diff / ph_mea, np.nan)
+    return e_mag, e_pha
+
+
+# --- fitting ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FitResult:
+    """Result of :func:`fit_model`.
+
+    ``model`` is the fitted :class:`ZpkModel`; ``freq_hz`` the fitted points (inside
+    ``band_hz``) with ``response`` (measured) and ``model_response``; ``e_mag``/``e_pha``
+    the relative errors of Eq. 2 and Eq. 3 at those points (``e_pha`` is NaN where the
+    measured phase is ~0, see :func:`fit_errors`); ``e_mag_max``/``_median``/``_p90``
+    summarize Eq. 2 over the band. ``notes`` lists anything the fit had to do (unstable
+    poles flipped, SK not converged, ...).
+    """
+
+    model: ZpkModel
+    freq_hz: np.ndarray
+    response: np.ndarray
+    model_response: np.ndarray
+    e_mag: np.ndarray
+    e_pha: np.ndarray
+    e_mag_max: float
+    e_mag_median: float
+    e_mag_p90: float
+    band_hz: tuple[float, float]
+    n_poles: int
+    n_zeros: int
+    cost: float
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def e_mag_db(self) -> np.ndarray:
+        """L(E_mag) = 20·log10(E_mag), as plotted in Fig. 2 (upper right)."""
+        with np.errstate(divide="ignore"):
+            return 20.0 * np.log10(self.e_mag)
+
+    def e_mag_max_below(self, f_hz: float) -> float:
+        """max E_mag over the fitted points with f ≤ ``f_hz`` (e.g. "< 27 % up to 1 kHz")."""
+        m = self.freq_hz <= f_hz
+        if not np.any(m):
+            raise ValueError(f"f_hz: no fitted points at or below {f_hz} Hz")
+        return float(np.nanmax(self.e_mag[m]))
+
+    def to_dict(self) -> dict:
+        """JSON-friendly summary: the model (gain, zeros_hz/poles_hz as [re, im] in Hz),
+        the Eq. 2 statistics, band, orders and notes."""
+        d = self.model.to_dict()
+        d.update(
+            {
+                "n_poles": self.n_poles,
+                "n_zeros": self.n_zeros,
+                "e_mag_max": self.e_mag_max,
+                "e_mag_median": self.e_mag_median,
+                "e_mag_p90": self.e_mag_p90,
+                "band_hz": [self.band_hz[0], self.band_hz[1]],
+                "n_points": int(self.freq_hz.size),
+                "cost": self.cost,
+                "notes": list(self.notes),
+            }
+        )
+        return d
+
+
+# Factor parameterization (scaled frequency sn = s / w0):
+#   quadratic factor  sn² + a·sn + b   (a complex pair, or two real roots)
+#   linear factor     sn + c           (one real root; only for odd orders)
+# A factor set of order n has n // 2 quadratics and n % 2 linear factors.
+
+
+def _roots_to_factors(roots: np.ndarray) -> np.ndarray:
+    """Real coefficients [a1, b1, a2, b2, ..., (c)] for a conjugate-closed root set."""
+    roots = np.asarray(roots, dtype=complex)
+    n = roots.size
+    tol = 1e-9 * np.maximum(1.0, np.abs(roots))
+    upper = roots[roots.imag > tol]
+    real = np.sort(roots[np.abs(roots.imag) <= tol].real)
+    if 2 * upper.size + real.size != n:  # not conjugate-closed numerically: fall back
+        upper = roots[roots.imag > 0][: n // 2]
+        real = np.sort(roots[roots.imag == 0].real)
+        if 2 * upper.size + real.size != n:
+            raise RuntimeError("root set is not closed under conjugation")
+    coeffs: list[float] = []
+    for r in upper:
+        coeffs += [-2.0 * r.real, abs(r) ** 2]
+    # pair real roots with their neighbours; the odd one out (if any) stays linear
+    lone = None
+    if real.size % 2:
+        j = int(np.argmin(np.abs(real)))
+        lone = real[j]
+        real = np.delete(real, j)
+    for r1, r2 in zip(real[0::2], real[1::2], strict=True):
+        coeffs += [-(r1 + r2), r1 * r2]
+    if lone is not None:
+        coeffs.append(-lone)
+    return np.asarray(coeffs, dtype=float)
+
+
+def _factors_to_roots(coeffs: np.ndarray, n: int) -> np.ndarray:
+    out = []
+    for i in range(n // 2):
+        a, b = coeffs[2 * i], coeffs[2 * i + 1]
+        disc = a * a - 4.0 * b
+        if disc >= 0:  # two real roots, computed without cancellation
+            sq = math.sqrt(disc)
+            q = -0.5 * (a + sq) if a >= 0 else -0.5 * (a - sq)
+            out += [complex(q), complex(b / q if q != 0 else 0.0)]
+        else:
+            re, im = -a / 2.0, math.sqrt(-disc) / 2.0
+            out += [complex(re, im), complex(re, -im)]
+    if n % 2:
+        out.append(complex(-coeffs[-1]))
+    return np.asarray(out, dtype=complex)
+
+
+def _log_factors(coeffs: np.ndarray, n: int, sn: np.ndarray, need_jac: bool = True):
+    """Σ log(factor) and the derivatives of log(factor) wrt each coefficient (or None)."""
+    nq = n // 2
+    cq = coeffs[: 2 * nq]
+    q = (sn * sn)[:, None] + sn[:, None] * cq[0::2] + cq[1::2]
+    total = np.log(q).sum(axis=1)
+    lin = None
+    if n % 2:
+        lin = sn + coeffs[-1]
+        total = total + np.log(lin)
+    if not need_jac:
+        return total, None
+    jac = np.empty((sn.size, coeffs.size), dtype=complex)
+    inv = 1.0 / q
+    jac[:, 0 : 2 * nq : 2] = sn[:, None] * inv
+    jac[:, 1 : 2 * nq : 2] = inv
+    if lin is not None:
+        jac[:, -1] = 1.0 / lin
+    return total, jac
+
+
+def _wrap(x: np.ndarray) -> np.ndarray:
+    return (x + np.pi) % TWO_PI - np.pi
+
+
+def _sk_iterations(sn, g, w, n_zeros, n_poles, n_iter, den0=None):
+    """Sanathanan–Koerner: min Σ |w (N − G·D) / (G·D_prev)|², D monic of degree n_poles.
+
+    Returns (num, den) ascending coefficients in sn, the number of iterations run and
+    whether the poles converged. The best iterate by the log-complex error is returned.
+    """
+    vz = sn[:, None] ** np.arange(n_zeros + 1)
+    vp = sn[:, None] ** np.arange(n_poles)
+    spn = sn**n_poles
+    d_prev = np.ones_like(sn) if den0 is None else np.polyval(den0[::-1], sn)
+    best = None
+    prev_poles = None
+    converged = False
+    it = 0
+    for it in range(1, n_iter + 1):
+        wt = w / np.abs(g * d_prev)
+        a = np.hstack([vz, -g[:, None] * vp]) * wt[:, None]
+        b = g * spn * wt
+        ar = np.vstack([a.real, a.imag])
+        br = np.concatenate([b.real, b.imag])
+        scale = np.linalg.norm(ar, axis=0)
+        scale[scale == 0] = 1.0
+        x = np.linalg.lstsq(ar / scale, br, rcond=None)[0] / scale
+        num = x[: n_zeros + 1]
+        den = np.concatenate([x[n_zeros + 1 :], [1.0]])
+        d_prev = np.polyval(den[::-1], sn)
+        n_val = np.polyval(num[::-1], sn)
+        with np.errstate(all="ignore"):
+            r = np.log(n_val / (d_prev * g))
+        cost = float(np.sum((w * np.abs(r.real + 1j * _wrap(r.imag))) ** 2))
+        if np.isfinite(cost) and (best is None or cost < best[0]):
+            best = (cost, num.copy(), den.copy())
+        poles = np.sort_complex(np.roots(den[::-1]))
+        if prev_poles is not None and poles.size == prev_poles.size:
+            change = np.max(np.abs(poles - prev_poles) / np.maximum(np.abs(poles), 1e-3))
+            if change < 1e-9:
+                converged = True
+                break
+        prev_poles = poles
+    if best is None:
+        raise RuntimeError("SK iterations failed (singular least-squares problem)")
+    return best[1], best[2], it, converged
+
+
+def _fit_numerator(sn, g, w, n_zeros, den):
+    """Linear LS for the numerator with the denominator fixed (relative error)."""
+    d = np.polyval(den[::-1], sn)
+    wt = w / np.abs(g * d)
+    a = (sn[:, None] ** np.arange(n_zeros + 1)) * wt[:, None]
+    b = g * d * wt
+    ar = np.vstack([a.real, a.imag])
+    br = np.concatenate([b.real, b.imag])
+    scale = np.linalg.norm(ar, axis=0)
+    scale[scale == 0] = 1.0
+    return np.linalg.lstsq(ar / scale, br, rcond=None)[0] / scale
+
+
+def _vf_poles(sn, g, w, n_poles, with_d, n_iter):
+    """Vector fitting pole relocation (Gustavsen & Semlyen 1999), relative-error weights.
+
+    Solves Σ c_i φ_i (+ d) − G·Σ c̃_i φ_i = G on a partial-fraction basis φ_i of the
+    current poles (real basis for conjugate pairs), then moves the poles to the zeros of
+    σ = 1 + Σ c̃_i φ_i, i.e. eig(A − b c̃ᵀ). Unstable poles are reflected every step.
+    """
+    wlo, whi = abs(sn[0].imag), abs(sn[-1].imag)
+    n_pairs, n_real = n_poles // 2, n_poles % 2
+    beta = np.geomspace(wlo, whi, n_pairs + 2)[1:-1] if n_pairs else np.zeros(0)
+    upper = list(-beta / 100.0 + 1j * beta)
+    real = [-math.sqrt(wlo * whi)] * n_real
+    notes: list[str] = []
+    rw = w / np.abs(g)
+    prev = None
+    for _ in range(n_iter):
+        cols, blocks = [], []
+        for p in real:
+            cols.append(1.0 / (sn - p))
+        for p in upper:
+            d1, d2 = 1.0 / (sn - p), 1.0 / (sn - np.conj(p))
+            cols += [d1 + d2, 1j * d1 - 1j * d2]
+        phi = np.column_stack(cols)
+        n = phi.shape[1]
+        parts = [phi] + ([np.ones((sn.size, 1))] if with_d else []) + [-g[:, None] * phi]
+        a = np.hstack(parts) * rw[:, None]
+        b = g * rw
+        ar = np.vstack([a.real, a.imag])
+        br = np.concatenate([b.real, b.imag])
+        scale = np.linalg.norm(ar, axis=0)
+        scale[scale == 0] = 1.0
+        x = np.linalg.lstsq(ar / scale, br, rcond=None)[0] / scale
+        ct = x[-n:]
+        amat = np.zeros((n, n))
+        bvec = np.zeros(n)
+        i = 0
+        for p in real:
+            amat[i, i], bvec[i] = p, 1.0
+            i += 1
+        for p in upper:
+            amat[i : i + 2, i : i + 2] = [[p.real, p.imag], [-p.imag, p.real]]
+            bvec[i] = 2.0
+            i += 2
+        new = np.linalg.eigvals(amat - np.outer(bvec, ct))
+        new = np.where(new.real > 0, -new.conj(), new)
+        tol = 1e-9 * np.maximum(1.0, np.abs(new))
+        real_new = np.sort(new[np.abs(new.imag) <= tol].real)
+        upper_new = new[new.imag > tol]
+        if 2 * upper_new.size + real_new.size != n_poles:
+            raise RuntimeError("vector fitting produced a non-conjugate pole set")
+        real, upper = list(real_new), list(upper_new)
+        poles = np.sort_complex(np.concatenate([real_new, upper_new, upper_new.conj()]))
+        if prev is not None:
+            change = np.max(np.abs(poles - prev) / np.maximum(np.abs(poles), 1e-3))
+            if change < 1e-9:
+                break
+        prev = poles
+    return np.concatenate([np.asarray(real, complex), upper, np.conj(upper)]), notes
+
+
+def _refine(sn, g, w, zeros_n, poles_n, sign, n_zeros, n_poles, refine):
+    """Nonlinear LS of the log-complex error; returns (logk, cz, cp, cost, notes).
+
+    Parameters: log|k|, numerator factor coefficients (free) and the logarithms of the
+    denominator factor coefficients (a = e^α, b = e^β, c = e^γ > 0: stable poles).
+    """
+    notes: list[str] = []
+    pz = _roots_to_factors(zeros_n)
+    pp = _roots_to_factors(poles_n)
+    pp = np.log(np.maximum(pp, 1e-12 * max(1.0, float(np.max(np.abs(pp), initial=1.0)))))
+    nzp = pz.size
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lg = np.log(sign * g)
+    lz, _ = _log_factors(pz, n_zeros, sn)
+    lp, _ = _log_factors(np.exp(pp), n_poles, sn)
+    logk0 = float(np.sum(w**2 * (lg - lz + lp).real) / np.sum(w**2))
+
+    cache: dict = {}
+
+    def parts(x):
+        key = x.tobytes()
+        if cache.get("key") != key:
+            cz = x[1 : 1 + nzp]
+            cp = np.exp(x[1 + nzp :])
+            tz, jz = _log_factors(cz, n_zeros, sn)
+            tp, jp = _log_factors(cp, n_poles, sn)
+            r = x[0] + tz - tp - lg
+            cache.update(key=key, out=(r.real + 1j * _wrap(r.imag), jz, jp * cp[None, :]))
+        return cache["out"]
+
+    def fun(x):
+        r = w * parts(x)[0]
+        return np.concatenate([r.real, r.imag])
+
+    def jac(x):
+        _, jz, jp = parts(x)
+        j = np.empty((sn.size, x.size), dtype=complex)
+        j[:, 0] = w
+        j[:, 1 : 1 + nzp] = jz * w[:, None]
+        j[:, 1 + nzp :] = -jp * w[:, None]
+        return np.vstack([j.real, j.imag])
+
+    x0 = np.concatenate([[logk0], pz, pp])
+    cost0 = float(np.sum(fun(x0) ** 2))
+    x, cost = x0, cost0
+    if refine:
+        try:
+            sol = optimize.least_squares(
+                fun,
+                x0,
+                jac=jac,
+                method="lm",
+                x_scale="jac",
+                ftol=1e-9,
+                xtol=1e-9,
+                gtol=1e-9,
+                max_nfev=50 * (x0.size + 1),
+            )
+            c1 = float(np.sum(sol.fun**2))
+            if np.isfinite(c1) and c1 <= cost0:
+                x, cost = sol.x, c1
+                if not sol.success:
+                    notes.append(f"refinement stopped early: {sol.message}")
+            else:
+                notes.append("refinement did not lower the cost; linear model kept")
+        except (ValueError, np.linalg.LinAlgError) as exc:  # pragma: no cover - defensive
+            notes.append(f"refinement failed ({exc}); linear model kept")
+    if not np.isfinite(cost):
+        raise RuntimeError("fit failed: non-finite cost")
+    return x[0], x[1 : 1 + nzp], np.exp(x[1 + nzp :]), cost, notes
+
+
+def _check_frf(frf) -> Frf:
+    if not isinstance(frf, Frf):
+        raise ValueError(f"frf: expected an afmcore.frf_io.Frf, got {type(frf).__name__}")
+    return frf
+
+
+def fit_model(
+    frf: Frf,
+    n_poles: int,
+    n_zeros: int,
+    fmin_hz: float | None = None,
+    fmax_hz: float | None = None,
+    weight=None,
+    n_sk_iter: int = 30,
+    refine: bool = True,
+) -> FitResult:
+    """Fit G(s) = k·∏(s − 2πz)/∏(s − 2πp) (Eq. 1 form) with ``n_poles`` poles and
+    ``n_zeros`` zeros to ``frf`` over [``fmin_hz``, ``fmax_hz``] (default: all data).
+
+    Method:
+
+    1. Frequency scaling: s is divided by w0 = 2π·sqrt(fmin·fmax) so that the polynomial
+       basis (1, sn, sn², ...) is well conditioned on the band.
+    2. ``n_sk_iter`` Sanathanan–Koerner iterations: the linear problem
+       min Σ |w (N − G·D)/(G·D_prev)|² (monic D of degree ``n_poles``, N of degree
+       ``n_zeros``) — i.e. the relative error — repeated with D_prev from the last step.
+    3. Unstable poles are reflected into the left half-plane (Re p → −Re p, noted in
+       ``notes``) and N is re-fitted to the reflected D.
+    4. ``refine``: nonlinear least squares (:func:`scipy.optimize.least_squares`, analytic
+       Jacobian) of the log-complex error w·log(G_mod/G_mea) — real part the log
+       magnitude ratio, imaginary part the phase difference — over log|k| and the
+       coefficients of real quadratic factors (sn² + a·sn + b) plus one linear factor
+       for odd orders. Roots therefore stay in conjugate pairs; a, b, c > 0 for the
+       denominator keeps every pole stable during the refinement. The refined model is
+       kept only if it lowers the cost.
+
+    ``weight`` multiplies each point's error: ``None`` (uniform), ``"coherence"``
+    (sqrt(γ²/(1−γ²)), the inverse standard deviation of an H1 estimate) or an array of
+    len(frf) non-negative values. The returned :class:`FitResult` holds the relative
+    magnitude error E_mag (Eq. 2) and phase error E_pha (Eq. 3) on the band.
+
+    Raises ValueError naming the argument for n_poles < 1, n_zeros outside
+    [0, n_poles], a band outside the data, or fewer points in the band than the
+    n_poles + n_zeros + 1 parameters.
+    """
+    frf = _check_frf(frf)
+    n_poles = check_int(n_poles, "n_poles", 1, 60)
+    n_zeros = check_int(n_zeros, "n_zeros", 0, n_poles)
+    n_sk_iter = check_int(n_sk_iter, "n_sk_iter", 1, 1000)
+    if not isinstance(refine, bool | np.bool_):
+        raise ValueError(f"refine: expected a bool, got {type(refine).__name__}")
+    f_all = frf.freq_hz
+    lo_data, hi_data = float(f_all[0]), float(f_all[-1])
+    tol = 1e-9 * hi_data
+    fmin = lo_data if fmin_hz is None else check_positive(fmin_hz, "fmin_hz")
+    fmax = hi_data if fmax_hz is None else check_positive(fmax_hz, "fmax_hz")
+    if not (lo_data - tol <= fmin <= hi_data + tol):
+        raise ValueError(f"fmin_hz: {fmin} Hz is outside the data [{lo_data}, {hi_data}] Hz")
+    if not (lo_data - tol <= fmax <= hi_data + tol):
+        raise ValueError(f"fmax_hz: {fmax} Hz is outside the data [{lo_data}, {hi_data}] Hz")
+    if not (fmin < fmax):
+        raise ValueError(f"fmax_hz: must be > fmin_hz ({fmin}), got {fmax}")
+    mask = (f_all >= fmin - tol) & (f_all <= fmax + tol)
+
+    if weight is None:
+        w_all = np.ones(f_all.size)
+    elif isinstance(weight, str):
+        if weight != "coherence":
+            raise ValueError(f"weight: must be None, 'coherence' or an array, got {weight!r}")
+        if frf.coherence is None:
+            raise ValueError("weight: 'coherence' requested but frf has no coherence")
+        c = np.clip(frf.coherence, 0.0, 0.9999)
+        w_all = np.sqrt(c / (1.0 - c))
+    else:
+        w_all = check_finite_array(weight, "weight", ndim=1).astype(float)
+        if w_all.size != f_all.size:
+            raise ValueError(f"weight: length {w_all.size} does not match frf length {f_all.size}")
+        if np.any(w_all < 0):
+            raise ValueError("weight: must be >= 0")
+    mask &= w_all > 0
+    if np.any(frf.response[mask] == 0):
+        mask &= frf.response != 0
+    n_par = n_poles + n_zeros + 1
+    m = int(np.count_nonzero(mask))
+    if m < n_par:
+        raise ValueError(
+            f"frf: only {m} usable points in [{fmin:g}, {fmax:g}] Hz, fewer than the "
+            f"{n_par} parameters of a {n_poles}-pole/{n_zeros}-zero model "
+            "(widen fmin_hz/fmax_hz or lower n_poles)"
+        )
+    f = f_all[mask]
+    g = frf.response[mask]
+    w = w_all[mask]
+    notes: list[str] = []
+
+    f_ref = math.sqrt(f[0] * f[-1])
+    sn = 1j * f / f_ref
+
+    # 1-2. two initial models: SK on the monomial basis, and vector fitting (poles
+    # relocated on a partial-fraction basis, numerator of degree n_zeros re-fitted)
+    candidates = []
+    num, den, n_run, converged = _sk_iterations(sn, g, w, n_zeros, n_poles, n_sk_iter)
+    sk_notes = []
+    if not converged and n_sk_iter > 1:
+        sk_notes.append(f"SK poles did not converge in {n_run} iterations (best iterate used)")
+    candidates.append(("SK", np.roots(den[::-1]), num, sk_notes))
+    try:
+        vf_p, vf_notes = _vf_poles(sn, g, w, n_poles, n_zeros == n_poles, n_sk_iter)
+        vf_den = np.real(np.poly(vf_p))[::-1]
+        candidates.append(
+            ("vector fitting", vf_p, _fit_numerator(sn, g, w, n_zeros, vf_den), vf_notes)
+        )
+        if n_zeros < n_poles - 1 or n_zeros == n_poles:
+            # VF's pole step assumes n_poles - 1 (or n_poles) zeros: let SK, started from
+            # the VF poles, adapt them to the requested relative degree
+            num2, den2, _, _ = _sk_iterations(sn, g, w, n_zeros, n_poles, n_sk_iter, vf_den)
+            candidates.append(("SK started from vector fitting", np.roots(den2[::-1]), num2, []))
+    except (np.linalg.LinAlgError, ValueError, RuntimeError) as exc:  # pragma: no cover
+        notes.append(f"vector-fitting start failed ({exc})")
+
+    best = None
+    for name, poles_n, num, c_notes in candidates:
+        c_notes = list(c_notes)
+        # 3. stability
+        unstable = poles_n.real > 0
+        if np.any(unstable):
+            flipped = ", ".join(f"{p * f_ref:.4g}" for p in poles_n[unstable] if p.imag >= 0)
+            c_notes.append(
+                f"{int(np.count_nonzero(unstable))} unstable fitted pole(s) from {name} "
+                f"reflected into the left half-plane: {flipped} Hz"
+            )
+            poles_n = np.where(unstable, -poles_n.conj(), poles_n)
+            num = _fit_numerator(sn, g, w, n_zeros, np.real(np.poly(poles_n))[::-1])
+        if not (np.isfinite(num[-1]) and num[-1] != 0):
+            num = _fit_numerator(sn, g, w, n_zeros, np.real(np.poly(poles_n))[::-1])
+        zeros_n = np.roots(num[::-1]) if n_zeros else np.zeros(0, complex)
+        zeros_n = zeros_n[np.isfinite(zeros_n)]
+        if zeros_n.size < n_zeros:  # leading coefficient ~0: start those zeros far away
+            far = 1e3 * max(1.0, float(np.max(np.abs(sn))))
+            zeros_n = np.concatenate([zeros_n, -far * np.ones(n_zeros - zeros_n.size)])
+        sign = 1.0 if num[-1] > 0 else -1.0
+        # 4. nonlinear refinement
+        out = _refine(sn, g, w, zeros_n, poles_n, sign, n_zeros, n_poles, refine)
+        c_notes += out[4]
+        if best is None or out[3] < best[0][3]:
+            best = (out, sign, name, c_notes)
+    (logk, cz, cp, cost, _), sign, chosen, c_notes = best
+    notes += c_notes
+    notes.append(f"initial model from {chosen}")
+
+    zeros_hz = _factors_to_roots(cz, n_zeros) * f_ref
+    poles_hz = _factors_to_roots(cp, n_poles) * f_ref
+    log_gain = logk + (n_poles - n_zeros) * math.log(TWO_PI * f_ref)
+    if not (log_gain < 700):
+        raise ValueError(
+            "n_poles: the fitted gain overflows a float; lower the model order or the band"
+        )
+    model = ZpkModel(sign * math.exp(log_gain), zeros_hz, poles_hz)
+    if not model.is_minimum_phase():
+        notes.append("the fitted model has right-half-plane zeros (non-minimum phase)")
+    g_mod = model.freqresp(f)
+    e_mag, e_pha = fit_errors(g, g_mod)
+    n_nan = int(np.count_nonzero(np.isnan(e_pha)))
+    if n_nan:
+        notes.append(f"E_pha (Eq. 3) undefined at {n_nan} point(s) where the measured phase is ~0")
+    return FitResult(
+        model=model,
+        freq_hz=f,
+        response=g,
+        model_response=g_mod,
+        e_mag=e_mag,
+        e_pha=e_pha,
+        e_mag_max=float(np.nanmax(e_mag)),
+        e_mag_median=float(np.nanmedian(e_mag)),
+        e_mag_p90=float(np.nanpercentile(e_mag, 90)),
+        band_hz=(float(f[0]), float(f[-1])),
+        n_poles=n_poles,
+        n_zeros=n_zeros,
+        cost=cost,
+        notes=notes,
+    )

@@ -1,0 +1,91 @@
+"""``afmtune fit FILE.csv --poles N --zeros M``: fit the Eq. 1 model form to a measured FRF.
+
+Reads a CSV (``freq_hz,re,im`` or ``freq_hz,mag_db,phase_deg``, see
+:mod:`afmcore.frf_io`), fits gain, zeros and poles (:func:`afmcore.identify.fit_model`)
+and prints them in Hz with the relative magnitude error of Eq. 2 over the band.
+``--json`` prints :meth:`FitResult.to_dict` instead. A malformed file prints the error
+(which names the line and column) to stderr and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", metavar="FILE.csv", help="measured FRF (CSV)")
+    parser.add_argument("--poles", type=int, required=True, metavar="N", help="number of poles")
+    parser.add_argument("--zeros", type=int, required=True, metavar="M", help="number of zeros")
+    parser.add_argument("--fmin", type=float, default=None, metavar="HZ", help="band start (Hz)")
+    parser.add_argument("--fmax", type=float, default=None, metavar="HZ", help="band end (Hz)")
+    parser.add_argument(
+        "--weight",
+        choices=("none", "coherence"),
+        default="none",
+        help="per-point weight (coherence needs a 'coherence' column)",
+    )
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def _fmt_root(r: complex) -> str:
+    if r.imag == 0:
+        return f"{r.real:.6g}"
+    return f"{r.real:.6g} ± {abs(r.imag):.6g}j"
+
+
+def _roots_text(roots) -> str:
+    shown = [r for r in roots if r.imag >= 0]
+    shown.sort(key=lambda r: (abs(r), r.imag))
+    return ", ".join(_fmt_root(complex(r)) for r in shown) if shown else "(none)"
+
+
+def format_result(res, source: str = "") -> str:
+    """Human-readable summary of a :class:`afmcore.identify.FitResult`."""
+    m = res.model
+    lo, hi = res.band_hz
+    lines = [
+        f"Fitted model{' for ' + source if source else ''}: "
+        f"{res.n_poles} poles, {res.n_zeros} zeros, "
+        f"{res.freq_hz.size} points in {lo:.6g}–{hi:.6g} Hz",
+        "  G(s) = k · ∏(s − 2π·z) / ∏(s − 2π·p)   (Eq. 1 form, s in rad/s)",
+        f"  k          = {m.gain:.6g}",
+        f"  zeros [Hz] = {_roots_text(m.zeros_hz)}",
+        f"  poles [Hz] = {_roots_text(m.poles_hz)}",
+        f"  E_mag (Eq. 2): median {100 * res.e_mag_median:.2f} %, "
+        f"p90 {100 * res.e_mag_p90:.2f} %, max {100 * res.e_mag_max:.2f} %",
+    ]
+    lines += [f"  note: {n}" for n in res.notes]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from afmcore.frf_io import FrfFormatError, load_frf_csv
+    from afmcore.identify import fit_model
+
+    try:
+        frf = load_frf_csv(args.file)
+    except FrfFormatError as exc:
+        print(f"afmtune fit: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"afmtune fit: cannot read {args.file}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    try:
+        res = fit_model(
+            frf,
+            n_poles=args.poles,
+            n_zeros=args.zeros,
+            fmin_hz=args.fmin,
+            fmax_hz=args.fmax,
+            weight=None if args.weight == "none" else args.weight,
+        )
+    except ValueError as exc:
+        print(f"afmtune fit: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(res.to_dict(), indent=2))
+    else:
+        print(format_result(res, source=str(args.file)))
+    return 0
