@@ -1,0 +1,118 @@
+"""``afmtune serve``: the API, the live scanner and (unless ``--no-ui``) the dashboard.
+
+Settings come from ``AFM_*`` environment variables (see :mod:`server.settings`); the
+options here override them. The dashboard runs as its own process (``afmtune ui``) and
+talks to the API over HTTP/WebSocket only; the token reaches it through its environment
+(``AFM_API_TOKEN``), never the command line.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="API port (default 8000)")
+    p.add_argument("--ui-port", type=int, default=8080, help="dashboard port (default 8080)")
+    p.add_argument("--no-ui", action="store_true", help="start the API only")
+    p.add_argument(
+        "--scanner",
+        default=None,
+        metavar="sim|bridge://HOST:PORT",
+        help="live scanner: the in-process digital twin (default) or a hardware bridge",
+    )
+    p.add_argument("--data-dir", default=None, metavar="DIR", help="runs, designs (SQLite)")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+
+
+def _settings(args):
+    from pydantic import ValidationError
+
+    from server.settings import Settings
+
+    overrides: dict = {}
+    if args.host is not None:
+        overrides["host"] = args.host
+    if args.port is not None:
+        overrides["port"] = args.port
+    if args.scanner is not None:
+        overrides["scanner"] = args.scanner
+    if args.data_dir is not None:
+        overrides["data_dir"] = args.data_dir
+    if not args.no_ui and "AFM_ALLOWED_ORIGINS" not in os.environ:
+        overrides["allowed_origins"] = [
+            f"http://127.0.0.1:{args.ui_port}",
+            f"http://localhost:{args.ui_port}",
+        ]
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        for e in exc.errors():
+            loc = ".".join(str(x) for x in e.get("loc", ())) or "settings"
+            print(f"afmtune serve: {loc}: {e.get('msg')}", file=sys.stderr)
+        return None
+
+
+def _start_ui(api_url: str, ui_port: int, token: str | None):
+    if importlib.util.find_spec("frontend.app") is None:
+        print("afmtune serve: the dashboard (frontend.app) is not installed yet; API only.")
+        return None
+    if importlib.util.find_spec("afmtune.commands.ui") is None:
+        print("afmtune serve: 'afmtune ui' is not available yet; API only.")
+        return None
+    env = os.environ.copy()
+    if token:
+        env["AFM_API_TOKEN"] = token
+    cmd = [sys.executable, "-m", "afmtune", "ui", "--api", api_url, "--port", str(ui_port)]
+    print(f"afmtune serve: dashboard on http://127.0.0.1:{ui_port}")
+    return subprocess.Popen(cmd, env=env)
+
+
+def run(args) -> int:
+    settings = _settings(args)
+    if settings is None:
+        return 2
+    from server.settings import parse_scanner_url
+
+    kind, host, port = parse_scanner_url(settings.scanner)
+    if kind == "bridge" and importlib.util.find_spec("server.scanner.bridge") is None:
+        print(
+            f"afmtune serve: --scanner {settings.scanner}: the bridge backend is not yet "
+            "available in this build; use --scanner sim",
+            file=sys.stderr,
+        )
+        return 2
+
+    import uvicorn
+
+    from server.app import create_app
+
+    try:
+        app = create_app(settings)
+    except RuntimeError as exc:
+        print(f"afmtune serve: {exc}", file=sys.stderr)
+        return 2
+    api_host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
+    api_url = f"http://{api_host}:{settings.port}"
+    ui = None if args.no_ui else _start_ui(api_url, args.ui_port, settings.token)
+    print(
+        f"afmtune serve: API on http://{settings.host}:{settings.port}/api/v1 "
+        f"(docs /docs), scanner {app.state.scanner.backend.name}, data {settings.data_dir}"
+    )
+    config = uvicorn.Config(
+        app, host=settings.host, port=settings.port, log_level=args.log_level, ws="websockets"
+    )
+    try:
+        uvicorn.Server(config).run()
+    finally:
+        if ui is not None and ui.poll() is None:
+            ui.terminate()
+            try:
+                ui.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                ui.kill()
+    return 0

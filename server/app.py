@@ -1,0 +1,144 @@
+"""The app factory: ``create_app(settings, backend=...)``.
+
+Everything live (store, configuration, scanner service, stream hub) is created here and
+hung on ``app.state``; the routers reach it through :mod:`server.deps`. Tests pass their
+own :class:`~server.settings.Settings` and a scanner backend.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+
+import afmcore
+from server.bodylimit import BodyLimitMiddleware
+from server.broadcast import Hub
+from server.errors import SafeJSONResponse, install_handlers
+from server.live import Live
+from server.routers import analysis, controller, designs, health, image, model, reproduce, runs
+from server.routers import scan as scan_router
+from server.routers import stream as stream_router
+from server.routers.reproduce import ReproduceJobs
+from server.safety import SafetyLimits
+from server.scanner.base import ScannerBackend
+from server.scanner.service import ScannerService
+from server.settings import Settings, parse_scanner_url
+from server.store import Store
+
+__all__ = ["create_app", "make_backend", "API_PREFIX"]
+
+API_PREFIX = "/api/v1"
+log = logging.getLogger("afmtune.server")
+
+
+def make_backend(settings: Settings) -> ScannerBackend:
+    """The backend named by ``settings.scanner`` ("sim" or "bridge://HOST:PORT")."""
+    kind, host, port = parse_scanner_url(settings.scanner)
+    if kind == "sim":
+        from server.scanner.sim import TwinBackend, twin_available
+
+        if twin_available():
+            return TwinBackend(
+                sample_rate_hz=settings.sample_rate_hz, amp_limit_v=settings.amp_limit_v
+            )
+        from server.scanner.linear import LinearBackend
+
+        log.warning("afmcore.twin is not available: the live scanner runs the linear model")
+        return LinearBackend(sample_rate_hz=settings.sample_rate_hz)
+    try:
+        from server.scanner.bridge import BridgeBackend  # issue 6
+    except ImportError as exc:
+        raise RuntimeError(
+            f"scanner {settings.scanner}: the bridge backend is not available yet ({exc})"
+        ) from exc
+    return BridgeBackend(host=host, port=port, sample_rate_hz=settings.sample_rate_hz)
+
+
+def create_app(
+    settings: Settings | None = None,
+    backend: ScannerBackend | None = None,
+) -> FastAPI:
+    settings = settings or Settings()
+    backend = backend if backend is not None else make_backend(settings)
+
+    store = Store(settings.db_path, max_runs=settings.max_runs)
+    hub = Hub(queue_size=settings.stream_queue_size)
+    limits = SafetyLimits(
+        amp_limit_v=settings.amp_limit_v,
+        min_gain_margin_db=settings.min_gain_margin_db,
+        min_phase_margin_deg=settings.min_phase_margin_deg,
+    )
+    live = Live(limits, store=store, publish=hub.publish, sample_rate_hz=settings.sample_rate_hz)
+    scanner = ScannerService(
+        backend,
+        live,
+        store,
+        hub,
+        speed_factor=settings.speed_factor,
+        stream_points=settings.stream_points,
+    )
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        hub.bind(asyncio.get_running_loop())
+        try:
+            await asyncio.to_thread(scanner.open)
+        except Exception as exc:  # noqa: BLE001 - the API stays up; the scanner reports it
+            log.error("scanner backend failed to open: %s", exc)
+            scanner._state, scanner._fault = "fault", f"backend failed to open: {exc}"
+        try:
+            yield
+        finally:
+            await asyncio.to_thread(scanner.close)
+            store.close()
+
+    app = FastAPI(
+        title="AFMTune API",
+        version=afmcore.__version__,
+        description=(
+            "Tuning API and live scanner for a high-speed AFM piezo scanner: notch + PID "
+            "feedback (Eqs. 5-6), optimal-inverse feedforward (Eqs. 8-11), raster scans of "
+            "the digital twin. Units: Hz, µm, V. With AFM_API_TOKEN set, send "
+            "`Authorization: Bearer <token>` (WebSocket: the header, or the subprotocol "
+            "`bearer.<token>`)."
+        ),
+        lifespan=lifespan,
+        default_response_class=SafeJSONResponse,
+    )
+    app.state.settings = settings
+    app.state.store = store
+    app.state.hub = hub
+    app.state.live = live
+    app.state.scanner = scanner
+    app.state.jobs = ReproduceJobs(twin_fast=settings.reproduce_twin_fast)
+
+    install_handlers(app)
+    app.add_middleware(
+        CORSMiddleware,
+        allow_origins=list(settings.allowed_origins),
+        allow_credentials=False,
+        allow_methods=["GET", "PUT", "PATCH", "POST", "DELETE"],
+        allow_headers=["Authorization", "Content-Type"],
+        max_age=600,
+    )
+    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+
+    for r in (
+        health.router,
+        model.router,
+        controller.router,
+        analysis.router,
+        scan_router.router,
+        image.router,
+        runs.router,
+        designs.router,
+        reproduce.router,
+        stream_router.router,
+        stream_router.stats_router,
+    ):
+        app.include_router(r, prefix=API_PREFIX)
+    return app

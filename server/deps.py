@@ -1,0 +1,49 @@
+"""FastAPI dependencies as ``Annotated`` aliases (the app's live objects live on
+``app.state``; tests swap them through :func:`server.app.create_app`)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends
+from starlette.requests import HTTPConnection
+
+from server.broadcast import Hub
+from server.live import Live
+from server.scanner.service import ScannerService
+from server.settings import Settings
+from server.store import Store
+
+__all__ = ["SettingsDep", "StoreDep", "LiveDep", "ScannerDep", "HubDep", "JobsDep"]
+
+
+def get_settings(conn: HTTPConnection) -> Settings:
+    return conn.app.state.settings
+
+
+def get_store(conn: HTTPConnection) -> Store:
+    return conn.app.state.store
+
+
+def get_live(conn: HTTPConnection) -> Live:
+    return conn.app.state.live
+
+
+def get_scanner(conn: HTTPConnection) -> ScannerService:
+    return conn.app.state.scanner
+
+
+def get_hub(conn: HTTPConnection) -> Hub:
+    return conn.app.state.hub
+
+
+def get_jobs(conn: HTTPConnection):
+    return conn.app.state.jobs
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+StoreDep = Annotated[Store, Depends(get_store)]
+LiveDep = Annotated[Live, Depends(get_live)]
+ScannerDep = Annotated[ScannerService, Depends(get_scanner)]
+HubDep = Annotated[Hub, Depends(get_hub)]
+JobsDep = Annotated[object, Depends(get_jobs)]

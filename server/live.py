@@ -1,0 +1,303 @@
+"""The live configuration: active model, controller and scan settings, behind the safety gate.
+
+Every change goes through :meth:`Live.apply`, which evaluates the *resulting* combination
+(controller × scan × model) with :func:`server.safety.evaluate` under one lock, and
+either commits it (persisted, broadcast) or raises :class:`~server.errors.Refused` (409)
+leaving everything unchanged. The scanner worker reads a consistent snapshot per line.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+
+from afmcore.loop_analysis import default_freq_hz
+from afmcore.models import ScannerProfile, paper_scanner_profile
+from server.errors import Refused
+from server.safety import SafetyLimits, Verdict, clean_json, evaluate
+from server.schemas.controller import ControllerConfig, paper_controller
+from server.schemas.scan import ScanSettings
+
+__all__ = ["Live", "Snapshot", "default_scan", "model_bode"]
+
+ANALYSIS_POINTS = 400
+
+
+def default_scan() -> ScanSettings:
+    """The paper's Table 1 conditions at a moderate rate: 2.4 µm, 30 Hz; 256 × 256 pixels."""
+    return ScanSettings(scan_rate_hz=30.0, scan_size_um=2.4, pixels=256, seed=0)
+
+
+def model_bode(profile: ScannerProfile, n_points: int = ANALYSIS_POINTS) -> dict:
+    import numpy as np
+
+    f = default_freq_hz(n_points, 1.0, 10e3)
+    g = profile.g_sensor.freqresp(f)
+    return {
+        "freq_hz": f.tolist(),
+        "mag_db": (20 * np.log10(np.abs(g))).tolist(),
+        "phase_deg": np.degrees(np.unwrap(np.angle(g))).tolist(),
+    }
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    profile: ScannerProfile
+    profile_version: int
+    profile_source: str
+    controller: ControllerConfig
+    scan: ScanSettings
+    version: int
+
+
+@dataclass
+class _Cache:
+    key: tuple | None = None
+    verdict: Verdict | None = None
+    analysis_json: dict[tuple, bytes] = field(default_factory=dict)
+
+
+class Live:
+    def __init__(self, limits: SafetyLimits, store=None, publish=None, sample_rate_hz=1e5):
+        self.limits = limits
+        self.store = store
+        self._publish = publish or (lambda msg: None)
+        self.sample_rate_hz = float(sample_rate_hz)
+        self._lock = threading.RLock()
+        self._profile = paper_scanner_profile()
+        self._profile_source = "paper"
+        self._profile_version = 0
+        self._fit: dict | None = None
+        self._controller = paper_controller()
+        self._scan = default_scan()
+        self._version = 0
+        self._cache = _Cache()
+        self._model_json: bytes | None = None
+        self._restore()
+
+    # --- persistence ----------------------------------------------------------------------
+    def _restore(self) -> None:
+        """Reload the last committed settings; anything invalid or unsafe is dropped."""
+        if self.store is None:
+            return
+        try:
+            saved = self.store.get_kv("live")
+        except Exception:  # noqa: BLE001 - a broken entry must not stop the server
+            saved = None
+        if not saved:
+            return
+        try:
+            profile = ScannerProfile.from_dict(saved["profile"])
+            controller = ControllerConfig.model_validate(saved["controller"])
+            scan = ScanSettings.model_validate(saved["scan"])
+            self.check_scan_geometry(scan)
+            verdict = evaluate(profile, controller, scan, self.limits, n_points=ANALYSIS_POINTS)
+        except Exception:  # noqa: BLE001
+            return
+        if not verdict.ok:
+            return
+        self._profile, self._controller, self._scan = profile, controller, scan
+        self._profile_source = str(saved.get("profile_source", "restored"))
+        self._fit = saved.get("fit")
+        self._cache = _Cache(key=self._key(), verdict=verdict)
+
+    def _persist(self) -> None:
+        if self.store is None:
+            return
+        self.store.put_kv(
+            "live",
+            {
+                "profile": clean_json(self._profile.to_dict()),
+                "profile_source": self._profile_source,
+                "fit": self._fit,
+                "controller": self._controller.model_dump(),
+                "scan": self._scan.model_dump(),
+            },
+        )
+
+    # --- reading --------------------------------------------------------------------------
+    def _key(self) -> tuple:
+        return (
+            self._profile_version,
+            self._controller.model_dump_json(),
+            self._scan.model_dump_json(),
+        )
+
+    def snapshot(self) -> Snapshot:
+        with self._lock:
+            return Snapshot(
+                self._profile,
+                self._profile_version,
+                self._profile_source,
+                self._controller,
+                self._scan,
+                self._version,
+            )
+
+    @property
+    def controller(self) -> ControllerConfig:
+        return self._controller
+
+    @property
+    def scan(self) -> ScanSettings:
+        return self._scan
+
+    @property
+    def profile(self) -> ScannerProfile:
+        return self._profile
+
+    def verdict(self) -> Verdict:
+        """The safety verdict of the active configuration (cached)."""
+        with self._lock:
+            key = self._key()
+            if self._cache.key != key or self._cache.verdict is None:
+                v = evaluate(
+                    self._profile,
+                    self._controller,
+                    self._scan,
+                    self.limits,
+                    n_points=ANALYSIS_POINTS,
+                )
+                self._cache = _Cache(key=key, verdict=v)
+            return self._cache.verdict
+
+    def analysis_json(self, bode: bool = True) -> bytes:
+        """GET /analysis for the active controller, encoded once per configuration."""
+        with self._lock:
+            v = self.verdict()
+            ck = (bode,)
+            cached = self._cache.analysis_json.get(ck)
+            if cached is None:
+                body = analysis_body(v, self._controller, bode)
+                cached = json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
+                self._cache.analysis_json[ck] = cached
+            return cached
+
+    def analysis_summary(self) -> dict:
+        return _safety_summary(self.verdict())
+
+    def model_info(self) -> dict:
+        with self._lock:
+            p = self._profile
+            try:
+                res = p.g_sensor.resonance_hz()
+            except ValueError:
+                res = None
+            try:
+                dc = p.g_sensor.dc_gain()
+            except ValueError:
+                dc = None
+            return clean_json(
+                {
+                    "profile": p.to_dict(),
+                    "source": self._profile_source,
+                    "version": self._profile_version,
+                    "resonance_hz": res,
+                    "dc_gain": dc,
+                    "bode": model_bode(p),
+                    "fit": self._fit,
+                }
+            )
+
+    # --- validation helpers ---------------------------------------------------------------
+    def check_scan_geometry(self, scan: ScanSettings) -> None:
+        """Rules between scan fields and the sample rate (ValueError naming the field)."""
+        n = round(self.sample_rate_hz / scan.scan_rate_hz)
+        if n < 2 * scan.pixels:
+            raise ValueError(
+                f"scan_rate_hz: at {scan.scan_rate_hz:g} Hz a line has {n} samples at "
+                f"{self.sample_rate_hz:g} Hz; {scan.pixels} pixels need at least "
+                f"{2 * scan.pixels} (scan_rate_hz ≤ "
+                f"{self.sample_rate_hz / (2 * scan.pixels):.4g} Hz)"
+            )
+
+    # --- changing -------------------------------------------------------------------------
+    def apply(
+        self,
+        *,
+        controller: ControllerConfig | None = None,
+        scan: ScanSettings | None = None,
+        profile: ScannerProfile | None = None,
+        profile_source: str | None = None,
+        fit: dict | None = None,
+        reason: str = "",
+    ) -> Verdict:
+        """Commit the given parts if the resulting configuration is safe, else 409."""
+        with self._lock:
+            new_c = controller or self._controller
+            new_s = scan or self._scan
+            new_p = profile or self._profile
+            verdict = evaluate(new_p, new_c, new_s, self.limits, n_points=ANALYSIS_POINTS)
+            if not verdict.ok:
+                raise Refused(
+                    f"refused: {verdict.message()}",
+                    reasons=verdict.reasons,
+                    analysis=analysis_body(verdict, new_c, bode=True),
+                    active_controller=self._controller.model_dump(),
+                )
+            changed = []
+            if controller is not None and controller != self._controller:
+                self._controller = controller
+                changed.append("controller")
+            if scan is not None and scan != self._scan:
+                self._scan = scan
+                changed.append("scan")
+            if profile is not None:
+                self._profile = profile
+                self._profile_version += 1
+                self._profile_source = profile_source or "custom"
+                self._fit = fit
+                changed.append("model")
+            if changed:
+                self._version += 1
+                self._cache = _Cache(key=self._key(), verdict=verdict)
+                self._persist()
+                now = time.time()
+                if "controller" in changed:
+                    self._publish(
+                        {
+                            "type": "controller",
+                            "controller": self._controller.model_dump(),
+                            "safety": _safety_summary(verdict),
+                            "time": now,
+                        }
+                    )
+                if "model" in changed:
+                    self._publish(
+                        {
+                            "type": "model",
+                            "source": self._profile_source,
+                            "version": self._profile_version,
+                            "profile": clean_json(self._profile.to_dict()),
+                            "time": now,
+                        }
+                    )
+                if "scan" in changed:
+                    self._publish({"type": "scan_settings", "scan": self._scan.model_dump()})
+            return verdict
+
+
+def _safety_summary(v: Verdict) -> dict:
+    a = v.analysis
+    return clean_json(
+        {
+            "safe": v.ok,
+            "reasons": v.reasons,
+            "stable": a.stable,
+            "gain_margin_db": a.gain_margin_db,
+            "phase_margin_deg": a.phase_margin_deg,
+            "kc_range": list(a.kc_range) if a.kc_range else None,
+            "drive": v.drive,
+        }
+    )
+
+
+def analysis_body(v: Verdict, controller: ControllerConfig, bode: bool = True) -> dict:
+    """The JSON of GET/POST /analysis and of a 409: the loop analysis plus the verdict."""
+    body = clean_json(v.analysis.to_dict(include_arrays=bode))
+    body["mode"] = controller.mode
+    body["notch_enabled"] = controller.notch_enabled
+    body["safety"] = {"safe": v.ok, "reasons": v.reasons, "drive": v.drive}
+    return body

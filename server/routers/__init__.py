@@ -1,0 +1,12 @@
+"""One router per resource, all under ``/api/v1``."""
+
+from fastapi import Depends
+
+from server.security import require_token
+
+#: Responses every protected route can give (documented so clients and schemathesis know).
+COMMON_RESPONSES = {
+    401: {"description": "Missing or invalid bearer token (when AFM_API_TOKEN is set)"},
+    413: {"description": "Request body over the limit (1 MiB by default)"},
+}
+PROTECTED = [Depends(require_token)]

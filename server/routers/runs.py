@@ -1,0 +1,65 @@
+"""GET /api/v1/runs, /runs/{id}, /runs/{id}/image — every completed frame, as stored."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Path, Query
+from fastapi.responses import Response
+
+from server.deps import StoreDep
+from server.routers import COMMON_RESPONSES, PROTECTED
+from server.routers._images import IMAGE_RESPONSES, ImageFormat, image_response
+from server.schemas.common import ResponseModel
+from server.schemas.runs import RunOut
+
+router = APIRouter(
+    prefix="/runs", tags=["runs"], dependencies=PROTECTED, responses=COMMON_RESPONSES
+)
+
+RunId = Annotated[int, Path(ge=1, le=2**62, description="run id")]
+
+
+class RunList(ResponseModel):
+    runs: list[RunOut]
+    total: int
+    limit: int
+    offset: int
+
+
+@router.get("", response_model=RunList, summary="Runs, newest first (without images)")
+def list_runs(
+    store: StoreDep,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 50,
+    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+) -> dict:
+    return {
+        "runs": store.list_runs(limit, offset),
+        "total": store.count_runs(),
+        "limit": limit,
+        "offset": offset,
+    }
+
+
+@router.get("/{run_id}", response_model=RunOut, responses={404: {"description": "No such run"}})
+def get_run(run_id: RunId, store: StoreDep) -> dict:
+    run = store.get_run(run_id)
+    if run is None:
+        raise HTTPException(404, f"run {run_id} not found")
+    return run
+
+
+@router.get(
+    "/{run_id}/image", response_class=Response, responses=IMAGE_RESPONSES, summary="A run image"
+)
+def get_run_image(
+    run_id: RunId,
+    store: StoreDep,
+    format: Annotated[ImageFormat, Query(description="png | npy | gsf")] = "png",
+):
+    run = store.get_run(run_id)
+    img = store.get_run_image(run_id) if run else None
+    if run is None or img is None:
+        raise HTTPException(404, f"run {run_id} not found")
+    frame = {"image": img, "scan_size_um": run["scan"]["scan_size_um"], "run_id": run_id}
+    return image_response(frame, format, f"run-{run_id}")

@@ -1,0 +1,92 @@
+"""WebSocket /api/v1/stream — every scan line and every change, to every client.
+
+Authentication and the Origin are checked before anything is sent (close code 1008).
+On connect the client gets a ``snapshot`` (controller, scan status, model summary); then
+``line``, ``frame``, ``controller``, ``scan``, ``scan_settings`` and ``model`` messages,
+each with a global ``seq``; lines also carry a ``line_seq`` so gaps are visible. A client
+that falls behind loses its oldest messages (counted) and receives a fresh snapshot.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+
+from server.deps import HubDep
+from server.routers import COMMON_RESPONSES, PROTECTED
+from server.safety import clean_json
+from server.security import websocket_denial
+
+router = APIRouter(tags=["stream"])
+stats_router = APIRouter(tags=["stream"], dependencies=PROTECTED, responses=COMMON_RESPONSES)
+
+
+def snapshot_message(app) -> str:
+    live = app.state.live
+    scanner = app.state.scanner
+    info = live.model_info()
+    msg = {
+        "type": "snapshot",
+        "controller": live.controller.model_dump(),
+        "scan": scanner.status(),
+        "model": {k: info[k] for k in ("profile", "source", "version", "resonance_hz")},
+        "safety": live.analysis_summary(),
+        "seq": None,
+    }
+    return json.dumps(clean_json(msg), allow_nan=False, separators=(",", ":"))
+
+
+@router.websocket("/stream")
+async def stream(ws: WebSocket, hub: HubDep) -> None:
+    app = ws.app
+    reason, subprotocol = websocket_denial(ws, app.state.settings)
+    if reason is not None:
+        await ws.accept()
+        await ws.close(code=1008, reason=reason)
+        return
+    if not hub.bound:
+        hub.bind(asyncio.get_running_loop())
+    client = hub.register(peer=str(ws.client))
+    try:
+        await ws.accept(subprotocol=subprotocol)
+        await ws.send_text(await asyncio.to_thread(snapshot_message, app))
+        receiver = asyncio.create_task(_drain_incoming(ws))
+        try:
+            while True:
+                getter = asyncio.ensure_future(client.queue.get())
+                done, _ = await asyncio.wait(
+                    {getter, receiver}, return_when=asyncio.FIRST_COMPLETED
+                )
+                if receiver in done:
+                    getter.cancel()
+                    break
+                text, _is_line = getter.result()
+                if client.needs_sync:
+                    client.needs_sync = False
+                    await ws.send_text(await asyncio.to_thread(snapshot_message, app))
+                await ws.send_text(text)
+                client.sent += 1
+        finally:
+            receiver.cancel()
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        hub.unregister(client)
+
+
+async def _drain_incoming(ws: WebSocket) -> None:
+    """Read (and ignore) client messages until the client goes away."""
+    try:
+        while True:
+            msg = await ws.receive()
+            if msg["type"] == "websocket.disconnect":
+                return
+    except (WebSocketDisconnect, RuntimeError):
+        return
+
+
+@stats_router.get("/stream/stats", summary="Stream clients, messages sent and dropped")
+def stream_stats(hub: HubDep) -> dict:
+    return hub.stats()

@@ -1,0 +1,1 @@
+"""The live scanner: the service (worker thread) and its backends."""

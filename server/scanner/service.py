@@ -1,0 +1,418 @@
+"""The live scanner: one worker thread that runs raster lines at real-time pace.
+
+State machine::
+
+    idle ──start──▶ running ──stop──▶ idle
+                       │  backend error
+                       ▼
+                     fault ──start──▶ running      fault ──stop──▶ idle (acknowledge)
+
+Each line the worker takes a consistent snapshot of the live configuration (so a REST
+change applies from the next line), asks the backend for the line, paces it to
+``line_period / speed_factor`` of wall time, appends the row to the frame and broadcasts
+the line (traces decimated for display). A completed frame is committed to the store
+as a run before the next line starts; then the next frame begins (continuous scanning)
+unless a frame count was given. A change of scan size, pixels or seed starts a new frame
+(the partial one is discarded).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from server.errors import Refused
+from server.safety import clean_json
+from server.scanner.base import BackendError, FrameSpec, LineCommand, LineData, ScannerBackend
+
+__all__ = ["ScannerService", "FrameBuffer"]
+
+log = logging.getLogger("afmtune.scanner")
+
+MAX_LAG_S = 0.5  # if the worker falls this far behind real time, resynchronize the clock
+
+
+def _decimate(a: np.ndarray, n: int) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    if a.size <= n:
+        return a
+    idx = np.linspace(0, a.size - 1, n).round().astype(int)
+    return a[idx]
+
+
+def _rounded(a: np.ndarray, decimals: int = 6) -> list:
+    a = np.asarray(a, dtype=float)
+    a = np.where(np.isfinite(a), a, 0.0)
+    return np.round(a, decimals).tolist()
+
+
+@dataclass
+class FrameBuffer:
+    spec: FrameSpec
+    image: np.ndarray
+    lines_done: int = 0
+    started_at: float = 0.0
+    mixed: bool = False  # controller or rate changed during the frame
+    first_key: str = ""
+    last_metrics: dict | None = None
+    metrics_sum: dict | None = None
+    saturated_samples: int = 0
+
+    @property
+    def complete(self) -> bool:
+        return self.lines_done >= self.spec.pixels
+
+
+class ScannerService:
+    def __init__(
+        self,
+        backend: ScannerBackend,
+        live,
+        store,
+        hub,
+        *,
+        speed_factor: float = 1.0,
+        stream_points: int = 256,
+    ):
+        self.backend = backend
+        self.live = live
+        self.store = store
+        self.hub = hub
+        self.speed_factor = float(speed_factor)
+        self.stream_points = int(stream_points)
+        self._lock = threading.RLock()
+        self._state = "idle"
+        self._fault: str | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._busy: str | None = None  # e.g. "identify"
+        self._frame: FrameBuffer | None = None
+        self._frame_counter = 0
+        self._frames_target: int | None = None
+        self._frames_done = 0
+        self._last_line: dict | None = None
+        self.latest_frame: dict | None = None  # {"image", "spec", "scan", "run_id", ...}
+        self.lines_total = 0
+        self.late_lines = 0
+        self._opened = False
+
+    # --- lifecycle --------------------------------------------------------------------------
+    def open(self) -> None:
+        if not self._opened:
+            self.backend.open()
+            self._opened = True
+
+    def close(self) -> None:
+        try:
+            if self.state == "running":
+                self.stop(wait=True)
+        except Refused:
+            pass
+        if self._opened:
+            try:
+                self.backend.close()
+            finally:
+                self._opened = False
+
+    # --- status -----------------------------------------------------------------------------
+    @property
+    def state(self) -> str:
+        return self._state
+
+    @property
+    def fault(self) -> str | None:
+        return self._fault
+
+    def status(self) -> dict:
+        with self._lock:
+            snap = self.live.snapshot()
+            s = snap.scan
+            fr = self._frame
+            line_rate = self.live.sample_rate_hz / round(self.live.sample_rate_hz / s.scan_rate_hz)
+            last = self._last_line or {}
+            return clean_json(
+                {
+                    **s.model_dump(),
+                    "state": self._state,
+                    "fault": self._fault,
+                    "frame_id": fr.spec.frame_id if fr else self._frame_counter or None,
+                    "line": fr.lines_done if fr else 0,
+                    "lines_total": fr.spec.pixels if fr else s.pixels,
+                    "line_rate_hz": line_rate,
+                    "sample_rate_hz": self.live.sample_rate_hz,
+                    "speed_factor": self.speed_factor,
+                    "metrics": last.get("metrics"),
+                    "saturation": last.get("saturation"),
+                    "backend": getattr(self.backend, "name", type(self.backend).__name__),
+                    "connected": self._connected(),
+                    "busy": self._busy,
+                    "frames_done": self._frames_done,
+                    "frames_target": self._frames_target,
+                }
+            )
+
+    def _connected(self) -> bool:
+        try:
+            return bool(self.backend.connected())
+        except Exception:  # noqa: BLE001
+            return False
+
+    def _publish_state(self) -> None:
+        self.hub.publish({"type": "scan", "scan": self.status()})
+
+    # --- transitions ------------------------------------------------------------------------
+    def start(self, frames: int | None = None) -> dict:
+        with self._lock:
+            if self._state == "running":
+                raise Refused("scan is already running", state=self._state)
+            if self._busy:
+                raise Refused(f"scanner is busy ({self._busy})", state=self._state)
+            verdict = self.live.verdict()
+            if not verdict.ok:
+                raise Refused(
+                    f"refused: the active configuration is unsafe: {verdict.message()}",
+                    reasons=verdict.reasons,
+                )
+            if not self._connected():
+                raise Refused("scanner is not connected", state=self._state)
+            self._stop.clear()
+            self._fault = None
+            self._frame = None
+            self._frames_target = frames
+            self._frames_done = 0
+            self._state = "running"
+            self._thread = threading.Thread(target=self._run, name="afmtune-scanner", daemon=True)
+            self._thread.start()
+        self._publish_state()
+        return self.status()
+
+    def stop(self, wait: bool = True) -> dict:
+        with self._lock:
+            if self._state == "idle":
+                raise Refused("scan is not running", state=self._state)
+            if self._state == "fault":  # acknowledge the fault
+                self._state = "idle"
+                self._fault = None
+                thread = None
+            else:
+                self._stop.set()
+                thread = self._thread
+        if thread is not None and wait and thread is not threading.current_thread():
+            thread.join(timeout=10.0)
+        with self._lock:
+            if self._state == "running":
+                self._state = "idle"
+        self._publish_state()
+        return self.status()
+
+    def wait_idle(self, timeout: float = 30.0) -> bool:
+        t = self._thread
+        if t is not None:
+            t.join(timeout)
+        return self._state != "running"
+
+    # --- identification (no scan may run) -------------------------------------------------------
+    def measure(self, u_v: np.ndarray, sample_rate_hz: float, seed: int = 0) -> np.ndarray:
+        with self._lock:
+            if self._state == "running":
+                raise Refused("stop the scan before identifying the scanner", state=self._state)
+            if self._busy:
+                raise Refused(f"scanner is busy ({self._busy})", state=self._state)
+            self._busy = "identify"
+        try:
+            return self.backend.measure(u_v, sample_rate_hz, seed)
+        finally:
+            with self._lock:
+                self._busy = None
+
+    # --- the worker ---------------------------------------------------------------------------
+    def _new_frame(self, snap) -> FrameBuffer:
+        self._frame_counter += 1
+        s = snap.scan
+        spec = FrameSpec(
+            frame_id=self._frame_counter,
+            scan_size_um=s.scan_size_um,
+            pixels=s.pixels,
+            seed=s.seed,
+            sample_rate_hz=self.live.sample_rate_hz,
+        )
+        self.backend.begin_frame(spec)
+        img = np.full((s.pixels, s.pixels), np.nan, dtype=np.float32)
+        return FrameBuffer(spec=spec, image=img, started_at=time.time())
+
+    def _run(self) -> None:
+        clock0 = time.perf_counter()
+        scanner_t = 0.0
+        try:
+            while not self._stop.is_set():
+                snap = self.live.snapshot()
+                s = snap.scan
+                fr = self._frame
+                if (
+                    fr is None
+                    or fr.complete
+                    or (fr.spec.scan_size_um, fr.spec.pixels, fr.spec.seed)
+                    != (s.scan_size_um, s.pixels, s.seed)
+                ):
+                    fr = self._frame = self._new_frame(snap)
+                key = (
+                    snap.controller.model_dump_json() + f"|{s.scan_rate_hz}|{snap.profile_version}"
+                )
+                if fr.lines_done == 0:
+                    fr.first_key = key
+                elif key != fr.first_key:
+                    fr.mixed = True
+                cmd = LineCommand(
+                    frame=fr.spec,
+                    line=fr.lines_done,
+                    controller=snap.controller,
+                    scan=s,
+                    profile=snap.profile,
+                    profile_version=snap.profile_version,
+                )
+                data = self.backend.run_line(cmd)
+                self._check_line(data, fr.spec)
+                # pace to real time / speed factor
+                scanner_t += float(data.line_period_s)
+                due = clock0 + scanner_t / self.speed_factor
+                lag = time.perf_counter() - due
+                if lag > MAX_LAG_S:
+                    self.late_lines += 1
+                    clock0 += lag
+                elif lag < 0:
+                    if self._stop.wait(-lag):
+                        break
+                self._commit_line(fr, cmd, data)
+                if fr.complete:
+                    self._finish_frame(fr, snap)
+                    self._frames_done += 1
+                    if self._frames_target and self._frames_done >= self._frames_target:
+                        break
+        except Exception as exc:  # noqa: BLE001 - any failure becomes a reported fault
+            log.exception("scanner worker failed")
+            msg = str(exc) if isinstance(exc, BackendError) else f"{type(exc).__name__}: {exc}"
+            try:
+                self.backend.abort()
+            except Exception:  # noqa: BLE001
+                pass
+            with self._lock:
+                self._state = "fault"
+                self._fault = msg or type(exc).__name__
+                self._frame = None
+            self._publish_state()
+            return
+        try:
+            if self._frame is not None and not self._frame.complete:
+                self.backend.abort()
+        except Exception:  # noqa: BLE001
+            pass
+        with self._lock:
+            self._frame = None
+            self._state = "idle"
+        self._publish_state()
+
+    @staticmethod
+    def _check_line(d: LineData, spec: FrameSpec) -> None:
+        if np.asarray(d.deflection).shape != (spec.pixels,):
+            raise BackendError(
+                f"backend returned a row of shape {np.shape(d.deflection)}, expected "
+                f"({spec.pixels},)"
+            )
+        if not (np.isfinite(d.line_period_s) and d.line_period_s > 0):
+            raise BackendError(f"backend returned line_period_s = {d.line_period_s}")
+
+    def _commit_line(self, fr: FrameBuffer, cmd: LineCommand, d: LineData) -> None:
+        i = cmd.line
+        row = np.asarray(d.deflection, dtype=np.float32)
+        fr.image[i] = row
+        fr.lines_done = i + 1
+        metrics = clean_json(d.metrics)
+        sat = clean_json(d.saturation)
+        fr.last_metrics = metrics
+        fr.saturated_samples += int((sat or {}).get("samples", 0) or 0)
+        self.lines_total += 1
+        n = self.stream_points
+        msg = {
+            "type": "line",
+            "line_seq": self.hub.next_line_seq(),
+            "frame_id": fr.spec.frame_id,
+            "line": i,
+            "lines_total": fr.spec.pixels,
+            "t0_s": float(d.t0_s),
+            "line_period_s": float(d.line_period_s),
+            "mode": cmd.controller.mode,
+            "scan_rate_hz": cmd.scan.scan_rate_hz,
+            "scan_size_um": fr.spec.scan_size_um,
+            "x_um": _rounded(_decimate(d.x_um, n)),
+            "x_opt_um": _rounded(_decimate(d.x_opt_um, n)),
+            "error_um": _rounded(_decimate(d.error_um, n)),
+            "deflection": _rounded(row, 7),
+            "metrics": metrics,
+            "saturation": sat,
+        }
+        with self._lock:
+            self._last_line = {"metrics": metrics, "saturation": sat}
+        self.hub.publish(msg)
+
+    def _finish_frame(self, fr: FrameBuffer, snap) -> None:
+        try:
+            extra = clean_json(self.backend.frame_info() or {})
+        except Exception:  # noqa: BLE001
+            extra = {}
+        scan = {**snap.scan.model_dump(), "sample_rate_hz": fr.spec.sample_rate_hz}
+        info = {
+            "backend": getattr(self.backend, "name", "?"),
+            "mixed_settings": fr.mixed,
+            "started_at": fr.started_at,
+            "finished_at": time.time(),
+            "speed_factor": self.speed_factor,
+            "model_source": snap.profile_source,
+            "model": clean_json(snap.profile.to_dict()),
+            "saturated_samples": fr.saturated_samples,
+            **({"frame": extra} if extra else {}),
+        }
+        metrics = dict(fr.last_metrics or {})
+        run_id = self.store.add_run(
+            frame_id=fr.spec.frame_id,
+            controller=snap.controller.model_dump(),
+            scan=scan,
+            metrics=metrics,
+            image=fr.image,
+            info=info,
+        )
+        self.latest_frame = {
+            "image": fr.image.copy(),
+            "scan_size_um": fr.spec.scan_size_um,
+            "pixels": fr.spec.pixels,
+            "frame_id": fr.spec.frame_id,
+            "run_id": run_id,
+            "mode": snap.controller.mode,
+            "scan_rate_hz": snap.scan.scan_rate_hz,
+        }
+        self.hub.publish(
+            {
+                "type": "frame",
+                "frame_id": fr.spec.frame_id,
+                "run_id": run_id,
+                "metrics": metrics,
+                "info": {k: info[k] for k in ("mixed_settings", "saturated_samples")},
+            }
+        )
+
+    def live_image(self) -> dict | None:
+        with self._lock:
+            fr = self._frame
+            if fr is None:
+                return None
+            return {
+                "image": fr.image.copy(),
+                "scan_size_um": fr.spec.scan_size_um,
+                "pixels": fr.spec.pixels,
+                "frame_id": fr.spec.frame_id,
+                "run_id": None,
+                "lines_done": fr.lines_done,
+            }

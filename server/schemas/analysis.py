@@ -1,0 +1,42 @@
+"""Responses of the analysis endpoints and of a refusal (409)."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from server.schemas.common import ResponseModel
+
+__all__ = ["AnalysisOut", "RefusalOut", "SafetyOut"]
+
+
+class SafetyOut(ResponseModel):
+    safe: bool
+    reasons: list[dict] = Field(description="why it is unsafe: code, field, message")
+    drive: dict = Field(description="predicted peak feedforward and total drive vs the limit")
+
+
+class AnalysisOut(ResponseModel):
+    """L = K_C·C₀·D·G_x̂ (Fig. 4): margins from closed-loop poles, the stable K_C
+    intervals, T(0) and the 3 dB bandwidth; ``bode`` has open- and closed-loop arrays."""
+
+    kc: float
+    stable: bool
+    gain_margin_db: float | None
+    phase_margin_deg: float | None
+    kc_range: list[float | None] | None
+    kc_intervals: list[list[float | None]]
+    closed_loop_dc_gain: float | None
+    bandwidth_hz: float | None
+    mode: str
+    notch_enabled: bool
+    safety: SafetyOut
+    bode: dict | None = None
+
+
+class RefusalOut(ResponseModel):
+    """409: ``detail`` says why; for an unsafe controller ``analysis`` shows it."""
+
+    detail: str
+    reasons: list[dict] | None = None
+    analysis: dict | None = None
+    state: str | None = None

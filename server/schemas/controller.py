@@ -1,0 +1,200 @@
+"""The controller of Fig. 3: notch D(s) (Eq. 5), PID K_C·C₀(s) (Eq. 6), optimal-inverse
+feedforward weights (Eqs. 8-9) and the operating mode.
+
+Bounds here are the server's safety bounds (tighter than afmcore's). Rules that span
+fields are checked by building the afmcore objects, whose errors name the field.
+``PUT`` takes the complete controller (every field required, as ``GET`` returns it);
+``PATCH`` takes any subset, nested objects included.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from afmcore.feedback import ControllerDesign, NotchParams, PidParams
+from afmcore.inversion import InversionWeights
+from server.schemas.common import StrictModel
+
+__all__ = [
+    "Mode",
+    "NotchIn",
+    "PidIn",
+    "InversionIn",
+    "ControllerConfig",
+    "ControllerPatch",
+    "paper_controller",
+]
+
+Mode = Literal["dc", "fb", "inv"]
+
+# (ge, le) bounds, shared by the full and the partial models
+_NOTCH = {
+    "gain": (1e-3, 1e3, "k_D, notch gain (Eq. 5)"),
+    "zero_freq_hz": (1.0, 1e5, "Im z₁: notch zero frequency (Hz)"),
+    "zero_damping_hz": (0.0, 1e4, "−Re z₁: notch zero damping (Hz)"),
+    "pole1_hz": (1.0, 1e5, "−p₁: first notch pole (Hz)"),
+    "pole2_hz": (1.0, 1e5, "−p₂: second notch pole (Hz)"),
+}
+_PID = {
+    "kp": (0.0, 1e4, "K_P, proportional gain"),
+    "ki": (0.0, 1e7, "K_I, integral gain (1/s)"),
+    "kd": (0.0, 10.0, "K_D, derivative gain (s)"),
+    "pi_hz": (0.0, 1e4, "p_i, integral filter pole (Hz)"),
+    "sigma_hz": (1.0, 1e5, "σ, derivative filter pole (Hz)"),
+}
+_INV = {
+    "cutoff_hz": (1.0, 1e5, "inversion cutoff: R, Q switch from low to high (Hz)"),
+    "transition_hz": (0.0, 1e5, "width of a raised-cosine blend at the cutoff (Hz), 0 = hard"),
+    "r_low": (0.0, 1e6, "R below the cutoff (input-energy weight)"),
+    "q_low": (0.0, 1e6, "Q below the cutoff (tracking-error weight)"),
+    "r_high": (0.0, 1e6, "R above the cutoff"),
+    "q_high": (0.0, 1e6, "Q above the cutoff"),
+}
+KC_BOUNDS = (1e-6, 1e3)
+
+
+def _f(spec, required: bool = True):
+    lo, hi, desc = spec
+    return Field(... if required else None, ge=lo, le=hi, description=desc)
+
+
+class NotchIn(StrictModel):
+    """D(s) = gain·(s − 2πz)(s − 2πz*)/((s + 2π·pole1)(s + 2π·pole2)), z = −damping + j·freq."""
+
+    gain: float = _f(_NOTCH["gain"])
+    zero_freq_hz: float = _f(_NOTCH["zero_freq_hz"])
+    zero_damping_hz: float = _f(_NOTCH["zero_damping_hz"])
+    pole1_hz: float = _f(_NOTCH["pole1_hz"])
+    pole2_hz: float = _f(_NOTCH["pole2_hz"])
+
+    def to_afmcore(self) -> NotchParams:
+        return NotchParams(**self.model_dump())
+
+
+class PidIn(StrictModel):
+    """C₀(s) = K_P + K_I/(s + 2πp_i) + K_D·s·(2πσ)²/(s + 2πσ)² (Eq. 6, without K_C)."""
+
+    kp: float = _f(_PID["kp"])
+    ki: float = _f(_PID["ki"])
+    kd: float = _f(_PID["kd"])
+    pi_hz: float = _f(_PID["pi_hz"])
+    sigma_hz: float = _f(_PID["sigma_hz"])
+
+    @model_validator(mode="after")
+    def _check(self) -> PidIn:
+        self.to_afmcore()  # e.g. "pid: kp, ki and kd are all zero"
+        return self
+
+    def to_afmcore(self) -> PidParams:
+        return PidParams(**self.model_dump())
+
+
+class InversionIn(StrictModel):
+    """Weights of the optimal inverse (Eq. 8): (R, Q) = (r_low, q_low) below ``cutoff_hz``
+    and (r_high, q_high) above. The paper: R = 0, Q = 1 up to 650 Hz, R = 1, Q = 0 above."""
+
+    cutoff_hz: float = _f(_INV["cutoff_hz"])
+    transition_hz: float = _f(_INV["transition_hz"])
+    r_low: float = _f(_INV["r_low"])
+    q_low: float = _f(_INV["q_low"])
+    r_high: float = _f(_INV["r_high"])
+    q_high: float = _f(_INV["q_high"])
+
+    @model_validator(mode="after")
+    def _check(self) -> InversionIn:
+        self.to_afmcore()  # e.g. "r_low, q_low: both zero makes R + G*QG = 0"
+        return self
+
+    def to_afmcore(self) -> InversionWeights:
+        return InversionWeights(**self.model_dump())
+
+
+class ControllerConfig(StrictModel):
+    """The complete controller. ``mode``: "dc" (DC-gain open loop, Eq. 11), "fb" (notch + PID
+    feedback only) or "inv" (feedback + optimal-inverse feedforward, Eq. 12)."""
+
+    kc: float = Field(..., ge=KC_BOUNDS[0], le=KC_BOUNDS[1], description="K_C, loop gain (Eq. 6)")
+    mode: Mode = Field(..., description="dc | fb | inv")
+    notch_enabled: bool = Field(..., description="cascade the notch D(s) with the PID")
+    notch: NotchIn
+    pid: PidIn
+    inversion: InversionIn
+
+    def design(self) -> ControllerDesign:
+        return ControllerDesign(
+            kc=self.kc,
+            pid=self.pid.to_afmcore(),
+            notch=self.notch.to_afmcore(),
+            notch_enabled=self.notch_enabled,
+        )
+
+    def weights(self) -> InversionWeights:
+        return self.inversion.to_afmcore()
+
+
+class NotchPatch(StrictModel):
+    gain: float | None = _f(_NOTCH["gain"], False)
+    zero_freq_hz: float | None = _f(_NOTCH["zero_freq_hz"], False)
+    zero_damping_hz: float | None = _f(_NOTCH["zero_damping_hz"], False)
+    pole1_hz: float | None = _f(_NOTCH["pole1_hz"], False)
+    pole2_hz: float | None = _f(_NOTCH["pole2_hz"], False)
+
+
+class PidPatch(StrictModel):
+    kp: float | None = _f(_PID["kp"], False)
+    ki: float | None = _f(_PID["ki"], False)
+    kd: float | None = _f(_PID["kd"], False)
+    pi_hz: float | None = _f(_PID["pi_hz"], False)
+    sigma_hz: float | None = _f(_PID["sigma_hz"], False)
+
+
+class InversionPatch(StrictModel):
+    cutoff_hz: float | None = _f(_INV["cutoff_hz"], False)
+    transition_hz: float | None = _f(_INV["transition_hz"], False)
+    r_low: float | None = _f(_INV["r_low"], False)
+    q_low: float | None = _f(_INV["q_low"], False)
+    r_high: float | None = _f(_INV["r_high"], False)
+    q_high: float | None = _f(_INV["q_high"], False)
+
+
+class ControllerPatch(StrictModel):
+    """Any subset of the controller; omitted (or null) fields keep their active values."""
+
+    kc: float | None = Field(None, ge=KC_BOUNDS[0], le=KC_BOUNDS[1])
+    mode: Mode | None = None
+    notch_enabled: bool | None = None
+    notch: NotchPatch | None = None
+    pid: PidPatch | None = None
+    inversion: InversionPatch | None = None
+
+    def apply_to(self, current: ControllerConfig) -> ControllerConfig:
+        """The merged controller (raises pydantic.ValidationError if the merge is invalid)."""
+        data = current.model_dump()
+        for key, value in self.model_dump(exclude_none=True).items():
+            if isinstance(value, dict):
+                data[key].update(value)
+            else:
+                data[key] = value
+        return ControllerConfig.model_validate(data)
+
+
+def paper_controller() -> ControllerConfig:
+    """The paper's controller: notch (Eq. 5), PID (Eq. 6) with K_C = 1, 650 Hz inversion."""
+    from dataclasses import asdict
+
+    from afmcore.feedback import paper_design
+
+    d = paper_design()
+    w = InversionWeights()
+    return ControllerConfig.model_validate(
+        {
+            "kc": d.kc,
+            "mode": "inv",
+            "notch_enabled": d.notch_enabled,
+            "notch": asdict(d.notch),
+            "pid": asdict(d.pid),
+            "inversion": {k: getattr(w, k) for k in _INV},
+        }
+    )

@@ -1,0 +1,64 @@
+"""Scanner models (Eq. 1 form: gain, zeros and poles in Hz) and fit/identify requests."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, field_validator
+
+from server.schemas.common import Point, ResponseModel, StrictModel
+
+__all__ = ["ZpkIn", "ProfileIn", "IdentifyRequest", "ModelOut"]
+
+MAX_ROOT_HZ = 1e7
+MAX_ORDER = 40
+
+
+def _check_roots(v: list[list[float]]) -> list[list[float]]:
+    for i, (re, im) in enumerate(v):
+        if not (abs(re) <= MAX_ROOT_HZ and abs(im) <= MAX_ROOT_HZ):
+            raise ValueError(f"[{i}]: |re|, |im| must be ≤ {MAX_ROOT_HZ:g} Hz")
+    return v
+
+
+class ZpkIn(StrictModel):
+    """G(s) = gain·∏(s − 2πz)/∏(s − 2πp), zeros and poles as [re, im] in Hz (Eq. 1)."""
+
+    gain: float = Field(..., ge=-1e30, le=1e30, description="k of Eq. 1 (not the DC gain)")
+    zeros_hz: list[Point] = Field(..., max_length=MAX_ORDER)
+    poles_hz: list[Point] = Field(..., min_length=1, max_length=MAX_ORDER)
+
+    _z = field_validator("zeros_hz")(_check_roots)
+    _p = field_validator("poles_hz")(_check_roots)
+
+
+class ProfileIn(StrictModel):
+    """A scanner: G_x̂ (drive V → sensor V) plus the sensor gain and reference scale."""
+
+    name: str = Field(..., min_length=1, max_length=100)
+    g_sensor: ZpkIn
+    sensor_um_per_v: float = Field(..., gt=0.0, le=1e4, description="µm per sensor V (Eq. 4)")
+    reference_scale: float = Field(..., gt=0.0, le=1e3, description="x̂_ref = scale·x_opt")
+
+
+class IdentifyRequest(StrictModel):
+    """Measure the live scanner's FRF (drive V → sensor V) and fit a model to it."""
+
+    method: Literal["multisine", "swept_sine"] = "multisine"
+    fmin_hz: float = Field(10.0, ge=0.1, le=2e4)
+    fmax_hz: float = Field(3000.0, ge=1.0, le=4e4)
+    amplitude_v: float = Field(0.5, gt=0.0, le=10.0, description="peak excitation (V)")
+    duration_s: float = Field(1.0, ge=0.05, le=20.0, description="record length (s)")
+    n_poles: int = Field(6, ge=1, le=20)
+    n_zeros: int = Field(2, ge=0, le=20)
+    activate: bool = False
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+
+
+class ModelOut(ResponseModel):
+    profile: dict
+    source: str
+    resonance_hz: float | None = None
+    dc_gain: float | None = None
+    bode: dict
+    fit: dict | None = None

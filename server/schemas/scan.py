@@ -1,0 +1,60 @@
+"""Raster-scan settings and the live scan status."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from server.schemas.common import ResponseModel, StrictModel
+
+__all__ = ["ScanSettings", "ScanStatus", "ScanState", "ScanPatch"]
+
+ScanState = Literal["idle", "running", "fault"]
+
+_BOUNDS = {
+    "scan_rate_hz": (0.5, 500.0, "line (x) scan rate (Hz)"),
+    "scan_size_um": (0.05, 100.0, "scan size, square (µm)"),
+    "pixels": (8, 1024, "pixels per line and lines per frame"),
+    "seed": (0, 2**31 - 1, "sample (topography) seed"),
+}
+
+
+def _f(name, required=True):
+    lo, hi, desc = _BOUNDS[name]
+    return Field(... if required else None, ge=lo, le=hi, description=desc)
+
+
+class ScanSettings(StrictModel):
+    """A square raster. Rate, size and seed apply from the next line; a change of size,
+    pixels or seed starts a new frame there (the image geometry changes)."""
+
+    scan_rate_hz: float = _f("scan_rate_hz")
+    scan_size_um: float = _f("scan_size_um")
+    pixels: int = _f("pixels")
+    seed: int = _f("seed")
+
+
+class ScanPatch(StrictModel):
+    scan_rate_hz: float | None = _f("scan_rate_hz", False)
+    scan_size_um: float | None = _f("scan_size_um", False)
+    pixels: int | None = _f("pixels", False)
+    seed: int | None = _f("seed", False)
+
+
+class ScanStatus(ResponseModel):
+    scan_rate_hz: float
+    scan_size_um: float
+    pixels: int
+    seed: int
+    state: ScanState
+    fault: str | None = Field(None, description="why the scanner faulted (null unless faulted)")
+    frame_id: int | None = Field(None, description="id of the frame in progress or last run")
+    line: int = Field(0, description="lines done in the current frame")
+    lines_total: int = 0
+    line_rate_hz: float | None = Field(None, description="line rate actually run (Hz)")
+    sample_rate_hz: float
+    speed_factor: float
+    metrics: dict | None = Field(None, description="metrics of the last line / frame so far")
+    saturation: dict | None = None
+    backend: str

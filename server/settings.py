@@ -1,0 +1,168 @@
+"""Server settings from the environment (``AFM_*``), validated so that unsafe values are refused.
+
+Every bound is checked with ``lo <= v <= hi`` semantics by pydantic (NaN fails), and the
+cross-field checks refuse combinations that would expose or endanger the scanner, e.g. a
+non-loopback bind without an API token.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import re
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+__all__ = ["Settings", "get_default_data_dir", "parse_scanner_url"]
+
+_ORIGIN_RE = re.compile(r"^https?://[A-Za-z0-9.\-\[\]:]+(:\d{1,5})?$")
+_TOKEN_RE = re.compile(r"^[A-Za-z0-9._~+/=\-]+$")
+MIN_TOKEN_CHARS = 16
+
+
+def get_default_data_dir() -> Path:
+    return Path.home() / ".local" / "share" / "afmtune"
+
+
+def parse_scanner_url(value: str) -> tuple[str, str | None, int | None]:
+    """``"sim"`` → ("sim", None, None); ``"bridge://HOST:PORT"`` → ("bridge", HOST, PORT)."""
+    if value == "sim":
+        return "sim", None, None
+    m = re.fullmatch(r"bridge://([A-Za-z0-9.\-]+|\[[0-9A-Fa-f:]+\]):(\d{1,5})", value)
+    if not m:
+        raise ValueError(f"scanner: expected 'sim' or 'bridge://HOST:PORT', got {value!r}")
+    port = int(m.group(2))
+    if not (1 <= port <= 65535):
+        raise ValueError(f"scanner: port must be in [1, 65535], got {port}")
+    return "bridge", m.group(1).strip("[]"), port
+
+
+def _is_loopback(host: str) -> bool:
+    if host in ("localhost", "localhost.localdomain"):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+class Settings(BaseSettings):
+    """Configuration of the API server and the live scanner (environment prefix ``AFM_``)."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="AFM_", extra="forbid", validate_default=True, frozen=True
+    )
+
+    # --- access -------------------------------------------------------------------------
+    api_token: SecretStr | None = Field(
+        default=None,
+        description="Bearer token required on every endpoint except health and docs.",
+    )
+    allowed_origins: Annotated[list[str], NoDecode] = Field(
+        default=["http://127.0.0.1:8080", "http://localhost:8080"],
+        description="Origins allowed by CORS and on the WebSocket (comma-separated).",
+    )
+    host: str = Field(default="127.0.0.1", description="Bind address.")
+    port: int = Field(default=8000, ge=1, le=65535)
+    allow_remote_without_token: bool = Field(
+        default=False,
+        description="Permit a non-loopback bind without AFM_API_TOKEN (not recommended).",
+    )
+    max_body_bytes: int = Field(default=1 << 20, ge=1024, le=64 << 20)
+
+    # --- storage ------------------------------------------------------------------------
+    data_dir: Path = Field(default_factory=get_default_data_dir)
+    max_runs: int = Field(
+        default=0, ge=0, le=10_000_000, description="Keep at most this many runs (0 = all)."
+    )
+
+    # --- live scanner -------------------------------------------------------------------
+    scanner: str = Field(default="sim", description="'sim' or 'bridge://HOST:PORT'.")
+    speed_factor: float = Field(
+        default=1.0, ge=0.01, le=10_000.0, description="Scanner seconds per wall second."
+    )
+    amp_limit_v: float = Field(
+        default=10.0, gt=0.0, le=200.0, description="Amplifier range ±V for the safety check."
+    )
+    min_gain_margin_db: float = Field(default=0.0, ge=0.0, le=40.0)
+    min_phase_margin_deg: float = Field(default=0.0, ge=0.0, le=90.0)
+    sample_rate_hz: float = Field(default=100_000.0, ge=10_000.0, le=2_000_000.0)
+
+    # --- stream -------------------------------------------------------------------------
+    stream_queue_size: int = Field(default=512, ge=8, le=100_000)
+    stream_points: int = Field(
+        default=256, ge=16, le=8192, description="Samples per trace sent per line."
+    )
+    reproduce_twin_fast: bool = Field(
+        default=True, description="Run the twin reproduction in its fast mode."
+    )
+
+    @field_validator("allowed_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, v):
+        if isinstance(v, str):
+            v = [s.strip() for s in v.split(",") if s.strip()]
+        return v
+
+    @field_validator("allowed_origins")
+    @classmethod
+    def _check_origins(cls, v: list[str]) -> list[str]:
+        out = []
+        for o in v:
+            if o == "*" or "*" in o:
+                raise ValueError("allowed_origins: wildcards are refused; list origins explicitly")
+            o = o.rstrip("/")
+            if not _ORIGIN_RE.match(o):
+                raise ValueError(f"allowed_origins: {o!r} is not an origin like http://host:port")
+            out.append(o)
+        return out
+
+    @field_validator("api_token")
+    @classmethod
+    def _check_token(cls, v: SecretStr | None) -> SecretStr | None:
+        if v is None:
+            return None
+        s = v.get_secret_value()
+        if s == "":
+            return None
+        if len(s) < MIN_TOKEN_CHARS:
+            raise ValueError(f"api_token: must have at least {MIN_TOKEN_CHARS} characters")
+        if not _TOKEN_RE.match(s):
+            raise ValueError("api_token: use letters, digits and . _ ~ + / = - only")
+        return v
+
+    @field_validator("scanner")
+    @classmethod
+    def _check_scanner(cls, v: str) -> str:
+        parse_scanner_url(v)
+        return v
+
+    @field_validator("host")
+    @classmethod
+    def _check_host(cls, v: str) -> str:
+        if not re.fullmatch(r"[A-Za-z0-9.\-:\[\]]+", v):
+            raise ValueError(f"host: {v!r} is not a host name or address")
+        return v
+
+    @model_validator(mode="after")
+    def _check_exposure(self) -> Settings:
+        if (
+            not _is_loopback(self.host)
+            and self.api_token is None
+            and not self.allow_remote_without_token
+        ):
+            raise ValueError(
+                f"host: binding to {self.host} without AFM_API_TOKEN would expose the scanner; "
+                "set AFM_API_TOKEN (or AFM_ALLOW_REMOTE_WITHOUT_TOKEN=1)"
+            )
+        return self
+
+    @property
+    def token(self) -> str | None:
+        return None if self.api_token is None else self.api_token.get_secret_value()
+
+    @property
+    def db_path(self) -> Path:
+        return Path(self.data_dir) / "afmtune.sqlite3"
