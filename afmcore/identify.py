@@ -219,9 +219,10 @@ def estimate_frf_h1(
     if not isinstance(window, str):
         raise ValueError(f"window: expected a window name, got {type(window).__name__}")
     kw = dict(fs=fs, window=window, nperseg=nperseg, noverlap=nperseg // 2)
-    f, s_uu = signal.welch(u, **kw)
-    _, s_uy = signal.csd(u, y, **kw)
-    _, coh = signal.coherence(u, y, **kw)
+    with np.errstate(divide="ignore", invalid="ignore"):  # bins without power -> dropped
+        f, s_uu = signal.welch(u, **kw)
+        _, s_uy = signal.csd(u, y, **kw)
+        _, coh = signal.coherence(u, y, **kw)
     keep = (f > 0) & (s_uu > 1e-300) & np.isfinite(s_uy) & np.isfinite(coh)
     if not np.any(keep):
         raise ValueError("u: has no power at any non-zero frequency")
@@ -453,8 +454,9 @@ def _sk_iterations(sn, g, w, n_zeros, n_poles, n_iter, den0=None):
     best = None
     prev_poles = None
     converged = False
-    it = 0
-    for it in range(1, n_iter + 1):
+    n_run = 0
+    for _ in range(n_iter):
+        n_run += 1
         wt = w / np.abs(g * d_prev)
         a = np.hstack([vz, -g[:, None] * vp]) * wt[:, None]
         b = g * spn * wt
@@ -481,7 +483,7 @@ def _sk_iterations(sn, g, w, n_zeros, n_poles, n_iter, den0=None):
         prev_poles = poles
     if best is None:
         raise RuntimeError("SK iterations failed (singular least-squares problem)")
-    return best[1], best[2], it, converged
+    return best[1], best[2], n_run, converged
 
 
 def _fit_numerator(sn, g, w, n_zeros, den):
@@ -512,8 +514,9 @@ def _vf_poles(sn, g, w, n_poles, with_d, n_iter):
     notes: list[str] = []
     rw = w / np.abs(g)
     prev = None
+    n_unstable = 0
     for _ in range(n_iter):
-        cols, blocks = [], []
+        cols = []
         for p in real:
             cols.append(1.0 / (sn - p))
         for p in upper:
@@ -541,6 +544,7 @@ def _vf_poles(sn, g, w, n_poles, with_d, n_iter):
             bvec[i] = 2.0
             i += 2
         new = np.linalg.eigvals(amat - np.outer(bvec, ct))
+        n_unstable = int(np.count_nonzero(new.real > 0))
         new = np.where(new.real > 0, -new.conj(), new)
         tol = 1e-9 * np.maximum(1.0, np.abs(new))
         real_new = np.sort(new[np.abs(new.imag) <= tol].real)
@@ -554,6 +558,10 @@ def _vf_poles(sn, g, w, n_poles, with_d, n_iter):
             if change < 1e-9:
                 break
         prev = poles
+    if n_unstable:
+        notes.append(
+            f"vector fitting reflected {n_unstable} unstable pole(s) into the left half-plane"
+        )
     return np.concatenate([np.asarray(real, complex), upper, np.conj(upper)]), notes
 
 
@@ -650,20 +658,29 @@ def fit_model(
 
     Method:
 
-    1. Frequency scaling: s is divided by w0 = 2π·sqrt(fmin·fmax) so that the polynomial
-       basis (1, sn, sn², ...) is well conditioned on the band.
-    2. ``n_sk_iter`` Sanathanan–Koerner iterations: the linear problem
-       min Σ |w (N − G·D)/(G·D_prev)|² (monic D of degree ``n_poles``, N of degree
-       ``n_zeros``) — i.e. the relative error — repeated with D_prev from the last step.
-    3. Unstable poles are reflected into the left half-plane (Re p → −Re p, noted in
-       ``notes``) and N is re-fitted to the reflected D.
-    4. ``refine``: nonlinear least squares (:func:`scipy.optimize.least_squares`, analytic
-       Jacobian) of the log-complex error w·log(G_mod/G_mea) — real part the log
-       magnitude ratio, imaginary part the phase difference — over log|k| and the
-       coefficients of real quadratic factors (sn² + a·sn + b) plus one linear factor
-       for odd orders. Roots therefore stay in conjugate pairs; a, b, c > 0 for the
-       denominator keeps every pole stable during the refinement. The refined model is
-       kept only if it lowers the cost.
+    1. Frequency scaling: s is divided by w0 = 2π·sqrt(fmin·fmax), so the scaled
+       frequencies sn = j·f/sqrt(fmin·fmax) are O(1) on the band and the polynomial and
+       partial-fraction bases below are well conditioned.
+    2. Linear starting models (each a least-squares problem on the relative error):
+
+       * ``n_sk_iter`` Sanathanan–Koerner iterations: min Σ |w (N − G·D)/(G·D_prev)|²
+         with monic D of degree ``n_poles`` and N of degree ``n_zeros``, D_prev from the
+         previous step (the best iterate is kept);
+       * vector fitting (Gustavsen & Semlyen 1999): ``n_sk_iter`` pole relocations on a
+         partial-fraction basis, then N of degree ``n_zeros`` fitted to the VF poles;
+       * if ``n_zeros < n_poles − 1``: SK iterations started from the VF poles.
+
+    3. Unstable starting poles are reflected into the left half-plane (Re p → −Re p;
+       the result's ``notes`` say so) and N is re-fitted to the reflected D.
+    4. ``refine``: nonlinear least squares (:func:`scipy.optimize.least_squares`,
+       Levenberg–Marquardt, analytic Jacobian) of the log-complex error
+       w·log(G_mod/G_mea) — real part the log-magnitude ratio, imaginary part the phase
+       difference — over log|k| and the coefficients of real quadratic factors
+       (sn² + a·sn + b), plus one linear factor (sn + c) for an odd order. Roots
+       therefore stay in conjugate pairs. The denominator's a, b, c are parameterized
+       as exponentials (> 0), so every pole stays in the left half-plane; zeros are
+       free (right-half-plane zeros are allowed and noted). Each start is refined and
+       the lowest cost wins; ``notes`` names the start that was used.
 
     ``weight`` multiplies each point's error: ``None`` (uniform), ``"coherence"``
     (sqrt(γ²/(1−γ²)), the inverse standard deviation of an H1 estimate) or an array of
@@ -741,9 +758,9 @@ def fit_model(
         candidates.append(
             ("vector fitting", vf_p, _fit_numerator(sn, g, w, n_zeros, vf_den), vf_notes)
         )
-        if n_zeros < n_poles - 1 or n_zeros == n_poles:
-            # VF's pole step assumes n_poles - 1 (or n_poles) zeros: let SK, started from
-            # the VF poles, adapt them to the requested relative degree
+        if n_zeros < n_poles - 1:
+            # VF's pole step assumes n_poles - 1 zeros: let SK, started from the VF
+            # poles, adapt them to the requested relative degree
             num2, den2, _, _ = _sk_iterations(sn, g, w, n_zeros, n_poles, n_sk_iter, vf_den)
             candidates.append(("SK started from vector fitting", np.roots(den2[::-1]), num2, []))
     except (np.linalg.LinAlgError, ValueError, RuntimeError) as exc:  # pragma: no cover
@@ -787,6 +804,15 @@ def fit_model(
             "n_poles: the fitted gain overflows a float; lower the model order or the band"
         )
     model = ZpkModel(sign * math.exp(log_gain), zeros_hz, poles_hz)
+    edge = model.poles_hz[
+        (model.poles_hz.imag >= 0) & (-model.poles_hz.real < 1e-6 * np.abs(model.poles_hz))
+    ]
+    if edge.size:
+        notes.append(
+            "pole(s) on the stability boundary (undamped): "
+            + ", ".join(f"{p:.4g}" for p in edge)
+            + " Hz — the data may come from an unstable system or the order is too high"
+        )
     if not model.is_minimum_phase():
         notes.append("the fitted model has right-half-plane zeros (non-minimum phase)")
     g_mod = model.freqresp(f)
