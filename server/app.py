@@ -15,6 +15,7 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 import afmcore
+from server.allowheader import AllowHeaderMiddleware
 from server.bodylimit import BodyLimitMiddleware
 from server.broadcast import Hub
 from server.errors import SafeJSONResponse, install_handlers
@@ -126,6 +127,7 @@ def create_app(
         max_age=600,
     )
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(AllowHeaderMiddleware, fastapi_app=app)
 
     for r in (
         health.router,

@@ -6,6 +6,7 @@ from server.security import require_token
 
 #: Responses every protected route can give (documented so clients and schemathesis know).
 COMMON_RESPONSES = {
+    400: {"description": "Malformed request body (not JSON, not UTF-8, bad multipart)"},
     401: {"description": "Missing or invalid bearer token (when AFM_API_TOKEN is set)"},
     413: {"description": "Request body over the limit (1 MiB by default)"},
 }

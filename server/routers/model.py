@@ -147,8 +147,9 @@ def fit(
     file: Annotated[UploadFile, File(description="FRF CSV: freq_hz plus re/im or mag/phase")],
     n_poles: Annotated[int, Form(ge=1, le=20)] = 6,
     n_zeros: Annotated[int, Form(ge=0, le=20)] = 2,
-    fmin_hz: Annotated[float | None, Form(gt=0, le=1e6, allow_inf_nan=False)] = None,
-    fmax_hz: Annotated[float | None, Form(gt=0, le=1e6, allow_inf_nan=False)] = None,
+    # omitted = the data's first / last frequency (a form cannot carry null)
+    fmin_hz: Annotated[float, Form(gt=0, le=1e6, allow_inf_nan=False)] = None,  # type: ignore[assignment]
+    fmax_hz: Annotated[float, Form(gt=0, le=1e6, allow_inf_nan=False)] = None,  # type: ignore[assignment]
     activate: Annotated[bool, Form()] = False,
 ) -> dict:
     from afmcore.frf_io import FrfFormatError, parse_frf_csv
@@ -231,12 +232,15 @@ def identify(body: IdentifyRequest, live: LiveDep, scanner: ScannerDep) -> dict:
         )
         raise unprocessable(field, msg or str(exc)) from None
     y = scanner.measure(exc_.u, fs, seed=body.seed)
-    if body.method == "multisine":
-        frf = frf_at_lines(
-            exc_.u, y, fs, exc_.freq_hz, period_samples=exc_.period_samples, skip_periods=1
-        )
-    else:
-        frf = estimate_frf_h1(exc_.u, y, fs).band(body.fmin_hz, body.fmax_hz)
+    try:
+        if body.method == "multisine":
+            frf = frf_at_lines(
+                exc_.u, y, fs, exc_.freq_hz, period_samples=exc_.period_samples, skip_periods=1
+            )
+        else:
+            frf = estimate_frf_h1(exc_.u, y, fs).band(body.fmin_hz, body.fmax_hz)
+    except ValueError as exc:  # e.g. a response drowned in noise or non-finite
+        raise unprocessable([], f"identification failed: {exc}") from None
     result = _fit(frf, body.n_poles, body.n_zeros, None, None)  # frf spans the excited band
     out, profile = _fit_payload(frf, result, live.profile, f"identified:{body.method}")
     return _activate(live, out, profile, "identify", body.activate)

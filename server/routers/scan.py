@@ -9,7 +9,7 @@ from server.deps import LiveDep, ScannerDep
 from server.errors import unprocessable
 from server.routers import COMMON_RESPONSES, PROTECTED
 from server.schemas.analysis import RefusalOut
-from server.schemas.common import StrictModel
+from server.schemas.common import StrictModel, bounded_int
 from server.schemas.scan import ScanPatch, ScanSettings, ScanStatus
 
 router = APIRouter(
@@ -20,8 +20,8 @@ _409 = {409: {"model": RefusalOut, "description": "Unsafe settings or illegal tr
 
 
 class StartRequest(StrictModel):
-    frames: int | None = Field(
-        None, ge=1, le=1_000_000, description="stop after this many frames (null = continuous)"
+    frames: bounded_int(1, 1_000_000) | None = Field(
+        None, description="stop after this many frames (null = continuous)"
     )
 
 

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from server.schemas.common import Point, ResponseModel, StrictModel
+from server.schemas.common import Point, ResponseModel, StrictModel, bounded_int
 
 __all__ = ["ZpkIn", "ProfileIn", "IdentifyRequest", "ModelOut"]
 
@@ -47,12 +47,12 @@ class IdentifyRequest(StrictModel):
     method: Literal["multisine", "swept_sine"] = "multisine"
     fmin_hz: float = Field(10.0, ge=0.1, le=2e4)
     fmax_hz: float = Field(3000.0, ge=1.0, le=4e4)
-    amplitude_v: float = Field(0.5, gt=0.0, le=10.0, description="peak excitation (V)")
+    amplitude_v: float = Field(0.5, ge=1e-3, le=10.0, description="peak excitation (V)")
     duration_s: float = Field(1.0, ge=0.05, le=20.0, description="record length (s)")
-    n_poles: int = Field(6, ge=1, le=20)
-    n_zeros: int = Field(2, ge=0, le=20)
+    n_poles: bounded_int(1, 20) = 6
+    n_zeros: bounded_int(0, 20) = 2
     activate: bool = False
-    seed: int = Field(0, ge=0, le=2**31 - 1)
+    seed: bounded_int(0, 2**31 - 1) = 0
 
 
 class ModelOut(ResponseModel):

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from server.schemas.common import ResponseModel, StrictModel
+from server.schemas.common import ResponseModel, StrictModel, bounded_int
 
 __all__ = ["ScanSettings", "ScanStatus", "ScanState", "ScanPatch"]
 
@@ -22,7 +22,13 @@ _BOUNDS = {
 
 def _f(name, required=True):
     lo, hi, desc = _BOUNDS[name]
+    if isinstance(lo, int):  # the bounds live in the type (see bounded_int)
+        return Field(... if required else None, description=desc)
     return Field(... if required else None, ge=lo, le=hi, description=desc)
+
+
+Pixels = bounded_int(*_BOUNDS["pixels"][:2])
+Seed = bounded_int(*_BOUNDS["seed"][:2])
 
 
 class ScanSettings(StrictModel):
@@ -31,15 +37,15 @@ class ScanSettings(StrictModel):
 
     scan_rate_hz: float = _f("scan_rate_hz")
     scan_size_um: float = _f("scan_size_um")
-    pixels: int = _f("pixels")
-    seed: int = _f("seed")
+    pixels: Pixels = _f("pixels")
+    seed: Seed = _f("seed")
 
 
 class ScanPatch(StrictModel):
     scan_rate_hz: float | None = _f("scan_rate_hz", False)
     scan_size_um: float | None = _f("scan_size_um", False)
-    pixels: int | None = _f("pixels", False)
-    seed: int | None = _f("seed", False)
+    pixels: Pixels | None = _f("pixels", False)
+    seed: Seed | None = _f("seed", False)
 
 
 class ScanStatus(ResponseModel):

@@ -1,0 +1,69 @@
+"""Property-based API testing with schemathesis against ``/openapi.json``.
+
+All built-in checks, positive and negative generation, zero server errors. The app runs
+with a token (so ``ignored_auth`` is exercised), the linear backend at real-time pace and a
+stubbed twin reproduction (the real one is slow; the endpoint logic is what is tested
+here). The WebSocket stream is not part of the OpenAPI document.
+
+One allowance: a request that satisfies the schema may still be refused with 422 by a
+rule that spans fields (e.g. PID gains all zero, fmin ≥ fmax, complex roots without a
+conjugate, pixels too many for the line rate). ``positive_data_acceptance`` therefore
+accepts 422, and :func:`cross_field_only` checks that every such 422 is one of those rules
+(error type ``value_error``/``frf_format``), never a bound the schema already states.
+"""
+
+from __future__ import annotations
+
+import atexit
+import shutil
+import tempfile
+
+import hypothesis
+import schemathesis
+from schemathesis import GenerationMode
+
+from server.testing import TOKEN, make_app
+
+_DATA = tempfile.mkdtemp(prefix="afmtune-schemathesis-")
+atexit.register(shutil.rmtree, _DATA, True)
+
+app = make_app(_DATA, api_token=TOKEN, speed_factor=1.0)
+app.state.jobs._compute = lambda source: {"source": source, "stub": True, "table1": []}
+
+CROSS_FIELD_TYPES = {"value_error", "frf_format"}
+
+config = schemathesis.Config.from_dict(
+    {
+        "headers": {"Authorization": f"Bearer {TOKEN}"},
+        "generation": {"mode": "all", "max-examples": 12},
+        "checks": {
+            "positive_data_acceptance": {
+                "expected-statuses": ["2xx", "401", "403", "404", "409", "422"]
+            }
+        },
+    }
+)
+schema = schemathesis.openapi.from_asgi("/openapi.json", app, config=config)
+
+
+@schemathesis.check
+def cross_field_only(ctx, response, case):
+    """A 422 for schema-valid data must come from a cross-field rule, not a schema bound."""
+    meta = case.meta
+    if (
+        response.status_code != 422
+        or meta is None
+        or meta.generation.mode != GenerationMode.POSITIVE
+    ):
+        return None
+    detail = response.json().get("detail")
+    types = {e.get("type") for e in detail} if isinstance(detail, list) else {None}
+    if not types <= CROSS_FIELD_TYPES:
+        raise AssertionError(f"schema-valid request refused by a schema rule: {detail}")
+    return None
+
+
+@schema.parametrize()
+@hypothesis.settings(deadline=None, suppress_health_check=list(hypothesis.HealthCheck))
+def test_api(case):
+    case.call_and_validate(additional_checks=[cross_field_only])

@@ -1,0 +1,215 @@
+"""Controller and analysis endpoints: round trip, bounds, NaN/Infinity literals, the safety gate."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from fastapi.testclient import TestClient
+
+from afmcore.feedback import paper_design
+from afmcore.loop_analysis import analyze_loop
+from afmcore.models import paper_scanner_profile
+from server.testing import make_app
+
+API = "/api/v1"
+
+
+@pytest.fixture()
+def client(tmp_path):
+    with TestClient(make_app(tmp_path)) as c:
+        yield c
+
+
+def _raw_put(client, path, text, method="PUT"):
+    return client.request(
+        method, API + path, content=text, headers={"content-type": "application/json"}
+    )
+
+
+def test_get_put_round_trip(client):
+    body = client.get(API + "/controller").json()
+    assert set(body) == {"kc", "mode", "notch_enabled", "notch", "pid", "inversion"}
+    assert body["kc"] == 1.0 and body["mode"] == "inv" and body["notch"]["gain"] == 2.22
+    r = client.put(API + "/controller", json=body)
+    assert r.status_code == 200, r.text
+    assert r.json() == body
+
+
+def test_put_changes_controller_and_patch_merges(client):
+    body = client.get(API + "/controller").json()
+    body["kc"] = 0.5
+    body["mode"] = "fb"
+    assert client.put(API + "/controller", json=body).json()["kc"] == 0.5
+    r = client.patch(API + "/controller", json={"pid": {"kp": 10.0}, "mode": "inv"})
+    assert r.status_code == 200, r.text
+    got = r.json()
+    assert got["pid"]["kp"] == 10.0 and got["pid"]["ki"] == 1000.0
+    assert got["kc"] == 0.5 and got["mode"] == "inv"
+    assert client.get(API + "/controller").json() == got
+
+
+@pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity", "1e999"])
+def test_raw_non_finite_literals_are_422_naming_the_field(client, literal):
+    body = client.get(API + "/controller").json()
+    text = json.dumps(body).replace('"kp": 20.0', f'"kp": {literal}')
+    assert literal in text
+    r = _raw_put(client, "/controller", text)
+    assert r.status_code == 422, r.text
+    locs = [e["loc"] for e in r.json()["detail"]]
+    assert ["body", "pid", "kp"] in locs
+    # a top-level literal too, and through PATCH and POST /analysis
+    r = _raw_put(client, "/controller", f'{{"kc": {literal}}}', method="PATCH")
+    assert r.status_code == 422 and ["body", "kc"] in [e["loc"] for e in r.json()["detail"]]
+    r = client.post(
+        API + "/analysis",
+        content=json.dumps(body).replace('"kc": 1.0', f'"kc": {literal}'),
+        headers={"content-type": "application/json"},
+    )
+    assert r.status_code == 422 and ["body", "kc"] in [e["loc"] for e in r.json()["detail"]]
+    assert client.get(API + "/controller").json() == body
+
+
+@pytest.mark.parametrize(
+    ("path", "value"),
+    [
+        (("kc",), 0.0),
+        (("kc",), 1e4),
+        (("notch", "zero_freq_hz"), -5.0),
+        (("pid", "sigma_hz"), 0.0),
+        (("pid", "kd"), 100.0),
+        (("inversion", "cutoff_hz"), 0.0),
+        (("inversion", "r_low"), -1.0),
+        (("kc",), "1.0"),
+        (("notch_enabled",), "yes"),
+        (("mode",), "ff"),
+    ],
+)
+def test_out_of_range_or_wrong_type_is_422_with_field(client, path, value):
+    body = client.get(API + "/controller").json()
+    target = body
+    for p in path[:-1]:
+        target = target[p]
+    target[path[-1]] = value
+    r = client.put(API + "/controller", json=body)
+    assert r.status_code == 422, r.text
+    assert ["body", *path] in [e["loc"] for e in r.json()["detail"]]
+
+
+def test_unknown_fields_are_refused(client):
+    body = client.get(API + "/controller").json()
+    body["gain_boost"] = 2
+    r = client.put(API + "/controller", json=body)
+    assert r.status_code == 422
+    assert ["body", "gain_boost"] in [e["loc"] for e in r.json()["detail"]]
+    body.pop("gain_boost")
+    body["pid"]["kx"] = 1
+    assert client.put(API + "/controller", json=body).status_code == 422
+
+
+def test_cross_field_rules_name_the_field(client):
+    r = client.patch(API + "/controller", json={"pid": {"kp": 0.0, "ki": 0.0, "kd": 0.0}})
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"][:2] == ["body", "pid"]
+    assert "all zero" in r.json()["detail"][0]["msg"]
+    r = client.patch(API + "/controller", json={"inversion": {"r_low": 0.0, "q_low": 0.0}})
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"][:2] == ["body", "inversion"]
+
+
+def test_unstable_controller_is_refused_with_analysis_and_unchanged(client):
+    before = client.get(API + "/controller").json()
+    bad = dict(before, kc=10.0)
+    r = client.put(API + "/controller", json=bad)
+    assert r.status_code == 409, r.text
+    body = r.json()
+    assert "unstable" in body["detail"]
+    assert body["reasons"][0]["code"] == "unstable"
+    assert body["analysis"]["stable"] is False
+    assert body["analysis"]["kc"] == 10.0
+    assert "bode" in body["analysis"] and body["analysis"]["kc_range"][1] < 10.0
+    assert client.get(API + "/controller").json() == before
+    # feedback-only mode is refused too; PATCH the same
+    assert client.put(API + "/controller", json=dict(bad, mode="fb")).status_code == 409
+    assert client.patch(API + "/controller", json={"kc": 10.0}).status_code == 409
+    assert client.get(API + "/controller").json() == before
+
+
+def test_open_loop_mode_ignores_loop_stability(client):
+    before = client.get(API + "/controller").json()
+    r = client.put(API + "/controller", json=dict(before, kc=10.0, mode="dc"))
+    assert r.status_code == 200, r.text
+    # but switching that gain to feedback is refused
+    assert client.patch(API + "/controller", json={"mode": "fb"}).status_code == 409
+
+
+def test_feedforward_over_amplifier_range_is_refused(tmp_path):
+    with TestClient(make_app(tmp_path, amp_limit_v=0.1)) as c:
+        # at the default 2.4 µm the feedforward needs ~0.23 V > 0.1 V: not even the default
+        before = c.get(API + "/controller").json()
+        r = c.put(API + "/controller", json=before)
+        assert r.status_code == 409
+        assert r.json()["reasons"][0]["code"] == "feedforward_range"
+        assert r.json()["analysis"]["safety"]["drive"]["peak_u_ff_v"] > 0.1
+        assert c.get(API + "/controller").json() == before
+        assert c.post(API + "/scan/start").status_code == 409
+
+
+def test_scan_change_that_overdrives_the_feedforward_is_refused(client):
+    scan = client.get(API + "/scan").json()
+    settings = {k: scan[k] for k in ("scan_rate_hz", "scan_size_um", "pixels", "seed")}
+    r = client.put(API + "/scan", json=dict(settings, scan_size_um=100.0, scan_rate_hz=5.0))
+    assert r.status_code == 200  # ~9.6 V: within ±10 V
+    r = client.put(
+        API + "/controller", json=dict(client.get(API + "/controller").json(), mode="dc")
+    )
+    assert r.status_code == 200
+    # the optimal inverse with a high cutoff overshoots: refused, with the reason
+    r = client.patch(API + "/controller", json={"mode": "inv", "inversion": {"cutoff_hz": 1e5}})
+    assert r.status_code == 409
+    assert r.json()["reasons"][0]["code"] in ("feedforward_range", "drive_range")
+
+
+def test_reference_zero_when_cutoff_below_scan_rate(client):
+    r = client.patch(API + "/controller", json={"inversion": {"cutoff_hz": 10.0}})
+    assert r.status_code == 409
+    assert r.json()["reasons"][0]["code"] == "reference_zero"
+
+
+def test_get_analysis_matches_afmcore(client):
+    r = client.get(API + "/analysis")
+    assert r.status_code == 200
+    a = r.json()
+    ref = analyze_loop(paper_scanner_profile().g_sensor, paper_design(), n_points=400)
+    assert a["stable"] is True
+    assert a["gain_margin_db"] == pytest.approx(ref.gain_margin_db, rel=1e-9)
+    assert a["kc_range"][1] == pytest.approx(ref.kc_range[1], rel=1e-9)
+    assert a["closed_loop_dc_gain"] == pytest.approx(ref.closed_loop_dc_gain, rel=1e-9)
+    assert a["bandwidth_hz"] == pytest.approx(ref.bandwidth_hz, rel=1e-9)
+    assert len(a["bode"]["freq_hz"]) == 400
+    assert set(a["bode"]) >= {"open_loop_mag_db", "closed_loop_mag_db", "closed_loop_phase_deg"}
+    assert a["safety"]["safe"] is True
+    small = client.get(API + "/analysis", params={"bode": "false", "n_points": 50}).json()
+    assert small.get("bode") is None and small["stable"] is True
+    assert client.get(API + "/analysis", params={"n_points": 5}).status_code == 422
+
+
+def test_post_analysis_does_not_apply(client):
+    before = client.get(API + "/controller").json()
+    r = client.post(API + "/analysis", json=dict(before, kc=10.0))
+    assert r.status_code == 200
+    a = r.json()
+    assert a["stable"] is False and a["safety"]["safe"] is False
+    assert a["safety"]["reasons"][0]["code"] == "unstable"
+    r = client.post(API + "/analysis", json=dict(before, kc=0.5, notch_enabled=False))
+    assert r.status_code == 200 and r.json()["kc"] == 0.5
+    assert client.get(API + "/controller").json() == before
+    assert client.post(API + "/analysis", json={"kc": 1}).status_code == 422
+
+
+def test_controller_persists_across_restart(tmp_path):
+    with TestClient(make_app(tmp_path)) as c:
+        c.patch(API + "/controller", json={"kc": 0.25, "mode": "fb"})
+    with TestClient(make_app(tmp_path)) as c:
+        got = c.get(API + "/controller").json()
+        assert got["kc"] == 0.25 and got["mode"] == "fb"
