@@ -1,0 +1,115 @@
+"""Drive amplifier limits, DAC/ADC quantization and the saturation counters.
+
+The drive chain is DAC (``dac_bits`` over ±``dac_range_v``) → amplifier with rails
+[``v_min``, ``v_max``] and an optional slew-rate limit. The position sensor and the
+cantilever-deflection channel are read by ADCs (``adc_bits`` over ±``adc_range_v``).
+Every sample that is clipped — drive at a rail, drive slew-limited, sensor ADC or
+deflection ADC over range — is counted; the counters are reported per line and in total
+under the names in :data:`SATURATION_KEYS`.
+
+Units: the drive is in the model's volts (the paper's u, Eq. 1); 10 V on the paper
+scanner is ≈ 52 µm, so a ±10 V drive covers a ≈ 100 µm range.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from afmcore.validation import check_finite_scalar, check_int, check_nonnegative, check_positive
+
+__all__ = [
+    "AmplifierParams",
+    "SensorParams",
+    "SATURATION_KEYS",
+    "quantum",
+    "saturation_dict",
+]
+
+#: Names of the saturation counters (index order used inside the compiled loop).
+SATURATION_KEYS = ("drive_clip", "drive_slew", "sensor_adc_clip", "deflection_adc_clip")
+
+
+def quantum(bits: int, range_v: float) -> float:
+    """LSB of a converter spanning ±``range_v`` with ``bits`` bits (0 bits → no quantization)."""
+    if bits <= 0:
+        return 0.0
+    return 2.0 * range_v / (2**bits)
+
+
+@dataclass(frozen=True)
+class AmplifierParams:
+    """Drive limits. ``slew_v_per_s = inf`` disables the slew limit; ``dac_bits = 0`` the
+    DAC quantization."""
+
+    v_min: float = -10.0
+    v_max: float = 10.0
+    slew_v_per_s: float = math.inf
+    dac_bits: int = 16
+    dac_range_v: float = 10.0
+
+    def __post_init__(self) -> None:
+        check_finite_scalar(self.v_min, "amplifier.v_min")
+        check_finite_scalar(self.v_max, "amplifier.v_max")
+        if not self.v_max > self.v_min:
+            raise ValueError("amplifier.v_max: must exceed v_min")
+        if not (self.slew_v_per_s > 0):
+            raise ValueError("amplifier.slew_v_per_s: must be > 0 (inf disables)")
+        check_int(self.dac_bits, "amplifier.dac_bits", 0, 32)
+        check_positive(self.dac_range_v, "amplifier.dac_range_v")
+
+    @property
+    def dac_lsb_v(self) -> float:
+        return quantum(self.dac_bits, self.dac_range_v)
+
+    def to_dict(self) -> dict:
+        return {
+            "v_min": self.v_min,
+            "v_max": self.v_max,
+            "slew_v_per_s": None if math.isinf(self.slew_v_per_s) else self.slew_v_per_s,
+            "dac_bits": self.dac_bits,
+            "dac_range_v": self.dac_range_v,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> AmplifierParams:
+        d = dict(d)
+        if d.get("slew_v_per_s") is None:
+            d["slew_v_per_s"] = math.inf
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """The x position sensor: white noise of ``noise_nm`` rms (position-equivalent, over the
+    loop's Nyquist band: 4 nm at 100 kHz ≈ 18 pm/√Hz), an ADC, and ``gain_ratio`` = true
+    static gain / nominal (1/18.9 V/µm).
+
+    The default noise is of the size the paper's INV errors imply: 0.26 % rms of 2.4 µm at
+    5 Hz (Table 1) is ≈ 6 nm, measured through this kind of sensor."""
+
+    noise_nm: float = 4.0
+    adc_bits: int = 16
+    adc_range_v: float = 10.0
+    gain_ratio: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_nonnegative(self.noise_nm, "sensor.noise_nm")
+        check_int(self.adc_bits, "sensor.adc_bits", 0, 32)
+        check_positive(self.adc_range_v, "sensor.adc_range_v")
+        check_positive(self.gain_ratio, "sensor.gain_ratio")
+
+    @property
+    def adc_lsb_v(self) -> float:
+        return quantum(self.adc_bits, self.adc_range_v)
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def saturation_dict(counts) -> dict:
+    """Counter array (int, in :data:`SATURATION_KEYS` order) → dict."""
+    c = np.asarray(counts)
+    return {k: int(c[i]) for i, k in enumerate(SATURATION_KEYS)}

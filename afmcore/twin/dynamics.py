@@ -1,0 +1,180 @@
+"""The true scanner's linear dynamics: the nominal model (Eq. 1/4) with a configurable
+mismatch.
+
+The paper's measured response departs from its fitted model by up to 27 % in magnitude
+below 1 kHz (Fig. 2, Eq. 2) and its Table 1 names the resonance 484–485 Hz while the
+model has it at 486 Hz. The default mismatch therefore
+
+* moves the first resonance down by 2 Hz (486 → 484 Hz, the value §4.3.2 quotes for the
+  measured scanner) and raises its damping by 5 %;
+* moves the second mode (−70 ± 1200j Hz) up by 2 %;
+* adds an unmodelled lightly-damped mode at 2.9 kHz as a pole/zero pair (a collocated
+  mode raises |G| by ≈ a/(2ζ) near it: here +3 dB), with unit DC gain;
+* adds a 10 µs delay (sensor and converter electronics) and a first-order roll-off of the
+  high-voltage drive amplifier at 5 kHz (a piezo amplifier loaded by the scanner's
+  capacitance), neither of which the fitted model contains.
+
+These choices are physical, not fitted to Table 1: together they give a largest relative
+model error E_mag (Eq. 2) of 27 % below 1 kHz (at the resonance; a few % elsewhere) and
+up to ~25° of phase difference, in line with Fig. 2's "less than 27 % up to 1 kHz" (see
+:func:`model_error`). One consequence users will meet: the true loop with the paper's
+controller goes unstable above K_C ≈ 1.8, while the nominal model allows K_C ≈ 3. The DC gain is kept (``dc_gain_ratio`` = 1) because the
+paper calibrates it before each experiment (§4.2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from afmcore.models import ScannerProfile, ZpkModel
+from afmcore.validation import check_nonnegative, check_positive, check_range
+
+__all__ = [
+    "MismatchParams",
+    "true_scanner_position",
+    "true_scanner_sensor_pade",
+    "true_freqresp",
+    "model_error",
+]
+
+
+@dataclass(frozen=True)
+class MismatchParams:
+    """How the true scanner differs from ``ScannerProfile.g_position``.
+
+    Shifts apply to the lowest-frequency complex pole pair (``first``) and the next one
+    (``second``); an extra mode of ``extra_mode_hz`` (0 disables) multiplies the model by
+    ``(s² + 2ζωs + (1+a)ω²) / ((1+a)(s² + 2ζωs + ω²))``; ``amplifier_bandwidth_hz`` (0
+    disables) adds a unit-DC-gain real pole; ``delay_s`` is a pure delay (applied in the
+    time domain by the loop).
+    """
+
+    resonance_shift_hz: float = -2.0
+    damping_scale: float = 1.05
+    second_mode_shift_frac: float = 0.02
+    extra_mode_hz: float = 2900.0
+    extra_mode_damping: float = 0.02
+    extra_mode_strength: float = 0.04
+    delay_s: float = 10e-6
+    amplifier_bandwidth_hz: float = 5000.0
+    dc_gain_ratio: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_range(self.resonance_shift_hz, "mismatch.resonance_shift_hz", -1e4, 1e4)
+        check_positive(self.damping_scale, "mismatch.damping_scale")
+        check_range(self.second_mode_shift_frac, "mismatch.second_mode_shift_frac", -0.9, 10)
+        check_nonnegative(self.extra_mode_hz, "mismatch.extra_mode_hz")
+        check_positive(self.extra_mode_damping, "mismatch.extra_mode_damping")
+        check_nonnegative(self.extra_mode_strength, "mismatch.extra_mode_strength")
+        check_range(self.delay_s, "mismatch.delay_s", 0.0, 0.01)
+        check_nonnegative(self.amplifier_bandwidth_hz, "mismatch.amplifier_bandwidth_hz")
+        check_positive(self.dc_gain_ratio, "mismatch.dc_gain_ratio")
+
+    @classmethod
+    def none(cls) -> MismatchParams:
+        """No mismatch: the true scanner is the nominal model."""
+        return cls(
+            resonance_shift_hz=0.0,
+            damping_scale=1.0,
+            second_mode_shift_frac=0.0,
+            extra_mode_hz=0.0,
+            extra_mode_strength=0.0,
+            delay_s=0.0,
+            amplifier_bandwidth_hz=0.0,
+            dc_gain_ratio=1.0,
+        )
+
+    @property
+    def is_none(self) -> bool:
+        return self == MismatchParams.none() or (
+            self.resonance_shift_hz == 0
+            and self.damping_scale == 1
+            and self.second_mode_shift_frac == 0
+            and (self.extra_mode_hz == 0 or self.extra_mode_strength == 0)
+            and self.delay_s == 0
+            and self.amplifier_bandwidth_hz == 0
+            and self.dc_gain_ratio == 1
+        )
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _complex_pairs(poles: np.ndarray) -> list[int]:
+    """Indices of poles with Im > 0, sorted by |imag|."""
+    idx = [i for i, p in enumerate(poles) if p.imag > 1e-9 * max(1.0, abs(p))]
+    return sorted(idx, key=lambda i: abs(poles[i].imag))
+
+
+def _move_pair(poles: np.ndarray, i: int, new: complex) -> None:
+    old = poles[i]
+    j = int(np.argmin(np.abs(poles - np.conj(old))))
+    poles[i] = new
+    poles[j] = np.conj(new)
+
+
+def true_scanner_position(profile: ScannerProfile, mismatch: MismatchParams) -> ZpkModel:
+    """True G_x (drive V → µm) without the delay (see :func:`true_freqresp`)."""
+    g = profile.g_position
+    if mismatch.is_none:
+        return g
+    poles = g.poles_hz.astype(complex).copy()
+    zeros = g.zeros_hz.astype(complex).copy()
+    pairs = _complex_pairs(poles)
+    if pairs:
+        p = poles[pairs[0]]
+        _move_pair(
+            poles,
+            pairs[0],
+            complex(p.real * mismatch.damping_scale, p.imag + mismatch.resonance_shift_hz),
+        )
+    if len(pairs) > 1 and mismatch.second_mode_shift_frac:
+        p = poles[pairs[1]]
+        _move_pair(poles, pairs[1], p * (1 + mismatch.second_mode_shift_frac))
+    if mismatch.extra_mode_hz > 0 and mismatch.extra_mode_strength > 0:
+        w = mismatch.extra_mode_hz
+        z = mismatch.extra_mode_damping
+        a = mismatch.extra_mode_strength
+        pe = w * complex(-z, np.sqrt(1 - z * z))
+        wz = w * np.sqrt(1 + a)
+        zz = z * w / wz  # same real part as the pole pair
+        ze = wz * complex(-zz, np.sqrt(1 - zz * zz))
+        poles = np.concatenate([poles, [pe, np.conj(pe)]])
+        zeros = np.concatenate([zeros, [ze, np.conj(ze)]])
+    if mismatch.amplifier_bandwidth_hz > 0:
+        poles = np.concatenate([poles, [-mismatch.amplifier_bandwidth_hz]])
+    shaped = ZpkModel(1.0, zeros, poles)
+    k = g.dc_gain() * mismatch.dc_gain_ratio / shaped.dc_gain()
+    return ZpkModel(k, zeros, poles)
+
+
+def true_freqresp(profile: ScannerProfile, mismatch: MismatchParams, freq_hz) -> np.ndarray:
+    """True G_x(j2πf) including the delay."""
+    f = np.asarray(freq_hz, float)
+    return true_scanner_position(profile, mismatch).freqresp(f) * np.exp(
+        -2j * np.pi * f * mismatch.delay_s
+    )
+
+
+def model_error(profile: ScannerProfile, mismatch: MismatchParams, freq_hz) -> dict:
+    """Fig. 2's relative errors of the nominal model against the true scanner: E_mag
+    (Eq. 2, fraction) and the phase difference (degrees)."""
+    f = np.asarray(freq_hz, float)
+    g_true = true_freqresp(profile, mismatch, f)
+    g_mod = profile.g_position.freqresp(f)
+    e_mag = np.abs(np.abs(g_true) - np.abs(g_mod)) / np.abs(g_true)
+    dphi = np.degrees(np.angle(g_true / g_mod))
+    return {"freq_hz": f, "e_mag": e_mag, "phase_diff_deg": dphi}
+
+
+def true_scanner_sensor_pade(profile: ScannerProfile, mismatch: MismatchParams) -> ZpkModel:
+    """True G_x̂ (V → sensor V) with the delay as a first-order Padé factor
+    (1 − sτ/2)/(1 + sτ/2), for loop analysis of the true scanner."""
+    g = true_scanner_position(profile, mismatch).scaled(1.0 / profile.sensor_um_per_v)
+    tau = mismatch.delay_s
+    if tau <= 0:
+        return g
+    f = 2.0 / tau / (2 * np.pi)
+    return ZpkModel(-g.gain, np.concatenate([g.zeros_hz, [f]]), np.concatenate([g.poles_hz, [-f]]))

@@ -1,0 +1,336 @@
+"""TwinEngine: the true scanner in the loop of Fig. 3, with persistent state.
+
+It discretizes the true scanner (exact ZOH) and the controller (Tustin, prewarped at the
+notch), prepares the nonlinear pieces and runs :func:`afmcore.twin.loop.run_loop` on
+segments. Consecutive :meth:`TwinEngine.run` calls continue one another exactly (the
+plant, controller, hysteresis, creep and delay states carry over), so a scan is a
+sequence of segments — one per raster line — with the controller or inputs free to change
+in between.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from afmcore.feedback import ControllerDesign
+from afmcore.models import ZpkModel
+from afmcore.trajectory import triangle_wave
+from afmcore.twin.amplifier import SATURATION_KEYS
+from afmcore.twin.creep import creep_coefficients
+from afmcore.twin.dynamics import true_scanner_position
+from afmcore.twin.hysteresis import pi_operators
+from afmcore.twin.loop import I_INDEX, I_NAMES, P_INDEX, P_NAMES, run_loop
+from afmcore.twin.profile import TwinProfile
+from afmcore.twin.realize import SectionBank, cascade_bank, parallel_bank
+from afmcore.twin.sample import CollagenSample
+
+__all__ = [
+    "TwinEngine",
+    "Segment",
+    "controller_discrete",
+    "plant_discrete",
+    "calibrate_dc_gain",
+    "NOISE_TABLE_SIZE",
+]
+
+#: Length of the table of standard-normal draws the loop reads its noise from (each
+#: segment starts at a fresh random offset drawn from the engine's Generator).
+NOISE_TABLE_SIZE = 1 << 18
+
+
+@dataclass
+class Segment:
+    """Output of one :meth:`TwinEngine.run`."""
+
+    x_um: np.ndarray
+    error_um: np.ndarray
+    u_v: np.ndarray
+    sensor_v: np.ndarray
+    row_v: np.ndarray | None
+    e_max_um: float
+    e_sumsq_um2: float
+    saturation: dict
+    t0_s: float
+
+
+def _spread_repeated(model: ZpkModel, rel: float = 1e-3) -> ZpkModel:
+    """Separate repeated poles by ``rel`` (relative) so partial fractions exist."""
+    p = model.poles_hz.copy()
+    for i in range(len(p)):
+        for j in range(i):
+            if abs(p[i] - p[j]) <= 1e-6 * max(1.0, abs(p[i])):
+                p[i] = p[i] * (1 + rel * (1 + i))
+    return ZpkModel(model.gain, model.zeros_hz, p)
+
+
+def plant_discrete(profile: TwinProfile) -> SectionBank:
+    """The true scanner (V → µm, without the delay), exact ZOH at the loop rate, as a
+    parallel bank (repeated poles, if any, are separated by 0.1 % first)."""
+    g = true_scanner_position(profile.scanner, profile.mismatch)
+    dt = 1.0 / profile.sample_rate_hz
+    try:
+        return parallel_bank(g, dt)
+    except ValueError:
+        return parallel_bank(_spread_repeated(g), dt)
+
+
+def controller_discrete(
+    design: ControllerDesign, sample_rate_hz: float, prewarp_hz: float | None = None
+) -> SectionBank:
+    """K_C·C₀·D Tustin-discretized as a cascade bank; prewarped at ``prewarp_hz`` or, by
+    default, at the notch zero frequency (without the notch: no prewarp). K_C is part of
+    the bank's scalar gain, so changing it keeps the section states."""
+    if prewarp_hz is None and design.notch_enabled:
+        prewarp_hz = design.notch.zero_freq_hz
+    return cascade_bank(design.shape_model(), 1.0 / sample_rate_hz, prewarp_hz, design.kc)
+
+
+class TwinEngine:
+    """State and parameters of one simulated scanner; see the module docstring.
+
+    ``rng`` (a seeded :class:`numpy.random.Generator`) fills the noise table and draws
+    the noise offsets; nothing else is random, so a fixed seed gives identical output.
+    """
+
+    def __init__(
+        self,
+        profile: TwinProfile,
+        design: ControllerDesign | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        self.profile = profile
+        fs = profile.sample_rate_hz
+        self.sample_rate_hz = fs
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        pd = plant_discrete(profile)
+        self.plant = pd
+        c = pd.coef
+        ca1 = c[:, 6] * c[:, 0] + c[:, 7] * c[:, 2]
+        ca2 = c[:, 6] * c[:, 1] + c[:, 7] * c[:, 3]
+        cb = c[:, 6] * c[:, 4] + c[:, 7] * c[:, 5]
+        self.psec = np.ascontiguousarray(np.column_stack([c, ca1, ca2, cb]))
+        self.pst = np.zeros((pd.n_sections, 2))
+        r, w, w0 = pi_operators(profile.hysteresis)
+        self.h_r, self.h_w, self.h_w0 = r, w, w0
+        self.h_y = np.zeros(len(r))
+        self.c_a, self.c_b = creep_coefficients(profile.creep, fs)
+        self.c_z = np.zeros(len(self.c_a))
+        d = profile.mismatch.delay_s * fs
+        d_int = int(np.floor(d + 1e-12))
+        self.d_int, self.d_frac = d_int, float(max(d - d_int, 0.0))
+        self.dbuf = np.zeros(d_int + 2)
+        self.istate = np.zeros(1, np.int64)
+        self.fstate = np.zeros(2)  # last drive (V), last plant input (V)
+        self.noise = self.rng.standard_normal(NOISE_TABLE_SIZE)
+        self._offsets = np.zeros(0, np.int64)
+        self.counts = np.zeros(len(SATURATION_KEYS), np.int64)
+        self.samples = 0
+        self.acc = np.zeros(2)
+        self._topo = np.zeros((2, 2))
+        self.pf = np.zeros(len(P_NAMES))
+        self.pi = np.zeros(len(I_NAMES), np.int64)
+        self._fill_params()
+        self.design: ControllerDesign | None = None
+        self.controller: SectionBank | None = None
+        self.csec = np.zeros((0, 9))
+        self.cst = np.zeros((0, 2))
+        self._fb_was_on = False
+        if design is not None:
+            self.set_design(design)
+
+    # --- configuration ------------------------------------------------------------
+    def _fill_params(self) -> None:
+        p = self.profile
+        fs = self.sample_rate_hz
+        amp, sen, img = p.amplifier, p.sensor, p.imaging
+        sens_gain = sen.gain_ratio / p.scanner.sensor_um_per_v
+        vals = {
+            "ref_scale": p.scanner.reference_scale,
+            "u_lo": amp.v_min,
+            "u_hi": amp.v_max,
+            "slew_per_sample": amp.slew_v_per_s / fs if np.isfinite(amp.slew_v_per_s) else 1e300,
+            "dac_lsb": amp.dac_lsb_v,
+            "sens_gain": sens_gain,
+            "sens_sigma": sen.noise_nm * 1e-3 * sens_gain,
+            "adc_lsb": sen.adc_lsb_v,
+            "adc_lo": -sen.adc_range_v,
+            "adc_hi": sen.adc_range_v,
+            "defl_gain": img.deflection_v_per_nm,
+            "defl_offset": img.deflection_v_per_nm * img.setpoint_nm,
+            "defl_sigma": img.noise_nm * img.deflection_v_per_nm,
+            "defl_lsb": img.adc_lsb_v,
+            "defl_lo": -img.adc_range_v,
+            "defl_hi": img.adc_range_v,
+            "delay_frac": self.d_frac,
+            "topo_x0": 0.0,
+            "topo_y0": 0.0,
+            "topo_inv_dx": 1.0,
+            "y_um": 0.0,
+            "hyst_w0": self.h_w0,
+            "plant_direct": self.plant.direct,
+            "ctrl_gain": 0.0,
+        }
+        for k, v in vals.items():
+            self.pf[P_INDEX[k]] = v
+        self.pi[I_INDEX["delay_int"]] = self.d_int
+        self.pi[I_INDEX["err_sensor"]] = 1 if p.metrics_on == "sensor" else 0
+
+    def set_design(self, design: ControllerDesign) -> None:
+        """Install a controller. The section states are kept when the new bank has the same
+        number of sections (a K_C change only rescales the output), else reset."""
+        if not isinstance(design, ControllerDesign):
+            raise ValueError("design: expected a ControllerDesign")
+        cd = controller_discrete(design, self.sample_rate_hz, self.profile.prewarp_hz)
+        keep = self.cst.shape[0] == cd.n_sections
+        self.csec = np.ascontiguousarray(cd.coef)
+        if not keep:
+            self.cst = np.zeros((cd.n_sections, 2))
+        self.pf[P_INDEX["ctrl_gain"]] = cd.gain
+        self.controller = cd
+        self.design = design
+
+    def reset_controller(self) -> None:
+        self.cst[:] = 0.0
+
+    def set_topography(self, traced: CollagenSample | None) -> None:
+        """The (tip-dilated) surface the deflection reads; heights in nm."""
+        if traced is None:
+            self._topo = np.zeros((2, 2))
+            self.pf[P_INDEX["topo_x0"]] = 0.0
+            self.pf[P_INDEX["topo_y0"]] = 0.0
+            self.pf[P_INDEX["topo_inv_dx"]] = 1.0
+            return
+        self._topo = np.ascontiguousarray(traced.height_nm, dtype=float)
+        self.pf[P_INDEX["topo_x0"]] = traced.x0_um
+        self.pf[P_INDEX["topo_y0"]] = traced.y0_um
+        self.pf[P_INDEX["topo_inv_dx"]] = 1.0 / traced.dx_um
+
+    @property
+    def t_s(self) -> float:
+        return self.samples / self.sample_rate_hz
+
+    @property
+    def last_drive_v(self) -> float:
+        return float(self.fstate[0])
+
+    def position_um(self) -> float:
+        """True position now (before the next sample)."""
+        c = self.psec
+        return float(
+            np.sum(c[:, 6] * self.pst[:, 0] + c[:, 7] * self.pst[:, 1])
+            + self.plant.direct * self.fstate[1]
+        )
+
+    def _next_offsets(self) -> tuple[int, int]:
+        if len(self._offsets) < 2:
+            self._offsets = self.rng.integers(0, NOISE_TABLE_SIZE, size=512)
+        a, b = int(self._offsets[-1]), int(self._offsets[-2])
+        self._offsets = self._offsets[:-2]
+        return a, b
+
+    # --- simulation ---------------------------------------------------------------
+    def run(
+        self,
+        x_opt_um: np.ndarray,
+        u_ff_v: np.ndarray,
+        fb: bool,
+        y_um: float = 0.0,
+        n_img: int = 0,
+        pixels: int = 0,
+    ) -> Segment:
+        """Simulate ``len(x_opt_um)`` samples. ``fb``: close the loop with the installed
+        controller on x̂_ref = reference_scale·x_opt (a switch from open to closed loop
+        starts the controller from zero state). ``n_img`` > 0 images the first ``n_img``
+        samples into ``pixels`` bins at row position ``y_um``."""
+        x_opt = np.ascontiguousarray(x_opt_um, dtype=float)
+        u_ff = np.ascontiguousarray(u_ff_v, dtype=float)
+        n = x_opt.shape[0]
+        if u_ff.shape[0] != n:
+            raise ValueError("u_ff_v: length differs from x_opt_um")
+        if fb and self.design is None:
+            raise ValueError("fb: no controller installed (set_design first)")
+        if fb and not self._fb_was_on:
+            self.reset_controller()
+        self._fb_was_on = bool(fb)
+        n_img = int(min(max(n_img, 0), n))
+        if n_img > 0 and not (0 < pixels <= n_img):
+            raise ValueError("pixels: need 0 < pixels <= n_img")
+        pf, pi = self.pf, self.pi
+        pf[P_INDEX["y_um"]] = y_um
+        pi[I_INDEX["fb"]] = 1 if fb else 0
+        pi[I_INDEX["n_img"]] = n_img
+        pi[I_INDEX["pixels"]] = pixels if n_img > 0 else 0
+        off_s, off_d = self._next_offsets()
+        pi[I_INDEX["noise_off_s"]] = off_s
+        pi[I_INDEX["noise_off_d"]] = off_d
+        out_x = np.empty(n)
+        out_e = np.empty(n)
+        out_u = np.empty(n)
+        out_s = np.empty(n)
+        row = np.zeros(max(pixels, 1) if n_img > 0 else 1)
+        before = self.counts.copy()
+        t0 = self.t_s
+        run_loop(
+            x_opt,
+            u_ff,
+            pf,
+            pi,
+            self.noise,
+            self.psec,
+            self.pst,
+            self.csec,
+            self.cst,
+            self.h_r,
+            self.h_w,
+            self.h_y,
+            self.c_a,
+            self.c_b,
+            self.c_z,
+            self.dbuf,
+            self.istate,
+            self.fstate,
+            self._topo,
+            out_x,
+            out_e,
+            out_u,
+            out_s,
+            row,
+            self.counts,
+            self.acc,
+        )
+        self.samples += n
+        delta = self.counts - before
+        return Segment(
+            x_um=out_x,
+            error_um=out_e,
+            u_v=out_u,
+            sensor_v=out_s,
+            row_v=row if n_img > 0 else None,
+            e_max_um=float(self.acc[0]),
+            e_sumsq_um2=float(self.acc[1]),
+            saturation={k: int(delta[i]) for i, k in enumerate(SATURATION_KEYS)},
+            t0_s=t0,
+        )
+
+    def saturation_total(self) -> dict:
+        return {k: int(self.counts[i]) for i, k in enumerate(SATURATION_KEYS)}
+
+
+def calibrate_dc_gain(
+    profile: TwinProfile, scan_size_um: float, model: ZpkModel | None = None
+) -> float:
+    """The DC gain k (µm/V) measured as §4.2 does: drive a slow triangle of the scan size
+    open loop (a fresh scanner at ``calibration_rate_hz``, two periods starting from the
+    centre) and take peak-to-peak output over peak-to-peak input on the second period."""
+    model = model or profile.scanner.g_position
+    k0 = model.dc_gain()
+    fs = profile.sample_rate_hz
+    n = max(8, int(round(fs / profile.calibration_rate_hz)))
+    x_d = np.roll(triangle_wave(n, scan_size_um), -(n // 4))  # starts at 0, rising
+    u = x_d / k0
+    eng = TwinEngine(profile, None, np.random.default_rng(0))
+    eng.run(x_d, u, fb=False)
+    seg = eng.run(x_d, u, fb=False)
+    return float(np.ptp(seg.x_um) / np.ptp(seg.u_v))

@@ -1,0 +1,157 @@
+"""TwinProfile: everything that makes the simulated scanner what it is.
+
+The default, :func:`default_twin_profile`, is the paper's scanner (Eq. 1, 18.9 µm/V
+sensor, 0.053 reference scale) with the physical imperfections a real one has:
+
+=====================  ======================================================  =========
+piece                  default                                                 module
+=====================  ======================================================  =========
+linear mismatch        resonance −2 Hz (→ 484 Hz), damping ×1.05, 2nd mode    dynamics
+                       +2 %, extra mode 2.9 kHz (+3 dB), 10 µs delay, drive
+                       amplifier roll-off at 5 kHz
+hysteresis             Prandtl–Ishlinskii, Rayleigh-law density 0.12 /V        hysteresis
+                       (≈ 4 % mid-stroke at 32 µm, ≈ 0.35 % at 2.4 µm)
+creep                  1 % per decade, τ = 0.3 / 3 / 30 s                      creep
+drive                  ±10 V rails, 16-bit DAC over ±10 V, no slew limit       amplifier
+position sensor        4 nm rms white noise, 16-bit ADC over ±10 V             amplifier
+imaging                10 nm tip, 0.02 V/nm, 5 nm setpoint, 0.15 nm noise      imaging
+sample                 collagen fibrils on a 2.4 µm (+35 % margin) area        sample
+loop                   100 kHz; ZOH plant, Tustin controller prewarped at      loop
+                       the notch frequency
+metrics                on the sensor-measured error, as the paper measured     profile
+=====================  ======================================================  =========
+
+:meth:`TwinProfile.ideal` switches every imperfection off (the twin is then the nominal
+model in a sampled loop), which is what the discretization check uses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from afmcore.models import ScannerProfile, paper_scanner_profile
+from afmcore.twin.amplifier import AmplifierParams, SensorParams
+from afmcore.twin.creep import CreepParams
+from afmcore.twin.dynamics import MismatchParams
+from afmcore.twin.hysteresis import HysteresisParams
+from afmcore.twin.imaging import ImagingParams
+from afmcore.twin.sample import CollagenParams
+from afmcore.validation import check_positive, check_range
+
+__all__ = ["TwinProfile", "default_twin_profile"]
+
+
+@dataclass(frozen=True)
+class TwinProfile:
+    """The simulated scanner. ``scanner`` is the *nominal* model the controller and the
+    inverse are designed from; the other fields describe how the true scanner differs.
+
+    * ``sample_rate_hz`` — loop rate (≥ 20 kHz);
+    * ``calibrate_dc_gain`` — calibrate the DC gain k on a slow scan of the same size
+      before a scan (§4.2: "we calibrate the DC-gain of the system at the start of each
+      experiment and accordingly adjust the gain of the system (k_x in Eq. 1)"); the
+      calibrated k is used by the DC-gain input (Eq. 11) and scales the model inverted
+      for the feedforward;
+    * ``calibration_rate_hz`` — the rate of that slow scan;
+    * ``prewarp_hz`` — Tustin prewarp frequency for the controller (None: the notch zero
+      frequency);
+    * ``metrics_on`` — which error the tracking metrics (Eqs. 14–16) use: "sensor",
+      x_opt − 18.9·x̂ with the sensor's noise and ADC (the paper's experimental e_x, and
+      what a real instrument can measure), or "true", x_opt − x. Both errors are in every
+      line result; images always see the true position.
+    """
+
+    name: str = "twin-paper-metris-2000nc-x"
+    scanner: ScannerProfile = field(default_factory=paper_scanner_profile)
+    mismatch: MismatchParams = field(default_factory=MismatchParams)
+    hysteresis: HysteresisParams = field(default_factory=HysteresisParams)
+    creep: CreepParams = field(default_factory=CreepParams)
+    amplifier: AmplifierParams = field(default_factory=AmplifierParams)
+    sensor: SensorParams = field(default_factory=SensorParams)
+    imaging: ImagingParams = field(default_factory=ImagingParams)
+    sample: CollagenParams = field(default_factory=CollagenParams)
+    sample_rate_hz: float = 100_000.0
+    calibrate_dc_gain: bool = True
+    calibration_rate_hz: float = 2.0
+    prewarp_hz: float | None = None
+    metrics_on: str = "sensor"
+
+    def __post_init__(self) -> None:
+        if self.metrics_on not in ("sensor", "true"):
+            raise ValueError(f"metrics_on: 'sensor' or 'true', got {self.metrics_on!r}")
+        check_range(self.sample_rate_hz, "sample_rate_hz", 20_000.0, 10_000_000.0)
+        check_positive(self.calibration_rate_hz, "calibration_rate_hz")
+        if self.prewarp_hz is not None:
+            check_positive(self.prewarp_hz, "prewarp_hz")
+
+    def ideal(self) -> TwinProfile:
+        """No mismatch, hysteresis, creep, noise, quantization or limits."""
+        return replace(
+            self,
+            name=self.name + "-ideal",
+            mismatch=MismatchParams.none(),
+            hysteresis=replace(self.hysteresis, enabled=False),
+            creep=replace(self.creep, enabled=False),
+            amplifier=AmplifierParams(v_min=-1e9, v_max=1e9, dac_bits=0),
+            sensor=SensorParams(noise_nm=0.0, adc_bits=0, adc_range_v=1e9),
+            imaging=replace(self.imaging, noise_nm=0.0, adc_bits=0, adc_range_v=1e9),
+            calibrate_dc_gain=False,
+        )
+
+    def with_sample_rate(self, sample_rate_hz: float) -> TwinProfile:
+        return replace(self, sample_rate_hz=sample_rate_hz)
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "scanner": self.scanner.to_dict(),
+            "mismatch": self.mismatch.to_dict(),
+            "hysteresis": self.hysteresis.to_dict(),
+            "creep": self.creep.to_dict(),
+            "amplifier": self.amplifier.to_dict(),
+            "sensor": self.sensor.to_dict(),
+            "imaging": self.imaging.to_dict(),
+            "sample": self.sample.to_dict(),
+            "sample_rate_hz": self.sample_rate_hz,
+            "calibrate_dc_gain": self.calibrate_dc_gain,
+            "calibration_rate_hz": self.calibration_rate_hz,
+            "prewarp_hz": self.prewarp_hz,
+            "metrics_on": self.metrics_on,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TwinProfile:
+        base = cls()
+        kw: dict = {}
+        if "scanner" in d:
+            kw["scanner"] = ScannerProfile.from_dict(d["scanner"])
+        for key, typ in (
+            ("mismatch", MismatchParams),
+            ("hysteresis", HysteresisParams),
+            ("creep", CreepParams),
+            ("sensor", SensorParams),
+            ("imaging", ImagingParams),
+        ):
+            if key in d:
+                kw[key] = typ(**d[key])
+        if "amplifier" in d:
+            kw["amplifier"] = AmplifierParams.from_dict(d["amplifier"])
+        if "sample" in d:
+            sd = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d["sample"].items()}
+            kw["sample"] = CollagenParams(**sd)
+        for key in (
+            "name",
+            "sample_rate_hz",
+            "calibrate_dc_gain",
+            "calibration_rate_hz",
+            "prewarp_hz",
+            "metrics_on",
+        ):
+            if key in d:
+                kw[key] = d[key]
+        return replace(base, **kw)
+
+
+def default_twin_profile() -> TwinProfile:
+    """The paper's scanner with the default imperfections (see the module docstring)."""
+    return TwinProfile()

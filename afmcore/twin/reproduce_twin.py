@@ -1,0 +1,400 @@
+"""Tables 1–2 and the images of Figs. 5–6, run on the digital twin.
+
+``run_twin_reproduction(out_dir=None, fast=False) -> dict`` returns the model
+reproduction's schema (:mod:`afmcore.reproduce`) with ``"source": "twin"``, plus
+
+* ``table1`` (2.4 µm) and ``table2`` (32 µm): per scan rate ``{"scan_rate_hz", "dc": M,
+  "inv": M}``, M = {"e_max_pct", "e_rms_pct", "e_s_db", "f_n_hz", "e_n_db", "harmonic",
+  "e_max_true_pct", "e_rms_true_pct"} — measured, as the paper does, on one
+  steady-state scan period after the loop has settled (0.2 s, at least two periods);
+  the first five keys use the sensor-measured error (``TwinProfile.metrics_on``), the
+  ``*_true_*`` ones the true position;
+* ``images``: ``[{"mode": "dc"|"inv", "scan_rate_hz", "distortion": {...}, "file"}]`` —
+  a frame of the same collagen sample per mode and rate, formed against the desired
+  position and normalised jointly by Eq. 13; ``distortion`` compares each with the
+  ideal-scanner image at the same pixels;
+* ``paper``: the paper's Tables 1–2; ``differences``: sentences saying where the twin
+  and the paper differ.
+
+With ``out_dir`` it writes ``image_<mode>_<rate>hz.png``, ``truth.png``,
+``figs5_6.png`` (mosaic: DC row, INV row, truth), ``table1.csv``, ``table2.csv``,
+``images.csv`` and ``twin_reproduction.json``. ``fast=True`` images 64 × 64 pixel frames
+instead of 256 × 256 (the tables are the same).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from afmcore import paper
+from afmcore.feedback import paper_design
+from afmcore.loop_analysis import analyze_loop
+from afmcore.twin.check import discretization_check
+from afmcore.twin.dynamics import model_error, true_scanner_position, true_scanner_sensor_pade
+from afmcore.twin.imaging import normalize_eq13
+from afmcore.twin.png import to_rgb, write_png
+from afmcore.twin.profile import TwinProfile, default_twin_profile
+from afmcore.twin.sample import generate_collagen
+from afmcore.twin.scanner import TwinScanner
+
+__all__ = ["run_twin_reproduction", "format_twin_report", "twin_table"]
+
+_KEYS = ("e_max_pct", "e_rms_pct", "e_s_db", "f_n_hz", "e_n_db")
+
+
+def _metrics(lr) -> dict:
+    d = lr.metrics.to_dict()
+    out = {k: d[k] for k in _KEYS}
+    out["harmonic"] = d["harmonic"]
+    a = float(np.ptp(lr.x_opt_um))
+    out["e_max_true_pct"] = float(100 * np.max(np.abs(lr.error_um)) / a)
+    out["e_rms_true_pct"] = float(100 * np.sqrt(np.mean(lr.error_um**2)) / a)
+    return out
+
+
+def twin_table(
+    profile: TwinProfile,
+    scan_size_um: float,
+    scan_rates_hz=paper.SCAN_RATES_HZ,
+    cutoff_hz: float = paper.INVERSION_CUTOFF_HZ,
+    seed: int = 1,
+) -> list[dict]:
+    """DC-gain and inversion-based tracking on the twin, one steady-state period each."""
+    design = paper_design()
+    rows = []
+    for rate in scan_rates_hz:
+        row: dict = {"scan_rate_hz": float(rate)}
+        for mode in ("dc", "inv"):
+            sc = TwinScanner(
+                profile,
+                design,
+                mode=mode,
+                scan_size_um=scan_size_um,
+                scan_rate_hz=rate,
+                pixels=64,
+                cutoff_hz=cutoff_hz,
+                seed=seed,
+                imaging=False,
+            )
+            lr = sc.steady_state_line()
+            row[mode] = _metrics(lr)
+            row[mode + "_saturation"] = lr.saturation
+        rows.append(row)
+    return rows
+
+
+def _scanner_summary(profile: TwinProfile) -> dict:
+    s = profile.scanner
+    g_true = true_scanner_position(s, profile.mismatch)
+    f = np.linspace(1.0, 1000.0, 20000)
+    err = model_error(s, profile.mismatch, f)
+    design = paper_design()
+    true_loop = analyze_loop(true_scanner_sensor_pade(s, profile.mismatch), design)
+    model_loop = analyze_loop(s.g_sensor, design)
+    chk = discretization_check(profile, design)
+    sc_small = TwinScanner(profile, design, imaging=False)
+    return {
+        "profile": profile.name,
+        "sample_rate_hz": profile.sample_rate_hz,
+        "metrics_on": profile.metrics_on,
+        "model_resonance_hz": s.g_sensor.resonance_hz(),
+        "true_resonance_hz": g_true.resonance_hz(),
+        "model_error_max_pct_below_1khz": float(100 * np.max(err["e_mag"])),
+        "model_error_max_deg_below_1khz": float(np.max(np.abs(err["phase_diff_deg"]))),
+        "dc_gain_nominal_um_per_v": s.g_position.dc_gain(),
+        "dc_gain_calibrated_um_per_v": {
+            str(paper.SCAN_SIZE_TABLE1_UM): sc_small.dc_gain_um_per_v(paper.SCAN_SIZE_TABLE1_UM),
+            str(paper.SCAN_SIZE_TABLE2_UM): sc_small.dc_gain_um_per_v(paper.SCAN_SIZE_TABLE2_UM),
+        },
+        "kc_max_model": model_loop.kc_max,
+        "kc_max_true": true_loop.kc_max,
+        "gain_margin_true_db": true_loop.gain_margin_db,
+        "discretization_check": {
+            "max_abs_db": chk["max_abs_db"],
+            "max_abs_deg": chk["max_abs_deg"],
+            "fmax_hz": 2000.0,
+        },
+        "twin_profile": profile.to_dict(),
+    }
+
+
+def _images(profile: TwinProfile, fast: bool, seed: int = 7):
+    pixels = 64 if fast else 256
+    size = paper.SCAN_SIZE_TABLE1_UM
+    sample = generate_collagen(size, np.random.default_rng(seed), profile.sample)
+    frames = []
+    for mode in ("dc", "inv"):
+        for rate in paper.SCAN_RATES_HZ:
+            sc = TwinScanner(
+                profile,
+                paper_design(),
+                mode=mode,
+                scan_size_um=size,
+                scan_rate_hz=rate,
+                pixels=pixels,
+                sample=sample,
+                seed=seed,
+            )
+            frames.append((mode, float(rate), sc.acquire_frame()))
+    return frames
+
+
+def _fmt_png_name(mode: str, rate: float) -> str:
+    return f"image_{mode}_{int(round(rate)):03d}hz.png"
+
+
+def _write_outputs(out: Path, report: dict, frames, normalized, truth_norm) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    lo = float(min(np.nanmin(n) for n in normalized + [truth_norm]))
+    hi = float(max(np.nanmax(n) for n in normalized + [truth_norm]))
+    scale = max(1, 256 // normalized[0].shape[0])
+    tiles = []
+    for (mode, rate, _), img, entry in zip(frames, normalized, report["images"], strict=True):
+        path = out / _fmt_png_name(mode, rate)
+        rgb = to_rgb(img, lo, hi, scale)
+        write_png(path, rgb)
+        entry["file"] = str(path)
+        tiles.append(rgb)
+    truth_rgb = to_rgb(truth_norm, lo, hi, scale)
+    write_png(out / "truth.png", truth_rgb)
+    # mosaic: DC row, INV row, truth at the end of the first row
+    gap = 4
+    h, w, _ = tiles[0].shape
+    n = len(paper.SCAN_RATES_HZ)
+    mosaic = np.full((2 * h + gap, (n + 1) * w + n * gap, 3), 255, np.uint8)
+    for i, t in enumerate(tiles):
+        r, c = divmod(i, n)
+        mosaic[r * (h + gap) : r * (h + gap) + h, c * (w + gap) : c * (w + gap) + w] = t
+    mosaic[:h, n * (w + gap) : n * (w + gap) + w] = truth_rgb
+    write_png(out / "figs5_6.png", mosaic)
+    for name in ("table1", "table2"):
+        with open(out / f"{name}.csv", "w", newline="") as fh:
+            wr = csv.writer(fh)
+            wr.writerow(
+                ["scan_rate_hz"]
+                + [f"{m}_{k}" for m in ("dc", "inv") for k in _KEYS]
+                + [f"paper_{m}_{k}" for m in ("dc", "inv") for k in ("e_max_pct", "e_rms_pct")]
+            )
+            prows = paper.TABLE1 if name == "table1" else paper.TABLE2
+            for row, prow in zip(report[name], prows, strict=True):
+                wr.writerow(
+                    [row["scan_rate_hz"]]
+                    + [row[m][k] for m in ("dc", "inv") for k in _KEYS]
+                    + [prow[m][k] for m in ("dc", "inv") for k in ("e_max_pct", "e_rms_pct")]
+                )
+    with open(out / "images.csv", "w", newline="") as fh:
+        wr = csv.writer(fh)
+        wr.writerow(["mode", "scan_rate_hz", "nrmse", "correlation", "shift_nm", "file"])
+        for im in report["images"]:
+            d = im["distortion"]
+            wr.writerow(
+                [
+                    im["mode"],
+                    im["scan_rate_hz"],
+                    d["nrmse"],
+                    d["correlation"],
+                    d["shift_nm"],
+                    im["file"],
+                ]
+            )
+    (out / "twin_reproduction.json").write_text(json.dumps(_clean(report), indent=2))
+
+
+def _clean(o):
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_clean(v) for v in o]
+    if isinstance(o, np.floating | np.integer):
+        return _clean(o.item())
+    return o
+
+
+def run_twin_reproduction(
+    out_dir=None, fast: bool = False, profile: TwinProfile | None = None
+) -> dict:
+    """Run Table 1 (2.4 µm), Table 2 (32 µm) and the Figs. 5–6 images on the twin."""
+    profile = profile or default_twin_profile()
+    table1 = twin_table(profile, paper.SCAN_SIZE_TABLE1_UM)
+    table2 = twin_table(profile, paper.SCAN_SIZE_TABLE2_UM)
+    # how much of the 32 µm / 5 Hz DC-gain error is hysteresis
+    no_h = replace(profile, hysteresis=replace(profile.hysteresis, enabled=False))
+    lin32 = twin_table(no_h, paper.SCAN_SIZE_TABLE2_UM, scan_rates_hz=(5.0,))[0]
+    frames = _images(profile, fast)
+    raw = [fr.image_v for _, _, fr in frames]
+    normalized = normalize_eq13(raw)
+    truth = frames[0][2].truth_v
+    truth_norm = normalize_eq13([truth], reference=raw)[0]
+    images = []
+    for mode, rate, fr in frames:
+        images.append(
+            {
+                "mode": mode,
+                "scan_rate_hz": rate,
+                "pixels": fr.scan.pixels,
+                "line_rate_hz": fr.scan.line_rate_hz,
+                "distortion": fr.distortion,
+                "e_max_pct": fr.metrics["e_max_pct"],
+                "saturation": fr.saturation,
+                "file": None,
+            }
+        )
+    report = {
+        "source": "twin",
+        "scan_size_um": paper.SCAN_SIZE_TABLE1_UM,
+        "scan_size_table2_um": paper.SCAN_SIZE_TABLE2_UM,
+        "inversion_cutoff_hz": paper.INVERSION_CUTOFF_HZ,
+        "fast": bool(fast),
+        "scanner": _scanner_summary(profile),
+        "table1": table1,
+        "table2": table2,
+        "images": images,
+        "linear_only_32um_5hz_dc": lin32["dc"],
+        "paper": {"table1": paper.TABLE1, "table2": paper.TABLE2},
+    }
+    report["differences"] = compare_twin_with_paper(report)
+    if out_dir is not None:
+        _write_outputs(Path(out_dir), report, frames, normalized, truth_norm)
+    return _clean(report)
+
+
+def _rel_off(a: float, b: float, rel: float = 0.3, abs_: float = 0.3) -> bool:
+    return abs(a - b) > max(abs_, rel * abs(b))
+
+
+def compare_twin_with_paper(r: dict) -> list[str]:
+    """Sentences naming where the twin and the paper differ (and why, where known)."""
+    out: list[str] = []
+    sc = r["scanner"]
+    out.append(
+        f"The twin is a simulation, not the paper's scanner: its true dynamics differ from "
+        f"the model by at most {sc['model_error_max_pct_below_1khz']:.0f} % in magnitude "
+        f"below 1 kHz (Fig. 2 reports < 27 %), with the resonance at "
+        f"{sc['true_resonance_hz']:.1f} Hz instead of {sc['model_resonance_hz']:.1f} Hz; "
+        f"these choices were made from Fig. 2, not fitted to the tables."
+    )
+    for name, prows in (("Table 1", paper.TABLE1), ("Table 2", paper.TABLE2)):
+        key = "table1" if name == "Table 1" else "table2"
+        for row, prow in zip(r[key], prows, strict=True):
+            rate = row["scan_rate_hz"]
+            for mode, label in (("dc", "DC-gain"), ("inv", "inversion-based")):
+                mine = row[mode]["e_max_pct"]
+                theirs = prow[mode]["e_max_pct"]
+                if _rel_off(mine, theirs):
+                    direction = "higher" if mine > theirs else "lower"
+                    out.append(
+                        f"{name}, {rate:g} Hz, {label}: the twin's e_max is {mine:.2f} %, "
+                        f"{direction} than the paper's {theirs:.2f} %."
+                    )
+    for row, prow in zip(r["table1"], paper.TABLE1, strict=True):
+        if abs(row["dc"]["f_n_hz"] - prow["f_n_hz"]) > 5:
+            out.append(
+                f"{row['scan_rate_hz']:g} Hz: E_x[ω_n] is taken at {row['dc']['f_n_hz']:.0f} Hz, "
+                f"the odd harmonic nearest the model's {sc['model_resonance_hz']:.1f} Hz "
+                f"resonance; the paper uses {prow['f_n_hz']:g} Hz."
+            )
+    t1_inv5 = r["table1"][0]["inv"]
+    if r["scanner"]["metrics_on"] == "sensor":
+        out.append(
+            f"Errors are computed from the position sensor's signal, as in the experiment; "
+            f"its noise sets the INV floor at low rates (2.4 µm, 5 Hz: {t1_inv5['e_max_pct']:.2f} % "
+            f"measured, {t1_inv5['e_max_true_pct']:.2f} % for the true position)."
+        )
+    dc32 = r["table2"][0]["dc"]["e_max_pct"]
+    lin = r["linear_only_32um_5hz_dc"]["e_max_pct"]
+    out.append(
+        f"At 32 µm and 5 Hz the twin's DC-gain error is {dc32:.2f} %, of which the linear "
+        f"dynamics alone give {lin:.2f} %: the rest is the Prandtl–Ishlinskii hysteresis "
+        f"(largest at mid-stroke, as the paper describes for Fig. 9)."
+    )
+    out.append(
+        f"The true loop with the paper's controller is stable up to K_C ≈ {sc['kc_max_true']:.2f}, "
+        f"below the model's {sc['kc_max_model']:.2f}: the unmodelled amplifier roll-off, "
+        f"delay and extra mode cost gain margin (at K_C = 1: {sc['gain_margin_true_db']:.1f} dB)."
+    )
+    dcs = [im for im in r["images"] if im["mode"] == "dc"]
+    invs = [im for im in r["images"] if im["mode"] == "inv"]
+    if dcs and invs and dcs[0]["distortion"] and invs[0]["distortion"]:
+        d0, d1 = dcs[0]["distortion"]["nrmse"], dcs[-1]["distortion"]["nrmse"]
+        i0, i1 = invs[0]["distortion"]["nrmse"], invs[-1]["distortion"]["nrmse"]
+        out.append(
+            f"Images: the DC-gain image's normalised RMS difference from the ideal image grows "
+            f"from {d0:.2f} at {dcs[0]['scan_rate_hz']:g} Hz to {d1:.2f} at "
+            f"{dcs[-1]['scan_rate_hz']:g} Hz; the inversion-based one goes from {i0:.2f} to "
+            f"{i1:.2f}. The paper shows the images but gives no number for them."
+        )
+    return out
+
+
+def _f(v, spec=".2f") -> str:
+    return "—" if v is None else format(v, spec)
+
+
+def format_twin_report(d: dict) -> str:
+    """Human-readable report: the twin's values beside the paper's."""
+    sc = d["scanner"]
+    lines = [
+        f"AFMTune reproduction (source: {d['source']}) — Tables 1–2 and Figs. 5–6 on the "
+        f"digital twin '{sc['profile']}' ({sc['sample_rate_hz'] / 1e3:g} kHz loop, errors on "
+        f"the {sc['metrics_on']} position)",
+        "",
+        f"true resonance {sc['true_resonance_hz']:.1f} Hz (model {sc['model_resonance_hz']:.1f}); "
+        f"model error ≤ {sc['model_error_max_pct_below_1khz']:.0f} % below 1 kHz; K_C limit "
+        f"{sc['kc_max_true']:.2f} (model {sc['kc_max_model']:.2f}); calibrated DC gain "
+        + ", ".join(f"{v:.3f} µm/V at {k} µm" for k, v in sc["dc_gain_calibrated_um_per_v"].items())
+        + f" (model {sc['dc_gain_nominal_um_per_v']:.3f})",
+        f"discretization check (ideal twin vs. continuous analysis, ≤ 2 kHz): "
+        f"{sc['discretization_check']['max_abs_db']:.2f} dB, "
+        f"{sc['discretization_check']['max_abs_deg']:.2f}°",
+        "",
+        f"Table 1 ({d['scan_size_um']} µm), twin / paper",
+        f"{'rate':>5s} | {'e_max DC':>13s} {'e_max INV':>13s} | {'e_rms DC':>13s} "
+        f"{'e_rms INV':>13s} | {'E_s DC dB':>15s} {'E_s INV dB':>15s} | {'f_n Hz':>9s} | "
+        f"{'E_n DC dB':>15s} {'E_n INV dB':>15s}",
+    ]
+    for row, p in zip(d["table1"], d["paper"]["table1"], strict=True):
+        a, b, pa, pb = row["dc"], row["inv"], p["dc"], p["inv"]
+        lines.append(
+            f"{row['scan_rate_hz']:5.0f} | {a['e_max_pct']:6.2f}/{pa['e_max_pct']:<6.2f} "
+            f"{b['e_max_pct']:6.2f}/{pb['e_max_pct']:<6.2f} | {a['e_rms_pct']:6.2f}/"
+            f"{pa['e_rms_pct']:<6.2f} {b['e_rms_pct']:6.2f}/{pb['e_rms_pct']:<6.2f} | "
+            f"{_f(a['e_s_db']):>7s}/{pa['e_s_db']:<7.2f} {_f(b['e_s_db']):>7s}/{pb['e_s_db']:<7.2f} | "
+            f"{a['f_n_hz']:4.0f}/{p['f_n_hz']:<4.0f} | {_f(a['e_n_db']):>7s}/{pa['e_n_db']:<7.2f} "
+            f"{_f(b['e_n_db']):>7s}/{pb['e_n_db']:<7.2f}"
+        )
+    lines += [
+        "",
+        f"Table 2 ({d['scan_size_table2_um']} µm), twin / paper",
+        f"{'rate':>5s} | {'e_max DC':>13s} {'e_max INV':>13s} | {'e_rms DC':>13s} "
+        f"{'e_rms INV':>13s}",
+    ]
+    for row, p in zip(d["table2"], d["paper"]["table2"], strict=True):
+        a, b, pa, pb = row["dc"], row["inv"], p["dc"], p["inv"]
+        lines.append(
+            f"{row['scan_rate_hz']:5.0f} | {a['e_max_pct']:6.2f}/{pa['e_max_pct']:<6.2f} "
+            f"{b['e_max_pct']:6.2f}/{pb['e_max_pct']:<6.2f} | {a['e_rms_pct']:6.2f}/"
+            f"{pa['e_rms_pct']:<6.2f} {b['e_rms_pct']:6.2f}/{pb['e_rms_pct']:<6.2f}"
+        )
+    lines += [
+        "",
+        "Images (Figs. 5–6; distortion against the ideal-scanner image)",
+        f"{'mode':>4s} {'rate':>5s} | {'nrmse':>6s} {'corr':>6s} {'shift nm':>9s} | file",
+    ]
+    for im in d["images"]:
+        dd = im["distortion"] or {}
+        lines.append(
+            f"{im['mode']:>4s} {im['scan_rate_hz']:5.0f} | {_f(dd.get('nrmse'), '.3f'):>6s} "
+            f"{_f(dd.get('correlation'), '.3f'):>6s} {_f(dd.get('shift_nm'), '.1f'):>9s} | "
+            f"{im['file'] or '—'}"
+        )
+    lines += ["", "Where the twin and the paper differ:"]
+    lines += [f"  - {s}" for s in d["differences"]]
+    return "\n".join(lines)

@@ -1,0 +1,573 @@
+"""TwinScanner: a streaming, line-by-line raster scan of the digital twin.
+
+See the package docstring (:mod:`afmcore.twin`) for the API summary. One raster line is
+one period of the x triangle (forward half imaged, return half not); lines follow one
+another without a break, and the loop state (plant, controller, hysteresis, creep, delay)
+is continuous across lines and frames.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from afmcore.feedback import ControllerDesign, paper_design
+from afmcore.inversion import InversionWeights, optimal_inverse
+from afmcore.metrics import TrackingMetrics, tracking_metrics
+from afmcore.trajectory import RasterScan, triangle_wave
+from afmcore.twin.engine import TwinEngine, calibrate_dc_gain
+from afmcore.twin.imaging import distortion, ground_truth_image, normalize_eq13
+from afmcore.twin.profile import TwinProfile, default_twin_profile
+from afmcore.twin.sample import CollagenSample, generate_collagen
+from afmcore.validation import check_int, check_positive
+
+__all__ = ["MODES", "LineResult", "FrameResult", "TwinScanner"]
+
+MODES = ("dc", "fb", "inv")
+_LINE_KEYS = ("mode", "design", "cutoff_hz", "scan_rate_hz")
+_FRAME_KEYS = ("scan_size_um", "pixels")
+
+
+@dataclass
+class LineResult:
+    """One raster line (one period of the x triangle), as the scan produced it.
+
+    Arrays cover the whole line period (forward half first): ``x_um`` (true position),
+    ``x_sensor_um`` (the position sensor's reading, 18.9 µm/V × x̂, noise and ADC
+    included), ``x_opt_um`` (the optimal trajectory, Eq. 10; shared between lines — do
+    not modify), ``error_um`` = x_opt − x (true), ``u_v`` (applied drive).
+    ``deflection_row_v`` is the imaged row (forward half, ``pixels`` columns, V) or None
+    without imaging. ``e_max_pct``/``e_rms_pct`` are Eqs. 14–15 for this line and
+    :attr:`metrics` adds Eq. 16 (computed on first access); they use the error named by
+    ``metrics_on`` — "sensor" (x_opt − x_sensor, as the paper measured) or "true". ``metrics_so_far`` aggregates the frame's lines
+    (max of e_max, sample-weighted RMS). ``saturation`` counts clipped samples in this
+    line, ``saturation_total`` since the scanner was created.
+    """
+
+    frame: int
+    index: int
+    t0_s: float
+    sample_rate_hz: float
+    mode: str
+    scan_rate_hz: float
+    scan_size_um: float
+    y_um: float
+    x_um: np.ndarray
+    x_opt_um: np.ndarray
+    error_um: np.ndarray
+    u_v: np.ndarray
+    x_sensor_um: np.ndarray
+    deflection_row_v: np.ndarray | None
+    e_max_pct: float
+    e_rms_pct: float
+    metrics_so_far: dict
+    saturation: dict
+    saturation_total: dict
+    resonance_hz: float = 486.0
+    metrics_on: str = "sensor"
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.x_um)
+
+    @property
+    def t_s(self) -> np.ndarray:
+        return self.t0_s + np.arange(self.n_samples) / self.sample_rate_hz
+
+    @property
+    def error_sensor_um(self) -> np.ndarray:
+        """x_opt − the sensor's reading of x (what a real instrument measures)."""
+        return self.x_opt_um - self.x_sensor_um
+
+    @property
+    def metrics_error_um(self) -> np.ndarray:
+        """The error the metrics use: ``error_sensor_um`` or ``error_um`` (see
+        ``TwinProfile.metrics_on``)."""
+        return self.error_sensor_um if self.metrics_on == "sensor" else self.error_um
+
+    @cached_property
+    def metrics(self) -> TrackingMetrics:
+        return tracking_metrics(
+            self.metrics_error_um,
+            self.x_opt_um,
+            self.scan_rate_hz,
+            self.sample_rate_hz,
+            self.resonance_hz,
+        )
+
+    def to_dict(self, arrays: bool = True, decimate: int = 1) -> dict:
+        """JSON-friendly form; ``decimate`` > 1 keeps every n-th sample of the arrays."""
+        d = {
+            "frame": self.frame,
+            "index": self.index,
+            "t0_s": self.t0_s,
+            "sample_rate_hz": self.sample_rate_hz,
+            "mode": self.mode,
+            "scan_rate_hz": self.scan_rate_hz,
+            "scan_size_um": self.scan_size_um,
+            "y_um": self.y_um,
+            "e_max_pct": self.e_max_pct,
+            "e_rms_pct": self.e_rms_pct,
+            "metrics_on": self.metrics_on,
+            "metrics": self.metrics.to_dict(),
+            "metrics_so_far": dict(self.metrics_so_far),
+            "saturation": dict(self.saturation),
+            "saturation_total": dict(self.saturation_total),
+        }
+        if arrays:
+            s = slice(None, None, max(1, int(decimate)))
+            d["t_s"] = self.t_s[s].tolist()
+            d["x_um"] = self.x_um[s].tolist()
+            d["x_opt_um"] = self.x_opt_um[s].tolist()
+            d["error_um"] = self.error_um[s].tolist()
+            d["u_v"] = self.u_v[s].tolist()
+            d["x_sensor_um"] = self.x_sensor_um[s].tolist()
+            d["deflection_row_v"] = (
+                None if self.deflection_row_v is None else self.deflection_row_v.tolist()
+            )
+        return d
+
+
+@dataclass
+class FrameResult:
+    """A (possibly partial) frame. ``image_v`` is the raw deflection image (V), rows not
+    scanned are NaN; ``truth_v``, ``normalized`` (Eq. 13 over this frame) and
+    ``distortion`` are computed on first access."""
+
+    index: int
+    scan: RasterScan
+    image_v: np.ndarray
+    lines: int
+    complete: bool
+    modes: list[str]
+    metrics: dict
+    saturation: dict
+    _traced: CollagenSample | None = field(default=None, repr=False)
+    _imaging: object = field(default=None, repr=False)
+
+    @cached_property
+    def truth_v(self) -> np.ndarray | None:
+        if self._traced is None:
+            return None
+        return ground_truth_image(self._traced, self.scan, self._imaging)
+
+    @cached_property
+    def normalized(self) -> np.ndarray:
+        return normalize_eq13([self.image_v])[0]
+
+    @cached_property
+    def distortion(self) -> dict | None:
+        if self.truth_v is None:
+            return None
+        pixel_nm = self.scan.scan_size_um * 1e3 / self.scan.pixels
+        return distortion(self.image_v, self.truth_v, pixel_nm)
+
+
+@dataclass(frozen=True)
+class _LineConfig:
+    x_opt: np.ndarray
+    u_ff: np.ndarray
+    fb: bool
+    n_img: int
+    a_pp: float
+    line_rate_hz: float
+    k_dc: float
+
+
+class TwinScanner:
+    """The digital-twin scanner, scanning line by line.
+
+    Parameters: ``profile`` (default :func:`default_twin_profile`), ``design`` (notch +
+    PID, default the paper's), ``mode`` ("dc" | "fb" | "inv"), ``scan_size_um``,
+    ``scan_rate_hz`` (line rate; the rate run is ``sample_rate/round(sample_rate/rate)``),
+    ``pixels``, ``cutoff_hz`` (optimal-inverse cutoff, §4.2), ``seed`` or ``rng`` (a
+    :class:`numpy.random.Generator`; split into independent streams for the noise and
+    the sample), ``sample`` (a :class:`CollagenSample` to image; default a generated one
+    for the scan size), ``imaging`` (False skips the deflection channel), ``settle_s``
+    (time the loop runs before the first imaged line), ``preroll_s`` (duration of the
+    smooth move from the current position to the raster start).
+    """
+
+    def __init__(
+        self,
+        profile: TwinProfile | None = None,
+        design: ControllerDesign | None = None,
+        *,
+        mode: str = "inv",
+        scan_size_um: float = 2.4,
+        scan_rate_hz: float = 30.0,
+        pixels: int = 256,
+        cutoff_hz: float = 650.0,
+        seed: int | None = 0,
+        rng: np.random.Generator | None = None,
+        sample: CollagenSample | None = None,
+        imaging: bool = True,
+        settle_s: float = 0.2,
+        preroll_s: float = 0.02,
+    ) -> None:
+        self.profile = profile or default_twin_profile()
+        design = design or paper_design()
+        if rng is None:
+            seqs = np.random.SeedSequence(seed).spawn(2)
+            rng_engine, rng_sample = (np.random.default_rng(s) for s in seqs)
+        else:
+            rng_engine, rng_sample = rng.spawn(2)
+        self._rng_sample = rng_sample
+        self.engine = TwinEngine(self.profile, design, rng_engine)
+        self.fs = self.profile.sample_rate_hz
+        self.imaging = bool(imaging)
+        self.settle_s = check_positive(settle_s, "settle_s")
+        self.preroll_s = check_positive(preroll_s, "preroll_s")
+        self.resonance_hz = self.profile.scanner.g_sensor.resonance_hz()
+        self._um_per_v = self.profile.scanner.sensor_um_per_v
+        self._lock = threading.Lock()
+        self._pending: dict = {}
+        self._mode = "inv"
+        self._design = design
+        self._cutoff = 650.0
+        self._rate = 30.0
+        self._size = 2.4
+        self._pixels = 256
+        self._apply(
+            self._validate(
+                dict(
+                    mode=mode,
+                    cutoff_hz=cutoff_hz,
+                    scan_rate_hz=scan_rate_hz,
+                    scan_size_um=scan_size_um,
+                    pixels=pixels,
+                )
+            ),
+            frame_start=True,
+        )
+        RasterScan(self._size, self._rate, self._pixels, self.fs)  # validates the combination
+        self._sample_given = sample
+        self._samples: dict[float, CollagenSample] = {}
+        self._k_dc: dict[float, float] = {}
+        self._cfg_cache: dict = {}
+        self._positioned = False
+        self.frame_index = 0
+        self.last_frame: FrameResult | None = None
+
+    # --- parameters ---------------------------------------------------------------
+    @staticmethod
+    def _validate(changes: dict) -> dict:
+        out = {}
+        for k, v in changes.items():
+            if k == "mode":
+                if v not in MODES:
+                    raise ValueError(f"mode: must be one of {MODES}, got {v!r}")
+            elif k == "design":
+                if not isinstance(v, ControllerDesign):
+                    raise ValueError("design: expected a ControllerDesign")
+            elif k == "cutoff_hz":
+                if not (isinstance(v, int | float) and v > 0) or v != v:
+                    raise ValueError(f"cutoff_hz: must be > 0 (inf allowed), got {v}")
+                v = float(v)
+            elif k in ("scan_rate_hz", "scan_size_um"):
+                v = check_positive(v, k)
+            elif k == "pixels":
+                v = check_int(v, "pixels", 2, 8192)
+            else:
+                raise ValueError(f"{k}: not a scanner setting ({_LINE_KEYS + _FRAME_KEYS})")
+            out[k] = v
+        return out
+
+    def update(self, **changes) -> None:
+        """Request changes (thread-safe). ``mode``, ``design``, ``cutoff_hz`` and
+        ``scan_rate_hz`` take effect at the start of the next line; ``scan_size_um`` and
+        ``pixels`` at the start of the next frame. Invalid values raise here."""
+        valid = self._validate(changes)
+        with self._lock:
+            merged = {
+                "scan_size_um": self._size,
+                "scan_rate_hz": self._rate,
+                "pixels": self._pixels,
+                **self._pending,
+                **valid,
+            }
+            RasterScan(
+                merged["scan_size_um"], merged["scan_rate_hz"], merged["pixels"], self.fs
+            )  # raises if the combination is impossible
+            self._pending.update(valid)
+
+    def _apply(self, changes: dict, frame_start: bool) -> None:
+        for k, v in changes.items():
+            if k == "mode":
+                self._mode = v
+            elif k == "design":
+                self._design = v
+                self.engine.set_design(v)
+            elif k == "cutoff_hz":
+                self._cutoff = v
+            elif k == "scan_rate_hz":
+                self._rate = v
+            elif k == "scan_size_um":
+                if v != self._size:
+                    self._positioned = False
+                self._size = v
+            elif k == "pixels":
+                self._pixels = v
+
+    def _apply_pending(self, frame_start: bool) -> None:
+        with self._lock:
+            if not self._pending:
+                return
+            now = {k: v for k, v in self._pending.items() if k in _LINE_KEYS or frame_start}
+            for k in now:
+                del self._pending[k]
+        if now:
+            self._apply(now, frame_start)
+
+    mode = property(lambda self: self._mode, lambda self, v: self.update(mode=v))
+    design = property(lambda self: self._design, lambda self, v: self.update(design=v))
+    cutoff_hz = property(lambda self: self._cutoff, lambda self, v: self.update(cutoff_hz=v))
+    scan_rate_hz = property(lambda self: self._rate, lambda self, v: self.update(scan_rate_hz=v))
+    scan_size_um = property(lambda self: self._size, lambda self, v: self.update(scan_size_um=v))
+    pixels = property(lambda self: self._pixels, lambda self, v: self.update(pixels=v))
+
+    @property
+    def scan(self) -> RasterScan:
+        """The raster currently run."""
+        return RasterScan(self._size, self._rate, self._pixels, self.fs)
+
+    @property
+    def t_s(self) -> float:
+        """Scanner time (s) since creation."""
+        return self.engine.t_s
+
+    # --- derived quantities -------------------------------------------------------
+    def dc_gain_um_per_v(self, scan_size_um: float | None = None) -> float:
+        """k of Eq. 11: calibrated on a slow scan of this size (§4.2) when the profile
+        says so, else the nominal model's DC gain."""
+        size = self._size if scan_size_um is None else scan_size_um
+        if not self.profile.calibrate_dc_gain:
+            return self.profile.scanner.g_position.dc_gain()
+        if size not in self._k_dc:
+            self._k_dc[size] = calibrate_dc_gain(self.profile, size)
+        return self._k_dc[size]
+
+    def sample(self, scan_size_um: float | None = None) -> CollagenSample:
+        """The (tip-dilated) sample the deflection reads for this scan size."""
+        size = self._size if scan_size_um is None else scan_size_um
+        if size not in self._samples:
+            raw = self._sample_given
+            if raw is None or abs(raw.scan_size_um - size) > 1e-12:
+                raw = generate_collagen(size, self._rng_sample, self.profile.sample)
+            self._samples[size] = raw.dilated(self.profile.imaging.tip_radius_nm)
+        return self._samples[size]
+
+    def _line_config(self) -> _LineConfig:
+        scan = self.scan
+        n = scan.samples_per_line
+        k_dc = self.dc_gain_um_per_v()
+        key = (self._mode, n, self._size, self._cutoff, k_dc)
+        cfg = self._cfg_cache.get(key)
+        if cfg is None:
+            g = self.profile.scanner.g_position
+            g_cal = g.scaled(k_dc / g.dc_gain())
+            inv = optimal_inverse(
+                triangle_wave(n, self._size),
+                self.fs,
+                g_cal,
+                InversionWeights(cutoff_hz=self._cutoff),
+                reference_scale=self.profile.scanner.reference_scale,
+            )
+            x_opt = np.ascontiguousarray(inv.x_opt_um)
+            x_opt.setflags(write=False)
+            if self._mode == "dc":
+                u_ff = x_opt / k_dc
+            elif self._mode == "fb":
+                u_ff = np.zeros(n)
+            else:
+                u_ff = np.ascontiguousarray(inv.u_opt_v)
+            cfg = _LineConfig(
+                x_opt,
+                u_ff,
+                self._mode != "dc",
+                scan.forward_slice.stop,
+                float(np.ptp(x_opt)),
+                scan.line_rate_hz,
+                k_dc,
+            )
+            if len(self._cfg_cache) > 64:
+                self._cfg_cache.clear()
+            self._cfg_cache[key] = cfg
+        return cfg
+
+    # --- running ------------------------------------------------------------------
+    def _position(self) -> None:
+        """Move smoothly from the current position to the raster start, then let the
+        loop settle for ``settle_s`` (at least two lines); nothing is imaged."""
+        cfg = self._line_config()
+        eng = self.engine
+        x_now = eng.position_um()
+        n_ramp = max(2, int(round(self.preroll_s * self.fs)))
+        t = np.arange(1, n_ramp + 1) / n_ramp
+        ramp = x_now + (cfg.x_opt[0] - x_now) * 0.5 * (1 - np.cos(np.pi * t))
+        u_ramp = np.zeros(n_ramp) if self._mode == "fb" else ramp / cfg.k_dc
+        eng.run(ramp, u_ramp, cfg.fb)
+        n_settle = max(2, math.ceil(self.settle_s * cfg.line_rate_hz))
+        for _ in range(n_settle):
+            eng.run(cfg.x_opt, cfg.u_ff, cfg.fb)
+        self._positioned = True
+
+    def steady_state_line(self) -> LineResult:
+        """Position and settle (if needed), then run and return one line without imaging
+        — the steady-state period the paper's Tables 1–2 are measured on."""
+        self._apply_pending(frame_start=True)
+        if not self._positioned:
+            self._position()
+        cfg = self._line_config()
+        seg = self.engine.run(cfg.x_opt, cfg.u_ff, cfg.fb)
+        e_max = 100 * seg.e_max_um / cfg.a_pp
+        e_rms = 100 * math.sqrt(seg.e_sumsq_um2 / len(cfg.x_opt)) / cfg.a_pp
+        return LineResult(
+            frame=self.frame_index,
+            index=-1,
+            t0_s=seg.t0_s,
+            sample_rate_hz=self.fs,
+            mode=self._mode,
+            scan_rate_hz=cfg.line_rate_hz,
+            scan_size_um=self._size,
+            y_um=0.0,
+            x_um=seg.x_um,
+            x_opt_um=cfg.x_opt,
+            error_um=seg.error_um,
+            u_v=seg.u_v,
+            x_sensor_um=seg.sensor_v * self._um_per_v,
+            deflection_row_v=None,
+            e_max_pct=e_max,
+            e_rms_pct=e_rms,
+            metrics_so_far={"lines": 1, "e_max_pct": e_max, "e_rms_pct": e_rms},
+            saturation=seg.saturation,
+            saturation_total=self.engine.saturation_total(),
+            resonance_hz=self.resonance_hz,
+            metrics_on=self.profile.metrics_on,
+        )
+
+    def scan_frame(
+        self,
+        stop: threading.Event | None = None,
+        before_line: Callable[[int, TwinScanner], dict | None] | None = None,
+        max_lines: int | None = None,
+    ) -> Iterator[LineResult]:
+        """Scan one frame, yielding a :class:`LineResult` per raster line.
+
+        Stops early when ``stop`` is set (checked before each line) or when the generator
+        is closed; ``before_line(index, scanner)`` may return a dict of changes (as for
+        :meth:`update`) applied to that line. When the generator finishes or is closed,
+        :attr:`last_frame` holds the :class:`FrameResult`.
+        """
+        self._apply_pending(frame_start=True)
+        scan0 = self.scan
+        pixels = self._pixels
+        traced = self.sample() if self.imaging else None
+        self.engine.set_topography(traced)
+        if not self._positioned:
+            self._position()
+        image = np.full((pixels, pixels), np.nan)
+        ys = scan0.pixel_y_um()
+        frame = self.frame_index
+        n_lines = (
+            pixels if max_lines is None else min(pixels, check_int(max_lines, "max_lines", 0, 8192))
+        )
+        e_max_all = 0.0
+        ss_all = 0.0
+        n_all = 0
+        done = 0
+        modes: list[str] = []
+        sat0 = self.engine.counts.copy()
+        eng = self.engine
+        try:
+            for i in range(n_lines):
+                if stop is not None and stop.is_set():
+                    break
+                if before_line is not None:
+                    ch = before_line(i, self)
+                    if ch:
+                        self.update(**ch)
+                self._apply_pending(frame_start=False)
+                cfg = self._line_config()
+                seg = eng.run(
+                    cfg.x_opt,
+                    cfg.u_ff,
+                    cfg.fb,
+                    y_um=float(ys[i]),
+                    n_img=cfg.n_img if traced is not None else 0,
+                    pixels=pixels,
+                )
+                if seg.row_v is not None:
+                    image[i] = seg.row_v
+                n = len(cfg.x_opt)
+                e_max = 100 * seg.e_max_um / cfg.a_pp
+                e_rms = 100 * math.sqrt(seg.e_sumsq_um2 / n) / cfg.a_pp
+                e_max_all = max(e_max_all, e_max)
+                ss_all += seg.e_sumsq_um2 / (cfg.a_pp * cfg.a_pp)
+                n_all += n
+                done = i + 1
+                if not modes or modes[-1] != self._mode:
+                    modes.append(self._mode)
+                yield LineResult(
+                    frame=frame,
+                    index=i,
+                    t0_s=seg.t0_s,
+                    sample_rate_hz=self.fs,
+                    mode=self._mode,
+                    scan_rate_hz=cfg.line_rate_hz,
+                    scan_size_um=self._size,
+                    y_um=float(ys[i]),
+                    x_um=seg.x_um,
+                    x_opt_um=cfg.x_opt,
+                    error_um=seg.error_um,
+                    u_v=seg.u_v,
+                    x_sensor_um=seg.sensor_v * self._um_per_v,
+                    deflection_row_v=seg.row_v,
+                    e_max_pct=e_max,
+                    e_rms_pct=e_rms,
+                    metrics_so_far={
+                        "lines": done,
+                        "e_max_pct": e_max_all,
+                        "e_rms_pct": 100 * math.sqrt(ss_all / n_all),
+                    },
+                    saturation=seg.saturation,
+                    saturation_total=eng.saturation_total(),
+                    resonance_hz=self.resonance_hz,
+                    metrics_on=self.profile.metrics_on,
+                )
+        finally:
+            sat = eng.counts - sat0
+            self.last_frame = FrameResult(
+                index=frame,
+                scan=scan0,
+                image_v=image,
+                lines=done,
+                complete=done == pixels,
+                modes=modes,
+                metrics={
+                    "lines": done,
+                    "e_max_pct": e_max_all,
+                    "e_rms_pct": 100 * math.sqrt(ss_all / n_all) if n_all else 0.0,
+                },
+                saturation={k: int(sat[j]) for j, k in enumerate(eng.saturation_total())},
+                _traced=traced,
+                _imaging=self.profile.imaging,
+            )
+            self.frame_index += 1
+
+    def acquire_frame(
+        self,
+        stop: threading.Event | None = None,
+        before_line: Callable | None = None,
+        max_lines: int | None = None,
+    ) -> FrameResult:
+        """Run :meth:`scan_frame` to the end and return the frame."""
+        for _ in self.scan_frame(stop, before_line, max_lines):
+            pass
+        assert self.last_frame is not None
+        return self.last_frame
