@@ -57,7 +57,7 @@ def _settings(args):
         return None
 
 
-def _start_ui(api_url: str, ui_port: int, token: str | None):
+def _start_ui(api_url: str, ui_port: int, token: str | None, host: str = "127.0.0.1"):
     if importlib.util.find_spec("frontend.app") is None:
         print("afmtune serve: the dashboard (frontend.app) is not installed yet; API only.")
         return None
@@ -68,7 +68,8 @@ def _start_ui(api_url: str, ui_port: int, token: str | None):
     if token:
         env["AFM_API_TOKEN"] = token
     cmd = [sys.executable, "-m", "afmtune", "ui", "--api", api_url, "--port", str(ui_port)]
-    print(f"afmtune serve: dashboard on http://127.0.0.1:{ui_port}")
+    cmd += ["--host", host]
+    print(f"afmtune serve: dashboard on http://{host}:{ui_port}")
     return subprocess.Popen(cmd, env=env)
 
 
@@ -98,16 +99,18 @@ def run(args) -> int:
         return 2
     api_host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
     api_url = f"http://{api_host}:{settings.port}"
-    ui = None if args.no_ui else _start_ui(api_url, args.ui_port, settings.token)
+    ui = None if args.no_ui else _start_ui(api_url, args.ui_port, settings.token, settings.host)
     print(
         f"afmtune serve: API on http://{settings.host}:{settings.port}/api/v1 "
         f"(docs /docs), scanner {app.state.scanner.backend.name}, data {settings.data_dir}"
     )
     config = uvicorn.Config(
-        app, host=settings.host, port=settings.port, log_level=args.log_level, ws="websockets"
+        app, host=settings.host, port=settings.port, log_level=args.log_level, ws="auto"
     )
     try:
         uvicorn.Server(config).run()
+    except KeyboardInterrupt:  # uvicorn re-raises Ctrl-C after its graceful shutdown
+        pass
     finally:
         if ui is not None and ui.poll() is None:
             ui.terminate()

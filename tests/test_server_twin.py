@@ -1,0 +1,113 @@
+"""The live scanner on the digital twin (afmcore.twin): a short scan, its run, identification."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+from server.scanner.sim import twin_available
+from server.testing import make_app
+
+pytestmark = pytest.mark.skipif(not twin_available(), reason="afmcore.twin not available")
+
+API = "/api/v1"
+
+
+def _wait(pred, timeout=60.0):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory):
+    from server.scanner.sim import TwinBackend
+
+    app = make_app(tmp_path_factory.mktemp("twin"), backend=TwinBackend(), speed_factor=20.0)
+    with TestClient(app) as c:
+        yield c
+
+
+def test_twin_scan_streams_and_stores_a_run(client):
+    assert client.get(API + "/health").json()["scanner"]["backend"] == "sim"
+    client.put(
+        API + "/scan", json={"scan_rate_hz": 150, "scan_size_um": 2.4, "pixels": 32, "seed": 1}
+    )
+    with client.websocket_connect(API + "/stream") as ws:
+        assert ws.receive_json()["type"] == "snapshot"
+        client.post(API + "/scan/start", json={"frames": 1})
+        lines = []
+        while True:
+            m = ws.receive_json()
+            if m["type"] == "line":
+                lines.append(m)
+            elif m["type"] == "frame":
+                break
+    assert len(lines) == 32
+    last = lines[-1]
+    assert 0 < last["metrics"]["e_max_pct"] < 10  # inversion at 150 Hz stays small
+    assert last["saturation"]["samples"] == 0
+    assert _wait(lambda: client.get(API + "/scan").json()["state"] == "idle")
+    run = client.get(API + "/runs").json()["runs"][0]
+    assert run["image_shape"] == [32, 32]
+    assert 0 < run["info"]["frame"]["distortion"]["correlation"] <= 1
+
+
+def test_twin_mode_change_applies_next_line(client):
+    # 128 lines at 30 Hz: about 0.2 s at speed factor 20, time enough to change mid-frame
+    client.put(
+        API + "/scan", json={"scan_rate_hz": 30, "scan_size_um": 2.4, "pixels": 128, "seed": 1}
+    )
+    with client.websocket_connect(API + "/stream") as ws:
+        ws.receive_json()
+        client.post(API + "/scan/start", json={"frames": 1})
+        modes = []
+        changed = False
+        while True:
+            m = ws.receive_json()
+            if m["type"] == "line":
+                modes.append(m["mode"])
+                if len(modes) == 5 and not changed:
+                    assert client.patch(API + "/controller", json={"mode": "dc"}).status_code == 200
+                    changed = True
+            elif m["type"] == "frame":
+                break
+    assert modes[0] == "inv" and modes[-1] == "dc"
+    assert modes == sorted(modes, key=lambda x: x != "inv")  # inv ... then dc, no flip-back
+    client.patch(API + "/controller", json={"mode": "inv"})
+    _wait(lambda: client.get(API + "/scan").json()["state"] == "idle")
+
+
+def test_identify_the_twin(client):
+    _wait(lambda: client.get(API + "/scan").json()["state"] == "idle")
+    body = {"fmin_hz": 20, "fmax_hz": 3000, "n_poles": 6, "n_zeros": 2, "duration_s": 1.0}
+    r = client.post(API + "/model/identify", json=body)
+    assert r.status_code == 200, r.text
+    poles = [complex(*p) for p in r.json()["model"]["g_sensor"]["poles_hz"]]
+    first = min((p for p in poles if p.imag > 0), key=lambda p: abs(p))
+    assert 380 < abs(first) < 600  # the first resonance, near the paper's 486 Hz
+
+
+def test_active_model_and_weights_reach_the_twin_feedforward(client):
+    _wait(lambda: client.get(API + "/scan").json()["state"] == "idle")
+    profile = client.get(API + "/model").json()["profile"]
+    profile["g_sensor"]["gain"] *= 0.9
+    assert client.put(API + "/model", json=profile).status_code == 200
+    r = client.patch(API + "/controller", json={"inversion": {"transition_hz": 100.0}})
+    assert r.status_code == 200
+    client.put(
+        API + "/scan", json={"scan_rate_hz": 150, "scan_size_um": 2.4, "pixels": 16, "seed": 1}
+    )
+    client.post(API + "/scan/start", json={"frames": 1})
+    assert _wait(lambda: client.get(API + "/scan").json()["state"] == "idle")
+    twin = client.app.state.scanner.backend._scanner
+    assert twin.inverse_model is not None
+    assert twin.inverse_model.gain == pytest.approx(0.9 * 6.4056e13 * 18.9)
+    assert twin.weights.transition_hz == 100.0
+    client.post(API + "/model/reset")
+    client.patch(API + "/controller", json={"inversion": {"transition_hz": 0.0}})
