@@ -24,8 +24,10 @@ imaging=True, settle_s=0.2, preroll_s=0.02)``
   imaged). Stop mid-frame with a ``threading.Event`` (checked before each line) or by
   closing the generator; :attr:`TwinScanner.last_frame` then holds the partial
   :class:`FrameResult` (unscanned rows NaN).
-* ``update(mode=, design=, cutoff_hz=, scan_rate_hz=)`` — thread-safe; applied at the
-  start of the next line. ``update(scan_size_um=, pixels=)`` — applied at the next frame.
+* ``update(mode=, design=, cutoff_hz=, weights=, inverse_model=, scan_rate_hz=)`` —
+  thread-safe; applied at the start of the next line (``weights``: full
+  ``InversionWeights``; ``inverse_model``: the ``ZpkModel`` G_x the feedforward inverts,
+  None for the profile's nominal model). ``update(scan_size_um=, pixels=)`` — applied at the next frame.
   The same names are settable attributes (``sc.mode = "dc"``); ``before_line(i, sc)`` may
   return a dict of changes for line ``i``. Invalid values raise in ``update``.
 * The loop state (plant, controller, hysteresis, creep, delay line) is continuous across

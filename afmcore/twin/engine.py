@@ -10,6 +10,7 @@ in between.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -122,7 +123,7 @@ class TwinEngine:
         self.d_int, self.d_frac = d_int, float(max(d - d_int, 0.0))
         self.dbuf = np.zeros(d_int + 2)
         self.istate = np.zeros(1, np.int64)
-        self.fstate = np.zeros(2)  # last drive (V), last plant input (V)
+        self.fstate = np.zeros(3)  # last drive (V), last plant input (V), position (µm)
         self.noise = self.rng.standard_normal(NOISE_TABLE_SIZE)
         self._offsets = np.zeros(0, np.int64)
         self.counts = np.zeros(len(SATURATION_KEYS), np.int64)
@@ -217,11 +218,7 @@ class TwinEngine:
 
     def position_um(self) -> float:
         """True position now (before the next sample)."""
-        c = self.psec
-        return float(
-            np.sum(c[:, 6] * self.pst[:, 0] + c[:, 7] * self.pst[:, 1])
-            + self.plant.direct * self.fstate[1]
-        )
+        return float(self.fstate[2])
 
     def _next_offsets(self) -> tuple[int, int]:
         if len(self._offsets) < 2:
@@ -318,6 +315,9 @@ class TwinEngine:
         return {k: int(self.counts[i]) for i, k in enumerate(SATURATION_KEYS)}
 
 
+_CAL_CACHE: dict = {}
+
+
 def calibrate_dc_gain(
     profile: TwinProfile, scan_size_um: float, model: ZpkModel | None = None
 ) -> float:
@@ -325,6 +325,13 @@ def calibrate_dc_gain(
     open loop (a fresh scanner at ``calibration_rate_hz``, two periods starting from the
     centre) and take peak-to-peak output over peak-to-peak input on the second period."""
     model = model or profile.scanner.g_position
+    key = (
+        json.dumps(profile.to_dict(), sort_keys=True, default=str),
+        float(scan_size_um),
+        json.dumps(model.to_dict()),
+    )
+    if key in _CAL_CACHE:
+        return _CAL_CACHE[key]
     k0 = model.dc_gain()
     fs = profile.sample_rate_hz
     n = max(8, int(round(fs / profile.calibration_rate_hz)))
@@ -333,4 +340,8 @@ def calibrate_dc_gain(
     eng = TwinEngine(profile, None, np.random.default_rng(0))
     eng.run(x_d, u, fb=False)
     seg = eng.run(x_d, u, fb=False)
-    return float(np.ptp(seg.x_um) / np.ptp(seg.u_v))
+    k = float(np.ptp(seg.x_um) / np.ptp(seg.u_v))
+    if len(_CAL_CACHE) > 256:
+        _CAL_CACHE.clear()
+    _CAL_CACHE[key] = k
+    return k

@@ -101,7 +101,7 @@ def run_loop(  # pragma: no cover - compiled
     bank, rows (a11, a12, a21, a22, b1, b2, c1, c2, d). ``pst``/``cst`` are their (n, 2)
     states. Mutated in place: ``pst``, ``cst``, ``h_y`` (play operators), ``c_z`` (creep),
     ``dbuf``/``istate[0]`` (delay line, write index), ``fstate`` = [last drive, last plant
-    input]. Outputs: ``out_x`` (µm), ``out_e`` = x_opt − x (µm), ``out_u`` (V), ``out_s``
+    input, current true position]. Outputs: ``out_x`` (µm), ``out_e`` = x_opt − x (µm), ``out_u`` (V), ``out_s``
     (sensor reading, V), ``row`` (pixel means, V), ``counts`` (+= saturations), ``acc`` =
     [max |e|, Σ e²] of the true or (``err_sensor``) the sensor-measured error.
     """
@@ -181,10 +181,9 @@ def run_loop(  # pragma: no cover - compiled
         iy = int(fy)
         ty = fy - iy
 
-    # 1. true position at the segment start
-    x = p_direct * v_prev
-    for i in range(nps):
-        x += psec[i, 6] * pst[i, 0] + psec[i, 7] * pst[i, 1]
+    # 1. true position at the segment start (carried over exactly from the last sample of
+    # the previous segment, so that segmenting a run does not change a single bit)
+    x = fstate[2]
 
     for k in range(n):
         # part of the next output that does not depend on this sample's input
@@ -314,6 +313,7 @@ def run_loop(  # pragma: no cover - compiled
     istate[0] = widx
     fstate[0] = u_prev
     fstate[1] = v_prev
+    fstate[2] = x
     counts[0] += n_drive
     counts[1] += n_slew
     counts[2] += n_adc

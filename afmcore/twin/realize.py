@@ -226,13 +226,33 @@ def cascade_realization(model: ZpkModel, out_gain: float = 1.0) -> StateSpace:
     return StateSpace(a, b, row_c * g, float(row_d * g))
 
 
+def _expm(m: np.ndarray) -> np.ndarray:
+    """Matrix exponential: Taylor series with scaling and squaring for the small, well
+    scaled matrices used here (scipy's expm is slow for 3×3); scipy above 8×8."""
+    if m.shape[0] > 8:
+        return expm(m)
+    norm = float(np.max(np.sum(np.abs(m), axis=1)))
+    sq = max(0, int(np.ceil(np.log2(norm / 0.25)))) if norm > 0.25 else 0
+    a = m / (2.0**sq)
+    out = np.eye(m.shape[0])
+    term = np.eye(m.shape[0])
+    for k in range(1, 20):
+        term = term @ a / k
+        out = out + term
+        if np.max(np.abs(term)) < 1e-18 * np.max(np.abs(out)):
+            break
+    for _ in range(sq):
+        out = out @ out
+    return out
+
+
 def discretize_zoh(ss: StateSpace, dt: float) -> StateSpace:
     """Exact zero-order-hold discretization via the matrix exponential."""
     n = ss.n_states
     m = np.zeros((n + 1, n + 1))
     m[:n, :n] = ss.a * dt
     m[:n, n] = ss.b * dt
-    e = expm(m)
+    e = _expm(m)
     return StateSpace(e[:n, :n].copy(), e[:n, n].copy(), ss.c.copy(), ss.d, dt)
 
 

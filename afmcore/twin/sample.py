@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+from numba import njit
 
 from afmcore.validation import check_positive, check_range
 
@@ -86,6 +87,7 @@ class CollagenSample:
     scan_size_um: float
     fibrils: list[dict] = field(default_factory=list)
     tip_radius_nm: float = 0.0
+    _dilated: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -165,53 +167,60 @@ def _substrate(shape, spacing_nm: float, rms_nm: float, corr_nm: float, rng) -> 
     return z * (rms_nm / s) if s > 0 else z
 
 
-def _draw_fibril(h, xs, x0, spacing_um, p, mx, my, theta, radius, w, hgt, length, phase, depth):
-    """Add one arc-shaped fibril to ``h`` (in place), chunk by chunk along its axis so that
+@njit(cache=True, nogil=True)
+def _draw_fibril_nb(
+    h, x0, spacing_um, mx, my, theta, radius, w, hgt, length, phase, depth, d_period_um, drape
+):  # pragma: no cover - compiled
+    """Add one arc-shaped fibril to ``h`` in place, chunk by chunk along its axis so that
     each chunk's bounding box stays small; a grid point belongs to exactly one chunk (by
     its arc coordinate), so the draping rule is applied once per point."""
     n = h.shape[0]
-    tx, ty = np.cos(theta), np.sin(theta)
-    nx_, ny_ = -ty, tx
-    cx, cy = mx + radius * nx_, my + radius * ny_
+    tx = np.cos(theta)
+    ty = np.sin(theta)
+    cx = mx - radius * ty
+    cy = my + radius * tx
     rad = abs(radius)
-    ux, uy = (mx - cx) / rad, (my - cy) / rad
-    chunk = max(0.1, 2 * w)
+    ux = (mx - cx) / rad
+    uy = (my - cy) / rad
+    chunk = max(0.1, 2.0 * w, 8.0 * spacing_um)
     n_chunks = max(1, int(np.ceil(length / chunk)))
-    edges = np.linspace(-length / 2, length / 2, n_chunks + 1)
-    taper_len = min(w, length / 4)
-    for sa, sb in zip(edges[:-1], edges[1:], strict=True):
-        sm = 0.5 * (sa + sb)
-        ang = sm / rad
-        # chunk midpoint on the arc: the mid-radius vector rotated by the chunk's angle
-        ca, sa_ = np.cos(ang), np.sin(ang)
-        rx = ux * ca - uy * sa_
-        ry = ux * sa_ + uy * ca
-        qx, qy = cx + rad * rx, cy + rad * ry
+    taper_len = min(w, length / 4.0)
+    half = length / 2.0
+    for c in range(n_chunks):
+        sa = -half + length * c / n_chunks
+        sb = -half + length * (c + 1) / n_chunks
+        ang = 0.5 * (sa + sb) / rad
+        ca = np.cos(ang)
+        sn = np.sin(ang)
+        qx = cx + rad * (ux * ca - uy * sn)
+        qy = cy + rad * (ux * sn + uy * ca)
         reach = 0.5 * (sb - sa) + w
         i0 = max(0, int(np.floor((qx - reach - x0) / spacing_um)))
         i1 = min(n, int(np.ceil((qx + reach - x0) / spacing_um)) + 1)
         j0 = max(0, int(np.floor((qy - reach - x0) / spacing_um)))
         j1 = min(n, int(np.ceil((qy + reach - x0) / spacing_um)) + 1)
-        if i1 <= i0 or j1 <= j0:
-            continue
-        vx = xs[i0:i1][None, :] - cx
-        vy = xs[j0:j1][:, None] - cy
-        d = np.hypot(vx, vy) - rad  # signed distance from the arc (µm)
-        s = rad * np.arctan2(ux * vy - uy * vx, ux * vx + uy * vy)  # arc coordinate (µm)
-        q = 1 - (2 * d / w) ** 2
-        inside = (q > 0) & (s >= sa) & (s < sb)
-        if not inside.any():
-            continue
-        qi = q[inside]
-        si = s[inside]
-        prof = np.sqrt(qi)
-        tt = np.clip((length / 2 - np.abs(si)) / taper_len, 0, 1)
-        taper = tt * tt * (3 - 2 * tt)
-        band = 0.5 * (1 - np.tanh(3 * np.cos(2 * np.pi * si * 1e3 / p.d_period_nm + phase)))
-        hf = np.maximum((hgt * prof - depth * band * np.sqrt(prof)) * taper, 0.0)
-        sub = h[j0:j1, i0:i1]
-        old = sub[inside]
-        sub[inside] = np.where(hf > 0, np.maximum(old, hf + p.drape * old), old)
+        for j in range(j0, j1):
+            vy = x0 + j * spacing_um - cy
+            for i in range(i0, i1):
+                vx = x0 + i * spacing_um - cx
+                d = np.sqrt(vx * vx + vy * vy) - rad
+                q = 1.0 - (2.0 * d / w) ** 2
+                if q <= 0.0:
+                    continue
+                s = rad * np.arctan2(ux * vy - uy * vx, ux * vx + uy * vy)
+                if s < sa or s >= sb:
+                    continue
+                prof = np.sqrt(q)
+                tt = (half - abs(s)) / taper_len
+                tt = min(max(tt, 0.0), 1.0)
+                taper = tt * tt * (3.0 - 2.0 * tt)
+                band = 0.5 * (1.0 - np.tanh(3.0 * np.cos(2.0 * np.pi * s / d_period_um + phase)))
+                hf = (hgt * prof - depth * band * np.sqrt(prof)) * taper
+                if hf > 0.0:
+                    old = h[j, i]
+                    new = hf + drape * old
+                    if new > old:
+                        h[j, i] = new
 
 
 def generate_collagen(
@@ -231,7 +240,6 @@ def generate_collagen(
     n = int(np.ceil(dom / spacing_um)) + 1
     x0 = -dom / 2
     h = np.zeros((n, n))
-    xs = x0 + np.arange(n) * spacing_um
     n_fib = min(int(rng.poisson(p.density_per_um2 * dom * dom)), p.max_fibrils)
     fibrils = []
     for _ in range(n_fib):
@@ -257,8 +265,21 @@ def generate_collagen(
                 "d_band_depth_nm": depth,
             }
         )
-        _draw_fibril(
-            h, xs, x0, spacing_um, p, mx, my, theta, radius, w_nm * 1e-3, hgt, length, phase, depth
+        _draw_fibril_nb(
+            h,
+            x0,
+            spacing_um,
+            mx,
+            my,
+            theta,
+            radius,
+            w_nm * 1e-3,
+            hgt,
+            length,
+            phase,
+            depth,
+            p.d_period_nm * 1e-3,
+            p.drape,
         )
     h += _substrate(h.shape, spacing_um * 1e3, p.substrate_rms_nm, p.substrate_corr_nm, rng)
     return CollagenSample(h, x0, x0, spacing_um, size, fibrils)

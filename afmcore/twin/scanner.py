@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -19,6 +19,7 @@ import numpy as np
 from afmcore.feedback import ControllerDesign, paper_design
 from afmcore.inversion import InversionWeights, optimal_inverse
 from afmcore.metrics import TrackingMetrics, tracking_metrics
+from afmcore.models import ZpkModel
 from afmcore.trajectory import RasterScan, triangle_wave
 from afmcore.twin.engine import TwinEngine, calibrate_dc_gain
 from afmcore.twin.imaging import distortion, ground_truth_image, normalize_eq13
@@ -29,7 +30,7 @@ from afmcore.validation import check_int, check_positive
 __all__ = ["MODES", "LineResult", "FrameResult", "TwinScanner"]
 
 MODES = ("dc", "fb", "inv")
-_LINE_KEYS = ("mode", "design", "cutoff_hz", "scan_rate_hz")
+_LINE_KEYS = ("mode", "design", "cutoff_hz", "weights", "inverse_model", "scan_rate_hz")
 _FRAME_KEYS = ("scan_size_um", "pixels")
 
 
@@ -185,7 +186,9 @@ class TwinScanner:
     Parameters: ``profile`` (default :func:`default_twin_profile`), ``design`` (notch +
     PID, default the paper's), ``mode`` ("dc" | "fb" | "inv"), ``scan_size_um``,
     ``scan_rate_hz`` (line rate; the rate run is ``sample_rate/round(sample_rate/rate)``),
-    ``pixels``, ``cutoff_hz`` (optimal-inverse cutoff, §4.2), ``seed`` or ``rng`` (a
+    ``pixels``, ``cutoff_hz`` (optimal-inverse cutoff, §4.2; ``update(weights=...)`` sets
+    full :class:`InversionWeights`, ``update(inverse_model=...)`` the model G_x (V → µm)
+    the feedforward inverts, default the profile's nominal one), ``seed`` or ``rng`` (a
     :class:`numpy.random.Generator`; split into independent streams for the noise and
     the sample), ``sample`` (a :class:`CollagenSample` to image; default a generated one
     for the scan size), ``imaging`` (False skips the deflection channel), ``settle_s``
@@ -229,7 +232,9 @@ class TwinScanner:
         self._pending: dict = {}
         self._mode = "inv"
         self._design = design
-        self._cutoff = 650.0
+        self._weights = InversionWeights(cutoff_hz=650.0)
+        self._inv_model: ZpkModel | None = None
+        self._inv_version = 0
         self._rate = 30.0
         self._size = 2.4
         self._pixels = 256
@@ -269,6 +274,16 @@ class TwinScanner:
                 if not (isinstance(v, int | float) and v > 0) or v != v:
                     raise ValueError(f"cutoff_hz: must be > 0 (inf allowed), got {v}")
                 v = float(v)
+            elif k == "weights":
+                if not isinstance(v, InversionWeights):
+                    raise ValueError("weights: expected an InversionWeights")
+            elif k == "inverse_model":
+                if v is not None:
+                    if not isinstance(v, ZpkModel):
+                        raise ValueError("inverse_model: expected a ZpkModel (V → µm) or None")
+                    if not v.is_stable():
+                        raise ValueError("inverse_model: the model must be stable")
+                    v.dc_gain()  # raises for a pole at s = 0
             elif k in ("scan_rate_hz", "scan_size_um"):
                 v = check_positive(v, k)
             elif k == "pixels":
@@ -279,7 +294,9 @@ class TwinScanner:
         return out
 
     def update(self, **changes) -> None:
-        """Request changes (thread-safe). ``mode``, ``design``, ``cutoff_hz`` and
+        """Request changes (thread-safe). ``mode``, ``design``, ``cutoff_hz``, ``weights``
+        (:class:`InversionWeights`; ``cutoff_hz`` changes only its cutoff),
+        ``inverse_model`` (:class:`ZpkModel` V → µm, or None for the nominal model) and
         ``scan_rate_hz`` take effect at the start of the next line; ``scan_size_um`` and
         ``pixels`` at the start of the next frame. Invalid values raise here."""
         valid = self._validate(changes)
@@ -304,7 +321,12 @@ class TwinScanner:
                 self._design = v
                 self.engine.set_design(v)
             elif k == "cutoff_hz":
-                self._cutoff = v
+                self._weights = replace(self._weights, cutoff_hz=v)
+            elif k == "weights":
+                self._weights = v
+            elif k == "inverse_model":
+                self._inv_model = v
+                self._inv_version += 1
             elif k == "scan_rate_hz":
                 self._rate = v
             elif k == "scan_size_um":
@@ -326,7 +348,13 @@ class TwinScanner:
 
     mode = property(lambda self: self._mode, lambda self, v: self.update(mode=v))
     design = property(lambda self: self._design, lambda self, v: self.update(design=v))
-    cutoff_hz = property(lambda self: self._cutoff, lambda self, v: self.update(cutoff_hz=v))
+    cutoff_hz = property(
+        lambda self: self._weights.cutoff_hz, lambda self, v: self.update(cutoff_hz=v)
+    )
+    weights = property(lambda self: self._weights, lambda self, v: self.update(weights=v))
+    inverse_model = property(
+        lambda self: self._inv_model, lambda self, v: self.update(inverse_model=v)
+    )
     scan_rate_hz = property(lambda self: self._rate, lambda self, v: self.update(scan_rate_hz=v))
     scan_size_um = property(lambda self: self._size, lambda self, v: self.update(scan_size_um=v))
     pixels = property(lambda self: self._pixels, lambda self, v: self.update(pixels=v))
@@ -347,7 +375,7 @@ class TwinScanner:
         says so, else the nominal model's DC gain."""
         size = self._size if scan_size_um is None else scan_size_um
         if not self.profile.calibrate_dc_gain:
-            return self.profile.scanner.g_position.dc_gain()
+            return self._model().dc_gain()
         if size not in self._k_dc:
             self._k_dc[size] = calibrate_dc_gain(self.profile, size)
         return self._k_dc[size]
@@ -362,20 +390,24 @@ class TwinScanner:
             self._samples[size] = raw.dilated(self.profile.imaging.tip_radius_nm)
         return self._samples[size]
 
+    def _model(self) -> ZpkModel:
+        """The model the feedforward inverts (V → µm): ``inverse_model`` or the nominal."""
+        return self._inv_model if self._inv_model is not None else self.profile.scanner.g_position
+
     def _line_config(self) -> _LineConfig:
         scan = self.scan
         n = scan.samples_per_line
         k_dc = self.dc_gain_um_per_v()
-        key = (self._mode, n, self._size, self._cutoff, k_dc)
+        key = (self._mode, n, self._size, self._weights, self._inv_version, k_dc)
         cfg = self._cfg_cache.get(key)
         if cfg is None:
-            g = self.profile.scanner.g_position
+            g = self._model()
             g_cal = g.scaled(k_dc / g.dc_gain())
             inv = optimal_inverse(
                 triangle_wave(n, self._size),
                 self.fs,
                 g_cal,
-                InversionWeights(cutoff_hz=self._cutoff),
+                self._weights,
                 reference_scale=self.profile.scanner.reference_scale,
             )
             x_opt = np.ascontiguousarray(inv.x_opt_um)
@@ -459,8 +491,8 @@ class TwinScanner:
     ) -> Iterator[LineResult]:
         """Scan one frame, yielding a :class:`LineResult` per raster line.
 
-        Stops early when ``stop`` is set (checked before each line) or when the generator
-        is closed; ``before_line(index, scanner)`` may return a dict of changes (as for
+        Stops early when ``stop`` is set (checked before each line, and again after
+        ``before_line``) or when the generator is closed; ``before_line(index, scanner)`` may return a dict of changes (as for
         :meth:`update`) applied to that line. When the generator finishes or is closed,
         :attr:`last_frame` holds the :class:`FrameResult`.
         """
@@ -492,6 +524,8 @@ class TwinScanner:
                     ch = before_line(i, self)
                     if ch:
                         self.update(**ch)
+                    if stop is not None and stop.is_set():
+                        break
                 self._apply_pending(frame_start=False)
                 cfg = self._line_config()
                 seg = eng.run(
