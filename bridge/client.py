@@ -155,7 +155,7 @@ class BridgeClient:
     def _send(self, header, arrays, sock=None) -> None:
         sock = sock or self._sock
         if sock is None:
-            raise BridgeUnavailable("bridge link is down")
+            raise BridgeUnavailable("bridge link lost: the link is down")
         data = P.encode(header, arrays)
         with self._send_lock:
             sock.sendall(data)
@@ -163,7 +163,7 @@ class BridgeClient:
     # -- requests --------------------------------------------------------------------
     def request(self, header: dict, arrays: dict | None = None, timeout_s: float = 5.0):
         if not self._connected.is_set():
-            raise BridgeUnavailable("bridge link is down")
+            raise BridgeUnavailable("bridge link lost: the link is down")
         seq = next(self._seq)
         header = {**header, "seq": seq}
         slot = [threading.Event(), None]
@@ -173,11 +173,13 @@ class BridgeClient:
             self._send(header, arrays)
         except OSError as exc:
             self._drop(f"send failed ({exc})")
-            raise BridgeUnavailable(str(exc)) from None
+            raise BridgeUnavailable(f"bridge link lost: {exc}") from None
         if not slot[0].wait(timeout_s):
             with self._pending_lock:
                 self._pending.pop(seq, None)
-            raise BridgeUnavailable(f"no reply to {header['type']} within {timeout_s} s")
+            raise BridgeUnavailable(
+                f"bridge link lost: no reply to {header['type']} within {timeout_s} s"
+            )
         res = slot[1]
         if isinstance(res, Exception):
             raise res

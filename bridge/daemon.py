@@ -48,6 +48,8 @@ class BridgeDaemon:
         self.device_info: dict = {}
         self.safe = True  # outputs at 0 V
         self.failsafe_count = 0
+        self.last_applied: dict | None = None  # what the last configure applied
+        self.blocks_run = 0
         self._busy = asyncio.Lock()
         self._client_active = False
         self._server: asyncio.AbstractServer | None = None
@@ -192,6 +194,7 @@ class BridgeDaemon:
                         )
                         continue
                     state["configured"] = True
+                    self.last_applied = {"applied": applied, "controller": header.get("controller")}
                     await send({"type": P.CONFIGURE_ACK, "seq": seq, "applied": applied})
                 elif kind == P.RUN_BLOCK:
                     if not state["configured"]:
@@ -233,6 +236,9 @@ class BridgeDaemon:
                             "seq": seq,
                             "safe": self.safe,
                             "failsafe_count": self.failsafe_count,
+                            "blocks_run": self.blocks_run,
+                            "configured": state["configured"],
+                            "last_configure": self.last_applied,
                             "outputs_v": self.driver.outputs_v(),
                         }
                     )
@@ -293,6 +299,7 @@ class BridgeDaemon:
             with contextlib.suppress(Exception):
                 await send({"type": P.ERROR, "seq": seq, "code": "driver", "message": str(exc)})
             return
+        self.blocks_run += 1
         out = {"x_hat_v": res.x_hat_v, "v_z_v": res.v_z_v}
         if res.u_v is not None:
             out["u_v"] = res.u_v

@@ -1,0 +1,178 @@
+"""Issue 6 on loopback: a real `afmtune bridge` process (sim device) driving the server.
+
+- a scan runs through the bridge process;
+- kill -9 the bridge mid-scan: the server stays healthy, reports the fault (REST and
+  stream), and loses nothing saved;
+- restart the bridge: the server reconnects, re-configures from the *current* settings
+  (nothing stale replayed), and scanning resumes;
+- after link loss the bridge's outputs reach 0 V (the sim device's recorded output).
+"""
+
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from server.app import create_app
+from server.settings import Settings
+
+_STARTED: list = []
+
+SCAN = {"scan_rate_hz": 50.0, "scan_size_um": 2.4, "pixels": 16, "seed": 3}
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start_bridge(port, record, timeout=60):
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "afmtune",
+            "bridge",
+            "--port",
+            str(port),
+            "--record",
+            str(record),
+            "--heartbeat-timeout",
+            "0.5",
+            "--ramp",
+            "0.05",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    _STARTED.append(p)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection(("127.0.0.1", port), 0.5).close()
+            return p
+        except OSError:
+            if p.poll() is not None:
+                raise RuntimeError(p.stdout.read())
+            time.sleep(0.2)
+    p.kill()
+    raise RuntimeError("bridge did not start")
+
+
+def _wait(pred, timeout=30.0, step=0.05):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(step)
+    return pred()
+
+
+def _records(path: Path):
+    rows = []
+    for line in path.read_text().splitlines():
+        t, xr, uff, y, u = map(float, line.split(","))
+        rows.append((t, xr, uff, y, u))
+    return rows
+
+
+@pytest.fixture
+def rig(tmp_path):
+    port = _free_port()
+    record = tmp_path / "bridge-outputs.csv"
+    bridge = _start_bridge(port, record)
+    settings = Settings(
+        data_dir=tmp_path / "data", scanner=f"bridge://127.0.0.1:{port}", speed_factor=50.0
+    )
+    app = create_app(settings)  # the real bridge backend, from the settings
+    with TestClient(app) as client:
+        assert _wait(lambda: client.get("/api/v1/scan").json()["connected"], 30)
+        yield {
+            "client": client,
+            "bridge": bridge,
+            "port": port,
+            "record": record,
+            "app": app,
+            "db_path": settings.db_path,
+        }
+    for p in _STARTED:
+        if p.poll() is None:
+            p.kill()
+    _STARTED.clear()
+
+
+def test_scan_kill_restart_and_failsafe(rig):
+    c, rec = rig["client"], rig["record"]
+    assert c.put("/api/v1/scan", json=SCAN).status_code == 200
+    with c.websocket_connect("/api/v1/stream") as ws:
+        assert c.post("/api/v1/scan/start").status_code == 200
+        # 1. frames complete through the bridge and are stored as runs
+        assert _wait(lambda: len(c.get("/api/v1/runs").json()["runs"]) >= 2, 60)
+        st = c.get("/api/v1/scan").json()
+        assert st["state"] == "running" and st["backend"].startswith("bridge://")
+        assert st["metrics"]["e_max_pct"] < 5.0  # inversion through the real protocol path
+        saved = {r["id"] for r in c.get("/api/v1/runs").json()["runs"]}
+
+        # 2. kill -9 the bridge mid-scan
+        os.kill(rig["bridge"].pid, signal.SIGKILL)
+        rig["bridge"].wait(5)
+        st = _wait(lambda: (s := c.get("/api/v1/scan").json())["state"] == "fault" and s, 10)
+        assert st and "bridge link lost" in st["fault"]
+        assert c.get("/api/v1/health").status_code == 200
+        assert c.get("/api/v1/health").json()["scanner"]["connected"] is False
+        # every client was told: the stream carries the fault
+        got_fault = False
+        for _ in range(2000):
+            msg = ws.receive_json()
+            if msg.get("type") == "scan" and msg["scan"]["state"] == "fault":
+                got_fault = "bridge link lost" in msg["scan"]["fault"]
+                break
+        assert got_fault
+    # nothing saved was lost
+    after = {r["id"] for r in c.get("/api/v1/runs").json()["runs"]}
+    assert saved <= after
+    for rid in saved:
+        assert c.get(f"/api/v1/runs/{rid}").status_code == 200
+    with sqlite3.connect(rig["db_path"]) as con:
+        assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+
+    # (a SIGKILLed bridge cannot ramp; the fail-safe on link loss is checked below, live)
+    # 3. change the controller while disconnected, then bring the bridge back
+    ctrl = c.get("/api/v1/controller").json()
+    ctrl["kc"] = 0.5
+    assert c.put("/api/v1/controller", json=ctrl).status_code == 200
+    rig["bridge"] = _start_bridge(rig["port"], rec)
+    assert _wait(lambda: c.get("/api/v1/scan").json()["connected"], 30)
+    assert c.post("/api/v1/scan/stop").status_code == 200  # acknowledge the fault
+    n_before = len(c.get("/api/v1/runs").json()["runs"])
+    assert c.post("/api/v1/scan/start").status_code == 200
+    assert _wait(lambda: len(c.get("/api/v1/runs").json()["runs"]) > n_before, 60)
+    backend = rig["app"].state.scanner.backend
+    status = backend._client.status()
+    # the new link was configured from the current settings, not replayed old ones
+    assert status["last_configure"]["controller"]["kc"] == 0.5
+    assert backend.reconnects >= 2
+
+    # 4. link loss with a live bridge: its outputs ramp to 0 V and hold
+    n_rec = len(_records(rec))
+    t_cut = time.monotonic()
+    backend._client._sock.shutdown(socket.SHUT_RDWR)  # the wire is cut, no 'safe' sent
+    rows = _wait(
+        lambda: (r := _records(rec)) and r[-1][1:] == (0.0, 0.0, 0.0, 0.0) and len(r) > n_rec and r,
+        5,
+    )
+    assert rows, "bridge outputs did not reach 0 V"
+    assert time.monotonic() - t_cut < 2.0
+    last_drive = [r for r in rows[n_rec:]]
+    assert abs(last_drive[-1][4]) == 0.0
+    c.post("/api/v1/scan/stop")
