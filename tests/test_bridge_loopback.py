@@ -62,7 +62,7 @@ def _start_bridge(port, record, timeout=60):
             return p
         except OSError:
             if p.poll() is not None:
-                raise RuntimeError(p.stdout.read())
+                raise RuntimeError(p.stdout.read()) from None
             time.sleep(0.2)
     p.kill()
     raise RuntimeError("bridge did not start")
