@@ -1,0 +1,53 @@
+"""``afmtune ui --api URL [--port 8080] [--token …] [--host 127.0.0.1]``: the dashboard alone.
+
+It talks to a running API (``afmtune serve``) over HTTP and its WebSocket only. The token
+can also come from ``AFM_API_TOKEN`` (which is how ``afmtune serve`` hands it over, so it
+never shows in the process list); ``--token`` overrides it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from urllib.parse import urlsplit
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--api",
+        default=os.environ.get("AFM_API_URL", "http://127.0.0.1:8000"),
+        metavar="URL",
+        help="base URL of the API (default http://127.0.0.1:8000, or AFM_API_URL)",
+    )
+    parser.add_argument("--port", type=int, default=8080, help="dashboard port (default 8080)")
+    parser.add_argument(
+        "--host", default="127.0.0.1", help="dashboard bind address (default 127.0.0.1)"
+    )
+    parser.add_argument(
+        "--token",
+        default=None,
+        help="API bearer token (default: the AFM_API_TOKEN environment variable)",
+    )
+    parser.add_argument("--verbose", action="store_true", help="viser's own log output")
+
+
+def run(args) -> int:
+    parts = urlsplit(args.api)
+    if parts.scheme not in ("http", "https") or not parts.netloc:
+        print(
+            f"afmtune ui: --api: expected a URL like http://127.0.0.1:8000, got {args.api!r}",
+            file=sys.stderr,
+        )
+        return 2
+    if not (1 <= args.port <= 65535):
+        print(f"afmtune ui: --port: must be in [1, 65535], got {args.port}", file=sys.stderr)
+        return 2
+    token = args.token or os.environ.get("AFM_API_TOKEN") or None
+    from frontend.app import run_dashboard
+
+    print(f"afmtune ui: dashboard on http://{args.host}:{args.port} (API {args.api})", flush=True)
+    run_dashboard(
+        args.api, port=args.port, host=args.host, token=token, block=True, verbose=args.verbose
+    )
+    return 0

@@ -1,0 +1,199 @@
+"""Dashboard latency: from a K_C slider change in the browser to the updated readout and the
+updated Fig. 4 plot arriving in that browser.
+
+It starts the real API (``afmtune serve --no-ui``) and the dashboard (``afmtune ui``) on
+free loopback ports (or uses ``--ui URL`` of a running one), opens the dashboard in
+headless Chromium (Playwright, ``/usr/bin/chromium``), focuses the K_C slider and presses
+an arrow key N times (one step = ±0.01 in log₁₀ K_C, alternating so K_C stays near 1).
+Per change, in the page's own clock:
+
+* ``readout``: keydown → the readout's ``data-kc`` shows the new K_C (MutationObserver);
+* ``plot``: keydown → the open-loop Bode chart holds the new data (uPlot test point,
+  checked every animation frame, i.e. when it can be on screen).
+
+Prints JSON with p50/p95/max of both and the dashboard-side round trip (viser callback →
+PUT /controller + GET /analysis → GUI update queued). Goal: plot p95 ≤ 100 ms.
+
+    .venv/bin/python bench/ui_latency.py [--n 50] [--ui URL] [--no-3d] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from frontend.testing import (  # noqa: E402
+    chromium_missing_reason,
+    launch_chromium,
+    open_tab,
+    start_stack,
+)
+
+# Installs window.__afmLat: arm() snapshots the readout and the chart, then resolves with
+# the page timestamps of the keydown, the readout change and the chart change.
+ARM_JS = r"""
+() => {
+  const chartOf = () => {
+    const reg = (window.__viserTestpoints || {}).uplots || {};
+    for (const k of Object.keys(reg)) {
+      const c = reg[k].chart;
+      const t = c && c.root && c.root.querySelector('.u-title');
+      if (t && t.textContent.startsWith('Open loop |L')) return c;
+    }
+    return null;
+  };
+  const sig = (c) => c && c.data && c.data[1] ? c.data[1][0] + ':' + c.data[1][c.data[1].length >> 1] : null;
+  const el = document.getElementById('afm-readout');
+  const prevKc = el ? el.dataset.kc : null;
+  const c0 = chartOf();
+  const prevSig = sig(c0);
+  const state = {tKey: null, tReadout: null, tPlot: null, kc: null, rt: null};
+  window.__afmLat = new Promise((resolve) => {
+    const t0 = performance.now();
+    document.addEventListener('keydown', () => { if (state.tKey === null) state.tKey = performance.now(); },
+                              {capture: true, once: true});
+    const obs = new MutationObserver(() => {
+      const e = document.getElementById('afm-readout');
+      if (state.tReadout === null && e && e.dataset.kc !== prevKc) {
+        state.tReadout = performance.now(); state.kc = e.dataset.kc; state.rt = e.dataset.rt;
+      }
+    });
+    obs.observe(document.body, {subtree: true, childList: true, attributes: true, characterData: true});
+    const poll = () => {
+      const now = performance.now();
+      const c = chartOf();
+      if (state.tPlot === null && c && sig(c) !== prevSig) state.tPlot = now;
+      if ((state.tReadout !== null && state.tPlot !== null) || now - t0 > 10000) {
+        obs.disconnect();
+        resolve(state);
+        return;
+      }
+      requestAnimationFrame(poll);
+    };
+    requestAnimationFrame(poll);
+  });
+  return {prevKc, hasChart: !!c0};
+}
+"""
+
+
+def pct(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    v = sorted(values)
+    k = (len(v) - 1) * q
+    lo, hi = int(k), min(int(k) + 1, len(v) - 1)
+    return v[lo] + (v[hi] - v[lo]) * (k - lo)
+
+
+def summary(values: list[float]) -> dict:
+    return {
+        "n": len(values),
+        "p50_ms": round(pct(values, 0.5), 1) if values else None,
+        "p95_ms": round(pct(values, 0.95), 1) if values else None,
+        "max_ms": round(max(values), 1) if values else None,
+        "mean_ms": round(statistics.fmean(values), 1) if values else None,
+    }
+
+
+def run(ui_url: str, n: int, no_3d: bool, pause_s: float, width: int, height: int) -> dict:
+    from playwright.sync_api import sync_playwright
+
+    readout, plot, rt, timeouts = [], [], [], 0
+    with sync_playwright() as p:
+        browser = launch_chromium(p)
+        page = browser.new_page(viewport={"width": width, "height": height})
+        page.goto(ui_url)
+        page.wait_for_function(
+            "() => { const e = document.getElementById('afm-readout'); return e && e.dataset.gm !== '—'; }",
+            timeout=60_000,
+        )
+        open_tab(page, "Feedback")
+        if no_3d:
+            page.evaluate(
+                "() => document.querySelectorAll('canvas').forEach(c => { if (!c.closest('.uplot')) c.style.display = 'none'; })"
+            )
+        page.wait_for_timeout(2500)  # let the first render settle
+        thumb = page.locator("[role=slider]").first
+        thumb.focus()
+        for i in range(n):
+            armed = page.evaluate(ARM_JS)
+            if not armed["hasChart"]:
+                raise RuntimeError("the Fig. 4 open-loop chart is not on the page")
+            page.keyboard.press("ArrowRight" if i % 2 == 0 else "ArrowLeft")
+            st = page.evaluate("() => window.__afmLat")
+            if st["tKey"] is None or st["tReadout"] is None or st["tPlot"] is None:
+                timeouts += 1
+                continue
+            readout.append(st["tReadout"] - st["tKey"])
+            plot.append(max(st["tPlot"], st["tReadout"]) - st["tKey"])
+            try:
+                rt.append(float(st["rt"]))
+            except (TypeError, ValueError):
+                pass
+            time.sleep(pause_s)
+        browser.close()
+    return {
+        "changes": n,
+        "timeouts": timeouts,
+        "readout": summary(readout),
+        "readout_and_plot": summary(plot),
+        "dashboard_roundtrip": summary(rt),
+        "goal_p95_ms": 100.0,
+        "goal_met": bool(plot) and pct(plot, 0.95) <= 100.0 and timeouts == 0,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=50, help="number of slider changes (default 50)")
+    ap.add_argument("--ui", default=None, help="URL of a running dashboard (default: start one)")
+    ap.add_argument("--no-3d", action="store_true", help="hide the 3-D canvas in the page")
+    ap.add_argument("--pause", type=float, default=0.15, help="seconds between changes")
+    ap.add_argument("--width", type=int, default=1400)
+    ap.add_argument("--height", type=int, default=900)
+    ap.add_argument("--out", default=None, help="also write the JSON here")
+    args = ap.parse_args(argv)
+    why = chromium_missing_reason()
+    if why:
+        print(json.dumps({"error": why}))
+        return 2
+    stack = None
+    ui_url = args.ui
+    if ui_url is None:
+        stack = start_stack(speed_factor=4.0)
+        ui_url = stack.ui_url
+    t0 = time.time()
+    try:
+        result = run(ui_url, args.n, args.no_3d, args.pause, args.width, args.height)
+    finally:
+        if stack is not None:
+            stack.stop()
+    result.update(
+        {
+            "benchmark": "ui_latency",
+            "ui": ui_url if args.ui else "started (loopback)",
+            "viewport": [args.width, args.height],
+            "hide_3d": args.no_3d,
+            "browser": "/usr/bin/chromium headless (software WebGL)",
+            "wall_s": round(time.time() - t0, 1),
+            "load_avg_1m": round(os.getloadavg()[0], 2),
+            "cpus": os.cpu_count(),
+        }
+    )
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

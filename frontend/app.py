@@ -1,0 +1,329 @@
+"""The AFMTune dashboard: a viser app that talks to the server only through its API.
+
+:func:`run_dashboard` starts it; :class:`Dashboard` holds the viser server, the API client,
+the shared state and the six panels (Model, Feedback, Feedforward, Scan, Image, Paper &
+export). The K_C control and the loop readout ("Gain margin", …) sit above the tabs so
+they are always in view.
+
+Threads: viser runs its own event loop; GUI callbacks only queue work. API calls run on a
+worker pool (:attr:`Dashboard.pool`) behind coalescers (latest value wins), the stream
+runs on its own thread, and a render ticker pushes live data (traces, image, 3-D
+surface) at bounded rates. Nothing CPU-heavy runs on viser's loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import defaultdict, deque
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import viser
+
+from frontend.client import ApiClient, ApiError, StreamClient
+from frontend.fmt import esc
+from frontend.panels.feedback import FeedbackPanel
+from frontend.panels.feedforward import FeedforwardPanel
+from frontend.panels.image import ImagePanel
+from frontend.panels.model import ModelPanel
+from frontend.panels.paper import PaperPanel
+from frontend.panels.scan import ScanPanel
+from frontend.state import ControllerEvent, ControllerSync, LiveFrame
+
+__all__ = ["Dashboard", "run_dashboard"]
+
+log = logging.getLogger("frontend")
+
+TICK_S = 0.05
+PANEL_WIDTH = 640
+
+
+class Dashboard:
+    """One dashboard process: a viser server shared by every browser that connects."""
+
+    def __init__(
+        self,
+        api_url: str,
+        port: int = 8080,
+        host: str = "127.0.0.1",
+        token: str | None = None,
+        *,
+        verbose: bool = False,
+    ) -> None:
+        self.api_url = api_url
+        self.api = ApiClient(api_url, token=token)
+        self.pool = ThreadPoolExecutor(max_workers=8, thread_name_prefix="afmtune-ui")
+        self.controller = ControllerSync(self.api, executor=self.pool)
+        self.live = LiveFrame()
+        self.model: dict | None = None
+        self.scan_status: dict = {}
+        self.scan_settings: dict = {}
+        self.timings: dict[str, deque] = defaultdict(lambda: deque(maxlen=200))
+        self._stop = threading.Event()
+        self._connected = False
+        self._conn_info = "connecting…"
+        self._stream: StreamClient | None = None
+        self._last_load = 0.0
+
+        self.server = viser.ViserServer(host=host, port=port, label="AFMTune", verbose=verbose)
+        self.host, self.port = host, self.server.get_port()
+        self._build()
+        self.controller.subscribe(self._on_controller)
+        self.server.on_client_connect(self._on_client_connect)
+        self._ticker = threading.Thread(target=self._tick_loop, name="afmtune-ticker", daemon=True)
+
+    # --- GUI ----------------------------------------------------------------------------
+
+    def _build(self) -> None:
+        gui = self.server.gui
+        gui.configure_theme(
+            control_width="large",
+            show_logo=False,
+            show_share_button=False,
+            brand_color=(25, 95, 170),
+        )
+        try:
+            gui.main_panel.dock_left()
+            gui.main_panel.set_width(PANEL_WIDTH)
+        except Exception:  # older viser: the default floating panel is fine
+            pass
+        gui.add_markdown(
+            "**AFMTune** — piezo-scanner tuning (notch + PID feedback, optimal-inverse "
+            "feedforward). Hover a control for its meaning and units."
+        )
+        self.conn = gui.add_html(self._conn_html())
+        self.feedback = FeedbackPanel(self)
+        self.feedback.build_summary()
+        self.panels = [
+            ModelPanel(self),
+            self.feedback,
+            FeedforwardPanel(self),
+            ScanPanel(self),
+            ImagePanel(self),
+            PaperPanel(self),
+        ]
+        self.tabs = gui.add_tab_group()
+        for p in self.panels:
+            with self.tabs.add_tab(p.title):
+                p.build()
+
+    def _conn_html(self) -> str:
+        color = "#2b8a3e" if self._connected else "#b00020"
+        state = self.scan_status.get("state", "—")
+        return (
+            f"<div id='afm-conn' data-connected='{int(self._connected)}' "
+            f"style='font-size:0.8em;color:#555'>API <b>{esc(self.api.base_url)}</b> · stream "
+            f"<b style='color:{color}'>{esc(self._conn_info)}</b> · scanner <b>{esc(state)}</b></div>"
+        )
+
+    def _refresh_conn(self) -> None:
+        self.conn.content = self._conn_html()
+
+    # --- helpers for panels ---------------------------------------------------------------
+
+    def notify(
+        self,
+        title: str,
+        body: str,
+        *,
+        color: str | None = None,
+        client_id: int | None = None,
+        client=None,
+        seconds: float | None = 6.0,
+    ) -> None:
+        """A toast for one browser (``client`` / ``client_id``) or for all of them."""
+        clients = self.server.get_clients()
+        if client is not None:
+            targets = [client]
+        elif client_id is not None and client_id in clients:
+            targets = [clients[client_id]]
+        else:
+            targets = list(clients.values())
+        for c in targets:
+            try:
+                c.add_notification(
+                    title, body, color=color, auto_close_seconds=seconds, with_close_button=True
+                )
+            except Exception:
+                log.debug("notification failed", exc_info=True)
+
+    def log_timing(self, name: str, seconds: float) -> None:
+        self.timings[name].append(seconds * 1e3)
+
+    def set_scan_status(self, status: dict, force_controls: bool = False) -> None:
+        if not isinstance(status, dict):
+            return
+        self.scan_status = {**self.scan_status, **status}
+        settings = {
+            k: status[k] for k in ("scan_rate_hz", "scan_size_um", "pixels", "seed") if k in status
+        }
+        changed = settings and settings != {k: self.scan_settings.get(k) for k in settings}
+        self.scan_settings = {**self.scan_settings, **settings}
+        payload = {**self.scan_status, "_force_controls": force_controls}
+        self._emit("scan", payload)
+        if changed:
+            self._emit("scan_settings", self.scan_settings)
+        self._refresh_conn()
+
+    def refresh_model(self) -> None:
+        try:
+            self.model = self.api.get_model()
+        except Exception as exc:
+            log.warning("GET /model failed: %s", exc)
+            return
+        self._emit("model", self.model)
+
+    def _emit(self, kind: str, payload: Any) -> None:
+        for p in self.panels:
+            try:
+                p.on_event(kind, payload)
+            except Exception:
+                log.exception("%s.on_event(%s) failed", type(p).__name__, kind)
+
+    def _on_controller(self, ev: ControllerEvent) -> None:
+        if ev.t_submit is not None:
+            self.log_timing("controller-roundtrip", time.monotonic() - ev.t_submit)
+        for p in self.panels:
+            try:
+                p.on_controller(ev)
+            except Exception:
+                log.exception("%s.on_controller failed", type(p).__name__)
+
+    def _on_client_connect(self, client) -> None:
+        for p in self.panels:
+            try:
+                p.on_client_connect(client)
+            except Exception:
+                log.debug("on_client_connect failed", exc_info=True)
+
+    # --- start-up and the stream ------------------------------------------------------------
+
+    def _load_all(self) -> None:
+        """Fetch everything the panels show (start-up and after a stream reconnect)."""
+        self._last_load = time.monotonic()
+        try:
+            self.controller.load()
+        except Exception as exc:
+            log.warning("loading the controller failed: %s", exc)
+        try:
+            self.set_scan_status(self.api.get_scan(), force_controls=True)
+        except Exception as exc:
+            log.warning("GET /scan failed: %s", exc)
+        self.refresh_model()
+        try:
+            self._emit("runs", self.api.list_runs(limit=50))
+        except Exception:
+            pass
+
+    def _wait_for_api(self, timeout: float = 60.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while not self._stop.is_set():
+            try:
+                self.api.health()
+                return True
+            except ApiError:
+                return True  # it answers
+            except Exception as exc:
+                self._conn_info = f"waiting for API ({type(exc).__name__})"
+                self._refresh_conn()
+            if time.monotonic() > deadline:
+                return False
+            self._stop.wait(0.5)
+        return False
+
+    def _on_stream_status(self, ok: bool, info: str) -> None:
+        self._connected = ok
+        self._conn_info = "live" if ok else f"reconnecting ({info[:60]})"
+        self._refresh_conn()
+
+    def _on_stream(self, msg: dict) -> None:
+        kind = msg.get("type")
+        if kind == "line":
+            self.live.add_line(msg)
+        elif kind == "snapshot":
+            # first message of every (re)connection, and after the server dropped messages
+            # for us: resynchronise everything (skipped right after the boot load)
+            if time.monotonic() - self._last_load > 1.0:
+                self.pool.submit(self._load_all)
+        elif kind == "controller":
+            ctrl = msg.get("controller")
+            if isinstance(ctrl, dict):
+                self.controller.remote_changed(ctrl)
+        elif kind == "scan":
+            if isinstance(msg.get("scan"), dict):
+                self.set_scan_status(msg["scan"])
+        elif kind == "scan_settings":
+            if isinstance(msg.get("scan"), dict):
+                self.set_scan_status(msg["scan"])
+        elif kind == "model":
+            self.pool.submit(self.refresh_model)
+        elif kind == "frame":
+            with self.live.lock:
+                self.live.completed.append(msg)
+            self._emit("frame", msg)
+
+    def _tick_loop(self) -> None:
+        while not self._stop.wait(TICK_S):
+            now = time.monotonic()
+            for p in self.panels:
+                try:
+                    p.tick(now)
+                except Exception:
+                    log.exception("%s.tick failed", type(p).__name__)
+
+    def start(self) -> Dashboard:
+        def boot() -> None:
+            if not self._wait_for_api():
+                self._conn_info = "API unreachable"
+                self._refresh_conn()
+            self._load_all()
+            self._stream = self.api.stream(self._on_stream, on_status=self._on_stream_status)
+            self._stream.start()
+
+        threading.Thread(target=boot, name="afmtune-boot", daemon=True).start()
+        self._ticker.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._stream is not None:
+            self._stream.stop()
+        try:
+            self.server.stop()
+        except Exception:
+            pass
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        self.api.close()
+
+    @property
+    def url(self) -> str:
+        host = "127.0.0.1" if self.host in ("0.0.0.0", "::", "") else self.host
+        return f"http://{host}:{self.port}"
+
+
+def run_dashboard(
+    api_url: str,
+    port: int = 8080,
+    host: str = "127.0.0.1",
+    token: str | None = None,
+    block: bool = True,
+    verbose: bool = False,
+) -> Dashboard:
+    """Start the dashboard against the API at ``api_url``; serve it on ``host:port``.
+
+    With ``block`` (the default) it runs until interrupted and then stops; otherwise it
+    returns the running :class:`Dashboard` (call ``.stop()`` when done).
+    """
+    dash = Dashboard(api_url, port=port, host=host, token=token, verbose=verbose).start()
+    if not block:
+        return dash
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        dash.stop()
+    return dash

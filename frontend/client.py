@@ -1,0 +1,393 @@
+"""The dashboard's only way to the system: the server's public HTTP and WebSocket API.
+
+:class:`ApiClient` wraps the REST resources under ``/api/v1`` (blocking httpx calls, meant
+to run on worker threads, never on viser's event loop). :class:`StreamClient` follows the
+``/api/v1/stream`` WebSocket on its own thread, reconnecting with back-off, and hands each
+decoded message to a callback. Nothing here imports ``server`` or runs a simulation.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections.abc import Callable
+from typing import Any
+from urllib.parse import urlencode, urlsplit, urlunsplit
+
+import httpx
+
+__all__ = ["API_PREFIX", "ApiClient", "ApiError", "StreamClient", "error_message"]
+
+log = logging.getLogger(__name__)
+
+API_PREFIX = "/api/v1"
+
+
+def _fmt_loc(loc) -> str:
+    parts = [str(p) for p in (loc or []) if p not in ("body", "query", "path")]
+    return ".".join(parts)
+
+
+def error_message(detail: Any) -> str:
+    """A one-line, human-readable message from a FastAPI error ``detail``.
+
+    Handles plain strings, pydantic's list of ``{loc, msg}`` (422), and dicts carrying
+    ``message`` / ``reasons`` (the server's 409 refusals).
+    """
+    if detail is None:
+        return ""
+    if isinstance(detail, str):
+        return detail
+    if isinstance(detail, list):
+        msgs = []
+        for item in detail:
+            if isinstance(item, dict):
+                loc = _fmt_loc(item.get("loc"))
+                msg = item.get("msg") or item.get("message") or json.dumps(item)[:200]
+                msgs.append(f"{loc}: {msg}" if loc else str(msg))
+            else:
+                msgs.append(str(item))
+        return "; ".join(msgs)
+    if isinstance(detail, dict):
+        reasons = detail.get("reasons")
+        parts: list[str] = []
+        if detail.get("message"):
+            parts.append(str(detail["message"]))
+        if isinstance(reasons, list):
+            for r in reasons:
+                if isinstance(r, dict):
+                    text = r.get("message") or r.get("detail") or r.get("code")
+                    if text and str(text) not in parts:
+                        parts.append(str(text))
+                elif r and str(r) not in parts:
+                    parts.append(str(r))
+        if parts:
+            return "; ".join(parts)
+        if "detail" in detail:
+            return error_message(detail["detail"])
+        if "error" in detail:
+            return str(detail["error"])
+        return json.dumps(detail)[:300]
+    return str(detail)
+
+
+class ApiError(Exception):
+    """An HTTP error from the API, with the decoded body."""
+
+    def __init__(self, status: int, body: Any, method: str = "", path: str = "") -> None:
+        self.status = status
+        self.body = body
+        self.method = method
+        self.path = path
+        detail = body.get("detail", body) if isinstance(body, dict) else body
+        self.detail = detail
+        super().__init__(f"{status} {method} {path}: {self.message}")
+
+    @property
+    def message(self) -> str:
+        return error_message(self.detail) or f"HTTP {self.status}"
+
+    @property
+    def analysis(self) -> dict | None:
+        """The loop analysis a 409 refusal carries (where the server put it)."""
+        for src in (self.detail, self.body):
+            if isinstance(src, dict):
+                a = src.get("analysis")
+                if isinstance(a, dict):
+                    return a
+        return None
+
+
+class ApiClient:
+    """Blocking client for the REST API. Thread-safe (one pooled httpx.Client)."""
+
+    def __init__(
+        self,
+        base_url: str,
+        token: str | None = None,
+        timeout: float = 15.0,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        base = base_url.rstrip("/")
+        if base.endswith(API_PREFIX):
+            base = base[: -len(API_PREFIX)]
+        self.base_url = base
+        self.token = token or None
+        headers = {"Accept": "application/json", "User-Agent": "afmtune-dashboard"}
+        if self.token:
+            headers["Authorization"] = f"Bearer {self.token}"
+        self._http = httpx.Client(
+            base_url=base + API_PREFIX,
+            headers=headers,
+            timeout=timeout,
+            transport=transport,
+            limits=httpx.Limits(max_connections=16, max_keepalive_connections=8),
+        )
+
+    def close(self) -> None:
+        self._http.close()
+
+    # --- plumbing -----------------------------------------------------------------------
+
+    def request(self, method: str, path: str, **kw) -> httpx.Response:
+        r = self._http.request(method, path, **kw)
+        if r.status_code >= 400:
+            try:
+                body = r.json()
+            except ValueError:
+                body = r.text
+            raise ApiError(r.status_code, body, method, path)
+        return r
+
+    def _json(self, method: str, path: str, **kw) -> Any:
+        r = self.request(method, path, **kw)
+        if not r.content:
+            return None
+        return r.json()
+
+    # --- health -------------------------------------------------------------------------
+
+    def health(self) -> dict:
+        return self._json("GET", "/health")
+
+    # --- model --------------------------------------------------------------------------
+
+    def get_model(self) -> dict:
+        return self._json("GET", "/model")
+
+    def fit_model(
+        self,
+        csv_bytes: bytes,
+        filename: str = "frf.csv",
+        *,
+        n_poles: int = 6,
+        n_zeros: int = 2,
+        fmin_hz: float | None = None,
+        fmax_hz: float | None = None,
+        activate: bool = False,
+        name: str | None = None,
+    ) -> dict:
+        data: dict[str, str] = {
+            "n_poles": str(int(n_poles)),
+            "n_zeros": str(int(n_zeros)),
+            "activate": "true" if activate else "false",
+        }
+        if fmin_hz is not None:
+            data["fmin_hz"] = repr(float(fmin_hz))
+        if fmax_hz is not None:
+            data["fmax_hz"] = repr(float(fmax_hz))
+        if name:
+            data["name"] = name
+        files = {"file": (filename, csv_bytes, "text/csv")}
+        return self._json("POST", "/model/fit", data=data, files=files)
+
+    def identify(self, **params) -> dict:
+        return self._json("POST", "/model/identify", json=params, timeout=120.0)
+
+    def activate_model(self, model: dict) -> dict:
+        """Make a model (as returned by fit/identify: its ``profile``) the active one."""
+        return self._json("PUT", "/model", json=model)
+
+    # --- controller and analysis --------------------------------------------------------
+
+    def get_controller(self) -> dict:
+        return self._json("GET", "/controller")
+
+    def put_controller(self, controller: dict) -> dict:
+        return self._json("PUT", "/controller", json=controller)
+
+    def patch_controller(self, patch: dict) -> dict:
+        return self._json("PATCH", "/controller", json=patch)
+
+    def get_analysis(self) -> dict:
+        return self._json("GET", "/analysis")
+
+    def analyze(self, controller: dict) -> dict:
+        """Analyse a proposed controller without applying it (``POST /analysis``)."""
+        return self._json("POST", "/analysis", json=controller)
+
+    def get_feedforward(self, params: dict | None = None) -> dict:
+        return self._json("GET", "/feedforward", params=params or None)
+
+    # --- scan ---------------------------------------------------------------------------
+
+    def get_scan(self) -> dict:
+        return self._json("GET", "/scan")
+
+    def put_scan(self, settings: dict) -> dict:
+        return self._json("PUT", "/scan", json=settings)
+
+    def patch_scan(self, patch: dict) -> dict:
+        return self._json("PATCH", "/scan", json=patch)
+
+    def start_scan(self) -> dict:
+        return self._json("POST", "/scan/start")
+
+    def stop_scan(self) -> dict:
+        return self._json("POST", "/scan/stop")
+
+    # --- image, runs, designs, reproduce ------------------------------------------------
+
+    def get_image(self, fmt: str = "png", run_id: int | None = None) -> bytes:
+        if run_id is not None:
+            return self.request("GET", f"/runs/{int(run_id)}/image", params={"format": fmt}).content
+        return self.request("GET", "/image", params={"format": fmt}).content
+
+    def list_runs(self, limit: int | None = None) -> list[dict]:
+        params = {"limit": int(limit)} if limit else None
+        out = self._json("GET", "/runs", params=params)
+        if isinstance(out, dict):  # paginated {"items": [...]} or {"runs": [...]}
+            out = out.get("items", out.get("runs", []))
+        return list(out or [])
+
+    def get_run(self, run_id: int) -> dict:
+        return self._json("GET", f"/runs/{int(run_id)}")
+
+    def list_designs(self) -> list[dict]:
+        out = self._json("GET", "/designs")
+        if isinstance(out, dict):
+            out = out.get("items", out.get("designs", []))
+        return list(out or [])
+
+    def save_design(self, name: str, notes: str = "", controller: dict | None = None) -> dict:
+        body: dict[str, Any] = {"name": name, "notes": notes}
+        if controller is not None:
+            body["controller"] = controller
+        return self._json("POST", "/designs", json=body)
+
+    def apply_design(self, design_id: int) -> dict:
+        return self._json("POST", f"/designs/{int(design_id)}/apply")
+
+    def reproduce(self, source: str = "model") -> dict:
+        return self._json("GET", "/reproduce", params={"source": source}, timeout=300.0)
+
+    # --- stream -------------------------------------------------------------------------
+
+    def stream_url(self) -> str:
+        parts = urlsplit(self.base_url)
+        scheme = {"http": "ws", "https": "wss"}.get(parts.scheme, parts.scheme)
+        return urlunsplit((scheme, parts.netloc, parts.path + API_PREFIX + "/stream", "", ""))
+
+    def stream(self, on_message: Callable[[dict], None], **kw) -> StreamClient:
+        return StreamClient(self.stream_url(), on_message, token=self.token, **kw)
+
+
+def _decode(raw: str | bytes) -> list[dict]:
+    if isinstance(raw, bytes | bytearray | memoryview):
+        raw = bytes(raw)
+        try:
+            import msgpack  # optional: the server may send binary frames
+
+            obj = msgpack.unpackb(raw, raw=False)
+        except Exception:
+            obj = json.loads(raw.decode("utf-8"))
+    else:
+        obj = json.loads(raw)
+    if isinstance(obj, list):  # a batch of messages
+        return [m for m in obj if isinstance(m, dict)]
+    return [obj] if isinstance(obj, dict) else []
+
+
+class StreamClient:
+    """Follow the ``/stream`` WebSocket on a daemon thread; reconnect with back-off.
+
+    ``on_message(msg)`` runs on the stream thread for each decoded message (keep it
+    short: store and return). ``on_status(connected: bool, info: str)`` reports
+    (re)connections. ``stop()`` ends the thread.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        on_message: Callable[[dict], None],
+        *,
+        token: str | None = None,
+        origin: str | None = None,
+        on_status: Callable[[bool, str], None] | None = None,
+        token_in_query: bool = False,
+        max_backoff_s: float = 2.0,
+    ) -> None:
+        if token and token_in_query:
+            sep = "&" if "?" in url else "?"
+            url = f"{url}{sep}{urlencode({'token': token})}"
+        self.url = url
+        self._token = token
+        self._origin = origin
+        self._on_message = on_message
+        self._on_status = on_status
+        self._max_backoff = max_backoff_s
+        self._stop = threading.Event()
+        self._ws = None
+        self.connected = threading.Event()
+        self.messages = 0
+        self.reconnects = 0
+        self.last_error: str | None = None
+        self._thread = threading.Thread(target=self._loop, name="afmtune-stream", daemon=True)
+
+    def start(self) -> StreamClient:
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        ws = self._ws
+        if ws is not None:
+            try:
+                ws.close()
+            except Exception:
+                pass
+        self._thread.join(timeout)
+
+    def _status(self, ok: bool, info: str) -> None:
+        if ok:
+            self.connected.set()
+        else:
+            self.connected.clear()
+        if self._on_status is not None:
+            try:
+                self._on_status(ok, info)
+            except Exception:
+                log.exception("stream on_status failed")
+
+    def _loop(self) -> None:
+        from websockets.sync.client import connect
+
+        backoff = 0.1
+        headers = {"Authorization": f"Bearer {self._token}"} if self._token else None
+        while not self._stop.is_set():
+            try:
+                with connect(
+                    self.url,
+                    additional_headers=headers,
+                    origin=self._origin,
+                    open_timeout=5.0,
+                    max_size=64 * 1024 * 1024,
+                    compression=None,
+                ) as ws:
+                    self._ws = ws
+                    backoff = 0.1
+                    self._status(True, "connected")
+                    while not self._stop.is_set():
+                        try:
+                            raw = ws.recv(timeout=1.0)
+                        except TimeoutError:
+                            continue
+                        for msg in _decode(raw):
+                            self.messages += 1
+                            try:
+                                self._on_message(msg)
+                            except Exception:
+                                log.exception("stream message handler failed")
+            except Exception as exc:
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                if not self._stop.is_set():
+                    log.debug("stream: %s", self.last_error)
+            finally:
+                self._ws = None
+            if self._stop.is_set():
+                break
+            self.reconnects += 1
+            self._status(False, self.last_error or "disconnected")
+            self._stop.wait(backoff)
+            backoff = min(self._max_backoff, backoff * 2)

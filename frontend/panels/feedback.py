@@ -1,0 +1,434 @@
+"""Feedback: K_C (log scale), the PID of Eq. 6 and the notch of Eq. 5; the margins, the stable
+K_C range, DC gain and bandwidth; the unstable warning; the Fig. 4 Bode plots."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+
+from frontend import fmt
+from frontend.client import ApiError
+from frontend.coalesce import Coalescer
+from frontend.panels.base import Panel, client_id, user_event
+from frontend.plots import apply_spec, fig4_specs
+
+KC_LOG_MIN, KC_LOG_MAX = -4.0, 1.0
+PAPER_KC_NO_NOTCH = 0.00685
+
+#: (path, label, hint, min, max, step) of the PID and notch number inputs
+PID_FIELDS = (
+    (
+        "kp",
+        "K_P (V/V)",
+        "Proportional gain K_P of Eq. 6 (dimensionless, V/V). Paper: 20.",
+        0.0,
+        1e4,
+        0.01,
+    ),
+    ("ki", "K_I (1/s)", "Integral gain K_I of Eq. 6, in 1/s. Paper: 1000.", 0.0, 1e7, 1.0),
+    (
+        "kd",
+        "K_D (s)",
+        "Derivative gain K_D of Eq. 6, in seconds. Paper: 6.56·10⁻³ s.",
+        0.0,
+        10.0,
+        1e-5,
+    ),
+    (
+        "pi_hz",
+        "p_i (Hz)",
+        "Integral filter pole p_i of Eq. 6, in Hz (K_I/(s + 2πp_i)). Paper: 0.1 Hz.",
+        0.0,
+        1e4,
+        0.01,
+    ),
+    (
+        "sigma_hz",
+        "σ (Hz)",
+        "Derivative filter pole σ of Eq. 6, in Hz ((2πσ)²/(s + 2πσ)²). Paper: 5000 Hz.",
+        1.0,
+        1e5,
+        1.0,
+    ),
+)
+NOTCH_FIELDS = (
+    (
+        "gain",
+        "k_D gain (V/V)",
+        "Notch gain k_D of Eq. 5 (dimensionless). Paper: 2.22.",
+        1e-3,
+        1e3,
+        0.01,
+    ),
+    (
+        "zero_freq_hz",
+        "Zero freq (Hz)",
+        "Notch zeros z₁,₂ = −d ± j·f: this is f, in Hz, placed near the 486 Hz resonance. Paper: 475 Hz.",
+        1.0,
+        1e5,
+        1.0,
+    ),
+    (
+        "zero_damping_hz",
+        "Zero damp. (Hz)",
+        "Notch zeros z₁,₂ = −d ± j·f: this is d, in Hz (smaller = sharper notch). Paper: 5 Hz.",
+        0.0,
+        1e4,
+        0.1,
+    ),
+    ("pole1_hz", "Pole p₁ (Hz)", "First notch pole, at −p₁ (Hz). Paper: 100 Hz.", 1.0, 1e5, 1.0),
+    ("pole2_hz", "Pole p₂ (Hz)", "Second notch pole, at −p₂ (Hz). Paper: 5000 Hz.", 1.0, 1e5, 1.0),
+)
+
+PAPER = {
+    "kc": 1.0,
+    "notch_enabled": True,
+    "pid": {"kp": 20.0, "ki": 1000.0, "kd": 6.56e-3, "pi_hz": 0.1, "sigma_hz": 5000.0},
+    "notch": {
+        "gain": 2.22,
+        "zero_freq_hz": 475.0,
+        "zero_damping_hz": 5.0,
+        "pole1_hz": 100.0,
+        "pole2_hz": 5000.0,
+    },
+}
+
+
+def kc_to_slider(kc: float) -> float:
+    if not (isinstance(kc, int | float) and kc > 0):
+        return KC_LOG_MIN
+    return round(min(KC_LOG_MAX, max(KC_LOG_MIN, math.log10(kc))), 2)
+
+
+def readout_html(
+    ev_analysis: dict | None,
+    controller: dict | None,
+    status: str,
+    seq: int,
+    server_ms: float | None = None,
+) -> str:
+    """The readout block: gain margin, phase margin, stable K_C range, DC gain, bandwidth.
+
+    ``data-*`` attributes (K_C, gain margin, sequence number and the dashboard-side round
+    trip in ms) let tests and the latency benchmark see an update arrive.
+    """
+    a = ev_analysis or {}
+    kc = (controller or {}).get("kc")
+    gm = a.get("gain_margin_db")
+    headroom = (
+        f" (K_C may rise ×{10 ** (gm / 20):.3g})" if isinstance(gm, int | float) and gm > 0 else ""
+    )
+    at = a.get("gain_margin_freq_hz")
+    pm_at = a.get("phase_margin_freq_hz")
+    rows = [
+        ("Gain margin", fmt.db(gm) + headroom + (f" at {fmt.hz(at)}" if at else "")),
+        (
+            "Phase margin",
+            (fmt.num(a.get("phase_margin_deg"), ".1f") + " °")
+            + (f" at {fmt.hz(pm_at)}" if pm_at else ""),
+        ),
+        ("Stable K_C range", fmt.kc_range_text(a.get("kc_range"))),
+        ("Closed-loop DC gain", fmt.num(a.get("closed_loop_dc_gain"), ".4g")),
+        ("Bandwidth (−3 dB)", fmt.hz(a.get("bandwidth_hz"))),
+        ("Loop", status),
+    ]
+    body = "".join(
+        f"<tr><td style='padding:1px 8px 1px 0;color:#555;white-space:nowrap'>{fmt.esc(k)}</td>"
+        f"<td style='padding:1px 0;font-weight:600'>{fmt.esc(v)}</td></tr>"
+        for k, v in rows
+    )
+    return (
+        f"<div id='afm-readout' data-seq='{seq}' data-kc='{fmt.num(kc, '.6g')}' "
+        f"data-rt='{fmt.num(server_ms, '.1f')}' "
+        f"data-gm='{fmt.num(gm, '.6g')}' style='font-size:0.85em;padding:2px 4px'>"
+        f"<table style='border-collapse:collapse'>{body}</table></div>"
+    )
+
+
+def warning_html(title: str, message: str, extra: str = "", severity: str = "error") -> str:
+    bg, border = ("#b00020", "#5c0010") if severity == "error" else ("#f59f00", "#8a5a00")
+    return (
+        f"<div id='afm-warning' data-severity='{severity}' style='background:{bg};color:#fff;"
+        f"padding:10px 12px;border:3px solid {border};border-radius:6px;margin:4px 0'>"
+        f"<div style='font-size:1.05em;font-weight:800;letter-spacing:0.02em'>⚠ {fmt.esc(title)}</div>"
+        f"<div style='font-size:0.85em;margin-top:4px'>{fmt.esc(message)}</div>"
+        + (
+            f"<div style='font-size:0.8em;margin-top:4px;opacity:0.9'>{fmt.esc(extra)}</div>"
+            if extra
+            else ""
+        )
+        + "</div>"
+    )
+
+
+class FeedbackPanel(Panel):
+    title = "Feedback"
+
+    def __init__(self, app) -> None:
+        super().__init__(app)
+        self.fields: dict[tuple[str, ...], object] = {}
+        self._cmp_key: str | None = None
+        self._comparison: dict | None = None
+        self._last_analysis: dict | None = None
+        self._last_controller: dict | None = None
+        self._warned_msg: str | None = None
+        self._cmp = Coalescer(self._fetch_comparison, executor=app.pool, name="fig4-comparison")
+
+    # --- the always-visible summary (above the tabs) ------------------------------------
+
+    def build_summary(self) -> None:
+        gui = self.gui
+        self.kc_slider = gui.add_slider(
+            "K_C (log₁₀)",
+            min=KC_LOG_MIN,
+            max=KC_LOG_MAX,
+            step=0.01,
+            initial_value=0.0,
+            marks=((-4, "10⁻⁴"), (-3, "10⁻³"), (-2, "0.01"), (-1, "0.1"), (0, "1"), (1, "10")),
+            hint="Loop gain K_C of Eq. 6 (V/V) on a log scale: the slider value is log₁₀ K_C. "
+            "Paper: K_C = 1 with the notch (stable up to 2.70), 0.00685 without (up to 0.0069). "
+            "Drags are coalesced: the latest value reaches the scanner at the next line.",
+        )
+        self.kc_number = gui.add_number(
+            "K_C (V/V)",
+            1.0,
+            min=1e-6,
+            max=1e3,
+            step=1e-5,
+            hint="Loop gain K_C of Eq. 6 (dimensionless), exact value; same as the slider above.",
+        )
+        self.banner = gui.add_html("", visible=False)
+        self.readout = gui.add_html(readout_html(None, None, "waiting for the API…", 0))
+
+        @self.kc_slider.on_update
+        def _(event) -> None:
+            if not user_event(event):
+                return
+            kc = float(10**self.kc_slider.value)
+            kc = float(f"{kc:.4g}")
+            self.kc_number.value = kc
+            self.app.controller.propose({"kc": kc}, client_id(event))
+
+        @self.kc_number.on_update
+        def _(event) -> None:
+            if not user_event(event):
+                return
+            kc = float(self.kc_number.value)
+            if not kc > 0:
+                return
+            self.kc_slider.value = kc_to_slider(kc)
+            self.app.controller.propose({"kc": kc}, client_id(event))
+
+    # --- the tab ------------------------------------------------------------------------
+
+    def build(self) -> None:
+        gui = self.gui
+        gui.add_markdown(
+            "Feedback path of Fig. 3: **K_C·C₀(s)·D(s)** — PID C₀ (Eq. 6) with the notch D "
+            "(Eq. 5) that flattens the 486 Hz resonance so K_C can be high. The margins come "
+            "from the closed-loop poles (server analysis)."
+        )
+        with gui.add_folder("PID C₀(s), Eq. 6"):
+            for key, label, hint, lo, hi, step in PID_FIELDS:
+                self._number(("pid", key), label, hint, lo, hi, step, PAPER["pid"][key])
+        with gui.add_folder("Notch D(s), Eq. 5"):
+            cb = gui.add_checkbox(
+                "Notch on",
+                True,
+                hint="Cascade the notch filter D(s) with the PID (on/off). Paper: on; "
+                "without it K_C must stay below 0.0069.",
+            )
+            self.fields[("notch_enabled",)] = cb
+
+            @cb.on_update
+            def _(event) -> None:
+                if user_event(event):
+                    self.app.controller.propose({"notch_enabled": bool(cb.value)}, client_id(event))
+
+            for key, label, hint, lo, hi, step in NOTCH_FIELDS:
+                self._number(("notch", key), label, hint, lo, hi, step, PAPER["notch"][key])
+        with gui.add_folder("Fig. 4 comparison"):
+            self.cmp_kc = gui.add_number(
+                "Compare K_C",
+                PAPER_KC_NO_NOTCH,
+                min=1e-6,
+                max=1e3,
+                step=1e-5,
+                hint="K_C (V/V) of the dashed comparison curve: the same PID with the notch "
+                "toggled. Paper Fig. 4: 0.00685 without the notch.",
+            )
+            self.cmp_kc.on_update(lambda e: self._refresh_comparison(force=True))
+            reset = gui.add_button(
+                "Paper values (Eqs. 5–6)",
+                hint="Set K_C = 1, the paper's PID and notch (does not change mode or feedforward).",
+            )
+
+            @reset.on_click
+            def _(event) -> None:
+                self.app.controller.propose(copy.deepcopy(PAPER), client_id(event))
+
+        self.plots = {}
+        with gui.add_folder("Fig. 4 — open and closed loop"):
+            empty = fig4_specs({})
+            for key in (
+                "open_loop_mag_db",
+                "open_loop_phase_deg",
+                "closed_loop_mag_db",
+                "closed_loop_phase_deg",
+            ):
+                self.plots[key] = gui.add_uplot(**empty[key].kwargs(), aspect=1.9)
+
+    def _number(self, path, label, hint, lo, hi, step, initial) -> None:
+        h = self.gui.add_number(label, initial, min=lo, max=hi, step=step, hint=hint)
+        self.fields[path] = h
+
+        def cb(event, path=path, h=h) -> None:
+            if not user_event(event):
+                return
+            v = float(h.value)
+            patch: dict = {}
+            node = patch
+            for p in path[:-1]:
+                node = node.setdefault(p, {})
+            node[path[-1]] = v
+            self.app.controller.propose(patch, client_id(event))
+
+        h.on_update(cb)
+
+    # --- updates ------------------------------------------------------------------------
+
+    def on_controller(self, ev) -> None:
+        ctrl = ev.controller or {}
+        self._last_controller = ctrl
+        if ev.analysis is not None:
+            self._last_analysis = ev.analysis
+        # the controls follow the controller shown (remote changes; after a local edit
+        # they already hold these values, so nothing is sent back)
+        if ev.source != "local":
+            self._set_controls(ctrl)
+        status, banner = self._status(ev)
+        with self.server.atomic():
+            if banner is None:
+                self.banner.visible = False
+            else:
+                self.banner.content = banner
+                self.banner.visible = True
+            rt = (time.monotonic() - ev.t_submit) * 1e3 if ev.t_submit else None
+            self.readout.content = readout_html(self._last_analysis, ctrl, status, ev.seq, rt)
+            self._draw_bode()
+        self.server.flush()  # send now rather than at the next 1/60 s message window
+        self._refresh_comparison()
+
+    def _set_controls(self, ctrl: dict) -> None:
+        kc = ctrl.get("kc")
+        if isinstance(kc, int | float):
+            self.kc_number.value = float(kc)
+            self.kc_slider.value = kc_to_slider(float(kc))
+        for path, h in self.fields.items():
+            node = ctrl
+            for p in path:
+                node = node.get(p) if isinstance(node, dict) else None
+            if node is None:
+                continue
+            try:
+                h.value = bool(node) if path == ("notch_enabled",) else float(node)
+            except Exception:  # value outside the input's bounds: leave it
+                pass
+
+    def _status(self, ev) -> tuple[str, str | None]:
+        a = ev.analysis or self._last_analysis or {}
+        ctrl = ev.controller or {}
+        mode = ctrl.get("mode")
+        if ev.error:
+            return "unknown (API error)", warning_html(
+                "API ERROR — NOT APPLIED", ev.error, "The scanner keeps its last controller."
+            )
+        if ev.refusal is not None:
+            r: ApiError = ev.refusal
+            active = ev.active or {}
+            keep = (
+                f"The scanner keeps the active controller (K_C = {fmt.num(active.get('kc'), '.4g')})."
+                if active
+                else "The scanner keeps its active controller."
+            )
+            unstable = a.get("stable") is False or any(
+                isinstance(x, dict) and x.get("code") == "unstable"
+                for x in (r.body.get("reasons") or [] if isinstance(r.body, dict) else [])
+            )
+            title = "UNSTABLE — NOT APPLIED" if unstable else "REFUSED — NOT APPLIED"
+            msg = f"Server said ({r.status}): {r.message}"
+            self._notify_refusal(title, msg, ev.client_id)
+            return ("UNSTABLE — refused by the server" if unstable else "refused by the server"), (
+                warning_html(title, msg, keep)
+            )
+        self._warned_msg = None
+        if a.get("stable") is False:
+            if mode == "dc":
+                return "unstable if closed (DC-gain mode: feedback off)", warning_html(
+                    "LOOP WOULD BE UNSTABLE",
+                    f"At K_C = {fmt.num(ctrl.get('kc'), '.4g')} the closed loop is unstable "
+                    f"(stable range {fmt.kc_range_text(a.get('kc_range'))}).",
+                    "Harmless in DC-gain mode, where the feedback loop is open; switching to "
+                    "feedback will be refused.",
+                    severity="warn",
+                )
+            return "UNSTABLE", warning_html(
+                "UNSTABLE", "The closed loop has right-half-plane poles."
+            )
+        return "stable, applied" if ev.source != "initial" else "stable (active)", None
+
+    def _notify_refusal(self, title: str, msg: str, cid: int | None) -> None:
+        if msg == self._warned_msg:
+            return  # one toast per distinct refusal, not one per drag step
+        self._warned_msg = msg
+        self.app.notify(title, msg, color="red", client_id=cid, seconds=8.0)
+
+    def _draw_bode(self) -> None:
+        if self._last_analysis is None:
+            return
+        ctrl = self._last_controller or {}
+        on = bool(ctrl.get("notch_enabled", True))
+        # static labels: a changing label would make every browser rebuild its chart
+        label = f"{'with' if on else 'without'} notch, K_C as set (solid)"
+        cmp_label = f"{'without' if on else 'with'} notch, K_C = {fmt.num(self.cmp_kc.value, '.4g')} (dashed)"
+        specs = fig4_specs(
+            self._last_analysis, self._comparison, label=label, comparison_label=cmp_label
+        )
+        for key, h in self.plots.items():
+            apply_spec(h, specs[key])
+
+    # --- Fig. 4 comparison curve ----------------------------------------------------------
+
+    def _comparison_request(self) -> dict | None:
+        ctrl = self._last_controller
+        if not ctrl:
+            return None
+        c = copy.deepcopy(ctrl)
+        c["notch_enabled"] = not bool(ctrl.get("notch_enabled", True))
+        c["kc"] = float(self.cmp_kc.value)
+        c["mode"] = "fb"
+        return c
+
+    def _refresh_comparison(self, force: bool = False) -> None:
+        req = self._comparison_request()
+        if req is None:
+            return
+        key = json.dumps(
+            {k: req.get(k) for k in ("kc", "notch_enabled", "pid", "notch")}, sort_keys=True
+        )
+        if key == self._cmp_key and not force:
+            return
+        self._cmp_key = key
+        self._cmp.submit(req)
+
+    def _fetch_comparison(self, req: dict) -> None:
+        t0 = time.monotonic()
+        try:
+            self._comparison = self.api.analyze(req)
+        except ApiError as exc:
+            self._comparison = exc.analysis
+        if self._comparison is not None:
+            self._draw_bode()
+        self.app.log_timing("comparison", time.monotonic() - t0)

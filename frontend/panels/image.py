@@ -1,0 +1,335 @@
+"""Image: the live frame building line by line (2-D, colour-mapped, µm scale bar), the 3-D
+height surface in the scene, and a side-by-side comparison of two stored runs."""
+
+from __future__ import annotations
+
+import io
+import time
+
+import numpy as np
+
+from frontend import fmt
+from frontend.client import ApiError
+from frontend.colormap import COLORMAPS, normalize_deflection
+from frontend.panels.base import Panel, client_id
+from frontend.render import render_frame, side_by_side
+from frontend.surface import height_mesh
+
+IMAGE_HZ = 8.0  # live image refresh cap
+SURFACE_PERIOD_S = 1.5  # 3-D surface refresh period while scanning
+SCENE_SIDE = 2.0  # the surface spans this many scene units
+SURFACE_SIDE = 64  # vertices per side of the 3-D surface (block-averaged)
+
+
+def run_label(run: dict) -> str:
+    c = run.get("controller") or {}
+    s = run.get("scan") or {}
+    m = run.get("metrics") or {}
+    return (
+        f"#{run.get('id')} · {c.get('mode', '?')} · {fmt.num(s.get('scan_rate_hz'), 'g')} Hz · "
+        f"{fmt.num(s.get('scan_size_um'), 'g')} µm · e_max {fmt.pct(m.get('e_max_pct'))}"
+    )
+
+
+def image_similarity(a: np.ndarray, b: np.ndarray) -> dict:
+    """RMS difference and correlation of two normalised images (same shape), and the mean
+    x-shift of b against a from row cross-correlation (pixels)."""
+    if a.shape != b.shape:
+        return {}
+    good = np.isfinite(a) & np.isfinite(b)
+    if good.sum() < 4:
+        return {}
+    da, db = a[good], b[good]
+    rms = float(np.sqrt(np.mean((db - da) ** 2)))
+    corr = float(np.corrcoef(da, db)[0, 1]) if da.std() > 0 and db.std() > 0 else float("nan")
+    aa = np.nan_to_num(a - np.nanmean(a, axis=1, keepdims=True))
+    bb = np.nan_to_num(b - np.nanmean(b, axis=1, keepdims=True))
+    xc = np.fft.irfft(np.fft.rfft(bb, axis=1) * np.conj(np.fft.rfft(aa, axis=1)), axis=1).sum(0)
+    k = int(np.argmax(xc))
+    n = a.shape[1]
+    shift = k if k <= n // 2 else k - n
+    return {"rms_diff": rms, "corr": corr, "shift_px": shift}
+
+
+class ImagePanel(Panel):
+    title = "Image"
+
+    def __init__(self, app) -> None:
+        super().__init__(app)
+        self._drawn_version = -1
+        self._last_image = 0.0
+        self._last_surface = 0.0
+        self._surface_version = -1
+        self._runs: list[dict] = []
+        self._surface = None
+
+    def build(self) -> None:
+        gui = self.gui
+        gui.add_markdown(
+            "Normalised deflection V̂_z = (V_z − V̄_z)/max|V_z| (Eq. 13) against the desired "
+            "x, y position. Distortion shows as fibrils twisted and stretched along x (Fig. 5)."
+        )
+        blank = render_frame(np.full((8, 8), np.nan), 2.4, title="waiting for scan lines")
+        self.live_img = gui.add_image(blank, label="Live image", format="png")
+        self.caption = gui.add_markdown("No frame yet: start a scan on the *Scan* tab.")
+        self.cmap = gui.add_dropdown(
+            "Colour map",
+            COLORMAPS,
+            initial_value="afmhot",
+            hint="Colour map of the z-scale (normalised deflection V̂_z, dimensionless).",
+        )
+        self.show3d = gui.add_checkbox(
+            "3D surface",
+            True,
+            hint="Show the topography as a colour-mapped height surface in the 3-D view "
+            "(height exaggerated; x, y in µm).",
+        )
+        self.relief = gui.add_slider(
+            "Relief (× size)",
+            min=0.02,
+            max=0.5,
+            step=0.01,
+            initial_value=0.12,
+            hint="Height of the 3-D surface as a fraction of the scan size (dimensionless); "
+            "the deflection has no µm scale of its own.",
+        )
+        self.cmap.on_update(lambda e: self._force_redraw())
+        self.relief.on_update(lambda e: self._force_redraw())
+        self.show3d.on_update(lambda e: self._toggle_surface())
+
+        with gui.add_folder("Compare two runs"):
+            self.run_a = gui.add_dropdown(
+                "Run A", ("—",), hint="First stored run (e.g. DC-gain at some scan rate)."
+            )
+            self.run_b = gui.add_dropdown(
+                "Run B", ("—",), hint="Second stored run (e.g. inversion at the same scan rate)."
+            )
+            refresh = gui.add_button(
+                "Refresh runs", hint="Reload the list of stored runs (GET /runs)."
+            )
+            compare = gui.add_button(
+                "Compare",
+                hint="Show both images on one z-scale (Eq. 13) with their distortion figures.",
+            )
+            self.cmp_img = gui.add_image(
+                np.full((8, 16, 3), 255, np.uint8), label="Comparison", format="png", visible=False
+            )
+            self.cmp_table = gui.add_html("")
+
+        refresh.on_click(lambda e: self.app.pool.submit(self.refresh_runs))
+        compare.on_click(lambda e: self.app.pool.submit(self._compare, client_id(e)))
+
+        scene = self.server.scene
+        scene.set_up_direction("+z")
+        # plain lights, no environment map and no shadows: each frame costs a software
+        # renderer (headless Chromium, remote desktops) ~3x less, the colours stay true
+        scene.configure_environment_map(None)
+        scene.configure_default_lights(True, cast_shadow=False)
+        scene.add_grid(
+            "/afm/grid",
+            width=SCENE_SIDE * 1.6,
+            height=SCENE_SIDE * 1.6,
+            cell_size=SCENE_SIDE / 8,
+            position=(0.0, 0.0, -0.01),
+        )
+        self._label = scene.add_label(
+            "/afm/size", "scan 2.4 µm × 2.4 µm", position=(0.0, -SCENE_SIDE * 0.62, 0.0)
+        )
+
+    def on_client_connect(self, client) -> None:
+        try:
+            client.camera.position = (0.0, -2.3, 2.6)
+            client.camera.look_at = (0.0, 0.0, 0.0)
+            client.camera.up_direction = (0.0, 0.0, 1.0)
+        except Exception:
+            pass
+
+    # --- live image ---------------------------------------------------------------------
+
+    def _force_redraw(self) -> None:
+        self._drawn_version = -1
+        self._surface_version = -1
+        self._last_surface = 0.0
+
+    def _toggle_surface(self) -> None:
+        if self._surface is not None:
+            self._surface.visible = bool(self.show3d.value)
+        self._force_redraw()
+
+    def tick(self, now: float) -> None:
+        live = self.app.live
+        if live.version != self._drawn_version and now - self._last_image >= 1.0 / IMAGE_HZ:
+            self._draw_live(now)
+        if (
+            self.show3d.value
+            and live.version != self._surface_version
+            and now - self._last_surface >= SURFACE_PERIOD_S
+        ):
+            self._draw_surface(now)
+
+    def _draw_live(self, now: float) -> None:
+        snap = self.app.live.snapshot()
+        if snap["frame_id"] is None:
+            return
+        self._drawn_version = snap["version"]
+        self._last_image = now
+        z = normalize_deflection(snap["image"])
+        line = snap["last_line"] or {}
+        title = (
+            f"frame {snap['frame_id']} · line {snap['lines_done']}/{snap['pixels']} · "
+            f"{line.get('mode', '?')} · {fmt.num(line.get('scan_rate_hz'), 'g')} Hz"
+        )
+        rgb = render_frame(
+            z,
+            snap["size_um"],
+            colormap=self.cmap.value,
+            title=title,
+            current_row=snap["lines_done"] - 1 if snap["lines_done"] < snap["pixels"] else None,
+        )
+        self.live_img.image = rgb
+        self.caption.content = (
+            f"Frame **{snap['frame_id']}**: {snap['lines_done']} of {snap['pixels']} lines, "
+            f"{fmt.num(snap['size_um'], 'g')} µm × {fmt.num(snap['size_um'], 'g')} µm."
+        )
+        self.app.log_timing("image-draw", time.monotonic() - now)
+
+    def _draw_surface(self, now: float) -> None:
+        snap = self.app.live.snapshot()
+        if snap["frame_id"] is None or snap["lines_done"] < 4:
+            return
+        self._surface_version = snap["version"]
+        self._last_surface = now
+        z = normalize_deflection(snap["image"])
+        size = float(snap["size_um"])
+        try:
+            mesh = height_mesh(
+                z,
+                size,
+                relief_fraction=float(self.relief.value),
+                colormap=self.cmap.value,
+                lo=-1.0,
+                hi=1.0,
+                max_side=SURFACE_SIDE,
+            )
+        except ValueError:  # fewer than two scanned rows after block-averaging
+            return
+        self._surface = self.server.scene.add_mesh_trimesh(
+            "/afm/surface",
+            mesh,
+            scale=SCENE_SIDE / size,
+            visible=bool(self.show3d.value),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+        self._label.text = f"scan {size:g} µm × {size:g} µm · frame {snap['frame_id']}"
+        self.app.log_timing("surface-draw", time.monotonic() - now)
+
+    # --- runs and comparison -------------------------------------------------------------
+
+    def on_event(self, kind: str, payload) -> None:
+        if kind == "runs" and isinstance(payload, list):
+            self._set_runs(payload)
+        elif kind == "frame":
+            self.app.pool.submit(self.refresh_runs)
+
+    def refresh_runs(self) -> None:
+        try:
+            runs = self.api.list_runs(limit=50)
+        except Exception:
+            return
+        self._set_runs(runs)
+
+    def _set_runs(self, runs: list[dict]) -> None:
+        self._runs = runs
+        labels = tuple(run_label(r) for r in runs) or ("—",)
+        for dd, default_idx in ((self.run_a, 1), (self.run_b, 0)):
+            cur = dd.value
+            dd.options = labels
+            if cur in labels:
+                dd.value = cur
+            else:
+                dd.value = labels[min(default_idx, len(labels) - 1)]
+
+    def _run_for(self, label: str) -> dict | None:
+        for r in self._runs:
+            if run_label(r) == label:
+                return r
+        return None
+
+    def _compare(self, cid) -> None:
+        ra, rb = self._run_for(self.run_a.value), self._run_for(self.run_b.value)
+        if ra is None or rb is None:
+            self.app.notify(
+                "Nothing to compare",
+                "Finish at least one frame first.",
+                color="yellow",
+                client_id=cid,
+            )
+            return
+        try:
+            ia = np.load(io.BytesIO(self.api.get_image("npy", run_id=ra["id"])))
+            ib = np.load(io.BytesIO(self.api.get_image("npy", run_id=rb["id"])))
+        except (ApiError, ValueError, OSError) as exc:
+            self.app.notify("Cannot load the runs", str(exc), color="red", client_id=cid)
+            return
+        both = np.concatenate([ia[np.isfinite(ia)].ravel(), ib[np.isfinite(ib)].ravel()])
+        mean = float(both.mean()) if both.size else 0.0
+        peak = float(np.max(np.abs(both))) if both.size else 1.0
+        za = normalize_deflection(ia, mean, peak)  # one z-scale for both (Eq. 13)
+        zb = normalize_deflection(ib, mean, peak)
+        size_a = float((ra.get("scan") or {}).get("scan_size_um", 1.0))
+        size_b = float((rb.get("scan") or {}).get("scan_size_um", 1.0))
+        img = side_by_side(
+            [
+                render_frame(
+                    za, size_a, colormap=self.cmap.value, title=f"A: run #{ra['id']}", target=220
+                ),
+                render_frame(
+                    zb, size_b, colormap=self.cmap.value, title=f"B: run #{rb['id']}", target=220
+                ),
+            ]
+        )
+        sim = image_similarity(za, zb)
+        rows = []
+        for key, label, f in (
+            ("mode", "Mode", str),
+            ("scan_rate_hz", "Scan rate", lambda v: f"{v:g} Hz"),
+            ("e_max_pct", "e_max (Eq. 14)", fmt.pct),
+            ("e_rms_pct", "e_rms (Eq. 15)", fmt.pct),
+            ("e_s_db", "E_x[ω_s] (Eq. 16)", fmt.db),
+            ("e_n_db", "E_x[ω_n] (Eq. 16)", fmt.db),
+        ):
+            vals = []
+            for r in (ra, rb):
+                src = {
+                    **(r.get("controller") or {}),
+                    **(r.get("scan") or {}),
+                    **(r.get("metrics") or {}),
+                }
+                v = src.get(key)
+                try:
+                    vals.append(f(v) if v is not None else "—")
+                except (TypeError, ValueError):
+                    vals.append(str(v))
+            rows.append((label, *vals))
+        if sim:
+            px_um = size_b / max(1, zb.shape[1])
+            rows.append(("RMS(V̂_B − V̂_A)", "", f"{sim['rms_diff']:.3f}"))
+            rows.append(("Correlation with A", "", f"{sim['corr']:.3f}"))
+            rows.append(
+                (
+                    "Mean x-shift vs A",
+                    "",
+                    f"{sim['shift_px']} px = {sim['shift_px'] * px_um:.3g} µm",
+                )
+            )
+        with self.server.atomic():
+            self.cmp_img.image = img
+            self.cmp_img.visible = True
+            self.cmp_table.content = (
+                "<div id='afm-compare'>"
+                + fmt.html_table(
+                    ["Distortion figures", f"A (#{ra['id']})", f"B (#{rb['id']})"], rows
+                )
+                + "</div>"
+            )

@@ -1,0 +1,277 @@
+"""Model: Bode of the measured response against the model, E_mag/E_pha (Fig. 2); upload an
+FRF CSV and fit it, identify from the live scanner, make a model active."""
+
+from __future__ import annotations
+
+from frontend import fmt
+from frontend.client import ApiError
+from frontend.panels.base import Panel, client_id
+from frontend.plots import apply_spec, fig2_from_fit, fig2_from_model, fig2_specs
+
+
+def _roots_text(roots) -> str:
+    out = []
+    for r in roots or []:
+        if isinstance(r, list | tuple) and len(r) == 2:
+            re_, im = r
+            out.append(f"{re_:.4g}{'+' if im >= 0 else '−'}{abs(im):.4g}j" if im else f"{re_:.4g}")
+        else:
+            out.append(str(r))
+    return ", ".join(out) or "—"
+
+
+def model_summary_html(model: dict) -> str:
+    p = (model or {}).get("profile") or {}
+    g = p.get("g_sensor") or {}
+    rows = [
+        ("Active model", f"{p.get('name', '—')} (source: {model.get('source', '—')})"),
+        ("Poles (Hz)", _roots_text(g.get("poles_hz"))),
+        ("Zeros (Hz)", _roots_text(g.get("zeros_hz"))),
+        ("Gain k_x̂ (Eq. 1)", fmt.num(g.get("gain"), ".5g")),
+        ("DC gain (V/V)", fmt.num(model.get("dc_gain"), ".4g")),
+        ("Resonance", fmt.hz(model.get("resonance_hz"))),
+        ("Sensor (µm/V, Eq. 4)", fmt.num(p.get("sensor_um_per_v"), ".4g")),
+    ]
+    fit = model.get("fit") or {}
+    if fit.get("e_mag_max") is not None:
+        rows.append(
+            (
+                "E_mag (Eq. 2) median / max",
+                f"{fmt.num(fit.get('e_mag_median'), '.3g')} / "
+                f"{fmt.num(fit.get('e_mag_max'), '.3g')}",
+            )
+        )
+        band = fit.get("band_hz") or [None, None]
+        rows.append(("Fit band", f"{fmt.hz(band[0])} … {fmt.hz(band[1])}"))
+    return "<div id='afm-model'>" + fmt.html_table(["", ""], rows) + "</div>"
+
+
+class ModelPanel(Panel):
+    title = "Model"
+
+    def __init__(self, app) -> None:
+        super().__init__(app)
+        self._upload: tuple[str, bytes] | None = None
+        self._last_fit: dict | None = None
+
+    def build(self) -> None:
+        gui = self.gui
+        gui.add_markdown(
+            "Scanner model G_x̂ (drive V → sensor V, Eq. 1) against the measured frequency "
+            "response, and the relative errors E_mag (Eq. 2) and E_pha (Eq. 3) of Fig. 2."
+        )
+        self.summary = gui.add_html(model_summary_html({}))
+        empty = fig2_specs({})
+        self.mag = gui.add_uplot(**empty["mag"].kwargs(), aspect=1.9)
+        self.phase = gui.add_uplot(**empty["phase"].kwargs(), aspect=1.9)
+        self.e_mag = gui.add_uplot(**empty["mag"].kwargs(), aspect=2.2, visible=False)
+        self.e_pha = gui.add_uplot(**empty["phase"].kwargs(), aspect=2.2, visible=False)
+        self.status = gui.add_markdown("")
+
+        with gui.add_folder("Fit a measured FRF (CSV)"):
+            self.upload = gui.add_upload_button(
+                "Upload FRF CSV",
+                icon=None,
+                mime_type=".csv,text/csv,text/plain",
+                hint="A measured frequency response: columns freq_hz and the response "
+                "(re/im or mag/phase), as afmtune fit reads it.",
+            )
+            self.n_poles = gui.add_number(
+                "Poles (count)",
+                6,
+                min=1,
+                max=20,
+                step=1,
+                hint="Model order: number of poles of G_x̂ (Eq. 1). Paper: 6.",
+            )
+            self.n_zeros = gui.add_number(
+                "Zeros (count)",
+                2,
+                min=0,
+                max=20,
+                step=1,
+                hint="Number of zeros of G_x̂ (Eq. 1). Paper: 2.",
+            )
+            self.fmin = gui.add_number(
+                "Fit f_min (Hz)",
+                10.0,
+                min=0.01,
+                max=1e5,
+                step=0.01,
+                hint="Lowest frequency used in the fit (Hz).",
+            )
+            self.fmax = gui.add_number(
+                "Fit f_max (Hz)",
+                3000.0,
+                min=1.0,
+                max=1e5,
+                step=1.0,
+                hint="Highest frequency used in the fit (Hz).",
+            )
+            self.activate = gui.add_checkbox(
+                "Make active",
+                False,
+                hint="Make the fitted model the active one (the server refuses it with 409 if "
+                "the active controller would be unsafe on it).",
+            )
+            self.fit_btn = gui.add_button("Fit", hint="Fit the uploaded CSV (POST /model/fit).")
+        with gui.add_folder("Identify from the live scanner", expand_by_default=False):
+            self.id_method = gui.add_dropdown(
+                "Excitation",
+                ("multisine", "swept_sine"),
+                hint="Test signal applied to the scanner drive (the scan must be stopped).",
+            )
+            self.id_fmin = gui.add_number(
+                "f_min (Hz)",
+                10.0,
+                min=0.1,
+                max=2e4,
+                step=0.1,
+                hint="Lowest excited frequency (Hz).",
+            )
+            self.id_fmax = gui.add_number(
+                "f_max (Hz)",
+                3000.0,
+                min=1.0,
+                max=4e4,
+                step=1.0,
+                hint="Highest excited frequency (Hz).",
+            )
+            self.id_amp = gui.add_number(
+                "Amplitude (V)", 0.5, min=0.01, max=10.0, step=0.01, hint="Peak excitation (V)."
+            )
+            self.id_dur = gui.add_number(
+                "Duration (s)", 1.0, min=0.05, max=20.0, step=0.05, hint="Record length (s)."
+            )
+            self.id_btn = gui.add_button(
+                "Identify from the live scanner",
+                hint="Measure the FRF on the live scanner and fit it with the orders above "
+                "(POST /model/identify).",
+            )
+        self.activate_btn = gui.add_button(
+            "Make the last fit active",
+            disabled=True,
+            hint="Activate the model of the last fit or identification.",
+        )
+
+        @self.upload.on_upload
+        def _(event) -> None:
+            f = self.upload.value
+            self._upload = (f.name, f.content)
+            self.status.content = (
+                f"Uploaded **{fmt.esc(f.name)}** ({len(f.content)} bytes). Press *Fit*."
+            )
+
+        @self.fit_btn.on_click
+        def _(event) -> None:
+            self.app.pool.submit(self._fit, client_id(event))
+
+        @self.id_btn.on_click
+        def _(event) -> None:
+            self.app.pool.submit(self._identify, client_id(event))
+
+        @self.activate_btn.on_click
+        def _(event) -> None:
+            self.app.pool.submit(self._activate_last, client_id(event))
+
+    # --- actions (worker threads) ---------------------------------------------------------
+
+    def _fit(self, cid) -> None:
+        if self._upload is None:
+            self.app.notify("No file", "Upload an FRF CSV first.", color="yellow", client_id=cid)
+            return
+        name, content = self._upload
+        self.status.content = f"Fitting {fmt.esc(name)}…"
+        try:
+            out = self.api.fit_model(
+                content,
+                name,
+                n_poles=int(self.n_poles.value),
+                n_zeros=int(self.n_zeros.value),
+                fmin_hz=float(self.fmin.value),
+                fmax_hz=float(self.fmax.value),
+                activate=bool(self.activate.value),
+            )
+        except ApiError as exc:
+            self.status.content = f"**Fit failed ({exc.status}):** {fmt.esc(exc.message)}"
+            self.app.notify("Fit failed", exc.message, color="red", client_id=cid)
+            return
+        except Exception as exc:
+            self.status.content = f"**Fit failed:** {fmt.esc(exc)}"
+            return
+        self._show_fit(out, "Fit")
+
+    def _identify(self, cid) -> None:
+        self.status.content = "Identifying on the live scanner…"
+        try:
+            out = self.api.identify(
+                method=self.id_method.value,
+                fmin_hz=float(self.id_fmin.value),
+                fmax_hz=float(self.id_fmax.value),
+                amplitude_v=float(self.id_amp.value),
+                duration_s=float(self.id_dur.value),
+                n_poles=int(self.n_poles.value),
+                n_zeros=int(self.n_zeros.value),
+                activate=bool(self.activate.value),
+            )
+        except ApiError as exc:
+            self.status.content = (
+                f"**Identification failed ({exc.status}):** {fmt.esc(exc.message)}"
+            )
+            self.app.notify("Identification failed", exc.message, color="red", client_id=cid)
+            return
+        except Exception as exc:
+            self.status.content = f"**Identification failed:** {fmt.esc(exc)}"
+            return
+        self._show_fit(out, "Identification")
+
+    def _show_fit(self, out: dict, what: str) -> None:
+        self._last_fit = out
+        fit = out.get("fit") or {}
+        summary = {"profile": out.get("model") or {}, "source": what.lower(), "fit": fit}
+        self._draw_specs(fig2_specs(fig2_from_fit(out)), model_summary_html(summary))
+        self.activate_btn.disabled = bool(out.get("activated"))
+        e90 = fit.get("e_mag_p90")
+        stats = f" E_mag: median {fmt.num(fit.get('e_mag_median'), '.3g')}, 90 % {fmt.num(e90, '.3g')}, max {fmt.num(fit.get('e_mag_max'), '.3g')}."
+        self.status.content = (
+            f"{what} done ({fit.get('n_poles', '?')} poles, {fit.get('n_zeros', '?')} zeros)."
+            + stats
+            + (
+                " Now the **active** model."
+                if out.get("activated")
+                else " Not active: press *Make the last fit active*."
+            )
+        )
+
+    def _activate_last(self, cid) -> None:
+        if not self._last_fit:
+            return
+        profile = self._last_fit.get("model") or {}
+        try:
+            self.api.activate_model(profile)
+        except ApiError as exc:
+            self.app.notify("Not activated", exc.message, color="red", client_id=cid)
+            self.status.content = f"**Not activated ({exc.status}):** {fmt.esc(exc.message)}"
+            return
+        self.status.content = "The fitted model is now active."
+        self.app.refresh_model()
+
+    # --- drawing ----------------------------------------------------------------------------
+
+    def _draw(self, model: dict) -> None:
+        self._draw_specs(fig2_specs(fig2_from_model(model)), model_summary_html(model))
+
+    def _draw_specs(self, specs: dict, summary: str) -> None:
+        self.summary.content = summary
+        apply_spec(self.mag, specs["mag"])
+        apply_spec(self.phase, specs["phase"])
+        has_err = "e_mag" in specs
+        if has_err:
+            apply_spec(self.e_mag, specs["e_mag"])
+            apply_spec(self.e_pha, specs["e_pha"])
+        self.e_mag.visible = has_err
+        self.e_pha.visible = has_err
+
+    def on_event(self, kind: str, payload) -> None:
+        if kind == "model" and isinstance(payload, dict):
+            self._draw(payload)

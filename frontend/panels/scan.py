@@ -1,0 +1,295 @@
+"""Scan: rate, size, pixels, mode, start/stop; live traces of x against x_opt and of the
+error (Figs. 7–8); the per-line metrics table; the frame progress bar."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from frontend import fmt
+from frontend.client import ApiError
+from frontend.coalesce import Coalescer
+from frontend.panels.base import Panel, client_id, user_event
+from frontend.plots import apply_spec, trace_specs
+
+MODES = {
+    "dc": "DC-gain (open loop, Eq. 11)",
+    "fb": "Feedback (notch + PID)",
+    "inv": "Feedback + inversion (Eq. 12)",
+}
+MODE_BY_LABEL = {v: k for k, v in MODES.items()}
+PIXELS = ("32", "64", "128", "256", "512")
+PAPER_RATES = (5, 30, 50, 90, 150)
+TRACE_HZ = 12.0  # trace/metrics refresh rate cap
+
+
+def _counts(d) -> str:
+    if isinstance(d, dict):
+        return ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in d.items()) or "0"
+    return str(d)
+
+
+def saturation_text(s: dict | None) -> str:
+    """Amplifier/ADC clamp counts of the line (and in total), e.g. ``0 this line``."""
+    if not s:
+        return "—"
+    line = s.get("samples")
+    total = s.get("total")
+    parts = []
+    if line is not None:
+        parts.append(f"{_counts(line)} samples this line")
+    if total is not None:
+        parts.append(f"total: {_counts(total)}")
+    rest = {k: v for k, v in s.items() if k not in ("samples", "total")}
+    if rest:
+        parts.append(_counts(rest))
+    return "; ".join(parts) or "—"
+
+
+def metrics_html(metrics: dict | None, saturation: dict | None, line: dict | None) -> str:
+    m = metrics or {}
+    s = saturation or {}
+    f_n = m.get("f_n_hz")
+    harmonic = m.get("harmonic")
+    sat_txt = saturation_text(s)
+    rows = [
+        ("e_max (Eq. 14)", fmt.pct(m.get("e_max_pct"))),
+        ("e_rms (Eq. 15)", fmt.pct(m.get("e_rms_pct"))),
+        ("E_x[ω_s] (Eq. 16)", fmt.db(m.get("e_s_db"))),
+        (
+            "E_x[ω_n] (Eq. 16)",
+            fmt.db(m.get("e_n_db"))
+            + (f" at {fmt.hz(f_n)}" if f_n else "")
+            + (f" (harmonic {harmonic})" if harmonic else ""),
+        ),
+        ("Saturation", sat_txt),
+    ]
+    where = ""
+    if line:
+        where = (
+            f"line {int(line.get('line', 0)) + 1}/{line.get('lines_total', '?')} of frame "
+            f"{line.get('frame_id', '?')} · mode {line.get('mode', '?')} · "
+            f"{fmt.num(line.get('scan_rate_hz'), 'g')} Hz"
+        )
+    return (
+        f"<div id='afm-metrics' data-line='{fmt.esc(line.get('line', '') if line else '')}'>"
+        + fmt.html_table(["Metric (this line)", "Value"], rows, caption=where or "no line yet")
+        + "</div>"
+    )
+
+
+class ScanPanel(Panel):
+    title = "Scan"
+
+    def __init__(self, app) -> None:
+        super().__init__(app)
+        self._put = Coalescer(
+            self._send_scan, executor=app.pool, on_error=self._scan_error, name="scan-put"
+        )
+        self._drawn_version = -1
+        self._last_draw = 0.0
+        self.status: dict = {}
+
+    def build(self) -> None:
+        gui = self.gui
+        self.rate = gui.add_slider(
+            "Scan rate (Hz)",
+            min=1.0,
+            max=200.0,
+            step=1.0,
+            initial_value=30.0,
+            marks=tuple((r, str(r)) for r in PAPER_RATES),
+            hint="Line (fast x) scan rate ω_s in Hz; the paper's Table 1 uses 5, 30, 50, 90 "
+            "and 150 Hz. Applies from the next line.",
+        )
+        self.size = gui.add_number(
+            "Scan size (µm)",
+            2.4,
+            min=0.05,
+            max=100.0,
+            step=0.01,
+            hint="Side of the square scan area in µm (paper: 2.4 µm for collagen, 32 µm for "
+            "the large-range test). A change starts a new frame.",
+        )
+        self.pixels = gui.add_dropdown(
+            "Pixels (per side)",
+            PIXELS,
+            initial_value="256",
+            hint="Pixels per line and lines per frame (count). A change starts a new frame.",
+        )
+        self.seed = gui.add_number(
+            "Sample seed (#)",
+            0,
+            min=0,
+            max=2**31 - 1,
+            step=1,
+            hint="Seed of the simulated collagen sample (integer); a change starts a new frame.",
+        )
+        self.mode = gui.add_dropdown(
+            "Mode",
+            tuple(MODES.values()),
+            initial_value=MODES["inv"],
+            hint="How the x axis is driven (§4.2): DC-gain u = x_opt/k (Eq. 11, open loop), "
+            "notch + PID feedback only, or feedback + optimal-inverse feedforward (Eq. 12).",
+        )
+        with gui.add_folder("Run", expand_by_default=True):
+            self.start_btn = gui.add_button(
+                "Start scan", color="green", hint="Start continuous scanning (POST /scan/start)."
+            )
+            self.stop_btn = gui.add_button(
+                "Stop scan",
+                color="red",
+                hint="Stop scanning, or acknowledge a fault (POST /scan/stop).",
+            )
+            self.state = gui.add_html("<div id='afm-scan-state'>state: —</div>")
+            self.progress = gui.add_progress_bar(0.0, animated=False)
+        self.metrics = gui.add_html(metrics_html(None, None, None))
+        empty = trace_specs(np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2))
+        self.pos_plot = gui.add_uplot(**empty["position"].kwargs(), aspect=2.0)
+        self.err_plot = gui.add_uplot(**empty["error"].kwargs(), aspect=2.0)
+
+        for h in (self.rate, self.size, self.pixels, self.seed):
+            h.on_update(self._settings_changed)
+
+        @self.mode.on_update
+        def _(event) -> None:
+            if user_event(event):
+                mode = MODE_BY_LABEL.get(self.mode.value)
+                if mode:
+                    self.app.controller.propose({"mode": mode}, client_id(event))
+
+        @self.start_btn.on_click
+        def _(event) -> None:
+            self.app.pool.submit(self._transition, "start", client_id(event))
+
+        @self.stop_btn.on_click
+        def _(event) -> None:
+            self.app.pool.submit(self._transition, "stop", client_id(event))
+
+    # --- requests -------------------------------------------------------------------------
+
+    def settings(self) -> dict:
+        return {
+            "scan_rate_hz": float(self.rate.value),
+            "scan_size_um": float(self.size.value),
+            "pixels": int(self.pixels.value),
+            "seed": int(self.seed.value),
+        }
+
+    def _settings_changed(self, event) -> None:
+        if user_event(event):
+            self._put.submit((self.settings(), client_id(event)))
+
+    def _send_scan(self, value) -> None:
+        settings, cid = value
+        try:
+            status = self.api.put_scan(settings)
+        except ApiError as exc:
+            self.app.notify(
+                f"Scan settings refused ({exc.status})", exc.message, color="red", client_id=cid
+            )
+            self._restore_from_server()
+            return
+        self.app.set_scan_status(status)
+
+    def _scan_error(self, value, exc) -> None:
+        self.app.notify("Scan settings not sent", str(exc), color="red", client_id=value[1])
+
+    def _restore_from_server(self) -> None:
+        try:
+            self.app.set_scan_status(self.api.get_scan(), force_controls=True)
+        except Exception:
+            pass
+
+    def _transition(self, what: str, cid) -> None:
+        try:
+            status = self.api.start_scan() if what == "start" else self.api.stop_scan()
+        except ApiError as exc:
+            self.app.notify(
+                f"Cannot {what} ({exc.status})", exc.message, color="red", client_id=cid
+            )
+            return
+        except Exception as exc:
+            self.app.notify(f"Cannot {what}", str(exc), color="red", client_id=cid)
+            return
+        self.app.set_scan_status(status)
+
+    # --- updates ------------------------------------------------------------------------
+
+    def on_controller(self, ev) -> None:
+        mode = (ev.controller or {}).get("mode")
+        if mode in MODES and ev.source != "local":
+            self.mode.value = MODES[mode]
+        elif mode in MODES and ev.refusal is not None:
+            pass  # keep what the user chose visible next to the warning
+
+    def on_event(self, kind: str, payload) -> None:
+        if kind == "scan" and isinstance(payload, dict):
+            self.status = payload
+            self._show_state(payload)
+            if not self._put.busy and (
+                payload.get("_force_controls") or self._put.seconds_since_submit() > 0.6
+            ):
+                self._set_controls(payload)
+
+    def _set_controls(self, s: dict) -> None:
+        try:
+            if "scan_rate_hz" in s:
+                self.rate.value = float(min(200.0, max(1.0, s["scan_rate_hz"])))
+            if "scan_size_um" in s:
+                self.size.value = float(s["scan_size_um"])
+            if "pixels" in s and str(s["pixels"]) in PIXELS:
+                self.pixels.value = str(s["pixels"])
+            if "seed" in s:
+                self.seed.value = int(s["seed"])
+        except Exception:
+            pass
+
+    def _show_state(self, s: dict) -> None:
+        state = s.get("state", "—")
+        color = {"running": "#2b8a3e", "idle": "#555", "fault": "#b00020"}.get(state, "#555")
+        fault = s.get("fault")
+        lr = s.get("line_rate_hz")
+        extra = f" · line rate {fmt.num(lr, '.4g')} Hz" if lr else ""
+        sf = s.get("speed_factor")
+        if sf and sf != 1:
+            extra += f" · speed ×{fmt.num(sf, 'g')}"
+        self.state.content = (
+            f"<div id='afm-scan-state' data-state='{fmt.esc(state)}' style='font-size:0.9em'>"
+            f"state: <b style='color:{color}'>{fmt.esc(state)}</b>{fmt.esc(extra)}"
+            + (f"<br><b style='color:#b00020'>fault: {fmt.esc(fault)}</b>" if fault else "")
+            + "</div>"
+        )
+
+    def tick(self, now: float) -> None:
+        live = self.app.live
+        if live.version == self._drawn_version or now - self._last_draw < 1.0 / TRACE_HZ:
+            return
+        with live.lock:
+            line = live.last_line
+            version = live.version
+            lines_done = live.lines_done
+            pixels = live.pixels
+        if not line:
+            return
+        self._drawn_version = version
+        self._last_draw = now
+        x = np.asarray(line.get("x_um", []), dtype=float)
+        xo = np.asarray(line.get("x_opt_um", []), dtype=float)
+        e = np.asarray(line.get("error_um", []), dtype=float)
+        n = min(len(x), len(xo), len(e))
+        if n < 2:
+            return
+        period = float(line.get("line_period_s") or 1.0)
+        t = np.linspace(0.0, period, n, endpoint=False)
+        suffix = f" — {line.get('mode', '?')}, {fmt.num(line.get('scan_rate_hz'), 'g')} Hz"
+        specs = trace_specs(t, x[:n], xo[:n], e[:n], title_suffix=suffix)
+        html = metrics_html(line.get("metrics"), line.get("saturation"), line)
+        pct = 100.0 * lines_done / pixels if pixels else 0.0
+        with self.server.atomic():
+            apply_spec(self.pos_plot, specs["position"])
+            apply_spec(self.err_plot, specs["error"])
+            self.metrics.content = html
+            self.progress.value = float(min(100.0, max(0.0, pct)))
+        self.app.log_timing("trace-draw", time.monotonic() - now)

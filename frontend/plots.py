@@ -1,0 +1,418 @@
+"""Figure builders: uPlot specifications for the Bode plots, error plots and traces.
+
+Each builder returns a :class:`UplotSpec` (data arrays + series/scale/axis options) that
+``server.gui.add_uplot(**spec.kwargs())`` takes, and that :func:`apply_spec` pushes into an
+existing handle. Pure numpy: they only reshape what the API returned, never compute a
+response. uPlot (not Plotly) everywhere: it is fast enough to redraw on every slider move
+and every scan line, and ships no extra JavaScript.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "Curve",
+    "UplotSpec",
+    "apply_spec",
+    "bode_spec",
+    "fig2_specs",
+    "fig2_from_fit",
+    "fig2_from_model",
+    "fig4_specs",
+    "feedforward_spec",
+    "trace_specs",
+    "frf_errors",
+    "on_grid",
+    "finite",
+]
+
+# colours: solid = current design / measurement, dashed = comparison / model
+BLUE = "#1f77b4"
+ORANGE = "#ff7f0e"
+GREEN = "#2ca02c"
+RED = "#d62728"
+PURPLE = "#9467bd"
+GRAY = "#7f7f7f"
+
+
+@dataclass
+class Curve:
+    label: str
+    values: Any
+    color: str = BLUE
+    dash: tuple[float, ...] | None = None
+    width: float = 1.5
+
+
+@dataclass
+class UplotSpec:
+    data: tuple[np.ndarray, ...]
+    series: tuple[dict, ...]
+    scales: dict
+    axes: tuple[dict, ...]
+    title: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    def kwargs(self) -> dict:
+        kw = {
+            "data": self.data,
+            "series": self.series,
+            "scales": self.scales,
+            "axes": self.axes,
+            "title": self.title,
+            "legend": {"show": True},
+        }
+        kw.update(self.extra)
+        return kw
+
+
+def finite(a, fill: float = 0.0) -> np.ndarray:
+    """float64 array with NaN/±Inf replaced (uPlot's auto-range chokes on them)."""
+    a = np.asarray(a if a is not None else [], dtype=np.float64).ravel()
+    if a.size and not np.all(np.isfinite(a)):
+        good = np.isfinite(a)
+        if good.any():
+            idx = np.arange(a.size)
+            a = np.interp(idx, idx[good], a[good])
+        else:
+            a = np.full(a.shape, fill)
+    return a
+
+
+def on_grid(freq_hz, src_freq_hz, values) -> np.ndarray:
+    """``values`` given on ``src_freq_hz`` interpolated (in log f) onto ``freq_hz``."""
+    f = np.asarray(freq_hz, dtype=float)
+    sf = np.asarray(src_freq_hz, dtype=float)
+    v = finite(values)
+    if sf.shape == f.shape and np.allclose(sf, f):
+        return v
+    if sf.size < 2:
+        return np.full(f.shape, v[0] if v.size else 0.0)
+    lf = np.log10(np.maximum(f, 1e-12))
+    lsf = np.log10(np.maximum(sf, 1e-12))
+    order = np.argsort(lsf)
+    return np.interp(lf, lsf[order], v[order])
+
+
+def _series(c: Curve) -> dict:
+    s: dict[str, Any] = {"label": c.label, "stroke": c.color, "width": c.width}
+    if c.dash:
+        s["dash"] = list(c.dash)
+    return s
+
+
+def xy_spec(
+    x,
+    curves: Sequence[Curve],
+    *,
+    title: str,
+    x_label: str,
+    y_label: str,
+    log_x: bool = False,
+    y_range: tuple[float | None, float | None] | None = None,
+) -> UplotSpec:
+    x = finite(x)
+    if log_x:
+        x = np.maximum(x, 1e-6)
+    data = [x] + [finite(c.values) for c in curves]
+    n = len(x)
+    data = [d if len(d) == n else np.resize(d, n) for d in data]
+    xs: dict[str, Any] = {"time": False}
+    if log_x:
+        xs.update({"distr": 3, "log": 10})
+    scales: dict[str, Any] = {"x": xs}
+    if y_range is not None:
+        scales["y"] = {"auto": False, "range": list(y_range)}
+    series = ({"label": x_label},) + tuple(_series(c) for c in curves)
+    axes = ({"label": x_label}, {"label": y_label})
+    return UplotSpec(tuple(data), series, scales, axes, title)
+
+
+def bode_spec(freq_hz, curves: Sequence[Curve], *, title: str, phase: bool = False) -> UplotSpec:
+    return xy_spec(
+        freq_hz,
+        curves,
+        title=title,
+        x_label="f (Hz)",
+        y_label="phase (°)" if phase else "magnitude (dB)",
+        log_x=True,
+    )
+
+
+def apply_spec(handle, spec: UplotSpec, *, full: bool = False) -> None:
+    """Push ``spec`` into an existing uPlot handle.
+
+    Only the data is sent when the series, scales, axes and title are unchanged since the
+    last call for this handle (so the browser keeps its uPlot instance and just redraws);
+    ``full`` forces the options too.
+    """
+    opts = json.dumps([spec.series, spec.scales, spec.axes, spec.title], sort_keys=True)
+    if full or getattr(handle, "_afm_opts", None) != opts:
+        handle.series = spec.series
+        handle.scales = spec.scales
+        handle.axes = spec.axes
+        handle.title = spec.title
+        try:
+            handle._afm_opts = opts
+        except AttributeError:  # a handle class with __slots__: always send options
+            pass
+    handle.data = spec.data
+
+
+# --- Fig. 2: measured FRF against the model ----------------------------------------------
+
+
+def _get(d: dict | None, *keys, default=None):
+    if not isinstance(d, dict):
+        return default
+    for k in keys:
+        if k in d and d[k] is not None:
+            return d[k]
+    return default
+
+
+def frf_errors(meas_mag_db, meas_phase_deg, model_mag_db, model_phase_deg):
+    """L(E_mag) in dB (Eq. 2) and E_pha (Eq. 3) from magnitudes in dB and phases in °."""
+    gm = 10 ** (finite(meas_mag_db) / 20)
+    gx = 10 ** (finite(model_mag_db) / 20)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e_mag = np.abs(gm - gx) / gm
+        l_e_mag = 20 * np.log10(np.maximum(e_mag, 1e-12))
+        pm = finite(meas_phase_deg)
+        px = finite(model_phase_deg)
+        e_pha = (pm - px) / np.where(np.abs(pm) > 1e-9, pm, np.nan)
+    return finite(l_e_mag), finite(e_pha)
+
+
+def fig2_from_model(model: dict) -> dict:
+    """Fig. 2 data from ``GET /model``: the model's Bode (no measurement is stored)."""
+    bode = _get(model, "bode", default={}) or {}
+    name = _get(_get(model, "profile", default={}), "name", default="model")
+    return {
+        "name": name,
+        "freq_hz": np.asarray(_get(bode, "freq_hz", default=[]), dtype=float),
+        "model_mag_db": _get(bode, "mag_db", default=None),
+        "model_phase_deg": _get(bode, "phase_deg", default=None),
+        "measured": None,
+    }
+
+
+def fig2_from_fit(out: dict) -> dict:
+    """Fig. 2 data from ``POST /model/fit`` or ``/model/identify``: the measured FRF, the
+    model on the same grid and the server's E_mag (dB) and E_pha (Eqs. 2–3)."""
+    frf = _get(out, "frf", default={}) or {}
+    err = _get(out, "errors", default={}) or {}
+    name = _get(_get(out, "model", default={}), "name", default="fit")
+    f_err = np.asarray(_get(err, "freq_hz", default=[]), dtype=float)
+    d = {
+        "name": name,
+        "freq_hz": f_err,
+        "model_mag_db": _get(err, "model_mag_db", default=None),
+        "model_phase_deg": _get(err, "model_phase_deg", default=None),
+        "measured": None,
+        "e_mag_db": _get(err, "e_mag_db", default=None),
+        "e_pha": _get(err, "e_pha", default=None),
+    }
+    if _get(frf, "mag_db") is not None and _get(frf, "phase_deg") is not None:
+        d["measured"] = {
+            "freq_hz": np.asarray(frf.get("freq_hz", []), dtype=float),
+            "mag_db": np.asarray(frf["mag_db"], dtype=float),
+            "phase_deg": np.asarray(frf["phase_deg"], dtype=float),
+        }
+    return d
+
+
+def _aligned_phase(phase, ref) -> np.ndarray:
+    """``phase`` shifted by whole turns to sit closest to ``ref`` (both in °)."""
+    p = finite(phase)
+    r = finite(ref)
+    if p.size == 0 or r.size == 0:
+        return p
+    k = np.round((np.median(r) - np.median(p)) / 360.0)
+    return p + 360.0 * k
+
+
+def fig2_specs(c: dict) -> dict[str, UplotSpec]:
+    """Fig. 2: magnitude and phase of measured (solid) vs model (dashed); L(E_mag), E_pha.
+
+    ``c`` comes from :func:`fig2_from_model` or :func:`fig2_from_fit`.
+    """
+    c = c or {}
+    meas = c.get("measured")
+    f_mod = np.asarray(c.get("freq_hz", []), dtype=float)
+    mod_mag, mod_pha = c.get("model_mag_db"), c.get("model_phase_deg")
+    if meas is not None and meas["freq_hz"].size > 1:
+        f = meas["freq_hz"]
+        if f_mod.size > 1 and mod_mag is not None:
+            mod_mag = on_grid(f, f_mod, mod_mag)
+            mod_pha = on_grid(f, f_mod, mod_pha)
+    else:
+        f = f_mod
+    name = c.get("name", "model")
+    mag_curves, pha_curves = [], []
+    if meas is not None:
+        mag_curves.append(Curve("G_mea (measured)", meas["mag_db"], BLUE))
+        pha_curves.append(Curve("G_mea (measured)", meas["phase_deg"], BLUE))
+    if mod_mag is not None and f.size > 1:
+        mp = finite(mod_pha)
+        if meas is not None:
+            mp = _aligned_phase(mp, meas["phase_deg"])
+        mag_curves.append(Curve(f"G_x̂: {name}", mod_mag, ORANGE, dash=(6, 4)))
+        pha_curves.append(Curve(f"G_x̂: {name}", mp, ORANGE, dash=(6, 4)))
+    if not mag_curves or f.size < 2:
+        f = np.array([1.0, 10.0])
+        mag_curves = [Curve("no data", np.zeros(2), GRAY)]
+        pha_curves = [Curve("no data", np.zeros(2), GRAY)]
+    specs = {
+        "mag": bode_spec(f, mag_curves, title="Fig. 2 — |G| (sensor V / drive V)"),
+        "phase": bode_spec(f, pha_curves, title="Fig. 2 — ∠G", phase=True),
+    }
+    e_mag_db, e_pha = c.get("e_mag_db"), c.get("e_pha")
+    f_err = f_mod
+    if meas is not None and (e_mag_db is None or e_pha is None) and mod_mag is not None:
+        e_mag_db, e_pha = frf_errors(meas["mag_db"], meas["phase_deg"], mod_mag, mod_pha)
+        f_err = f
+    if e_mag_db is not None and e_pha is not None and f_err.size > 1:
+        specs["e_mag"] = bode_spec(
+            f_err, [Curve("L(E_mag) (dB), Eq. 2", e_mag_db, RED)], title="Fig. 2 — L(E_mag) (dB)"
+        )
+        specs["e_pha"] = xy_spec(
+            f_err,
+            [Curve("E_pha, Eq. 3", e_pha, PURPLE)],
+            title="Fig. 2 — E_pha (relative)",
+            x_label="f (Hz)",
+            y_label="E_pha",
+            log_x=True,
+        )
+    return specs
+
+
+# --- Fig. 4: open and closed loop with and without the notch ------------------------------
+
+
+def _bode_arrays(analysis: dict) -> dict[str, np.ndarray]:
+    b = _get(analysis, "bode", default={}) or {}
+    return {
+        k: np.asarray(b.get(k, []), dtype=float)
+        for k in (
+            "freq_hz",
+            "open_loop_mag_db",
+            "open_loop_phase_deg",
+            "closed_loop_mag_db",
+            "closed_loop_phase_deg",
+        )
+    }
+
+
+def _wrap_phase(p: np.ndarray) -> np.ndarray:
+    """Shift an unwrapped phase by whole turns so that it starts in (−360°, 0°]."""
+    p = finite(p)
+    if p.size == 0:
+        return p
+    k = np.ceil(p[0] / 360.0)
+    return p - 360.0 * k
+
+
+def fig4_specs(
+    analysis: dict,
+    comparison: dict | None = None,
+    *,
+    label: str = "current",
+    comparison_label: str = "comparison",
+) -> dict[str, UplotSpec]:
+    """Fig. 4: open-loop L = K_C·C₀·D·G_x̂ and closed-loop T, current design solid, the
+    comparison (the notch toggled) dashed."""
+    a = _bode_arrays(analysis)
+    f = a["freq_hz"]
+    if f.size < 2:
+        f = np.array([1.0, 10.0])
+        a = {k: np.zeros(2) for k in a}
+        a["freq_hz"] = f
+    specs: dict[str, UplotSpec] = {}
+    for key, title, phase in (
+        ("open_loop_mag_db", "Open loop |L(jω)| (dB), L = K_C·C₀·D·G_x̂", False),
+        ("open_loop_phase_deg", "Open loop ∠L(jω) (°)", True),
+        ("closed_loop_mag_db", "Closed loop |T(jω)| (dB)", False),
+        ("closed_loop_phase_deg", "Closed loop ∠T(jω) (°)", True),
+    ):
+        values = _wrap_phase(a[key]) if phase else a[key]
+        curves = [Curve(label, values, BLUE, width=2.0)]
+        if comparison is not None:
+            b = _bode_arrays(comparison)
+            if b["freq_hz"].size > 1:
+                v = on_grid(f, b["freq_hz"], b[key])
+                curves.append(
+                    Curve(comparison_label, _wrap_phase(v) if phase else v, ORANGE, (6, 4))
+                )
+        if not phase and key.startswith("open"):
+            curves.append(Curve("0 dB", np.zeros(len(f)), GRAY, (2, 3), 1.0))
+        specs[key] = bode_spec(f, curves, title=title, phase=phase)
+    return specs
+
+
+# --- Feedforward (Eqs. 8-10) --------------------------------------------------------------
+
+
+def feedforward_spec(ff: dict) -> dict[str, UplotSpec]:
+    """x_d and x_opt (µm) and u_ff (V) over one scan period, t in ms."""
+    t = np.asarray(_get(ff, "t_s", "t", default=[]), dtype=float)
+    x_d = _get(ff, "x_d_um", "x_d", default=None)
+    x_opt = _get(ff, "x_opt_um", "x_opt", default=None)
+    u_ff = _get(ff, "u_ff_v", "u_ff", "u_opt_v", default=None)
+    n = len(x_opt if x_opt is not None else (x_d if x_d is not None else []))
+    if t.size != n:
+        period = float(_get(ff, "period_s", default=1.0) or 1.0)
+        t = np.linspace(0.0, period, n, endpoint=False)
+    t_ms = t * 1e3
+    pos = []
+    if x_d is not None:
+        pos.append(Curve("x_d (µm), desired triangle", x_d, GRAY, (6, 4)))
+    if x_opt is not None:
+        pos.append(Curve("x_opt (µm), Eq. 10", x_opt, BLUE, width=2.0))
+    specs = {}
+    if pos:
+        specs["position"] = xy_spec(
+            t_ms, pos, title="Reference over one period", x_label="t (ms)", y_label="x (µm)"
+        )
+    if u_ff is not None:
+        specs["u_ff"] = xy_spec(
+            t_ms,
+            [Curve("u_ff (V), Eq. 9/12", u_ff, RED)],
+            title="Feedforward input over one period",
+            x_label="t (ms)",
+            y_label="u_ff (V)",
+        )
+    return specs
+
+
+# --- Figs. 7-8: tracking traces ------------------------------------------------------------
+
+
+def trace_specs(t_s, x_um, x_opt_um, error_um, *, title_suffix: str = "") -> dict[str, UplotSpec]:
+    """x (solid) against x_opt (dashed), and e_x = x_opt − x, against t in ms."""
+    t_ms = finite(t_s) * 1e3
+    return {
+        "position": xy_spec(
+            t_ms,
+            [
+                Curve("x (µm), measured", x_um, BLUE, width=2.0),
+                Curve("x_opt (µm), desired", x_opt_um, ORANGE, (6, 4)),
+            ],
+            title=f"Position x vs x_opt{title_suffix}",
+            x_label="t (ms)",
+            y_label="x (µm)",
+        ),
+        "error": xy_spec(
+            t_ms,
+            [Curve("e_x = x_opt − x (µm)", error_um, RED)],
+            title=f"Tracking error e_x{title_suffix}",
+            x_label="t (ms)",
+            y_label="e_x (µm)",
+        ),
+    }

@@ -1,0 +1,134 @@
+"""Raster images for the Image panel: colour-mapped AFM frame with a µm scale bar and a
+z colour bar (Eq. 13 normalised deflection), and side-by-side comparisons."""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+
+from frontend.colormap import colorbar, to_rgb
+
+__all__ = ["nice_length", "render_frame", "side_by_side", "upscale"]
+
+
+def nice_length(size_um: float, fraction: float = 0.25) -> float:
+    """A 1-2-5 length close to ``fraction`` of ``size_um`` (for the scale bar)."""
+    target = max(size_um * fraction, 1e-9)
+    exp = math.floor(math.log10(target))
+    best = 10.0**exp
+    for m in (1.0, 2.0, 5.0, 10.0):
+        v = m * 10.0**exp
+        if v <= target * 1.5:
+            best = v
+    return best
+
+
+def _fmt_len(um: float) -> str:
+    if um >= 1:
+        return f"{um:g} µm"
+    return f"{um * 1000:g} nm"
+
+
+@lru_cache(maxsize=4)
+def _font(size: int):
+    from PIL import ImageFont
+
+    for path in (
+        "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+        "/usr/share/fonts/truetype/dejavu/DejaVuSans-Bold.ttf",
+    ):
+        try:
+            return ImageFont.truetype(path, size)
+        except OSError:
+            continue
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:
+        return ImageFont.load_default()
+
+
+def upscale(rgb: np.ndarray, target: int = 480) -> np.ndarray:
+    """Nearest-neighbour resize so that the long side is ``target`` pixels (crisp pixels)."""
+    from PIL import Image
+
+    h, w = rgb.shape[:2]
+    if max(h, w) == target:
+        return rgb
+    s = target / max(h, w)
+    size = (max(1, round(w * s)), max(1, round(h * s)))
+    return np.asarray(Image.fromarray(rgb).resize(size, Image.Resampling.NEAREST))
+
+
+def render_frame(
+    z: np.ndarray,
+    size_um: float,
+    *,
+    lo: float = -1.0,
+    hi: float = 1.0,
+    colormap: str = "afmhot",
+    title: str | None = None,
+    target: int = 500,
+    z_label: str = "V̂_z (Eq. 13)",
+    current_row: int | None = None,
+) -> np.ndarray:
+    """(H, W, 3) uint8: the colour-mapped frame, a scale bar in µm and a colour bar.
+
+    ``z`` has NaN for lines not scanned yet (drawn dark). ``current_row`` draws a thin
+    cyan marker at the line being scanned.
+    """
+    from PIL import Image, ImageDraw
+
+    img = upscale(to_rgb(z, lo, hi, colormap), target)
+    h, w = img.shape[:2]
+    rows = z.shape[0]
+    if current_row is not None and 0 <= current_row < rows:
+        y = int((current_row + 1) * h / rows)
+        img = img.copy()
+        img[min(h - 1, y) : min(h, y + 2), :, :] = (0, 220, 255)
+    pad_r, pad_t, pad_b = 70, 24 if title else 6, 30
+    canvas = Image.new("RGB", (w + pad_r + 6, h + pad_t + pad_b), (255, 255, 255))
+    canvas.paste(Image.fromarray(img), (6, pad_t))
+    d = ImageDraw.Draw(canvas)
+    font = _font(13)
+    if title:
+        d.text((6, 4), title, fill=(20, 20, 20), font=font)
+    # scale bar under the image, left aligned
+    bar_um = nice_length(size_um)
+    bar_px = max(2, int(round(bar_um / size_um * w)))
+    y0 = pad_t + h + 8
+    d.rectangle([6, y0, 6 + bar_px, y0 + 5], fill=(0, 0, 0))
+    d.text((12 + bar_px, y0 - 5), _fmt_len(bar_um), fill=(0, 0, 0), font=font)
+    d.text(
+        (w - 120, y0 - 5),
+        f"{size_um:g} × {size_um:g} µm",
+        fill=(90, 90, 90),
+        font=font,
+    )
+    # colour bar on the right
+    cb_h = h
+    cb = Image.fromarray(colorbar(cb_h, 14, colormap))
+    x_cb = w + 14
+    canvas.paste(cb, (x_cb, pad_t))
+    d.rectangle([x_cb, pad_t, x_cb + 14, pad_t + cb_h - 1], outline=(0, 0, 0))
+    for frac, val in ((0.0, hi), (0.5, (hi + lo) / 2), (1.0, lo)):
+        yy = pad_t + int(frac * (cb_h - 1))
+        d.line([x_cb + 14, yy, x_cb + 18, yy], fill=(0, 0, 0))
+        d.text((x_cb + 20, yy - 7), f"{val:+.2g}", fill=(0, 0, 0), font=font)
+    d.text((x_cb - 4, pad_t + cb_h + 8), z_label, fill=(60, 60, 60), font=_font(11))
+    return np.asarray(canvas)
+
+
+def side_by_side(images: list[np.ndarray], gap: int = 8) -> np.ndarray:
+    """Concatenate RGB images horizontally (top-aligned, white gaps)."""
+    h = max(im.shape[0] for im in images)
+    parts = []
+    for i, im in enumerate(images):
+        if im.shape[0] < h:
+            pad = np.full((h - im.shape[0], im.shape[1], 3), 255, np.uint8)
+            im = np.concatenate([im, pad], axis=0)
+        parts.append(im)
+        if i < len(images) - 1:
+            parts.append(np.full((h, gap, 3), 255, np.uint8))
+    return np.concatenate(parts, axis=1)

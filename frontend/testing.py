@@ -1,0 +1,218 @@
+"""Helpers for the browser tests and the latency benchmark: start the real API
+(``afmtune serve --no-ui``) and the dashboard (``afmtune ui``) as subprocesses on free
+ports, launch Debian's Chromium through Playwright, and drive viser's controls.
+
+Only subprocesses and HTTP: nothing here imports the server.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+
+__all__ = [
+    "CHROMIUM",
+    "CHROMIUM_FLAGS",
+    "Stack",
+    "chromium_missing_reason",
+    "free_port",
+    "launch_chromium",
+    "start_stack",
+    "wait_http",
+]
+
+CHROMIUM = "/usr/bin/chromium"
+#: the checked recipe (../shared/docs/browser-testing.md): root, headless, no network chatter
+CHROMIUM_FLAGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+INSTALL_HINT = (
+    "Chromium is not installed at /usr/bin/chromium; install it with "
+    "`apt-get update && apt-get install -y chromium` (Debian package) to run the browser tests"
+)
+
+
+def chromium_missing_reason() -> str | None:
+    """None when Chromium and Playwright are usable, else why not (with the install hint)."""
+    if not Path(CHROMIUM).exists():
+        return INSTALL_HINT
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        return "the playwright Python package is missing: pip install playwright"
+    return None
+
+
+def free_port() -> int:
+    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_STREAM)) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_http(url: str, timeout: float = 30.0, proc: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"process exited with code {proc.returncode} before {url} answered")
+        try:
+            r = httpx.get(url, timeout=1.0)
+            if r.status_code < 500:
+                return
+        except httpx.HTTPError as exc:
+            last = exc
+        time.sleep(0.2)
+    raise TimeoutError(f"{url} did not answer within {timeout} s ({last})")
+
+
+@dataclass
+class Stack:
+    """A running API + dashboard pair (``stop()`` ends both)."""
+
+    api_url: str
+    ui_url: str
+    data_dir: Path
+    procs: list[subprocess.Popen] = field(default_factory=list)
+    logs: list[Path] = field(default_factory=list)
+    _tmp: tempfile.TemporaryDirectory | None = None
+
+    def api(self, path: str) -> str:
+        return f"{self.api_url}/api/v1{path}"
+
+    def log_tail(self, n: int = 40) -> str:
+        out = []
+        for p in self.logs:
+            try:
+                lines = p.read_text(errors="replace").splitlines()[-n:]
+            except OSError:
+                continue
+            out.append(f"--- {p.name}\n" + "\n".join(lines))
+        return "\n".join(out)
+
+    def stop(self) -> None:
+        for p in reversed(self.procs):
+            if p.poll() is None:
+                p.terminate()
+        for p in reversed(self.procs):
+            try:
+                p.wait(timeout=8)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=5)
+        if self._tmp is not None:
+            self._tmp.cleanup()
+
+
+def start_stack(
+    *,
+    speed_factor: float = 4.0,
+    token: str | None = None,
+    ui: bool = True,
+    extra_env: dict | None = None,
+    log_dir: Path | None = None,
+) -> Stack:
+    """Start ``afmtune serve --no-ui`` (temp data dir, ``speed_factor``) and ``afmtune ui``."""
+    tmp = tempfile.TemporaryDirectory(prefix="afmtune-e2e-")
+    data_dir = Path(tmp.name) / "data"
+    logs = Path(log_dir) if log_dir else Path(tmp.name)
+    logs.mkdir(parents=True, exist_ok=True)
+    api_port, ui_port = free_port(), free_port()
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith("AFM_")
+    }  # a developer's AFM_* must not leak in
+    env.update(
+        {
+            "AFM_SPEED_FACTOR": str(speed_factor),
+            "AFM_ALLOWED_ORIGINS": f"http://127.0.0.1:{ui_port},http://localhost:{ui_port}",
+            "PYTHONUNBUFFERED": "1",
+        }
+    )
+    if token:
+        env["AFM_API_TOKEN"] = token
+    env.update(extra_env or {})
+    py = sys.executable
+    stack = Stack(
+        api_url=f"http://127.0.0.1:{api_port}",
+        ui_url=f"http://127.0.0.1:{ui_port}",
+        data_dir=data_dir,
+        _tmp=tmp,
+    )
+    api_log = logs / f"api-{api_port}.log"
+    stack.logs.append(api_log)
+    api_proc = subprocess.Popen(
+        [py, "-m", "afmtune", "serve", "--no-ui", "--port", str(api_port),
+         "--data-dir", str(data_dir), "--log-level", "warning"],
+        env=env,
+        stdout=api_log.open("wb"),
+        stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    stack.procs.append(api_proc)
+    try:
+        wait_http(stack.api("/health"), timeout=60.0, proc=api_proc)
+        if ui:
+            ui_log = logs / f"ui-{ui_port}.log"
+            stack.logs.append(ui_log)
+            ui_proc = subprocess.Popen(
+                [py, "-m", "afmtune", "ui", "--api", stack.api_url, "--port", str(ui_port)],
+                env=env,
+                stdout=ui_log.open("wb"),
+                stderr=subprocess.STDOUT,
+            )
+            stack.procs.append(ui_proc)
+            wait_http(stack.ui_url, timeout=60.0, proc=ui_proc)
+    except Exception:
+        log = stack.log_tail()
+        stack.stop()
+        raise RuntimeError(f"could not start the stack:\n{log}") from None
+    return stack
+
+
+def launch_chromium(playwright, headless: bool = True):
+    return playwright.chromium.launch(
+        executable_path=CHROMIUM, args=list(CHROMIUM_FLAGS), headless=headless
+    )
+
+
+# --- driving viser's GUI -------------------------------------------------------------------
+
+#: JS: resolves when the readout shows K_C == kc (data attribute written by the dashboard)
+READOUT_KC_JS = "(kc) => { const e = document.getElementById('afm-readout'); return !!e && e.dataset.kc === kc; }"
+
+
+def readout(page) -> dict:
+    """The loop readout's data attributes and text (kc, gm, seq, text)."""
+    return page.evaluate(
+        """() => { const e = document.getElementById('afm-readout');
+        if (!e) return null;
+        return {kc: e.dataset.kc, gm: e.dataset.gm, seq: e.dataset.seq, text: e.innerText}; }"""
+    )
+
+
+def set_number(page, label: str, value: str) -> None:
+    """Type ``value`` into viser's number input labelled ``label`` and commit it."""
+    box = page.get_by_label(label, exact=True)
+    box.fill(value)
+    box.press("Enter")
+
+
+def open_tab(page, name: str) -> None:
+    page.get_by_role("tab", name=name, exact=True).click()
+
+
+def have_chromium() -> bool:
+    return shutil.which(CHROMIUM) is not None

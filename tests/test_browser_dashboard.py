@@ -1,0 +1,229 @@
+"""End-to-end: the dashboard in a real headless Chromium against the real server.
+
+One API (``afmtune serve --no-ui``, temp data dir, speed ×4) and one dashboard
+(``afmtune ui``) run as subprocesses on free ports for the whole module. The tests load
+the page, change K_C and watch the margin readout change, set an unstable K_C and see the
+server's 409 warning, start a scan and see image rows appear, check that two browsers and
+a REST client stay in sync, and save screenshots to ``test-artifacts/``.
+
+Without /usr/bin/chromium they skip with the install command — unless ``CI`` is set, where
+a missing browser is a failure.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from frontend.testing import chromium_missing_reason, launch_chromium, open_tab, start_stack
+
+pytestmark = pytest.mark.browser
+
+ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
+GM_RE = re.compile(r"Gain margin\s+(-?[\d.]+) dB")
+
+
+def _require_browser() -> None:
+    why = chromium_missing_reason()
+    if why is None:
+        return
+    if os.environ.get("CI"):
+        pytest.fail(f"CI is set but the browser tests cannot run: {why}")
+    pytest.skip(why)
+
+
+@pytest.fixture(scope="module")
+def stack():
+    _require_browser()
+    ARTIFACTS.mkdir(exist_ok=True)
+    s = start_stack(speed_factor=4.0, log_dir=ARTIFACTS / "logs")
+    yield s
+    s.stop()
+
+
+@pytest.fixture(scope="module")
+def browser(stack):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = launch_chromium(p)
+        yield b
+        b.close()
+
+
+def _new_page(browser, stack):
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    page.set_default_timeout(20_000)
+    page.goto(stack.ui_url)
+    page.wait_for_function(
+        "() => { const e = document.getElementById('afm-readout'); return e && e.dataset.gm !== '—'; }",
+        timeout=60_000,
+    )
+    return page
+
+
+@pytest.fixture(scope="module")
+def page(browser, stack):
+    p = _new_page(browser, stack)
+    yield p
+    p.close()
+
+
+def _readout(page) -> dict:
+    return page.evaluate(
+        "() => { const e = document.getElementById('afm-readout');"
+        " return {kc: e.dataset.kc, gm: e.dataset.gm, text: e.innerText}; }"
+    )
+
+
+def _gain_margin(page) -> float:
+    m = GM_RE.search(_readout(page)["text"])
+    assert m, _readout(page)["text"]
+    return float(m.group(1))
+
+
+def _set_kc(page, value: str) -> None:
+    box = page.get_by_label("K_C (V/V)", exact=True)
+    box.fill(value)
+    box.press("Tab")
+    page.wait_for_function(
+        "(v) => document.getElementById('afm-readout').dataset.kc === v", arg=value
+    )
+
+
+def _shot(page, name: str) -> Path:
+    path = ARTIFACTS / f"{name}.png"
+    page.screenshot(path=str(path), full_page=True)
+    return path
+
+
+def _controller(stack) -> dict:
+    return httpx.get(stack.api("/controller"), timeout=10).json()
+
+
+def test_default_view_shows_kc_and_gain_margin(page):
+    body = page.inner_text("body")
+    assert "K_C (log₁₀)" in body and "K_C (V/V)" in body
+    assert "Gain margin" in body
+    assert "stream live" in body.replace("\n", " ")
+    for tab in ("Model", "Feedback", "Feedforward", "Scan", "Image", "Paper & export"):
+        assert page.get_by_role("tab", name=tab, exact=True).count() == 1
+    gm = _gain_margin(page)
+    assert 0 < gm < 20  # the paper's loop: 8.62 dB (the model gives ≈ 9.6 dB)
+    _shot(page, "01-default-view")
+
+
+def test_changing_kc_changes_the_margin_readout(page, stack):
+    open_tab(page, "Feedback")
+    _set_kc(page, "1")
+    gm1 = _gain_margin(page)
+    _set_kc(page, "0.5")
+    gm05 = _gain_margin(page)
+    # halving K_C raises the gain margin by 20·log10(2) = 6.02 dB
+    assert gm05 - gm1 == pytest.approx(6.02, abs=0.05)
+    assert _controller(stack)["kc"] == pytest.approx(0.5)
+    assert "stable, applied" in _readout(page)["text"]
+    page.wait_for_timeout(300)
+    _shot(page, "02-kc-0.5-feedback")
+
+
+def test_unstable_gain_shows_the_server_warning(page, stack):
+    _set_kc(page, "0.5")
+    _set_kc(page, "5")
+    warning = page.locator("#afm-warning")
+    warning.wait_for(state="visible")
+    text = warning.inner_text()
+    assert "UNSTABLE — NOT APPLIED" in text
+    assert "409" in text and "unstable at K_C = 5" in text
+    assert _gain_margin(page) < 0
+    # a refused request never changes the active controller
+    assert _controller(stack)["kc"] == pytest.approx(0.5)
+    page.wait_for_timeout(300)
+    _shot(page, "03-unstable-warning")
+    # back to a stable gain clears the warning
+    _set_kc(page, "1")
+    warning.wait_for(state="hidden")
+    assert _controller(stack)["kc"] == pytest.approx(1.0)
+
+
+def _lines_shown(page) -> int:
+    m = re.search(r"Frame \d+: (\d+) of (\d+) lines", page.inner_text("body"))
+    return int(m.group(1)) if m else 0
+
+
+def test_scan_builds_the_image_row_by_row(page, stack):
+    open_tab(page, "Scan")
+    page.get_by_role("button", name="Start scan").click()
+    page.wait_for_function(
+        "() => { const e = document.getElementById('afm-scan-state'); return e && e.dataset.state === 'running'; }"
+    )
+    page.wait_for_function(
+        "() => { const e = document.getElementById('afm-metrics'); return e && e.dataset.line !== ''; }"
+    )
+    assert "e_max (Eq. 14)" in page.inner_text("body")
+    _shot(page, "04-scan-traces")
+    open_tab(page, "Image")
+    page.wait_for_function(
+        "() => /Frame \\d+: [1-9]\\d* of \\d+ lines/.test(document.body.innerText)"
+    )
+    first = _lines_shown(page)
+    page.wait_for_timeout(1500)
+    second = _lines_shown(page)
+    assert second != first  # rows keep arriving (or a new frame began)
+    # the live image in the page has colour-mapped (not blank) rows
+    img = page.get_by_text("Live image", exact=True).locator("xpath=following-sibling::div//img")
+    png = img.screenshot()
+    from PIL import Image
+
+    arr = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    warm = (arr[..., 0] > 120) & (arr[..., 0] > arr[..., 2] + 40)  # afmhot pixels
+    assert warm.mean() > 0.02, "no colour-mapped rows in the live image"
+    page.wait_for_timeout(1500)  # let the 3-D surface arrive
+    _shot(page, "05-image-building")
+    status = httpx.get(stack.api("/scan"), timeout=10).json()
+    assert status["state"] == "running" and status["line"] >= 0
+
+
+def test_two_browsers_and_rest_stay_in_sync(browser, page, stack):
+    other = _new_page(browser, stack)
+    try:
+        # a change in one browser reaches the other
+        _set_kc(page, "0.8")
+        other.wait_for_function("() => document.getElementById('afm-readout').dataset.kc === '0.8'")
+        assert other.get_by_label("K_C (V/V)", exact=True).input_value() == "0.8"
+        # a change through REST reaches both
+        ctrl = _controller(stack)
+        ctrl["kc"] = 0.6
+        r = httpx.put(stack.api("/controller"), json=ctrl, timeout=10)
+        assert r.status_code == 200, r.text
+        for pg in (page, other):
+            pg.wait_for_function(
+                "() => document.getElementById('afm-readout').dataset.kc === '0.6'"
+            )
+            assert pg.get_by_label("K_C (V/V)", exact=True).input_value() == "0.6"
+        _shot(other, "06-second-browser-synced")
+    finally:
+        other.close()
+
+
+def test_paper_tab_and_exports(page, stack):
+    open_tab(page, "Paper & export")
+    page.get_by_role("button", name="Reproduce from the model").click()
+    page.locator("#afm-report").wait_for(state="visible", timeout=120_000)
+    text = page.locator("#afm-report").inner_text()
+    assert "Table 1" in text and "§3.1" in text and "-17.05" in text
+    with page.expect_download(timeout=20_000) as dl:
+        page.get_by_role("button", name="Controller SOS (JSON)").click()
+    path = dl.value.path()
+    import json
+
+    doc = json.loads(Path(path).read_text())
+    assert doc["format"] == "afmtune-sos/1" and len(doc["sos"]) >= 3
+    _shot(page, "07-paper-and-export")
+    httpx.post(stack.api("/scan/stop"), timeout=20)
