@@ -20,6 +20,7 @@ This module provides
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -643,7 +644,7 @@ def _check_frf(frf) -> Frf:
     return frf
 
 
-def fit_model(
+def _fit_model_impl(
     frf: Frf,
     n_poles: int,
     n_zeros: int,
@@ -836,3 +837,27 @@ def fit_model(
         cost=cost,
         notes=notes,
     )
+
+
+def fit_model(*args, **kwargs) -> FitResult:
+    """Fit a rational model to an FRF; see :func:`_fit_model_impl` for the method.
+
+    Numerical breakdown (an order the data cannot support, a band with no information)
+    is reported as a ValueError naming ``n_poles``, never as a crash.
+    """
+    try:
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            return _fit_model_impl(*args, **kwargs)
+    except (np.linalg.LinAlgError, FloatingPointError, ZeroDivisionError, OverflowError) as exc:
+        raise ValueError(
+            f"n_poles: the fit broke down numerically ({exc}); lower the model order or "
+            "narrow the band"
+        ) from None
+    except RuntimeError as exc:
+        raise ValueError(f"n_poles: {exc}; lower the model order or narrow the band") from None
+
+
+_wrapper_doc = fit_model.__doc__
+fit_model = functools.wraps(_fit_model_impl)(fit_model)
+fit_model.__name__ = fit_model.__qualname__ = "fit_model"
+fit_model.__doc__ = (_fit_model_impl.__doc__ or "") + "\n" + (_wrapper_doc or "")

@@ -142,6 +142,10 @@ def _scaled_polys(shape: ZpkModel) -> tuple[np.ndarray, np.ndarray]:
     if cached_shape is shape:
         return cached
     polys = _scaled_polys_uncached(shape)
+    if not (np.all(np.isfinite(polys[0])) and np.all(np.isfinite(polys[1]))):
+        raise ValueError(
+            "plant_sensor: the loop's polynomial form is not finite (gain or roots out of range)"
+        )
     _POLY_CACHE[:] = [shape, polys]
     return polys
 
@@ -447,4 +451,8 @@ def analyze_loop(
     shape = design.shape_model() * plant_sensor
     if design.kc == 0:
         raise ValueError("kc: must be > 0 for loop analysis")
-    return analyze_open_loop(shape, design.kc, freq_hz)
+    try:
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            return analyze_open_loop(shape, design.kc, freq_hz)
+    except np.linalg.LinAlgError as exc:
+        raise ValueError(f"plant_sensor: loop analysis is numerically singular ({exc})") from None
