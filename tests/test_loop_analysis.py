@@ -179,6 +179,8 @@ def test_unstable_kc_reports_negative_margin_and_to_dict():
         (lambda: analyze_loop(G, paper_design(), freq_hz=[10.0, 1.0]), "freq_hz"),
         (lambda: analyze_open_loop(G, float("inf")), "kc"),
         (lambda: analyze_open_loop(G, 0.0), "kc"),
+        # numerically absurd plant: a clear error, not a LinAlgError (found by schemathesis)
+        (lambda: analyze_loop(ZpkModel(1e300, [], [-1e-3] * 30), paper_design()), "plant_sensor"),
     ],
 )
 def test_bad_arguments(call, field):
