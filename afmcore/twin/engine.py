@@ -22,7 +22,7 @@ from afmcore.twin.amplifier import SATURATION_KEYS
 from afmcore.twin.creep import creep_coefficients
 from afmcore.twin.dynamics import true_scanner_position
 from afmcore.twin.hysteresis import pi_operators
-from afmcore.twin.loop import I_INDEX, I_NAMES, P_INDEX, P_NAMES, run_loop
+from afmcore.twin.loop import I_INDEX, N_INTS, P_INDEX, P_NAMES, run_loop
 from afmcore.twin.profile import TwinProfile
 from afmcore.twin.realize import SectionBank, cascade_bank, parallel_bank
 from afmcore.twin.sample import CollagenSample
@@ -39,9 +39,15 @@ __all__ = [
 #: Length of the table of standard-normal draws the loop reads its noise from (each
 #: segment starts at a fresh random offset drawn from the engine's Generator).
 NOISE_TABLE_SIZE = 1 << 18
+_P_Y = P_INDEX["y_um"]
+_I_FB = I_INDEX["fb"]
+_I_NIMG = I_INDEX["n_img"]
+_I_PIX = I_INDEX["pixels"]
+_I_OFF_S = I_INDEX["noise_off_s"]
+_I_OFF_D = I_INDEX["noise_off_d"]
 
 
-@dataclass
+@dataclass(slots=True)
 class Segment:
     """Output of one :meth:`TwinEngine.run`."""
 
@@ -52,8 +58,13 @@ class Segment:
     row_v: np.ndarray | None
     e_max_um: float
     e_sumsq_um2: float
-    saturation: dict
+    sat: tuple
     t0_s: float
+
+    @property
+    def saturation(self) -> dict:
+        """Clipped samples in this segment, by kind (:data:`SATURATION_KEYS`)."""
+        return dict(zip(SATURATION_KEYS, self.sat, strict=True))
 
 
 def _spread_repeated(model: ZpkModel, rel: float = 1e-3) -> ZpkModel:
@@ -126,20 +137,77 @@ class TwinEngine:
         self.fstate = np.zeros(3)  # last drive (V), last plant input (V), position (µm)
         self.noise = self.rng.standard_normal(NOISE_TABLE_SIZE)
         self._offsets = np.zeros(0, np.int64)
+        self._off_i = 0
         self.counts = np.zeros(len(SATURATION_KEYS), np.int64)
         self.samples = 0
         self.acc = np.zeros(2)
         self._topo = np.zeros((2, 2))
         self.pf = np.zeros(len(P_NAMES))
-        self.pi = np.zeros(len(I_NAMES), np.int64)
+        self.pi = np.zeros(N_INTS, np.int64)
         self._fill_params()
         self.design: ControllerDesign | None = None
         self.controller: SectionBank | None = None
         self.csec = np.zeros((0, 9))
         self.cst = np.zeros((0, 2))
         self._fb_was_on = False
+        self._pack()
         if design is not None:
             self.set_design(design)
+
+    def _pack(self) -> None:
+        """(Re)build the packed coefficient/state vectors the loop takes, and point the
+        engine's named arrays (``psec``, ``pst``, ``cst``, ``h_y``, ``counts`` …) at views
+        into them, so that both sides always see the same memory."""
+        pi = self.pi
+        coef_blocks = [
+            ("psec", self.psec),
+            ("csec", self.csec),
+            ("hr", self.h_r),
+            ("hw", self.h_w),
+            ("ca", self.c_a),
+            ("cb", self.c_b),
+        ]
+        state_blocks = [
+            ("pst", self.pst),
+            ("cst", self.cst),
+            ("hy", self.h_y),
+            ("cz", self.c_z),
+            ("dbuf", self.dbuf),
+            ("fstate", self.fstate),
+            ("acc", self.acc),
+        ]
+        counts = self.counts.copy()
+        widx = int(self.istate[0])
+
+        def build(blocks):
+            total = sum(b.size for _, b in blocks)
+            vec = np.zeros(max(total, 1))
+            off = 0
+            views = {}
+            for name, b in blocks:
+                pi[I_INDEX["o_" + name]] = off
+                vec[off : off + b.size] = b.ravel()
+                views[name] = vec[off : off + b.size].reshape(b.shape)
+                off += b.size
+            return vec, views
+
+        self.co, cv = build(coef_blocks)
+        self.st, sv = build(state_blocks)
+        pi[I_INDEX["nps"]] = self.psec.shape[0]
+        pi[I_INDEX["ncs"]] = self.csec.shape[0]
+        pi[I_INDEX["nh"]] = len(self.h_r)
+        pi[I_INDEX["ncr"]] = len(self.c_a)
+        pi[I_INDEX["nbuf"]] = len(self.dbuf)
+        self.psec, self.csec = cv["psec"], cv["csec"]
+        self.h_r, self.h_w, self.c_a, self.c_b = cv["hr"], cv["hw"], cv["ca"], cv["cb"]
+        self.pst, self.cst, self.h_y, self.c_z = sv["pst"], sv["cst"], sv["hy"], sv["cz"]
+        self.dbuf, self.fstate, self.acc = sv["dbuf"], sv["fstate"], sv["acc"]
+        w = I_INDEX["widx"]
+        c0 = I_INDEX["cnt_drive"]
+        self.istate = pi[w : w + 1]
+        self.counts = pi[c0 : c0 + len(SATURATION_KEYS)]
+        self.istate[0] = widx
+        self.counts[:] = counts
 
     # --- configuration ------------------------------------------------------------
     def _fill_params(self) -> None:
@@ -184,10 +252,12 @@ class TwinEngine:
         if not isinstance(design, ControllerDesign):
             raise ValueError("design: expected a ControllerDesign")
         cd = controller_discrete(design, self.sample_rate_hz, self.profile.prewarp_hz)
-        keep = self.cst.shape[0] == cd.n_sections
-        self.csec = np.ascontiguousarray(cd.coef)
-        if not keep:
+        if self.cst.shape[0] == cd.n_sections:
+            self.csec[:] = cd.coef  # same layout: states kept
+        else:
+            self.csec = np.ascontiguousarray(cd.coef)
             self.cst = np.zeros((cd.n_sections, 2))
+            self._pack()
         self.pf[P_INDEX["ctrl_gain"]] = cd.gain
         self.controller = cd
         self.design = design
@@ -220,13 +290,6 @@ class TwinEngine:
         """True position now (before the next sample)."""
         return float(self.fstate[2])
 
-    def _next_offsets(self) -> tuple[int, int]:
-        if len(self._offsets) < 2:
-            self._offsets = self.rng.integers(0, NOISE_TABLE_SIZE, size=512)
-        a, b = int(self._offsets[-1]), int(self._offsets[-2])
-        self._offsets = self._offsets[:-2]
-        return a, b
-
     # --- simulation ---------------------------------------------------------------
     def run(
         self,
@@ -248,71 +311,57 @@ class TwinEngine:
             raise ValueError("u_ff_v: length differs from x_opt_um")
         if fb and self.design is None:
             raise ValueError("fb: no controller installed (set_design first)")
-        if fb and not self._fb_was_on:
-            self.reset_controller()
-        self._fb_was_on = bool(fb)
         n_img = int(min(max(n_img, 0), n))
         if n_img > 0 and not (0 < pixels <= n_img):
             raise ValueError("pixels: need 0 < pixels <= n_img")
+        return self.run_unchecked(x_opt, u_ff, bool(fb), float(y_um), n_img, int(pixels))
+
+    def run_unchecked(
+        self, x_opt: np.ndarray, u_ff: np.ndarray, fb: bool, y_um: float, n_img: int, pixels: int
+    ) -> Segment:
+        """:meth:`run` without argument checks (contiguous float64 arrays of equal length,
+        0 ≤ n_img ≤ n, 0 < pixels ≤ n_img when imaging): the per-line fast path."""
+        if fb and not self._fb_was_on:
+            self.reset_controller()
+        self._fb_was_on = fb
+        n = x_opt.shape[0]
         pf, pi = self.pf, self.pi
-        pf[P_INDEX["y_um"]] = y_um
-        pi[I_INDEX["fb"]] = 1 if fb else 0
-        pi[I_INDEX["n_img"]] = n_img
-        pi[I_INDEX["pixels"]] = pixels if n_img > 0 else 0
-        off_s, off_d = self._next_offsets()
-        pi[I_INDEX["noise_off_s"]] = off_s
-        pi[I_INDEX["noise_off_d"]] = off_d
-        out_x = np.empty(n)
-        out_e = np.empty(n)
-        out_u = np.empty(n)
-        out_s = np.empty(n)
-        row = np.zeros(max(pixels, 1) if n_img > 0 else 1)
-        before = self.counts.copy()
-        t0 = self.t_s
-        run_loop(
-            x_opt,
-            u_ff,
-            pf,
-            pi,
-            self.noise,
-            self.psec,
-            self.pst,
-            self.csec,
-            self.cst,
-            self.h_r,
-            self.h_w,
-            self.h_y,
-            self.c_a,
-            self.c_b,
-            self.c_z,
-            self.dbuf,
-            self.istate,
-            self.fstate,
-            self._topo,
-            out_x,
-            out_e,
-            out_u,
-            out_s,
-            row,
-            self.counts,
-            self.acc,
-        )
+        pf[_P_Y] = y_um
+        pi[_I_FB] = 1 if fb else 0
+        pi[_I_NIMG] = n_img
+        pi[_I_PIX] = pixels if n_img > 0 else 0
+        offs = self._offsets
+        if self._off_i + 2 > len(offs):
+            self._offsets = offs = self.rng.integers(0, NOISE_TABLE_SIZE, size=512)
+            self._off_i = 0
+        j = self._off_i
+        pi[_I_OFF_S] = offs[j]
+        pi[_I_OFF_D] = offs[j + 1]
+        self._off_i = j + 2
+        out = np.empty((4, n))
+        row = np.empty(pixels if n_img > 0 else 1)
+        counts = self.counts
+        before = counts.tolist()
+        t0 = self.samples / self.sample_rate_hz
+        run_loop(x_opt, u_ff, pf, pi, self.co, self.st, self.noise, self._topo, out, row)
         self.samples += n
-        delta = self.counts - before
+        after = counts.tolist()
+        acc = self.acc
         return Segment(
-            x_um=out_x,
-            error_um=out_e,
-            u_v=out_u,
-            sensor_v=out_s,
-            row_v=row if n_img > 0 else None,
-            e_max_um=float(self.acc[0]),
-            e_sumsq_um2=float(self.acc[1]),
-            saturation={k: int(delta[i]) for i, k in enumerate(SATURATION_KEYS)},
-            t0_s=t0,
+            out[0],
+            out[1],
+            out[2],
+            out[3],
+            row if n_img > 0 else None,
+            float(acc[0]),
+            float(acc[1]),
+            tuple(a - b for a, b in zip(after, before, strict=True)),
+            t0,
         )
 
     def saturation_total(self) -> dict:
-        return {k: int(self.counts[i]) for i, k in enumerate(SATURATION_KEYS)}
+        c = self.counts.tolist()
+        return {k: c[i] for i, k in enumerate(SATURATION_KEYS)}
 
 
 _CAL_CACHE: dict = {}

@@ -40,7 +40,7 @@ class HysteresisParams:
     enabled: bool = True
     density_per_v: float = 0.12
     linear_weight: float = 1.0
-    n_operators: int = 32
+    n_operators: int = 16
     r_min_v: float = 2e-3
     r_max_v: float = 10.0
 

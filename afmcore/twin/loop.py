@@ -18,8 +18,8 @@ Per sample k, at t_k = k/f_s:
 6. delay line (integer + linear-interpolated fractional samples);
 7. Prandtl–Ishlinskii hysteresis, creep elements, then the plant sections advance.
 
-The scalar parameters travel in one float64 vector (indices ``P_*``) to keep the call
-cheap. ``nogil=True`` lets a server thread run it without holding the GIL.
+Parameters, coefficients and states travel in a few packed vectors (see
+:data:`I_LAYOUT`) to keep the per-line call cheap. ``nogil=True`` lets a server thread run it without holding the GIL.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["run_loop", "P_NAMES", "I_NAMES", "P_INDEX", "I_INDEX"]
+__all__ = ["run_loop", "P_NAMES", "I_NAMES", "I_LAYOUT", "P_INDEX", "I_INDEX", "N_INTS"]
 
 P_NAMES = (
     "ref_scale",  # x̂_ref = ref_scale · x_opt
@@ -64,8 +64,82 @@ P_INDEX = {name: i for i, name in enumerate(P_NAMES)}
 I_INDEX = {name: i for i, name in enumerate(I_NAMES)}
 
 
+#: Integer-vector layout beyond the parameters above: section/operator counts, offsets of
+#: each coefficient block in ``co`` and each state block in ``st``, the delay line's write
+#: index and the four saturation counters (mutated by the loop).
+I_LAYOUT = (
+    "nps", "ncs", "nh", "ncr", "nbuf",
+    "o_psec", "o_csec", "o_hr", "o_hw", "o_ca", "o_cb",
+    "o_pst", "o_cst", "o_hy", "o_cz", "o_dbuf", "o_fstate", "o_acc",
+    "widx", "cnt_drive", "cnt_slew", "cnt_adc", "cnt_defl",
+)  # fmt: skip
+I_INDEX.update({name: len(I_NAMES) + i for i, name in enumerate(I_LAYOUT)})
+N_INTS = len(I_NAMES) + len(I_LAYOUT)
+PSEC_COLS = 12
+CSEC_COLS = 9
+
+
+@njit(cache=True, nogil=True)
+def run_loop(x_opt, u_ff, pf, pi, co, st, noise, topo, out, row):  # pragma: no cover
+    """Simulate ``len(x_opt)`` samples (see the module docstring).
+
+    Packed arguments keep the call cheap: ``pf`` float parameters (``P_NAMES``), ``pi``
+    integer parameters, layout, delay index and counters (``I_NAMES`` + ``I_LAYOUT``),
+    ``co`` all coefficients, ``st`` all states, ``out`` a (4, n) block receiving x (µm),
+    x_opt − x (µm), the drive (V) and the sensor reading (V); ``row`` the pixel row."""
+    b = 7
+    nps = pi[b]
+    ncs = pi[b + 1]
+    nh = pi[b + 2]
+    ncr = pi[b + 3]
+    nbuf = pi[b + 4]
+    psec = co[pi[b + 5] : pi[b + 5] + nps * 12].reshape((nps, 12))
+    csec = co[pi[b + 6] : pi[b + 6] + ncs * 9].reshape((ncs, 9))
+    h_r = co[pi[b + 7] : pi[b + 7] + nh]
+    h_w = co[pi[b + 8] : pi[b + 8] + nh]
+    c_a = co[pi[b + 9] : pi[b + 9] + ncr]
+    c_b = co[pi[b + 10] : pi[b + 10] + ncr]
+    pst = st[pi[b + 11] : pi[b + 11] + nps * 2].reshape((nps, 2))
+    cst = st[pi[b + 12] : pi[b + 12] + ncs * 2].reshape((ncs, 2))
+    h_y = st[pi[b + 13] : pi[b + 13] + nh]
+    c_z = st[pi[b + 14] : pi[b + 14] + ncr]
+    dbuf = st[pi[b + 15] : pi[b + 15] + nbuf]
+    fstate = st[pi[b + 16] : pi[b + 16] + 3]
+    acc = st[pi[b + 17] : pi[b + 17] + 2]
+    istate = pi[b + 18 : b + 19]
+    counts = pi[b + 19 : b + 23]
+    return _loop_core(
+        x_opt,
+        u_ff,
+        pf,
+        pi,
+        noise,
+        psec,
+        pst,
+        csec,
+        cst,
+        h_r,
+        h_w,
+        h_y,
+        c_a,
+        c_b,
+        c_z,
+        dbuf,
+        istate,
+        fstate,
+        topo,
+        out[0],
+        out[1],
+        out[2],
+        out[3],
+        row,
+        counts,
+        acc,
+    )
+
+
 @njit(cache=True, nogil=True, fastmath=True)
-def run_loop(  # pragma: no cover - compiled
+def _loop_core(  # pragma: no cover - compiled
     x_opt,
     u_ff,
     pf,
@@ -170,6 +244,8 @@ def run_loop(  # pragma: no cover - compiled
     # imaging: y is constant over the imaged (forward) part
     iy = 0
     ty = 0.0
+    pix = -1
+    next_edge = 0
     if n_img > 0:
         for j in range(pixels):
             row[j] = 0.0
@@ -225,7 +301,11 @@ def run_loop(  # pragma: no cover - compiled
             elif vz < defl_lo:
                 vz = defl_lo
                 n_defl += 1
-            row[(k * pixels) // n_img] += vz
+            # pixel bin (k·pixels)//n_img without a division per sample
+            while k >= next_edge:
+                pix += 1
+                next_edge = ((pix + 1) * n_img + pixels - 1) // pixels
+            row[pix] += vz
         # error against the optimal trajectory (true position; the accumulators use the
         # sensor reading instead when err_sensor is set)
         e = x_opt[k] - x

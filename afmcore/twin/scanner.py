@@ -21,6 +21,7 @@ from afmcore.inversion import InversionWeights, optimal_inverse
 from afmcore.metrics import TrackingMetrics, tracking_metrics
 from afmcore.models import ZpkModel
 from afmcore.trajectory import RasterScan, triangle_wave
+from afmcore.twin.amplifier import SATURATION_KEYS
 from afmcore.twin.engine import TwinEngine, calibrate_dc_gain
 from afmcore.twin.imaging import distortion, ground_truth_image, normalize_eq13
 from afmcore.twin.profile import TwinProfile, default_twin_profile
@@ -34,20 +35,21 @@ _LINE_KEYS = ("mode", "design", "cutoff_hz", "weights", "inverse_model", "scan_r
 _FRAME_KEYS = ("scan_size_um", "pixels")
 
 
-@dataclass
+@dataclass(slots=True)
 class LineResult:
     """One raster line (one period of the x triangle), as the scan produced it.
 
     Arrays cover the whole line period (forward half first): ``x_um`` (true position),
-    ``x_sensor_um`` (the position sensor's reading, 18.9 µm/V × x̂, noise and ADC
-    included), ``x_opt_um`` (the optimal trajectory, Eq. 10; shared between lines — do
+    ``sensor_v`` (the position sensor's reading x̂, V; ``x_sensor_um`` = 18.9 µm/V × x̂,
+    noise and ADC included), ``x_opt_um`` (the optimal trajectory, Eq. 10; shared between lines — do
     not modify), ``error_um`` = x_opt − x (true), ``u_v`` (applied drive).
     ``deflection_row_v`` is the imaged row (forward half, ``pixels`` columns, V) or None
     without imaging. ``e_max_pct``/``e_rms_pct`` are Eqs. 14–15 for this line and
     :attr:`metrics` adds Eq. 16 (computed on first access); they use the error named by
-    ``metrics_on`` — "sensor" (x_opt − x_sensor, as the paper measured) or "true". ``metrics_so_far`` aggregates the frame's lines
-    (max of e_max, sample-weighted RMS). ``saturation`` counts clipped samples in this
-    line, ``saturation_total`` since the scanner was created.
+    ``metrics_on`` — "sensor" (x_opt − x_sensor, as the paper measured) or "true".
+    ``metrics_so_far`` aggregates the frame's lines (max of e_max, sample-weighted RMS).
+    ``saturation`` counts clipped samples in this line, ``saturation_total`` since the
+    scanner was created (dicts keyed by :data:`SATURATION_KEYS`, built on access).
     """
 
     frame: int
@@ -62,15 +64,17 @@ class LineResult:
     x_opt_um: np.ndarray
     error_um: np.ndarray
     u_v: np.ndarray
-    x_sensor_um: np.ndarray
+    sensor_v: np.ndarray
+    sensor_um_per_v: float
     deflection_row_v: np.ndarray | None
     e_max_pct: float
     e_rms_pct: float
-    metrics_so_far: dict
-    saturation: dict
-    saturation_total: dict
+    so_far: tuple  # (lines, e_max_pct, e_rms_pct) over the frame so far
+    sat: tuple  # clipped samples in this line, in SATURATION_KEYS order
+    sat_total: tuple  # … since the scanner was created
     resonance_hz: float = 486.0
     metrics_on: str = "sensor"
+    _metrics: TrackingMetrics | None = field(default=None, repr=False)
 
     @property
     def n_samples(self) -> int:
@@ -79,6 +83,23 @@ class LineResult:
     @property
     def t_s(self) -> np.ndarray:
         return self.t0_s + np.arange(self.n_samples) / self.sample_rate_hz
+
+    @property
+    def metrics_so_far(self) -> dict:
+        return dict(zip(("lines", "e_max_pct", "e_rms_pct"), self.so_far, strict=True))
+
+    @property
+    def saturation(self) -> dict:
+        return dict(zip(SATURATION_KEYS, self.sat, strict=True))
+
+    @property
+    def saturation_total(self) -> dict:
+        return dict(zip(SATURATION_KEYS, self.sat_total, strict=True))
+
+    @property
+    def x_sensor_um(self) -> np.ndarray:
+        """The position sensor's reading in µm (18.9 µm/V × x̂, noise and ADC included)."""
+        return self.sensor_v * self.sensor_um_per_v
 
     @property
     def error_sensor_um(self) -> np.ndarray:
@@ -91,8 +112,13 @@ class LineResult:
         ``TwinProfile.metrics_on``)."""
         return self.error_sensor_um if self.metrics_on == "sensor" else self.error_um
 
-    @cached_property
+    @property
     def metrics(self) -> TrackingMetrics:
+        if self._metrics is None:
+            self._metrics = self._compute_metrics()
+        return self._metrics
+
+    def _compute_metrics(self) -> TrackingMetrics:
         return tracking_metrics(
             self.metrics_error_um,
             self.x_opt_um,
@@ -232,6 +258,7 @@ class TwinScanner:
         self._pending: dict = {}
         self._mode = "inv"
         self._design = design
+        self._cfg: _LineConfig | None = None
         self._weights = InversionWeights(cutoff_hz=650.0)
         self._inv_model: ZpkModel | None = None
         self._inv_version = 0
@@ -314,6 +341,7 @@ class TwinScanner:
             self._pending.update(valid)
 
     def _apply(self, changes: dict, frame_start: bool) -> None:
+        self._cfg = None  # the line configuration is rebuilt on the next line
         for k, v in changes.items():
             if k == "mode":
                 self._mode = v
@@ -337,6 +365,8 @@ class TwinScanner:
                 self._pixels = v
 
     def _apply_pending(self, frame_start: bool) -> None:
+        if not self._pending:  # racy read is fine: a change seen late applies next line
+            return
         with self._lock:
             if not self._pending:
                 return
@@ -395,6 +425,13 @@ class TwinScanner:
         return self._inv_model if self._inv_model is not None else self.profile.scanner.g_position
 
     def _line_config(self) -> _LineConfig:
+        cfg = self._cfg
+        if cfg is not None:
+            return cfg
+        self._cfg = cfg = self._build_line_config()
+        return cfg
+
+    def _build_line_config(self) -> _LineConfig:
         scan = self.scan
         n = scan.samples_per_line
         k_dc = self.dc_gain_um_per_v()
@@ -472,13 +509,14 @@ class TwinScanner:
             x_opt_um=cfg.x_opt,
             error_um=seg.error_um,
             u_v=seg.u_v,
-            x_sensor_um=seg.sensor_v * self._um_per_v,
+            sensor_v=seg.sensor_v,
+            sensor_um_per_v=self._um_per_v,
             deflection_row_v=None,
             e_max_pct=e_max,
             e_rms_pct=e_rms,
-            metrics_so_far={"lines": 1, "e_max_pct": e_max, "e_rms_pct": e_rms},
-            saturation=seg.saturation,
-            saturation_total=self.engine.saturation_total(),
+            so_far=(1, e_max, e_rms),
+            sat=seg.sat,
+            sat_total=tuple(self.engine.counts.tolist()),
             resonance_hz=self.resonance_hz,
             metrics_on=self.profile.metrics_on,
         )
@@ -492,19 +530,20 @@ class TwinScanner:
         """Scan one frame, yielding a :class:`LineResult` per raster line.
 
         Stops early when ``stop`` is set (checked before each line, and again after
-        ``before_line``) or when the generator is closed; ``before_line(index, scanner)`` may return a dict of changes (as for
-        :meth:`update`) applied to that line. When the generator finishes or is closed,
+        ``before_line``) or when the generator is closed; ``before_line(index, scanner)``
+        may return a dict of changes (as for :meth:`update`) applied to that line. When the generator finishes or is closed,
         :attr:`last_frame` holds the :class:`FrameResult`.
         """
         self._apply_pending(frame_start=True)
         scan0 = self.scan
         pixels = self._pixels
         traced = self.sample() if self.imaging else None
+        imaging = traced is not None
         self.engine.set_topography(traced)
         if not self._positioned:
             self._position()
         image = np.full((pixels, pixels), np.nan)
-        ys = scan0.pixel_y_um()
+        ys = scan0.pixel_y_um().tolist()
         frame = self.frame_index
         n_lines = (
             pixels if max_lines is None else min(pixels, check_int(max_lines, "max_lines", 0, 8192))
@@ -516,6 +555,7 @@ class TwinScanner:
         modes: list[str] = []
         sat0 = self.engine.counts.copy()
         eng = self.engine
+        counts = eng.counts
         try:
             for i in range(n_lines):
                 if stop is not None and stop.is_set():
@@ -528,13 +568,8 @@ class TwinScanner:
                         break
                 self._apply_pending(frame_start=False)
                 cfg = self._line_config()
-                seg = eng.run(
-                    cfg.x_opt,
-                    cfg.u_ff,
-                    cfg.fb,
-                    y_um=float(ys[i]),
-                    n_img=cfg.n_img if traced is not None else 0,
-                    pixels=pixels,
+                seg = eng.run_unchecked(
+                    cfg.x_opt, cfg.u_ff, cfg.fb, ys[i], cfg.n_img if imaging else 0, pixels
                 )
                 if seg.row_v is not None:
                     image[i] = seg.row_v
@@ -555,22 +590,19 @@ class TwinScanner:
                     mode=self._mode,
                     scan_rate_hz=cfg.line_rate_hz,
                     scan_size_um=self._size,
-                    y_um=float(ys[i]),
+                    y_um=ys[i],
                     x_um=seg.x_um,
                     x_opt_um=cfg.x_opt,
                     error_um=seg.error_um,
                     u_v=seg.u_v,
-                    x_sensor_um=seg.sensor_v * self._um_per_v,
+                    sensor_v=seg.sensor_v,
+                    sensor_um_per_v=self._um_per_v,
                     deflection_row_v=seg.row_v,
                     e_max_pct=e_max,
                     e_rms_pct=e_rms,
-                    metrics_so_far={
-                        "lines": done,
-                        "e_max_pct": e_max_all,
-                        "e_rms_pct": 100 * math.sqrt(ss_all / n_all),
-                    },
-                    saturation=seg.saturation,
-                    saturation_total=eng.saturation_total(),
+                    so_far=(done, e_max_all, 100 * math.sqrt(ss_all / n_all)),
+                    sat=seg.sat,
+                    sat_total=tuple(counts.tolist()),
                     resonance_hz=self.resonance_hz,
                     metrics_on=self.profile.metrics_on,
                 )
@@ -588,7 +620,7 @@ class TwinScanner:
                     "e_max_pct": e_max_all,
                     "e_rms_pct": 100 * math.sqrt(ss_all / n_all) if n_all else 0.0,
                 },
-                saturation={k: int(sat[j]) for j, k in enumerate(eng.saturation_total())},
+                saturation={k: int(sat[j]) for j, k in enumerate(SATURATION_KEYS)},
                 _traced=traced,
                 _imaging=self.profile.imaging,
             )
