@@ -7,7 +7,9 @@ constant-height imaging of the collagen sample — consumed line by line through
 ``TwinScanner.scan_frame()``, exactly as a server would.
 
 ``realtime_factor`` is the median over several runs, after a warm-up run that compiles
-(or loads from numba's cache) the loop. In the same run, python-control's
+(or loads from numba's cache) the loop; ``kernel_only_realtime_factor`` times the compiled
+loop over the same samples in one call (what per-line Python costs is the difference);
+``load_average_1min`` tells whether other work shared the machine. In the same run, python-control's
 ``forced_response`` simulates the *linear* closed loop alone (x̂_ref and u_ff in, x̂ out;
 no hysteresis, noise or imaging) over the same time grid; ``ratio`` is its wall time over
 the twin's.
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import sys
@@ -46,6 +49,16 @@ def _twin_runs(runs: int) -> dict:
     fs = sc.fs
     scanner_s = n_lines * n_per_line / fs
     fr = sc.last_frame
+    # the compiled loop alone over the same samples in one call (no per-line Python)
+    cfg = sc._line_config()
+    eng = sc.engine
+    xo = np.tile(cfg.x_opt, n_lines)
+    uf = np.tile(cfg.u_ff, n_lines)
+    kernel = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        eng.run_unchecked(xo, uf, True, 0.0, len(xo) // 2, n_lines)
+        kernel.append(time.perf_counter() - t0)
     return {
         "samples": n_lines * n_per_line,
         "samples_per_line": n_per_line,
@@ -56,6 +69,7 @@ def _twin_runs(runs: int) -> dict:
         "wall_s_median": statistics.median(walls),
         "realtime_factor": scanner_s / statistics.median(walls),
         "ns_per_sample": 1e9 * statistics.median(walls) / (n_lines * n_per_line),
+        "kernel_only_realtime_factor": scanner_s / statistics.median(kernel),
         "frame_e_max_pct": fr.metrics["e_max_pct"],
         "frame_distortion_nrmse": fr.distortion["nrmse"],
         "_scanner": sc,
@@ -127,6 +141,8 @@ def main(argv=None) -> int:
         "goal_realtime_factor": 200.0,
         "first_bar_realtime_factor": 50.0,
         "meets_goal": tw["realtime_factor"] >= 200.0,
+        "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
         "machine": platform.machine(),
     }
@@ -138,6 +154,10 @@ def main(argv=None) -> int:
             f"{tw['wall_s_median'] * 1e3:.1f} ms (median of {len(tw['wall_s_runs'])}) → "
             f"realtime_factor {tw['realtime_factor']:.0f}× "
             f"({tw['ns_per_sample']:.1f} ns/sample)"
+        )
+        print(
+            f"compiled loop alone: {tw['kernel_only_realtime_factor']:.0f}×; "
+            f"1-min load average {out['load_average_1min']}"
         )
         print(
             f"python-control forced_response (linear loop only): "

@@ -448,7 +448,6 @@ class TwinScanner:
                 reference_scale=self.profile.scanner.reference_scale,
             )
             x_opt = np.ascontiguousarray(inv.x_opt_um)
-            x_opt.setflags(write=False)
             if self._mode == "dc":
                 u_ff = x_opt / k_dc
             elif self._mode == "fb":
