@@ -108,7 +108,10 @@ class ApiClient:
         token: str | None = None,
         timeout: float = 15.0,
         transport: httpx.BaseTransport | None = None,
+        http: httpx.Client | None = None,
     ) -> None:
+        """``http`` may be any ``httpx.Client`` rooted at the server (e.g. Starlette's
+        ``TestClient``); by default one is made for ``base_url``."""
         base = base_url.rstrip("/")
         if base.endswith(API_PREFIX):
             base = base[: -len(API_PREFIX)]
@@ -117,21 +120,28 @@ class ApiClient:
         headers = {"Accept": "application/json", "User-Agent": "afmtune-dashboard"}
         if self.token:
             headers["Authorization"] = f"Bearer {self.token}"
-        self._http = httpx.Client(
-            base_url=base + API_PREFIX,
-            headers=headers,
-            timeout=timeout,
-            transport=transport,
-            limits=httpx.Limits(max_connections=16, max_keepalive_connections=8),
-        )
+        if http is not None:
+            http.headers.update(headers)
+            self._http = http
+            self._owns_http = False
+        else:
+            self._http = httpx.Client(
+                base_url=base,
+                headers=headers,
+                timeout=timeout,
+                transport=transport,
+                limits=httpx.Limits(max_connections=16, max_keepalive_connections=8),
+            )
+            self._owns_http = True
 
     def close(self) -> None:
-        self._http.close()
+        if self._owns_http:
+            self._http.close()
 
     # --- plumbing -----------------------------------------------------------------------
 
     def request(self, method: str, path: str, **kw) -> httpx.Response:
-        r = self._http.request(method, path, **kw)
+        r = self._http.request(method, API_PREFIX + path, **kw)
         if r.status_code >= 400:
             try:
                 body = r.json()

@@ -223,7 +223,8 @@ def fig2_from_fit(out: dict) -> dict:
         d["measured"] = {
             "freq_hz": np.asarray(frf.get("freq_hz", []), dtype=float),
             "mag_db": np.asarray(frf["mag_db"], dtype=float),
-            "phase_deg": np.asarray(frf["phase_deg"], dtype=float),
+            # a measured phase comes wrapped to ±180°: unwrap it for the plot
+            "phase_deg": np.degrees(np.unwrap(np.radians(finite(frf["phase_deg"])))),
         }
     return d
 
@@ -371,10 +372,10 @@ def feedforward_spec(ff: dict) -> dict[str, UplotSpec]:
         t = np.linspace(0.0, period, n, endpoint=False)
     t_ms = t * 1e3
     pos = []
-    if x_d is not None:
-        pos.append(Curve("x_d (µm), desired triangle", x_d, GRAY, (6, 4)))
     if x_opt is not None:
-        pos.append(Curve("x_opt (µm), Eq. 10", x_opt, BLUE, width=2.0))
+        pos.append(Curve("x_opt (µm), Eq. 10", x_opt, BLUE, width=2.5))
+    if x_d is not None:  # drawn on top: at low rates x_opt ≈ x_d
+        pos.append(Curve("x_d (µm), desired triangle", x_d, "#222222", (5, 5), 1.2))
     specs = {}
     if pos:
         specs["position"] = xy_spec(

@@ -72,17 +72,23 @@ def render_frame(
     target: int = 500,
     z_label: str = "V̂_z (Eq. 13)",
     current_row: int | None = None,
+    stale_from_row: int | None = None,
 ) -> np.ndarray:
     """(H, W, 3) uint8: the colour-mapped frame, a scale bar in µm and a colour bar.
 
     ``z`` has NaN for lines not scanned yet (drawn dark). ``current_row`` draws a thin
-    cyan marker at the line being scanned.
+    cyan marker at the line being scanned; rows from ``stale_from_row`` on (the previous
+    frame, still shown below the scan line) are drawn faded.
     """
     from PIL import Image, ImageDraw
 
-    img = upscale(to_rgb(z, lo, hi, colormap), target)
-    h, w = img.shape[:2]
+    rgb = to_rgb(z, lo, hi, colormap)
     rows = z.shape[0]
+    if stale_from_row is not None and 0 <= stale_from_row < rows:
+        old = rgb[stale_from_row:].astype(np.float32)
+        rgb[stale_from_row:] = (0.45 * old + 0.55 * 225.0).astype(np.uint8)
+    img = upscale(rgb, target)
+    h, w = img.shape[:2]
     if current_row is not None and 0 <= current_row < rows:
         y = int((current_row + 1) * h / rows)
         img = img.copy()

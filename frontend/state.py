@@ -202,6 +202,7 @@ class LiveFrame:
     pixels: int = 0
     size_um: float = 1.0
     image: np.ndarray = field(default_factory=lambda: np.full((1, 1), np.nan))
+    previous: np.ndarray | None = None  # the last frame of the same geometry
     lines_done: int = 0
     last_line: dict | None = None
     last_metrics: dict | None = None
@@ -220,9 +221,12 @@ class LiveFrame:
         i = int(msg.get("line", 0))
         with self.lock:
             if fid != self.frame_id or self.image.shape != (n, row.size):
+                shape = (n, max(1, row.size))
+                same = self.image.shape == shape and self.lines_done > 0
+                self.previous = self.image if same else None
                 self.frame_id = fid
                 self.pixels = n
-                self.image = np.full((n, max(1, row.size)), np.nan, dtype=np.float32)
+                self.image = np.full(shape, np.nan, dtype=np.float32)
                 self.frame_version += 1
             self.size_um = float(msg.get("scan_size_um") or self.size_um)
             if 0 <= i < n and row.size == self.image.shape[1]:
@@ -242,6 +246,7 @@ class LiveFrame:
                 "pixels": self.pixels,
                 "size_um": self.size_um,
                 "image": self.image.copy(),
+                "previous": None if self.previous is None else self.previous.copy(),
                 "lines_done": self.lines_done,
                 "last_line": self.last_line,
                 "version": self.version,

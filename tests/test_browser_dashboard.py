@@ -129,8 +129,10 @@ def test_changing_kc_changes_the_margin_readout(page, stack):
     assert gm05 - gm1 == pytest.approx(6.02, abs=0.05)
     assert _controller(stack)["kc"] == pytest.approx(0.5)
     assert "stable, applied" in _readout(page)["text"]
-    page.wait_for_timeout(300)
-    _shot(page, "02-kc-0.5-feedback")
+    # the Fig. 4 plots follow: the open-loop chart holds the K_C = 0.5 curve
+    page.get_by_text("Fig. 4 — open and closed loop").scroll_into_view_if_needed()
+    page.wait_for_timeout(500)
+    _shot(page, "02-kc-0.5-fig4-bode")
 
 
 def test_unstable_gain_shows_the_server_warning(page, stack):
@@ -167,7 +169,9 @@ def test_scan_builds_the_image_row_by_row(page, stack):
         "() => { const e = document.getElementById('afm-metrics'); return e && e.dataset.line !== ''; }"
     )
     assert "e_max (Eq. 14)" in page.inner_text("body")
-    _shot(page, "04-scan-traces")
+    page.get_by_text("Tracking error e_x", exact=False).first.scroll_into_view_if_needed()
+    page.wait_for_timeout(500)
+    _shot(page, "04-scan-traces-metrics")
     open_tab(page, "Image")
     page.wait_for_function(
         "() => /Frame \\d+: [1-9]\\d* of \\d+ lines/.test(document.body.innerText)"
@@ -184,7 +188,13 @@ def test_scan_builds_the_image_row_by_row(page, stack):
     arr = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
     warm = (arr[..., 0] > 120) & (arr[..., 0] > arr[..., 2] + 40)  # afmhot pixels
     assert warm.mean() > 0.02, "no colour-mapped rows in the live image"
-    page.wait_for_timeout(1500)  # let the 3-D surface arrive
+    # screenshot mid-frame (the second frame, drawn over the first below the scan line)
+    page.wait_for_function(
+        "() => { const m = /Frame (\\d+): (\\d+) of (\\d+) lines/.exec(document.body.innerText);"
+        " return m && +m[1] >= 2 && +m[2] > 0.3 * m[3] && +m[2] < 0.8 * m[3]; }",
+        timeout=60_000,
+        polling=100,
+    )
     _shot(page, "05-image-building")
     status = httpx.get(stack.api("/scan"), timeout=10).json()
     assert status["state"] == "running" and status["line"] >= 0
@@ -207,9 +217,36 @@ def test_two_browsers_and_rest_stay_in_sync(browser, page, stack):
                 "() => document.getElementById('afm-readout').dataset.kc === '0.6'"
             )
             assert pg.get_by_label("K_C (V/V)", exact=True).input_value() == "0.6"
-        _shot(other, "06-second-browser-synced")
+        _shot(other, "08-second-browser-synced")
     finally:
         other.close()
+
+
+def test_model_fit_from_an_uploaded_csv(page, stack):
+    from importlib.resources import files
+
+    csv = files("afmcore") / "data" / "cubespec-fsm-g11-frf.csv"
+    open_tab(page, "Model")
+    page.locator("input[type=file]").first.set_input_files(str(csv))
+    page.get_by_text("Uploaded cubespec", exact=False).wait_for()
+    page.get_by_label("Poles (count)", exact=True).fill("4")
+    page.get_by_role("button", name="Fit", exact=True).click()
+    page.get_by_text("Fit done", exact=False).wait_for(timeout=60_000)
+    body = page.inner_text("body")
+    assert "Fig. 2 — L(E_mag) (dB)" in body and "G_mea (measured)" in body
+    assert "fit:cubespec" in body
+    page.get_by_text("Fig. 2 — ∠G").scroll_into_view_if_needed()
+    page.wait_for_timeout(500)
+    _shot(page, "06-model-fit-fig2")
+
+
+def test_feedforward_tab_shows_one_period(page, stack):
+    open_tab(page, "Feedforward")
+    page.get_by_text("Reference over one period").wait_for()
+    page.get_by_text("Peak u_ff", exact=False).wait_for()
+    page.get_by_text("Feedforward input over one period").scroll_into_view_if_needed()
+    page.wait_for_timeout(500)
+    _shot(page, "07-feedforward")
 
 
 def test_paper_tab_and_exports(page, stack):
@@ -225,5 +262,5 @@ def test_paper_tab_and_exports(page, stack):
 
     doc = json.loads(Path(path).read_text())
     assert doc["format"] == "afmtune-sos/1" and len(doc["sos"]) >= 3
-    _shot(page, "07-paper-and-export")
+    _shot(page, "09-paper-and-export")
     httpx.post(stack.api("/scan/stop"), timeout=20)

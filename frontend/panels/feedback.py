@@ -377,7 +377,8 @@ class FeedbackPanel(Panel):
             return "UNSTABLE", warning_html(
                 "UNSTABLE", "The closed loop has right-half-plane poles."
             )
-        return "stable, applied" if ev.source != "initial" else "stable (active)", None
+        label = {"initial": "stable (active)", "remote": "stable, applied (changed elsewhere)"}
+        return label.get(ev.source, "stable, applied"), None
 
     def _notify_refusal(self, title: str, msg: str, cid: int | None) -> None:
         if msg == self._warned_msg:

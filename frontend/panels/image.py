@@ -51,6 +51,19 @@ def image_similarity(a: np.ndarray, b: np.ndarray) -> dict:
     return {"rms_diff": rms, "corr": corr, "shift_px": shift}
 
 
+def composite(snap: dict) -> tuple[np.ndarray, int | None]:
+    """The frame in progress over the previous one (same geometry): rows from the returned
+    index on are the previous frame's, as on an AFM's own display. (image, stale_from)."""
+    img = snap["image"]
+    done = snap["lines_done"]
+    prev = snap.get("previous")
+    if prev is None or prev.shape != img.shape or done >= img.shape[0]:
+        return img, None
+    out = img.copy()
+    out[done:] = prev[done:]
+    return out, done
+
+
 class ImagePanel(Panel):
     title = "Image"
 
@@ -173,7 +186,9 @@ class ImagePanel(Panel):
             return
         self._drawn_version = snap["version"]
         self._last_image = now
-        z = normalize_deflection(snap["image"])
+        img, stale = composite(snap)
+        done = snap["lines_done"]
+        z = normalize_deflection(img)
         line = snap["last_line"] or {}
         title = (
             f"frame {snap['frame_id']} · line {snap['lines_done']}/{snap['pixels']} · "
@@ -184,7 +199,8 @@ class ImagePanel(Panel):
             snap["size_um"],
             colormap=self.cmap.value,
             title=title,
-            current_row=snap["lines_done"] - 1 if snap["lines_done"] < snap["pixels"] else None,
+            current_row=done - 1 if done < snap["pixels"] else None,
+            stale_from_row=stale,
         )
         self.live_img.image = rgb
         self.caption.content = (
@@ -199,7 +215,7 @@ class ImagePanel(Panel):
             return
         self._surface_version = snap["version"]
         self._last_surface = now
-        z = normalize_deflection(snap["image"])
+        z = normalize_deflection(composite(snap)[0])
         size = float(snap["size_um"])
         try:
             mesh = height_mesh(

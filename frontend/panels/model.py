@@ -94,19 +94,19 @@ class ModelPanel(Panel):
             )
             self.fmin = gui.add_number(
                 "Fit f_min (Hz)",
-                10.0,
-                min=0.01,
+                0.0,
+                min=0.0,
                 max=1e5,
                 step=0.01,
-                hint="Lowest frequency used in the fit (Hz).",
+                hint="Lowest frequency used in the fit (Hz); 0 = from the file's first point.",
             )
             self.fmax = gui.add_number(
                 "Fit f_max (Hz)",
-                3000.0,
-                min=1.0,
+                0.0,
+                min=0.0,
                 max=1e5,
                 step=1.0,
-                hint="Highest frequency used in the fit (Hz).",
+                hint="Highest frequency used in the fit (Hz); 0 = up to the file's last point.",
             )
             self.activate = gui.add_checkbox(
                 "Make active",
@@ -188,8 +188,8 @@ class ModelPanel(Panel):
                 name,
                 n_poles=int(self.n_poles.value),
                 n_zeros=int(self.n_zeros.value),
-                fmin_hz=float(self.fmin.value),
-                fmax_hz=float(self.fmax.value),
+                fmin_hz=float(self.fmin.value) or None,
+                fmax_hz=float(self.fmax.value) or None,
                 activate=bool(self.activate.value),
             )
         except ApiError as exc:
