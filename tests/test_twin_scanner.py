@@ -146,3 +146,17 @@ def test_saturation_is_reported_per_line_and_in_total():
     assert per_line == clipped
     assert sc.last_frame.saturation["drive_clip"] == sum(per_line)
     assert lines[-1].saturation_total["drive_clip"] >= sum(per_line)
+
+
+def test_loop_recovers_after_an_unstable_gain_excursion():
+    # the true loop is unstable above K_C ≈ 1.8 (the model says ≈ 3): the drive clips at
+    # the rails, every clipped sample is counted, and back at K_C = 1 the scan recovers
+    sc = TwinScanner(mode="inv", scan_rate_hz=90.0, pixels=32, seed=0, imaging=False)
+    sc.update(design=paper_design(kc=2.5))
+    bad = sc.acquire_frame()
+    assert bad.saturation["drive_clip"] > 0 and bad.metrics["e_rms_pct"] > 20
+    sc.update(design=paper_design(kc=1.0))
+    sc.acquire_frame()
+    good = sc.acquire_frame()
+    assert good.saturation["drive_clip"] == 0
+    assert good.metrics["e_max_pct"] < 3

@@ -15,7 +15,12 @@ triangle of half-amplitude a (V) below r_max,
   (Table 2: "large tracking errors … in the middle of two successive turn-arounds").
 
 w₀ = 1 keeps the small-signal gain equal to the linear model's (a frequency response
-identified with small sine sweeps sees no hysteresis). The default density is chosen so
+identified with small sine sweeps sees no hysteresis). Rayleigh's law holds at low and
+medium fields only, so the thresholds stop at ``r_max_v`` = 4 V (≈ ±21 µm on the paper
+scanner): beyond it the loop stops widening and the incremental gain is bounded by
+w₀ + c·r_max ≈ 1.5. (Letting the density run to the 10 V rails would raise the
+large-signal gain to 2.2, above the true loop's K_C margin, and sustain a rail-to-rail
+limit cycle once excited.) The default density is chosen so
 that the open-loop mid-stroke error of a 32 µm scan (a ≈ 3.1 V on the paper scanner) is
 about 4 %, and hence ≈ 0.35 % at 2.4 µm: the paper reports a 5.9 % DC-gain error at
 32 µm / 5 Hz, of which ~1–2 % is linear-dynamics lag (its 2.4 µm / 5 Hz value is 2.01 %).
@@ -42,7 +47,7 @@ class HysteresisParams:
     linear_weight: float = 1.0
     n_operators: int = 16
     r_min_v: float = 2e-3
-    r_max_v: float = 10.0
+    r_max_v: float = 4.0
 
     def __post_init__(self) -> None:
         check_nonnegative(self.density_per_v, "hysteresis.density_per_v")
