@@ -1,5 +1,5 @@
-"""The per-sample closed loop of Fig. 3, compiled with numba, and the engine that owns its
-state.
+"""The per-sample closed loop of Fig. 3, compiled with numba (the state it runs on is
+owned by :class:`afmcore.twin.engine.TwinEngine`).
 
 One call of :func:`run_loop` simulates a segment (usually one raster line) sample by
 sample; all state (plant, controller, play operators, creep, delay line, last drive) lives

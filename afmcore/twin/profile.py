@@ -9,8 +9,9 @@ piece                  default                                                 m
 linear mismatch        resonance −2 Hz (→ 484 Hz), damping ×1.05, 2nd mode    dynamics
                        +2 %, extra mode 2.9 kHz (+3 dB), 10 µs delay, drive
                        amplifier roll-off at 5 kHz
-hysteresis             Prandtl–Ishlinskii, Rayleigh-law density 0.12 /V        hysteresis
-                       (≈ 4 % mid-stroke at 32 µm, ≈ 0.35 % at 2.4 µm)
+hysteresis             Prandtl–Ishlinskii, 16 play operators, Rayleigh-law     hysteresis
+                       density 0.12 /V up to 4 V (≈ 4 % mid-stroke at 32 µm,
+                       ≈ 0.35 % at 2.4 µm after DC-gain calibration)
 creep                  1 % per decade, τ = 0.3 / 3 / 30 s                      creep
 drive                  ±10 V rails, 16-bit DAC over ±10 V, no slew limit       amplifier
 position sensor        4 nm rms white noise, 16-bit ADC over ±10 V             amplifier
