@@ -3,12 +3,13 @@ updated Fig. 4 plot arriving in that browser.
 
 It starts the real API (``afmtune serve --no-ui``) and the dashboard (``afmtune ui``) on
 free loopback ports (or uses ``--ui URL`` of a running one), opens the dashboard in
-headless Chromium (Playwright, ``/usr/bin/chromium``), focuses the K_C slider and presses
-an arrow key N times (one step = ±0.01 in log₁₀ K_C, alternating so K_C stays near 1).
+headless Chromium (Playwright, ``/usr/bin/chromium``) and clicks the K_C slider's track N
+times, alternating between two positions (log₁₀ K_C ≈ −0.3 and −0.1), as a hand does.
+(Arrow keys would also turn viser's 3-D camera, which is not what a user does.)
 Per change, in the page's own clock:
 
-* ``readout``: keydown → the readout's ``data-kc`` shows the new K_C (MutationObserver);
-* ``plot``: keydown → the open-loop Bode chart holds the new data (uPlot test point,
+* ``readout``: mousedown → the readout's ``data-kc`` shows the new K_C (MutationObserver);
+* ``plot``: mousedown → the open-loop Bode chart holds the new data (uPlot test point,
   checked every animation frame, i.e. when it can be on screen).
 
 Prints JSON with p50/p95/max of both and the dashboard-side round trip (viser callback →
@@ -37,7 +38,7 @@ from frontend.testing import (  # noqa: E402
 )
 
 # Installs window.__afmLat: arm() snapshots the readout and the chart, then resolves with
-# the page timestamps of the keydown, the readout change and the chart change.
+# the page timestamps of the mousedown, the readout change and the chart change.
 ARM_JS = r"""
 () => {
   const chartOf = () => {
@@ -57,7 +58,7 @@ ARM_JS = r"""
   const state = {tKey: null, tReadout: null, tPlot: null, kc: null, rt: null};
   window.__afmLat = new Promise((resolve) => {
     const t0 = performance.now();
-    document.addEventListener('keydown', () => { if (state.tKey === null) state.tKey = performance.now(); },
+    document.addEventListener('mousedown', () => { if (state.tKey === null) state.tKey = performance.now(); },
                               {capture: true, once: true});
     const obs = new MutationObserver(() => {
       const e = document.getElementById('afm-readout');
@@ -121,13 +122,18 @@ def run(ui_url: str, n: int, no_3d: bool, pause_s: float, width: int, height: in
                 "() => document.querySelectorAll('canvas').forEach(c => { if (!c.closest('.uplot')) c.style.display = 'none'; })"
             )
         page.wait_for_timeout(2500)  # let the first render settle
-        thumb = page.locator("[role=slider]").first
-        thumb.focus()
+        track = page.locator(".mantine-Slider-root").first.bounding_box()
+        lo, hi = -4.0, 1.0  # the K_C (log₁₀) slider range
+
+        def x_of(v: float) -> float:
+            return track["x"] + (v - lo) / (hi - lo) * track["width"]
+
+        y = track["y"] + track["height"] / 2
         for i in range(n):
             armed = page.evaluate(ARM_JS)
             if not armed["hasChart"]:
                 raise RuntimeError("the Fig. 4 open-loop chart is not on the page")
-            page.keyboard.press("ArrowRight" if i % 2 == 0 else "ArrowLeft")
+            page.mouse.click(x_of(-0.3 if i % 2 == 0 else -0.1), y)
             st = page.evaluate("() => window.__afmLat")
             if st["tKey"] is None or st["tReadout"] is None or st["tPlot"] is None:
                 timeouts += 1

@@ -90,6 +90,11 @@ class ControllerSync:
     def busy(self) -> bool:
         return self._put.busy
 
+    @property
+    def put_stats(self):
+        """Counts of the PUT coalescer: values submitted, requests sent, superseded."""
+        return self._put.stats
+
     def snapshot(self) -> dict | None:
         with self._lock:
             return copy.deepcopy(self.shown)

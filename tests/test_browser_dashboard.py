@@ -154,6 +154,37 @@ def test_unstable_gain_shows_the_server_warning(page, stack):
     assert _controller(stack)["kc"] == pytest.approx(1.0)
 
 
+def test_a_slider_drag_ends_on_the_value_where_the_hand_stopped(page, stack):
+    """Drags are coalesced (latest wins): the scanner ends up with the final K_C."""
+    slider = page.locator(".mantine-Slider-root").first
+    slider.scroll_into_view_if_needed()
+    track = slider.bounding_box()
+
+    def x_of(v: float) -> float:  # the K_C (log₁₀) slider spans −4 … 1
+        return track["x"] + (v + 4.0) / 5.0 * track["width"]
+
+    y = track["y"] + track["height"] / 2
+    page.mouse.move(x_of(0.0), y)
+    page.mouse.down()
+    for i in range(1, 41):  # a drag from log₁₀ K_C = 0 down to −0.5 in 40 moves
+        page.mouse.move(x_of(-0.5 * i / 40), y)
+        page.wait_for_timeout(10)
+    page.mouse.up()
+    page.wait_for_function(
+        "() => { const e = document.getElementById('afm-readout');"
+        " return e && Math.abs(Math.log10(+e.dataset.kc) + 0.5) < 0.015; }"
+    )
+    final = float(page.evaluate("document.getElementById('afm-readout').dataset.kc"))
+    page.wait_for_timeout(300)
+    assert _controller(stack)["kc"] == pytest.approx(final, rel=1e-6)
+    stats = page.evaluate(
+        "() => { const d = document.getElementById('afm-readout').dataset;"
+        " return {submitted: +d.submitted, sent: +d.sent}; }"
+    )
+    assert 0 < stats["sent"] <= stats["submitted"]
+    _set_kc(page, "1")
+
+
 def _lines_shown(page) -> int:
     m = re.search(r"Frame \d+: (\d+) of (\d+) lines", page.inner_text("body"))
     return int(m.group(1)) if m else 0

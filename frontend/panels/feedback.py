@@ -108,6 +108,7 @@ def readout_html(
     status: str,
     seq: int,
     server_ms: float | None = None,
+    stats=None,
 ) -> str:
     """The readout block: gain margin, phase margin, stable K_C range, DC gain, bandwidth.
 
@@ -142,7 +143,8 @@ def readout_html(
     return (
         f"<div id='afm-readout' data-seq='{seq}' data-kc='{fmt.num(kc, '.6g')}' "
         f"data-rt='{fmt.num(server_ms, '.1f')}' "
-        f"data-gm='{fmt.num(gm, '.6g')}' style='font-size:0.85em;padding:2px 4px'>"
+        + (f"data-submitted='{stats.submitted}' data-sent='{stats.sent}' " if stats else "")
+        + f"data-gm='{fmt.num(gm, '.6g')}' style='font-size:0.85em;padding:2px 4px'>"
         f"<table style='border-collapse:collapse'>{body}</table></div>"
     )
 
@@ -316,7 +318,9 @@ class FeedbackPanel(Panel):
                 self.banner.content = banner
                 self.banner.visible = True
             rt = (time.monotonic() - ev.t_submit) * 1e3 if ev.t_submit else None
-            self.readout.content = readout_html(self._last_analysis, ctrl, status, ev.seq, rt)
+            self.readout.content = readout_html(
+                self._last_analysis, ctrl, status, ev.seq, rt, self.app.controller.put_stats
+            )
             self._draw_bode()
         self.server.flush()  # send now rather than at the next 1/60 s message window
         self._refresh_comparison()
