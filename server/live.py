@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 from afmcore.loop_analysis import default_freq_hz
@@ -53,10 +54,37 @@ class Snapshot:
 
 
 @dataclass
-class _Cache:
-    key: tuple | None = None
-    verdict: Verdict | None = None
-    analysis_json: dict[tuple, bytes] = field(default_factory=dict)
+class _Entry:
+    verdict: Verdict
+    analysis_json: dict[bool, bytes] = field(default_factory=dict)
+
+
+class _Lru:
+    """Verdicts (and their encoded /analysis bodies) by configuration: a slider that goes
+    back and forth, or many clients asking about the same controller, cost one analysis."""
+
+    def __init__(self, size: int = 128):
+        self.size = size
+        self._d: OrderedDict[tuple, _Entry] = OrderedDict()
+
+    def get(self, key: tuple) -> _Entry | None:
+        e = self._d.get(key)
+        if e is not None:
+            self._d.move_to_end(key)
+        return e
+
+    def put(self, key: tuple, verdict: Verdict) -> _Entry:
+        e = self._d.get(key)
+        if e is None or e.verdict is not verdict:
+            e = _Entry(verdict)
+            self._d[key] = e
+        self._d.move_to_end(key)
+        while len(self._d) > self.size:
+            self._d.popitem(last=False)
+        return e
+
+    def clear(self) -> None:
+        self._d.clear()
 
 
 class Live:
@@ -73,7 +101,7 @@ class Live:
         self._controller = paper_controller()
         self._scan = default_scan()
         self._version = 0
-        self._cache = _Cache()
+        self._cache = _Lru()
         self._model_json: bytes | None = None
         self._restore()
 
@@ -101,7 +129,7 @@ class Live:
         self._profile, self._controller, self._scan = profile, controller, scan
         self._profile_source = str(saved.get("profile_source", "restored"))
         self._fit = saved.get("fit")
-        self._cache = _Cache(key=self._key(), verdict=verdict)
+        self._cache.put(self._key(), verdict)
 
     def _persist(self) -> None:
         if self.store is None:
@@ -118,12 +146,25 @@ class Live:
         )
 
     # --- reading --------------------------------------------------------------------------
-    def _key(self) -> tuple:
+    def _key(self, controller=None, scan=None, profile_version=None) -> tuple:
         return (
-            self._profile_version,
-            self._controller.model_dump_json(),
-            self._scan.model_dump_json(),
+            self._profile_version if profile_version is None else profile_version,
+            (controller or self._controller).model_dump_json(),
+            (scan or self._scan).model_dump_json(),
         )
+
+    def set_limits(self, limits: SafetyLimits) -> None:
+        """Change the safety limits (cached verdicts are dropped)."""
+        with self._lock:
+            self.limits = limits
+            self._cache.clear()
+
+    def _evaluate(self, key, profile, controller, scan) -> Verdict:
+        e = self._cache.get(key)
+        if e is None:
+            v = evaluate(profile, controller, scan, self.limits, n_points=ANALYSIS_POINTS)
+            e = self._cache.put(key, v)
+        return e.verdict
 
     def snapshot(self) -> Snapshot:
         with self._lock:
@@ -151,29 +192,35 @@ class Live:
     def verdict(self) -> Verdict:
         """The safety verdict of the active configuration (cached)."""
         with self._lock:
-            key = self._key()
-            if self._cache.key != key or self._cache.verdict is None:
-                v = evaluate(
-                    self._profile,
-                    self._controller,
-                    self._scan,
-                    self.limits,
-                    n_points=ANALYSIS_POINTS,
-                )
-                self._cache = _Cache(key=key, verdict=v)
-            return self._cache.verdict
+            return self._evaluate(self._key(), self._profile, self._controller, self._scan)
 
     def analysis_json(self, bode: bool = True) -> bytes:
         """GET /analysis for the active controller, encoded once per configuration."""
         with self._lock:
-            v = self.verdict()
-            ck = (bode,)
-            cached = self._cache.analysis_json.get(ck)
-            if cached is None:
-                body = analysis_body(v, self._controller, bode)
-                cached = json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
-                self._cache.analysis_json[ck] = cached
-            return cached
+            key = self._key()
+            v = self._evaluate(key, self._profile, self._controller, self._scan)
+            entry = self._cache.get(key)
+            controller = self._controller
+        cached = entry.analysis_json.get(bode)
+        if cached is None:  # encode outside the lock; a duplicate encode is harmless
+            body = analysis_body(v, controller, bode)
+            cached = json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
+            entry.analysis_json[bode] = cached
+        return cached
+
+    def propose(self, controller: ControllerConfig) -> Verdict:
+        """The verdict for ``controller`` with the active scan and model (cached)."""
+        with self._lock:
+            key = self._key(controller=controller)
+            profile, scan = self._profile, self._scan
+        e = self._cache.get(key)
+        if e is not None:
+            return e.verdict
+        v = evaluate(profile, controller, scan, self.limits, n_points=ANALYSIS_POINTS)
+        with self._lock:
+            if key[0] == self._profile_version:
+                self._cache.put(key, v)
+        return v
 
     def analysis_summary(self) -> dict:
         return _safety_summary(self.verdict())
@@ -229,7 +276,11 @@ class Live:
             new_c = controller or self._controller
             new_s = scan or self._scan
             new_p = profile or self._profile
-            verdict = evaluate(new_p, new_c, new_s, self.limits, n_points=ANALYSIS_POINTS)
+            if profile is None:
+                key = self._key(controller=new_c, scan=new_s)
+                verdict = self._evaluate(key, new_p, new_c, new_s)
+            else:
+                verdict = evaluate(new_p, new_c, new_s, self.limits, n_points=ANALYSIS_POINTS)
             if not verdict.ok:
                 raise Refused(
                     f"refused: {verdict.message()}",
@@ -252,7 +303,9 @@ class Live:
                 changed.append("model")
             if changed:
                 self._version += 1
-                self._cache = _Cache(key=self._key(), verdict=verdict)
+                if "model" in changed:
+                    self._cache.clear()
+                self._cache.put(self._key(), verdict)
                 self._persist()
                 now = time.time()
                 if "controller" in changed:

@@ -86,14 +86,18 @@ def test_scan_nan_literal_and_geometry_rule(client):
 def test_start_stop_transitions_and_runs(client):
     assert client.post(API + "/scan/stop").status_code == 409
     client.put(API + "/scan", json=SMALL)
-    r = client.post(API + "/scan/start", json={"frames": 2})
+    r = client.post(API + "/scan/start")  # continuous
     assert r.status_code == 200 and r.json()["state"] == "running"
     again = client.post(API + "/scan/start")
     assert again.status_code == 409 and "already running" in again.json()["detail"]
+    assert client.post(API + "/scan/stop").json()["state"] == "idle"
+    n0 = client.get(API + "/runs").json()["total"]
+    r = client.post(API + "/scan/start", json={"frames": 2})
+    assert r.status_code == 200
     assert _wait(lambda: client.get(API + "/scan").json()["state"] == "idle")
     assert client.post(API + "/scan/stop").status_code == 409
     runs = client.get(API + "/runs").json()
-    assert runs["total"] == 2 and len(runs["runs"]) == 2
+    assert runs["total"] == n0 + 2 and len(runs["runs"]) == n0 + 2
     newest = runs["runs"][0]
     assert newest["id"] > runs["runs"][1]["id"]
     assert newest["scan"]["pixels"] == 16 and newest["controller"]["mode"] == "inv"
@@ -231,7 +235,6 @@ def test_start_refused_when_active_configuration_became_unsafe(tmp_path):
         # a stricter limit set behind the API's back: start re-checks
         from server.safety import SafetyLimits
 
-        live.limits = SafetyLimits(amp_limit_v=0.01)
-        live._cache.key = None
+        live.set_limits(SafetyLimits(amp_limit_v=0.01))
         r = c.post(API + "/scan/start")
         assert r.status_code == 409 and r.json()["reasons"][0]["code"] == "feedforward_range"

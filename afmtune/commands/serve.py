@@ -105,7 +105,13 @@ def run(args) -> int:
         f"(docs /docs), scanner {app.state.scanner.backend.name}, data {settings.data_dir}"
     )
     config = uvicorn.Config(
-        app, host=settings.host, port=settings.port, log_level=args.log_level, ws="auto"
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=args.log_level,
+        ws="auto",
+        # compressing every scan line costs more CPU than the bandwidth it saves here
+        ws_per_message_deflate=False,
     )
     try:
         uvicorn.Server(config).run()

@@ -40,6 +40,9 @@ def get_analysis(live: LiveDep, bode: Bode = True, n_points: NPoints = ANALYSIS_
 def post_analysis(
     body: ControllerConfig, live: LiveDep, bode: Bode = True, n_points: NPoints = ANALYSIS_POINTS
 ):
-    snap = live.snapshot()
-    v = evaluate(snap.profile, body, snap.scan, live.limits, n_points=n_points)
+    if n_points == ANALYSIS_POINTS:
+        v = live.propose(body)
+    else:
+        snap = live.snapshot()
+        v = evaluate(snap.profile, body, snap.scan, live.limits, n_points=n_points)
     return analysis_body(v, body, bode)

@@ -49,31 +49,33 @@ async def stream(ws: WebSocket, hub: HubDep) -> None:
     if not hub.bound:
         hub.bind(asyncio.get_running_loop())
     client = hub.register(peer=str(ws.client))
+    sender = None
     try:
         await ws.accept(subprotocol=subprotocol)
         await ws.send_text(await asyncio.to_thread(snapshot_message, app))
-        receiver = asyncio.create_task(_drain_incoming(ws))
-        try:
-            while True:
-                getter = asyncio.ensure_future(client.queue.get())
-                done, _ = await asyncio.wait(
-                    {getter, receiver}, return_when=asyncio.FIRST_COMPLETED
-                )
-                if receiver in done:
-                    getter.cancel()
-                    break
-                text, _is_line = getter.result()
-                if client.needs_sync:
-                    client.needs_sync = False
-                    await ws.send_text(await asyncio.to_thread(snapshot_message, app))
-                await ws.send_text(text)
-                client.sent += 1
-        finally:
-            receiver.cancel()
-    except (WebSocketDisconnect, RuntimeError):
+        sender = asyncio.create_task(_send_loop(ws, client, app))
+        await _drain_incoming(ws)  # returns when the client goes away
+    except (WebSocketDisconnect, RuntimeError, OSError):
         pass
     finally:
         hub.unregister(client)
+        if sender is not None:
+            sender.cancel()
+
+
+async def _send_loop(ws: WebSocket, client, app) -> None:
+    """Forward the client's queue to its socket; backpressure only ever stalls this task."""
+    q = client.queue
+    try:
+        while True:
+            text, _is_line = await q.get()
+            if client.needs_sync:
+                client.needs_sync = False
+                await ws.send_text(await asyncio.to_thread(snapshot_message, app))
+            await ws.send_text(text)
+            client.sent += 1
+    except (WebSocketDisconnect, RuntimeError, OSError):
+        return
 
 
 async def _drain_incoming(ws: WebSocket) -> None:

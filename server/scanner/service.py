@@ -151,6 +151,8 @@ class ScannerService:
                     "connected": self._connected(),
                     "busy": self._busy,
                     "frames_done": self._frames_done,
+                    "lines_run": self.lines_total,
+                    "late_lines": self.late_lines,
                     "frames_target": self._frames_target,
                 }
             )
