@@ -216,6 +216,7 @@ class Dashboard:
             self._emit("runs", self.api.list_runs(limit=50))
         except Exception:
             pass
+        self._emit("initial", None)
 
     def _wait_for_api(self, timeout: float = 60.0) -> bool:
         deadline = time.monotonic() + timeout

@@ -195,6 +195,10 @@ class ApiClient:
     def identify(self, **params) -> dict:
         return self._json("POST", "/model/identify", json=params, timeout=120.0)
 
+    def reset_model(self) -> dict:
+        """Back to the paper's model (``POST /model/reset``)."""
+        return self._json("POST", "/model/reset")
+
     def activate_model(self, model: dict) -> dict:
         """Make a model (as returned by fit/identify: its ``profile``) the active one."""
         return self._json("PUT", "/model", json=model)

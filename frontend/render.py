@@ -105,13 +105,12 @@ def render_frame(
     bar_px = max(2, int(round(bar_um / size_um * w)))
     y0 = pad_t + h + 8
     d.rectangle([6, y0, 6 + bar_px, y0 + 5], fill=(0, 0, 0))
-    d.text((12 + bar_px, y0 - 5), _fmt_len(bar_um), fill=(0, 0, 0), font=font)
-    d.text(
-        (w - 120, y0 - 5),
-        f"{size_um:g} × {size_um:g} µm",
-        fill=(90, 90, 90),
-        font=font,
-    )
+    bar_label = _fmt_len(bar_um)
+    d.text((12 + bar_px, y0 - 5), bar_label, fill=(0, 0, 0), font=font)
+    size_label = f"{size_um:g} × {size_um:g} µm"
+    x_size = 6 + w - font.getlength(size_label)
+    if x_size > 24 + bar_px + font.getlength(bar_label):  # only where it does not collide
+        d.text((x_size, y0 - 5), size_label, fill=(90, 90, 90), font=font)
     # colour bar on the right
     cb_h = h
     cb = Image.fromarray(colorbar(cb_h, 14, colormap))
@@ -121,7 +120,7 @@ def render_frame(
     for frac, val in ((0.0, hi), (0.5, (hi + lo) / 2), (1.0, lo)):
         yy = pad_t + int(frac * (cb_h - 1))
         d.line([x_cb + 14, yy, x_cb + 18, yy], fill=(0, 0, 0))
-        d.text((x_cb + 20, yy - 7), f"{val:+.2g}", fill=(0, 0, 0), font=font)
+        d.text((x_cb + 20, yy - 7), "0" if val == 0 else f"{val:+.2g}", fill=(0, 0, 0), font=font)
     d.text((x_cb - 4, pad_t + cb_h + 8), z_label, fill=(60, 60, 60), font=_font(11))
     return np.asarray(canvas)
 

@@ -231,6 +231,60 @@ def test_scan_builds_the_image_row_by_row(page, stack):
     assert status["state"] == "running" and status["line"] >= 0
 
 
+def _wait_run(stack, mode: str, rate: float, after_id: int, timeout: float = 60.0) -> dict:
+    import time
+
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        runs = httpx.get(stack.api("/runs"), timeout=10).json()["runs"]
+        for r in runs:
+            if (
+                r["id"] > after_id
+                and r["controller"]["mode"] == mode
+                and r["scan"]["scan_rate_hz"] == rate
+                and not r["info"].get("mixed_settings")
+            ):
+                return r
+        time.sleep(0.3)
+    raise AssertionError(f"no clean {mode} run at {rate} Hz")
+
+
+def _pick(page, label: str, option_prefix: str) -> None:
+    page.get_by_label(label, exact=True).click()
+    page.get_by_role("option").filter(has_text=option_prefix).first.click()
+
+
+def test_compare_dc_gain_against_inversion_at_90_hz(page, stack):
+    runs = httpx.get(stack.api("/runs"), timeout=10).json()["runs"]
+    last = max((r["id"] for r in runs), default=0)
+    open_tab(page, "Scan")
+    slider_id = page.locator("label", has_text="Scan rate (Hz)").get_attribute("for")
+    rate_box = page.locator(f"[id='{slider_id}']").locator("xpath=..").locator("input[type=text]")
+    rate_box.fill("90")
+    rate_box.press("Tab")
+    _pick(page, "Mode", "DC-gain")
+    dc = _wait_run(stack, "dc", 90.0, last)
+    _pick(page, "Mode", "Feedback + inversion")
+    inv = _wait_run(stack, "inv", 90.0, dc["id"])
+    open_tab(page, "Image")
+    page.get_by_role("button", name="Refresh runs").click()
+    page.wait_for_timeout(500)
+    _pick(page, "Run A", f"#{dc['id']} ")
+    _pick(page, "Run B", f"#{inv['id']} ")
+    page.get_by_role("button", name="Compare", exact=True).click()
+    table = page.locator("#afm-compare")
+    table.wait_for(state="visible")
+    text = table.inner_text()
+    assert f"A (#{dc['id']})" in text and f"B (#{inv['id']})" in text
+    assert "e_max (Eq. 14)" in text and "Correlation with A" in text
+    # the paper's point (Table 1): at 90 Hz the DC-gain error is many times the inversion's
+    assert dc["metrics"]["e_max_pct"] > 3 * inv["metrics"]["e_max_pct"]
+    page.get_by_text("Compare two runs").scroll_into_view_if_needed()
+    page.get_by_text("Distortion figures").scroll_into_view_if_needed()
+    page.wait_for_timeout(500)
+    _shot(page, "08-compare-dc-vs-inversion-90hz")
+
+
 def test_two_browsers_and_rest_stay_in_sync(browser, page, stack):
     other = _new_page(browser, stack)
     try:
@@ -248,7 +302,7 @@ def test_two_browsers_and_rest_stay_in_sync(browser, page, stack):
                 "() => document.getElementById('afm-readout').dataset.kc === '0.6'"
             )
             assert pg.get_by_label("K_C (V/V)", exact=True).input_value() == "0.6"
-        _shot(other, "08-second-browser-synced")
+        _shot(other, "09-second-browser-synced")
     finally:
         other.close()
 
@@ -293,5 +347,5 @@ def test_paper_tab_and_exports(page, stack):
 
     doc = json.loads(Path(path).read_text())
     assert doc["format"] == "afmtune-sos/1" and len(doc["sos"]) >= 3
-    _shot(page, "09-paper-and-export")
+    _shot(page, "10-paper-and-export")
     httpx.post(stack.api("/scan/stop"), timeout=20)

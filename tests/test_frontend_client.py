@@ -239,3 +239,43 @@ def test_decode_batches_and_json():
     assert _decode(json.dumps({"type": "line"})) == [{"type": "line"}]
     assert _decode(json.dumps([{"type": "a"}, 3, {"type": "b"}])) == [{"type": "a"}, {"type": "b"}]
     assert _decode(b'{"type": "x"}') == [{"type": "x"}]
+
+
+def test_token_reaches_rest_and_the_stream(tmp_path):
+    import uvicorn
+
+    from frontend.testing import free_port, wait_http
+    from server.app import create_app
+    from server.settings import Settings
+
+    token = "dashboard-test-token-0123456789"
+    port = free_port()
+    settings = Settings(data_dir=tmp_path, port=port, api_token=token)
+    server = uvicorn.Server(
+        uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning")
+    )
+    t = threading.Thread(target=server.run, daemon=True)
+    t.start()
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_http(url + "/api/v1/health", timeout=30)
+        with pytest.raises(ApiError) as ei:
+            ApiClient(url).get_controller()
+        assert ei.value.status == 401
+        api = ApiClient(url, token=token)
+        assert api.get_controller()["kc"] > 0
+        got = threading.Event()
+        ok = api.stream(lambda m: got.set() if m.get("type") == "snapshot" else None).start()
+        denied = StreamClient(
+            api.stream_url(), lambda m: None, token="wrong-token-0123456789"
+        ).start()
+        try:
+            assert got.wait(10)
+            time.sleep(0.5)
+            assert denied.messages == 0  # refused before any data
+        finally:
+            ok.stop()
+            denied.stop()
+    finally:
+        server.should_exit = True
+        t.join(10)

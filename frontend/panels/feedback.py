@@ -253,7 +253,7 @@ class FeedbackPanel(Panel):
                 self._number(("notch", key), label, hint, lo, hi, step, PAPER["notch"][key])
         with gui.add_folder("Fig. 4 comparison"):
             self.cmp_kc = gui.add_number(
-                "Compare K_C",
+                "Compare K_C (V/V)",
                 PAPER_KC_NO_NOTCH,
                 min=1e-6,
                 max=1e3,
@@ -271,6 +271,26 @@ class FeedbackPanel(Panel):
             def _(event) -> None:
                 self.app.controller.propose(copy.deepcopy(PAPER), client_id(event))
 
+        with gui.add_folder("Saved designs", expand_by_default=False):
+            self.design_name = gui.add_text(
+                "Name",
+                "",
+                hint="Name under which the active controller is saved (text, unique).",
+            )
+            save = gui.add_button(
+                "Save active controller", hint="POST /designs: store the active controller."
+            )
+            self.design_list = gui.add_dropdown(
+                "Design", ("—",), hint="A saved design (newest first) to re-apply."
+            )
+            apply = gui.add_button(
+                "Apply design",
+                hint="POST /designs/{id}/apply: make it active (safety-checked, 409 if unsafe).",
+            )
+        save.on_click(lambda e: self.app.pool.submit(self._save_design, client_id(e)))
+        apply.on_click(lambda e: self.app.pool.submit(self._apply_design, client_id(e)))
+        self._designs: list[dict] = []
+
         self.plots = {}
         with gui.add_folder("Fig. 4 — open and closed loop"):
             empty = fig4_specs({})
@@ -281,6 +301,52 @@ class FeedbackPanel(Panel):
                 "closed_loop_phase_deg",
             ):
                 self.plots[key] = gui.add_uplot(**empty[key].kwargs(), aspect=1.9)
+
+    # --- saved designs --------------------------------------------------------------------
+
+    def refresh_designs(self) -> None:
+        try:
+            designs = sorted(self.api.list_designs(), key=lambda d: -d.get("id", 0))
+        except Exception:
+            return
+        self._designs = designs
+        labels = tuple(
+            f"#{d['id']} {d['name']} (K_C {fmt.num((d.get('controller') or {}).get('kc'), '.4g')})"
+            for d in designs
+        ) or ("—",)
+        self.design_list.options = labels
+        self.design_list.value = labels[0]
+
+    def _save_design(self, cid) -> None:
+        name = self.design_name.value.strip()
+        if not name:
+            self.app.notify("No name", "Type a name for the design first.", color="yellow",
+                            client_id=cid)  # fmt: skip
+            return
+        try:
+            d = self.api.save_design(name)
+        except ApiError as exc:
+            self.app.notify(f"Not saved ({exc.status})", exc.message, color="red", client_id=cid)
+            return
+        self.app.notify("Design saved", f"#{d.get('id')} {name}", color="green", client_id=cid)
+        self.refresh_designs()
+
+    def _apply_design(self, cid) -> None:
+        label = self.design_list.value
+        d = next((x for x in self._designs if label.startswith(f"#{x['id']} ")), None)
+        if d is None:
+            return
+        try:
+            self.api.apply_design(int(d["id"]))
+        except ApiError as exc:
+            self.app.notify(f"Not applied ({exc.status})", exc.message, color="red", client_id=cid)
+            return
+        # the stream's controller message brings every control (in every browser) along
+        self.app.notify("Design applied", label, color="green", client_id=cid, seconds=3.0)
+
+    def on_event(self, kind: str, payload) -> None:
+        if kind == "initial":
+            self.refresh_designs()
 
     def _number(self, path, label, hint, lo, hi, step, initial) -> None:
         h = self.gui.add_number(label, initial, min=lo, max=hi, step=step, hint=hint)

@@ -153,6 +153,11 @@ class ModelPanel(Panel):
             disabled=True,
             hint="Activate the model of the last fit or identification.",
         )
+        reset_btn = gui.add_button(
+            "Back to the paper's model (Eq. 1)",
+            hint="POST /model/reset: the published G_x̂ (409 if the controller is unsafe on it).",
+        )
+        reset_btn.on_click(lambda e: self.app.pool.submit(self._reset, client_id(e)))
 
         @self.upload.on_upload
         def _(event) -> None:
@@ -256,6 +261,14 @@ class ModelPanel(Panel):
         self.status.content = "The fitted model is now active."
         self.app.refresh_model()
 
+    def _reset(self, cid) -> None:
+        try:
+            self.api.reset_model()
+        except ApiError as exc:
+            self.app.notify(f"Not reset ({exc.status})", exc.message, color="red", client_id=cid)
+            return
+        self.status.content = "The paper's model (Eq. 1) is active again."
+
     # --- drawing ----------------------------------------------------------------------------
 
     def _draw(self, model: dict) -> None:
@@ -274,4 +287,12 @@ class ModelPanel(Panel):
 
     def on_event(self, kind: str, payload) -> None:
         if kind == "model" and isinstance(payload, dict):
-            self._draw(payload)
+            fit = self._last_fit or {}
+            if fit and (payload.get("profile") or {}).get("g_sensor") == (
+                fit.get("model") or {}
+            ).get("g_sensor"):
+                # the active model is the last fit: keep its measured FRF and errors in view
+                self._draw_specs(fig2_specs(fig2_from_fit(fit)), model_summary_html(payload))
+                self.activate_btn.disabled = True
+            else:
+                self._draw(payload)

@@ -1,0 +1,49 @@
+"""The dashboard's GUI, built without a server: every control explains itself."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from frontend.testing import free_port
+
+UNIT = re.compile(r"\((?:[^()]*)\)|\(log₁₀\)")
+
+
+@pytest.fixture(scope="module")
+def dash():
+    from frontend.app import Dashboard
+
+    d = Dashboard("http://127.0.0.1:9", port=free_port())  # nothing listens: no start()
+    yield d
+    d.stop()
+
+
+def _inputs(dash):
+    """Every labelled control (inputs and buttons; the progress bar has no label)."""
+    handles = dash.server.gui._gui_input_handle_from_uuid.values()
+    return [h for h in handles if hasattr(h, "label")]
+
+
+def test_every_control_has_a_hint(dash):
+    missing = [h.label for h in _inputs(dash) if not (getattr(h, "hint", None) or "").strip()]
+    assert not missing, f"controls without a hint: {missing}"
+
+
+def test_every_numeric_control_has_units(dash):
+    from viser import GuiNumberHandle, GuiSliderHandle
+
+    numeric = [h for h in _inputs(dash) if isinstance(h, GuiNumberHandle | GuiSliderHandle)]
+    assert len(numeric) >= 25
+    missing = [h.label for h in numeric if not UNIT.search(h.label)]
+    assert not missing, f"numeric controls without units in the label: {missing}"
+
+
+def test_default_view_has_kc_first_and_the_readout(dash):
+    labels = [h.label for h in _inputs(dash)]
+    assert labels[0].startswith("K_C")  # above the tabs, always in view
+    assert "Gain margin" in dash.feedback.readout.content
+    assert [p.title for p in dash.panels] == [
+        "Model", "Feedback", "Feedforward", "Scan", "Image", "Paper & export"
+    ]  # fmt: skip
