@@ -15,7 +15,12 @@ Per change, in the page's own clock:
 Prints JSON with p50/p95/max of both and the dashboard-side round trip (viser callback →
 PUT /controller + GET /analysis → GUI update queued). Goal: plot p95 ≤ 100 ms.
 
-    .venv/bin/python bench/ui_latency.py [--n 50] [--ui URL] [--no-3d] [--out FILE]
+    .venv/bin/python bench/ui_latency.py [--n 50] [--ui URL --api URL] [--scan] [--no-3d]
+                                         [--out FILE]
+
+``--scan`` runs a scan meanwhile (traces, metrics, image and 3-D surface stream to the
+same browser), ``--no-3d`` hides the 3-D canvas (software WebGL is most of the browser's
+cost here; a GPU makes it negligible).
 """
 
 from __future__ import annotations
@@ -161,6 +166,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=50, help="number of slider changes (default 50)")
     ap.add_argument("--ui", default=None, help="URL of a running dashboard (default: start one)")
+    ap.add_argument("--api", default=None, help="API URL (with --ui, for --scan)")
+    ap.add_argument("--scan", action="store_true", help="scan while measuring")
     ap.add_argument("--no-3d", action="store_true", help="hide the 3-D canvas in the page")
     ap.add_argument("--pause", type=float, default=0.15, help="seconds between changes")
     ap.add_argument("--width", type=int, default=1400)
@@ -172,13 +179,21 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"error": why}))
         return 2
     stack = None
-    ui_url = args.ui
+    ui_url, api_url = args.ui, args.api
     if ui_url is None:
-        stack = start_stack(speed_factor=4.0)
-        ui_url = stack.ui_url
+        stack = start_stack(speed_factor=1.0)  # real time: 30 lines/s, as in the lab
+        ui_url, api_url = stack.ui_url, stack.api_url
     t0 = time.time()
     try:
+        if args.scan:
+            if not api_url:
+                ap.error("--scan with --ui needs --api")
+            import httpx
+
+            httpx.post(f"{api_url}/api/v1/scan/start", timeout=30)
         result = run(ui_url, args.n, args.no_3d, args.pause, args.width, args.height)
+        if args.scan:
+            httpx.post(f"{api_url}/api/v1/scan/stop", timeout=30)
     finally:
         if stack is not None:
             stack.stop()
@@ -188,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
             "ui": ui_url if args.ui else "started (loopback)",
             "viewport": [args.width, args.height],
             "hide_3d": args.no_3d,
+            "scanning": args.scan,
             "browser": "/usr/bin/chromium headless (software WebGL)",
             "wall_s": round(time.time() - t0, 1),
             "load_avg_1m": round(os.getloadavg()[0], 2),

@@ -279,3 +279,15 @@ def test_token_reaches_rest_and_the_stream(tmp_path):
     finally:
         server.should_exit = True
         t.join(10)
+
+
+def test_identify_from_the_live_scanner(api):
+    out = api.identify(
+        method="multisine", fmin_hz=20.0, fmax_hz=2000.0, amplitude_v=0.5, duration_s=0.3,
+        n_poles=6, n_zeros=2, activate=False,
+    )  # fmt: skip
+    assert out["activated"] is False
+    assert len(out["frf"]["freq_hz"]) > 10
+    from frontend.plots import fig2_from_fit, fig2_specs
+
+    assert "e_mag" in fig2_specs(fig2_from_fit(out))

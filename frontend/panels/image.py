@@ -15,8 +15,8 @@ from frontend.panels.base import Panel, client_id
 from frontend.render import render_frame, side_by_side
 from frontend.surface import height_mesh
 
-IMAGE_HZ = 8.0  # live image refresh cap
-SURFACE_PERIOD_S = 1.5  # 3-D surface refresh period while scanning
+IMAGE_HZ = 5.0  # live image refresh cap (JPEG: small and quick to decode)
+SURFACE_PERIOD_S = 4.0  # 3-D surface refresh period while scanning (and at each new frame)
 SCENE_SIDE = 2.0  # the surface spans this many scene units
 SURFACE_SIDE = 64  # vertices per side of the 3-D surface (block-averaged)
 
@@ -83,7 +83,7 @@ class ImagePanel(Panel):
             "x, y position. Distortion shows as fibrils twisted and stretched along x (Fig. 5)."
         )
         blank = render_frame(np.full((8, 8), np.nan), 2.4, title="waiting for scan lines")
-        self.live_img = gui.add_image(blank, label="Live image", format="png")
+        self.live_img = gui.add_image(blank, label="Live image", format="jpeg", jpeg_quality=90)
         self.caption = gui.add_markdown("No frame yet: start a scan on the *Scan* tab.")
         self.cmap = gui.add_dropdown(
             "Colour map",
@@ -246,6 +246,7 @@ class ImagePanel(Panel):
         if kind == "runs" and isinstance(payload, list):
             self._set_runs(payload)
         elif kind == "frame":
+            self._last_surface = 0.0  # a frame completed: redraw the 3-D surface now
             self.app.pool.submit(self.refresh_runs)
 
     def refresh_runs(self) -> None:

@@ -21,7 +21,7 @@ MODES = {
 MODE_BY_LABEL = {v: k for k, v in MODES.items()}
 PIXELS = ("32", "64", "128", "256", "512")
 PAPER_RATES = (5, 30, 50, 90, 150)
-TRACE_HZ = 12.0  # trace/metrics refresh rate cap
+TRACE_HZ = 8.0  # trace/metrics refresh rate cap
 
 
 def _counts(d) -> str:
