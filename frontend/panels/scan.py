@@ -24,27 +24,30 @@ PAPER_RATES = (5, 30, 50, 90, 150)
 TRACE_HZ = 8.0  # trace/metrics refresh rate cap
 
 
-def _counts(d) -> str:
+def _count_text(d) -> str:
+    """``n`` or ``n (kind m, …)`` for a count or a dict of counts (non-zero kinds only)."""
     if isinstance(d, dict):
-        return ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in d.items()) or "0"
+        nums = {k: v for k, v in d.items() if isinstance(v, int | float)}
+        total = int(sum(nums.values()))
+        nonzero = [f"{k.replace('_', ' ')} {int(v)}" for k, v in nums.items() if v]
+        return f"{total}" + (f" ({', '.join(nonzero)})" if nonzero else "")
     return str(d)
 
 
 def saturation_text(s: dict | None) -> str:
-    """Amplifier/ADC clamp counts of the line (and in total), e.g. ``0 this line``."""
+    """Amplifier/ADC clamp counts: this line's and the running total, e.g. ``0 · total 0``."""
     if not s:
         return "—"
     line = s.get("samples")
-    total = s.get("total")
+    kinds = {k: v for k, v in s.items() if k not in ("samples", "total")}
+    if line is None and kinds:
+        line = kinds
     parts = []
     if line is not None:
-        parts.append(f"{_counts(line)} samples this line")
-    if total is not None:
-        parts.append(f"total: {_counts(total)}")
-    rest = {k: v for k, v in s.items() if k not in ("samples", "total")}
-    if rest:
-        parts.append(_counts(rest))
-    return "; ".join(parts) or "—"
+        parts.append(f"{_count_text(line)} this line")
+    if s.get("total") is not None:
+        parts.append(f"{_count_text(s['total'])} in total")
+    return " · ".join(parts) or "—"
 
 
 def metrics_html(metrics: dict | None, saturation: dict | None, line: dict | None) -> str:
