@@ -62,6 +62,7 @@ async def _ws_client(url: str, stop_at: float, settle_s: float, out: dict) -> No
     import websockets
 
     seqs: list[int] = []
+    times: list[float] = []
     other = 0
     async with websockets.connect(url, max_size=None, open_timeout=10, compression=None) as ws:
         first = json.loads(await ws.recv())
@@ -77,10 +78,12 @@ async def _ws_client(url: str, stop_at: float, settle_s: float, out: dict) -> No
             m = _LINE_SEQ.search(text, 0, 200)
             if m and text.startswith('{"type":"line"'):
                 seqs.append(int(m.group(1)))
+                times.append(time.monotonic())
             else:
                 other += 1
     out["seqs"] = seqs
     out["other_messages"] = other
+    out["lines_per_s"] = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 else None
 
 
 def _ws_process(url: str, n: int, stop_at_wall: float, settle_s: float, q) -> None:
@@ -210,6 +213,7 @@ def main(argv=None) -> int:
                 "missed": missed,
                 "out_of_order": sum(1 for a, b in zip(s, s[1:], strict=False) if b <= a),
                 "other_messages": o.get("other_messages"),
+                "lines_per_s": o.get("lines_per_s"),
             }
         )
     last = {c["last_seq"] for c in clients}
@@ -236,6 +240,8 @@ def main(argv=None) -> int:
             "clients": len(clients),
             "lines_per_client": [c["lines"] for c in clients],
             "missed_per_client": [c["missed"] for c in clients],
+            "line_rate_hz_target": args.scan_rate * args.speed_factor,
+            "line_rate_hz_received": float(np.median([c["lines_per_s"] or 0 for c in clients])),
             "all_clients_saw_the_last_line": len(last) == 1,
             "server_dropped": stats["total_dropped"],
             "late_lines": status.get("late_lines"),

@@ -117,6 +117,13 @@ async def _pydantic_handler(request: Request, exc: ValidationError):
     )
 
 
+async def _unanalysable_handler(request: Request, exc: Exception):
+    return SafeJSONResponse(
+        status_code=422,
+        content={"detail": [{"type": "value_error", "loc": ["body"], "msg": str(exc)}]},
+    )
+
+
 async def _refused_handler(request: Request, exc: Refused):
     return SafeJSONResponse(status_code=409, content={"detail": exc.message, **exc.body})
 
@@ -125,3 +132,6 @@ def install_handlers(app) -> None:
     app.add_exception_handler(RequestValidationError, _validation_handler)
     app.add_exception_handler(ValidationError, _pydantic_handler)
     app.add_exception_handler(Refused, _refused_handler)
+    from server.safety import Unanalysable
+
+    app.add_exception_handler(Unanalysable, _unanalysable_handler)

@@ -28,7 +28,13 @@ from afmcore.tracking import predict_tracking
 from server.schemas.controller import ControllerConfig
 from server.schemas.scan import ScanSettings
 
-__all__ = ["SafetyLimits", "Verdict", "evaluate", "clean_json"]
+__all__ = ["SafetyLimits", "Verdict", "evaluate", "clean_json", "Unanalysable"]
+
+
+class Unanalysable(ValueError):
+    """The loop analysis or the drive prediction failed numerically for this input
+    (e.g. gains so small that the polynomials underflow): reported as 422."""
+
 
 SAMPLES_PER_PERIOD = 4096
 
@@ -84,7 +90,13 @@ def clean_json(o):
 
 
 def analyze(profile: ScannerProfile, controller: ControllerConfig, n_points: int = 400):
-    return analyze_loop(profile.g_sensor, controller.design(), n_points=n_points)
+    try:
+        with np.errstate(all="ignore"):
+            return analyze_loop(profile.g_sensor, controller.design(), n_points=n_points)
+    except (ValueError, ArithmeticError) as exc:
+        raise Unanalysable(
+            f"the loop analysis failed for this controller and model: {exc}"
+        ) from exc
 
 
 def evaluate(
@@ -141,16 +153,19 @@ def evaluate(
     }
     if not reasons:  # a steady state exists only for a stable loop (or open loop)
         try:
-            pt = predict_tracking(
-                profile,
-                controller.design(),
-                controller.mode,
-                scan.scan_size_um,
-                scan.scan_rate_hz,
-                controller.weights(),
-                samples_per_period=SAMPLES_PER_PERIOD,
-            )
-        except ValueError as exc:
+            with np.errstate(all="ignore"):
+                pt = predict_tracking(
+                    profile,
+                    controller.design(),
+                    controller.mode,
+                    scan.scan_size_um,
+                    scan.scan_rate_hz,
+                    controller.weights(),
+                    samples_per_period=SAMPLES_PER_PERIOD,
+                )
+            if not (np.all(np.isfinite(pt.u_v)) and np.all(np.isfinite(pt.error_um))):
+                raise ValueError("predicted drive is not finite")
+        except (ValueError, ArithmeticError) as exc:
             msg = str(exc)
             if "x_opt" in msg:
                 reasons.append(

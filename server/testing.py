@@ -8,7 +8,7 @@ from server.app import create_app
 from server.scanner.linear import LinearBackend
 from server.settings import Settings
 
-__all__ = ["make_app", "TOKEN"]
+__all__ = ["make_app", "recv", "TOKEN"]
 
 TOKEN = "test-token-0123456789abcdef"
 
@@ -18,3 +18,11 @@ def make_app(data_dir: str | Path, backend=None, **settings):
     settings.setdefault("speed_factor", 500.0)
     s = Settings(data_dir=Path(data_dir), **settings)
     return create_app(s, backend=backend if backend is not None else LinearBackend())
+
+
+def recv(ws, allow_fault: bool = False) -> dict:
+    """The next stream message; a scanner fault fails the test instead of hanging it."""
+    m = ws.receive_json()
+    if not allow_fault and m.get("type") == "scan" and m["scan"].get("state") == "fault":
+        raise AssertionError(f"scanner faulted: {m['scan'].get('fault')}")
+    return m

@@ -213,3 +213,15 @@ def test_controller_persists_across_restart(tmp_path):
     with TestClient(make_app(tmp_path)) as c:
         got = c.get(API + "/controller").json()
         assert got["kc"] == 0.25 and got["mode"] == "fb"
+
+
+def test_numerically_degenerate_controller_is_422_not_500(client):
+    # found by schemathesis: a denormal K_P makes the PID polynomials overflow
+    body = client.get(API + "/controller").json()
+    body["pid"].update(kp=2.2250738585072014e-308, ki=1.0, kd=0.0, pi_hz=0.0, sigma_hz=1.0)
+    body["notch_enabled"] = False
+    for method, path in (("POST", "/analysis"), ("PUT", "/controller")):
+        r = client.request(method, API + path, json=body)
+        assert r.status_code in (409, 422), (path, r.status_code, r.text[:300])
+        if r.status_code == 422:
+            assert r.json()["detail"][0]["type"] == "value_error"

@@ -78,9 +78,12 @@ def test_serve_bridge_not_yet_available(tmp_path, capsys):
 
 
 def test_serve_starts_and_answers_on_loopback(tmp_path):
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
     port = _free_port()
-    env = dict(os.environ, PYTHONPATH=str(ROOT), AFM_SPEED_FACTOR="10")
-    env.pop("AFM_API_TOKEN", None)
+    token = "loopback-token-0123456789"
+    env = dict(os.environ, PYTHONPATH=str(ROOT), AFM_SPEED_FACTOR="10", AFM_API_TOKEN=token)
     p = subprocess.Popen(
         [
             sys.executable,
@@ -109,10 +112,26 @@ def test_serve_starts_and_answers_on_loopback(tmp_path):
         else:
             raise AssertionError("server did not come up")
         # idle, or a reported fault if the twin cannot start in this tree: never a dead API
-        scan = httpx.get(url + "/scan").json()
+        auth = {"Authorization": f"Bearer {token}"}
+        assert httpx.get(url + "/scan").status_code == 401
+        scan = httpx.get(url + "/scan", headers=auth).json()
         assert scan["state"] == "idle" or (scan["state"] == "fault" and scan["fault"])
-        assert httpx.get(url + "/controller").json()["mode"] == "inv"
+        assert httpx.get(url + "/controller", headers=auth).json()["mode"] == "inv"
         assert (tmp_path / "afmtune.sqlite3").exists()
+        ws_url = f"ws://127.0.0.1:{port}/api/v1/stream"
+        with connect(ws_url) as ws:  # no token: closed with 1008 before any data
+            with pytest.raises(ConnectionClosed) as ei:
+                ws.recv(timeout=5)
+            assert ei.value.rcvd.code == 1008
+        with connect(ws_url, additional_headers={"Origin": "http://evil.example", **auth}) as ws:
+            with pytest.raises(ConnectionClosed) as ei:
+                ws.recv(timeout=5)
+            assert ei.value.rcvd.code == 1008
+        with connect(ws_url, additional_headers=auth) as ws:
+            assert '"type":"snapshot"' in ws.recv(timeout=5)
+        with connect(ws_url, subprotocols=[f"bearer.{token}"]) as ws:
+            assert ws.subprotocol == f"bearer.{token}"
+            assert '"type":"snapshot"' in ws.recv(timeout=5)
     finally:
         p.send_signal(signal.SIGINT)
         out, _ = p.communicate(timeout=30)

@@ -9,7 +9,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from server.broadcast import Hub
-from server.testing import make_app
+from server.testing import make_app, recv
 
 API = "/api/v1"
 SMALL = {"scan_rate_hz": 150.0, "scan_size_um": 2.4, "pixels": 16, "seed": 3}
@@ -17,7 +17,7 @@ SMALL = {"scan_rate_hz": 150.0, "scan_size_um": 2.4, "pixels": 16, "seed": 3}
 
 def _until(ws, kind, limit=500):
     for _ in range(limit):
-        m = ws.receive_json()
+        m = recv(ws)
         if m["type"] == kind:
             return m
     raise AssertionError(f"no {kind!r} message")
@@ -41,7 +41,7 @@ def test_snapshot_then_lines_and_frame(client):
         assert state["scan"]["state"] == "running"
         lines = []
         while True:
-            m = ws.receive_json()
+            m = recv(ws)
             if m["type"] == "line":
                 lines.append(m)
             if m["type"] == "frame":
@@ -79,7 +79,7 @@ def test_changes_reach_every_client(client):
         assert client.patch(API + "/controller", json={"kc": 50.0}).status_code == 409
         client.patch(API + "/controller", json={"kc": 0.75})
         for ws in (a, b):
-            m = ws.receive_json()
+            m = recv(ws)
             assert m["type"] == "controller" and m["controller"]["kc"] == 0.75
     assert client.get(API + "/stream/stats").json()["n_clients"] == 0
 

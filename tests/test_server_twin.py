@@ -8,7 +8,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from server.scanner.sim import twin_available
-from server.testing import make_app
+from server.testing import make_app, recv
 
 pytestmark = pytest.mark.skipif(not twin_available(), reason="afmcore.twin not available")
 
@@ -43,7 +43,7 @@ def test_twin_scan_streams_and_stores_a_run(client):
         client.post(API + "/scan/start", json={"frames": 1})
         lines = []
         while True:
-            m = ws.receive_json()
+            m = recv(ws)
             if m["type"] == "line":
                 lines.append(m)
             elif m["type"] == "frame":
@@ -69,7 +69,7 @@ def test_twin_mode_change_applies_next_line(client):
         modes = []
         changed = False
         while True:
-            m = ws.receive_json()
+            m = recv(ws)
             if m["type"] == "line":
                 modes.append(m["mode"])
                 if len(modes) == 5 and not changed:

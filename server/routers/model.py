@@ -108,6 +108,26 @@ def _fit_payload(frf, fit, base: ScannerProfile, name: str) -> tuple[dict, Scann
     return body, profile
 
 
+MAX_FIT_POINTS = 1000
+
+
+def _thin(frf, fmin_hz, fmax_hz):
+    """The band [fmin, fmax], thinned to at most MAX_FIT_POINTS log-spaced points (a fit's
+    cost grows with points × parameters²; an SR785 sweep has a few hundred)."""
+    from afmcore.frf_io import Frf
+
+    band = frf.band(fmin_hz, fmax_hz)
+    n = len(band)
+    if n <= MAX_FIT_POINTS:
+        return band, None
+    f = band.freq_hz
+    idx = np.unique(np.searchsorted(f, np.geomspace(f[0], f[-1], MAX_FIT_POINTS)).clip(0, n - 1))
+    thinned = Frf(
+        f[idx], band.response[idx], None if band.coherence is None else band.coherence[idx]
+    )
+    return thinned, f"fitted on {len(idx)} of {n} points in the band (log-spaced)"
+
+
 def _fit(frf, n_poles, n_zeros, fmin_hz, fmax_hz):
     from afmcore.identify import fit_model
 
@@ -116,8 +136,18 @@ def _fit(frf, n_poles, n_zeros, fmin_hz, fmax_hz):
     if n_zeros > n_poles:
         raise unprocessable("n_zeros", f"must be ≤ n_poles ({n_poles})")
     try:
-        return fit_model(frf, n_poles, n_zeros, fmin_hz, fmax_hz)
-    except ValueError as exc:
+        lo, hi = float(frf.freq_hz[0]), float(frf.freq_hz[-1])
+        if fmin_hz is not None and not (lo <= fmin_hz <= hi):
+            raise ValueError(f"fmin_hz: {fmin_hz} Hz is outside the data [{lo}, {hi}] Hz")
+        if fmax_hz is not None and not (lo <= fmax_hz <= hi):
+            raise ValueError(f"fmax_hz: {fmax_hz} Hz is outside the data [{lo}, {hi}] Hz")
+        data, note = _thin(frf, fmin_hz, fmax_hz)
+        with np.errstate(all="ignore"):
+            result = fit_model(data, n_poles, n_zeros)
+        if note:
+            result.notes.append(note)
+        return result
+    except (ValueError, ArithmeticError) as exc:
         field, _, msg = str(exc).partition(": ")
         if field in ("fmin_hz", "fmax_hz", "n_poles", "n_zeros"):
             raise unprocessable(field, msg) from None
@@ -145,8 +175,8 @@ def _activate(live, body: dict, profile: ScannerProfile, source: str, activate: 
 def fit(
     live: LiveDep,
     file: Annotated[UploadFile, File(description="FRF CSV: freq_hz plus re/im or mag/phase")],
-    n_poles: Annotated[int, Form(ge=1, le=20)] = 6,
-    n_zeros: Annotated[int, Form(ge=0, le=20)] = 2,
+    n_poles: Annotated[int, Form(ge=1, le=12)] = 6,
+    n_zeros: Annotated[int, Form(ge=0, le=12)] = 2,
     # omitted = the data's first / last frequency (a form cannot carry null)
     fmin_hz: Annotated[float, Form(gt=0, le=1e6, allow_inf_nan=False)] = None,  # type: ignore[assignment]
     fmax_hz: Annotated[float, Form(gt=0, le=1e6, allow_inf_nan=False)] = None,  # type: ignore[assignment]
@@ -237,8 +267,12 @@ def identify(body: IdentifyRequest, live: LiveDep, scanner: ScannerDep) -> dict:
             frf = frf_at_lines(
                 exc_.u, y, fs, exc_.freq_hz, period_samples=exc_.period_samples, skip_periods=1
             )
-        else:
-            frf = estimate_frf_h1(exc_.u, y, fs).band(body.fmin_hz, body.fmax_hz)
+        else:  # Welch's default segments (record/8), but no finer than needed for fmin
+            n = exc_.u.size
+            cap = 2 ** int(np.ceil(np.log2(4 * fs / body.fmin_hz)))
+            nperseg = int(min(n, max(256, n // 8), cap))
+            frf = estimate_frf_h1(exc_.u, y, fs, nperseg=nperseg)
+            frf = frf.band(body.fmin_hz, body.fmax_hz)
     except ValueError as exc:  # e.g. a response drowned in noise or non-finite
         raise unprocessable([], f"identification failed: {exc}") from None
     result = _fit(frf, body.n_poles, body.n_zeros, None, None)  # frf spans the excited band

@@ -98,6 +98,8 @@ class ScannerService:
         self.latest_frame: dict | None = None  # {"image", "spec", "scan", "run_id", ...}
         self.lines_total = 0
         self.late_lines = 0
+        self.max_lag_s = 0.0
+        self.lost_s = 0.0
         self._opened = False
 
     # --- lifecycle --------------------------------------------------------------------------
@@ -153,6 +155,8 @@ class ScannerService:
                     "frames_done": self._frames_done,
                     "lines_run": self.lines_total,
                     "late_lines": self.late_lines,
+                    "max_lag_s": self.max_lag_s,
+                    "lost_s": self.lost_s,
                     "frames_target": self._frames_target,
                 }
             )
@@ -251,6 +255,7 @@ class ScannerService:
         scanner_t = 0.0
         try:
             while not self._stop.is_set():
+                t_call = time.perf_counter()
                 snap = self.live.snapshot()
                 s = snap.scan
                 fr = self._frame
@@ -277,17 +282,27 @@ class ScannerService:
                     profile_version=snap.profile_version,
                 )
                 data = self.backend.run_line(cmd)
+                t_call = time.perf_counter() - t_call
                 self._check_line(data, fr.spec)
                 # pace to real time / speed factor
                 scanner_t += float(data.line_period_s)
                 due = clock0 + scanner_t / self.speed_factor
                 lag = time.perf_counter() - due
-                if lag > MAX_LAG_S:
+                if cmd.line == 0 and lag > 0:
+                    # a frame's first line may include positioning, DC-gain calibration and
+                    # sample generation (twin): that compute time is set-up, not lateness
+                    setup = min(lag, t_call)
+                    clock0 += setup
+                    lag -= setup
+                if lag > MAX_LAG_S:  # fell behind (CPU starved): count it, do not catch up
                     self.late_lines += 1
+                    self.lost_s += lag
                     clock0 += lag
                 elif lag < 0:
                     if self._stop.wait(-lag):
                         break
+                if cmd.line:
+                    self.max_lag_s = max(self.max_lag_s, lag)
                 self._commit_line(fr, cmd, data)
                 if fr.complete:
                     self._finish_frame(fr, snap)

@@ -49,8 +49,8 @@ class IdentifyRequest(StrictModel):
     fmax_hz: float = Field(3000.0, ge=1.0, le=4e4)
     amplitude_v: float = Field(0.5, ge=1e-3, le=10.0, description="peak excitation (V)")
     duration_s: float = Field(1.0, ge=0.05, le=20.0, description="record length (s)")
-    n_poles: bounded_int(1, 20) = 6
-    n_zeros: bounded_int(0, 20) = 2
+    n_poles: bounded_int(1, 12) = 6
+    n_zeros: bounded_int(0, 12) = 2
     activate: bool = False
     seed: bounded_int(0, 2**31 - 1) = 0
 
