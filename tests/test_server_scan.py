@@ -238,3 +238,18 @@ def test_start_refused_when_active_configuration_became_unsafe(tmp_path):
         live.set_limits(SafetyLimits(amp_limit_v=0.01))
         r = c.post(API + "/scan/start")
         assert r.status_code == 409 and r.json()["reasons"][0]["code"] == "feedforward_range"
+
+
+def test_link_changes_are_broadcast(tmp_path):
+    class LinkBackend(LinearBackend):
+        notify = None
+
+    backend = LinkBackend()
+    with TestClient(make_app(tmp_path, backend=backend)) as c:
+        assert backend.notify is not None
+        with c.websocket_connect(API + "/stream") as ws:
+            ws.receive_json()
+            backend.notify(False, "cable pulled")
+            m = ws.receive_json()
+            assert m == {**m, "type": "link", "up": False, "reason": "cable pulled"}
+            assert ws.receive_json()["type"] == "scan"

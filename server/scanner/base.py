@@ -122,3 +122,7 @@ class ScannerBackend(Protocol):
 
     def frame_info(self) -> dict:
         """Frame-level extras for the run record (e.g. image distortion); may be ``{}``."""
+
+    # Optional: a backend with a link (the bridge) may have an attribute
+    # ``notify: Callable[[bool, str], None] | None``; the service sets it and broadcasts
+    # ``{"type": "link", "up", "reason"}`` plus the scan status whenever it is called.

@@ -101,6 +101,13 @@ class ScannerService:
         self.max_lag_s = 0.0
         self.lost_s = 0.0
         self._opened = False
+        if hasattr(backend, "notify"):  # link-aware backends (the bridge) report up/down
+            backend.notify = self._on_link
+
+    def _on_link(self, up: bool, reason: str) -> None:
+        """The backend's link went up or down (any thread): tell every client at once."""
+        self.hub.publish({"type": "link", "up": bool(up), "reason": str(reason)})
+        self._publish_state()
 
     # --- lifecycle --------------------------------------------------------------------------
     def open(self) -> None:
