@@ -20,7 +20,17 @@ from server.bodylimit import BodyLimitMiddleware
 from server.broadcast import Hub
 from server.errors import SafeJSONResponse, install_handlers
 from server.live import Live
-from server.routers import analysis, controller, designs, health, image, model, reproduce, runs
+from server.routers import (
+    analysis,
+    controller,
+    designs,
+    feedforward,
+    health,
+    image,
+    model,
+    reproduce,
+    runs,
+)
 from server.routers import scan as scan_router
 from server.routers import stream as stream_router
 from server.routers.reproduce import ReproduceJobs
@@ -134,6 +144,7 @@ def create_app(
         model.router,
         controller.router,
         analysis.router,
+        feedforward.router,
         scan_router.router,
         image.router,
         runs.router,

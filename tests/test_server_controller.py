@@ -225,3 +225,24 @@ def test_numerically_degenerate_controller_is_422_not_500(client):
         assert r.status_code in (409, 422), (path, r.status_code, r.text[:300])
         if r.status_code == 422:
             assert r.json()["detail"][0]["type"] == "value_error"
+
+
+def test_feedforward_preview(client):
+    from afmcore.inversion import InversionWeights, optimal_inverse
+    from afmcore.trajectory import triangle_wave
+
+    r = client.get(API + "/feedforward", params={"n_points": 512})
+    assert r.status_code == 200
+    d = r.json()
+    assert len(d["x_d_um"]) == len(d["x_opt_um"]) == len(d["u_ff_v"]) == len(d["t_s"]) == 512
+    g = paper_scanner_profile().g_position
+    ref = optimal_inverse(triangle_wave(512, 2.4), 512 * 30.0, g, InversionWeights())
+    assert d["u_ff_v"] == pytest.approx(ref.u_opt_v.tolist(), abs=1e-12)
+    assert d["peak_u_ff_v"] == pytest.approx(float(abs(ref.u_opt_v).max()))
+    assert d["within_range"] is True and d["limit_v"] == 10.0
+    hot = client.get(API + "/feedforward", params={"scan_rate_hz": 150, "cutoff_hz": 1e5}).json()
+    assert hot["within_range"] is False  # a preview says so; nothing is applied
+    assert client.get(API + "/controller").json()["inversion"]["cutoff_hz"] == 650.0
+    for bad, field in (({"cutoff_hz": "nan"}, "cutoff_hz"), ({"r_low": 0, "q_low": 0}, "r_low")):
+        r = client.get(API + "/feedforward", params=bad)
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", field]
