@@ -37,6 +37,7 @@ from server.routers.reproduce import ReproduceJobs
 from server.safety import SafetyLimits
 from server.scanner.base import ScannerBackend
 from server.scanner.service import ScannerService
+from server.security import OriginCheckMiddleware
 from server.settings import Settings, parse_scanner_url
 from server.store import Store
 
@@ -128,6 +129,8 @@ def create_app(
     app.state.jobs = ReproduceJobs(twin_fast=settings.reproduce_twin_fast)
 
     install_handlers(app)
+    # inner to outer: Origin check, CORS (answers preflights), body limit, Allow header
+    app.add_middleware(OriginCheckMiddleware, allowed_origins=list(settings.allowed_origins))
     app.add_middleware(
         CORSMiddleware,
         allow_origins=list(settings.allowed_origins),

@@ -85,3 +85,43 @@ def websocket_denial(ws: WebSocket, settings: Settings) -> tuple[str | None, str
     if not token_ok(settings.token, token):
         return "missing or invalid bearer token", None
     return None, subprotocol
+
+
+class OriginCheckMiddleware:
+    """Refuse (403) state-changing HTTP requests sent by a page of a foreign origin.
+
+    CORS only stops a foreign page from *reading* responses; a cross-site form POST
+    (e.g. ``/scan/start``, a multipart ``/model/fit``) would still act. Browsers send
+    ``Origin`` with such requests, so a present Origin must be an allowed one or the API's
+    own (``/docs``). Requests without Origin (scripts, the dashboard's server side) pass.
+    """
+
+    SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+    def __init__(self, app, allowed_origins):
+        self.app = app
+        self.allowed = {o.rstrip("/") for o in allowed_origins}
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "http" and scope.get("method", "GET") not in self.SAFE_METHODS:
+            headers = {k: v for k, v in scope.get("headers", [])}
+            origin = headers.get(b"origin")
+            if origin is not None:
+                o = origin.decode("latin-1").rstrip("/")
+                host = headers.get(b"host", b"").decode("latin-1")
+                own = {f"http://{host}", f"https://{host}"} if host else set()
+                if o not in self.allowed and o not in own:
+                    body = b'{"detail":"origin not allowed"}'
+                    await send(
+                        {
+                            "type": "http.response.start",
+                            "status": 403,
+                            "headers": [
+                                (b"content-type", b"application/json"),
+                                (b"content-length", str(len(body)).encode()),
+                            ],
+                        }
+                    )
+                    await send({"type": "http.response.body", "body": body})
+                    return
+        await self.app(scope, receive, send)

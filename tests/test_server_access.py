@@ -161,3 +161,19 @@ def test_settings_from_environment(tmp_path, monkeypatch):
     monkeypatch.setenv("AFM_SPEED_FACTOR", "nan")
     with pytest.raises(ValidationError, match="speed_factor"):
         Settings()
+
+
+def test_foreign_origin_cannot_change_state(tmp_path):
+    with TestClient(make_app(tmp_path)) as c:  # even without a token (CSRF)
+        body = c.get(API + "/controller").json()
+        evil = {"Origin": "http://evil.example"}
+        assert c.put(API + "/controller", json=body, headers=evil).status_code == 403
+        assert c.post(API + "/scan/start", headers=evil).status_code == 403
+        files = {"file": ("x.csv", b"freq_hz,re,im\n1,1,0\n")}
+        assert c.post(API + "/model/fit", files=files, headers=evil).status_code == 403
+        assert c.get(API + "/controller", headers=evil).status_code == 200  # reading is CORS's job
+        ok = {"Origin": "http://127.0.0.1:8080"}
+        assert c.put(API + "/controller", json=body, headers=ok).status_code == 200
+        same = {"Origin": "http://testserver"}  # the API's own /docs page
+        assert c.put(API + "/controller", json=body, headers=same).status_code == 200
+        assert c.get(API + "/scan").json()["state"] == "idle"
