@@ -111,3 +111,12 @@ def test_active_model_and_weights_reach_the_twin_feedforward(client):
     assert twin.weights.transition_hz == 100.0
     client.post(API + "/model/reset")
     client.patch(API + "/controller", json={"inversion": {"transition_hz": 0.0}})
+
+
+def test_reproduce_on_the_twin(client):
+    r = client.get(API + "/reproduce", params={"source": "twin", "wait": 300})
+    assert r.status_code == 200, r.text[:300]
+    rep = r.json()
+    assert rep["source"] == "twin" and len(rep["table1"]) == 5 and "table2" in rep
+    assert {im["mode"] for im in rep["images"]} == {"dc", "inv"}
+    assert client.get(API + "/reproduce", params={"source": "twin"}).json() == rep  # cached
