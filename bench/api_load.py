@@ -5,7 +5,8 @@ subprocess, starts a continuous scan, then for ``--duration`` seconds runs
 
 * ``--http-clients`` (20) concurrent clients, each alternating ``GET /analysis`` and
   ``PUT /controller`` (K_C toggled between two stable values, so every PUT is a real
-  change that is analysed, committed and broadcast), and
+  change that is committed and broadcast; ``--fresh-kc`` draws a new K_C every time, so
+  that every PUT and the GETs after it need a fresh analysis), and
 * ``--ws-clients`` (10) WebSocket clients on ``/stream``, each recording the ``line_seq``
   of every line it receives.
 
@@ -97,7 +98,10 @@ def _ws_process(url: str, n: int, stop_at_wall: float, settle_s: float, q) -> No
 
 
 # --- REST clients (own process) ---------------------------------------------------------------
-async def _http_client(base: str, idx: int, stop_at: float, lat: dict, errors: list) -> None:
+async def _http_client(
+    base: str, idx: int, stop_at: float, lat: dict, errors: list, fresh: bool
+) -> None:
+    rng = np.random.default_rng(idx)
     async with httpx.AsyncClient(base_url=base, timeout=30.0) as c:
         controller = (await c.get("/controller")).json()
         i = idx
@@ -108,7 +112,8 @@ async def _http_client(base: str, idx: int, stop_at: float, lat: dict, errors: l
                 r = await c.get("/analysis")
                 key = "GET /analysis"
             else:
-                body = dict(controller, kc=0.9 if (i // 2) % 2 else 1.1)
+                kc = float(rng.uniform(0.5, 1.5)) if fresh else (0.9 if (i // 2) % 2 else 1.1)
+                body = dict(controller, kc=kc)
                 t0 = time.perf_counter()
                 r = await c.put("/controller", json=body)
                 key = "PUT /controller"
@@ -118,12 +123,14 @@ async def _http_client(base: str, idx: int, stop_at: float, lat: dict, errors: l
             lat[key].append(dt)
 
 
-def _http_process(base: str, n: int, stop_at_wall: float, q) -> None:
+def _http_process(base: str, n: int, stop_at_wall: float, fresh: bool, q) -> None:
     async def main():
         stop_at = time.monotonic() + (stop_at_wall - time.time())
         lat = {"GET /analysis": [], "PUT /controller": []}
         errors: list[str] = []
-        await asyncio.gather(*(_http_client(base, i, stop_at, lat, errors) for i in range(n)))
+        await asyncio.gather(
+            *(_http_client(base, i, stop_at, lat, errors, fresh) for i in range(n))
+        )
         return lat, errors
 
     q.put(asyncio.run(main()))
@@ -150,6 +157,11 @@ def main(argv=None) -> int:
     ap.add_argument("--scan-rate", type=float, default=150.0, help="line rate (Hz)")
     ap.add_argument("--pixels", type=int, default=256)
     ap.add_argument("--speed-factor", type=float, default=1.0)
+    ap.add_argument(
+        "--fresh-kc",
+        action="store_true",
+        help="a new random K_C on every PUT (no analysis cache hits, like a slider drag)",
+    )
     args = ap.parse_args(argv)
 
     port = _free_port()
@@ -181,7 +193,9 @@ def main(argv=None) -> int:
         r = httpx.post(base + "/scan/start")
         r.raise_for_status()
         time.sleep(max(0.0, start - time.time()))
-        p_http = ctx.Process(target=_http_process, args=(base, args.http_clients, stop, q_http))
+        p_http = ctx.Process(
+            target=_http_process, args=(base, args.http_clients, stop, args.fresh_kc, q_http)
+        )
         p_http.start()
         cpu0, t0 = _cpu_s(server.pid), time.monotonic()
         lat, errors = q_http.get(timeout=args.duration + 120)
@@ -223,6 +237,7 @@ def main(argv=None) -> int:
         "scan": scan,
         "speed_factor": args.speed_factor,
         "http_clients": args.http_clients,
+        "fresh_kc": args.fresh_kc,
         "requests": len(all_lat),
         "requests_per_s": len(all_lat) / args.duration,
         "latency_ms": {

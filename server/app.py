@@ -106,6 +106,7 @@ def create_app(
             yield
         finally:
             await asyncio.to_thread(scanner.close)
+            await asyncio.to_thread(live.close)
             store.close()
 
     app = FastAPI(

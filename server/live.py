@@ -12,6 +12,7 @@ import json
 import threading
 import time
 from collections import OrderedDict
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 from afmcore.loop_analysis import default_freq_hz
@@ -24,6 +25,7 @@ from server.schemas.scan import ScanSettings
 __all__ = ["Live", "Snapshot", "default_scan", "model_bode"]
 
 ANALYSIS_POINTS = 400
+PERSIST_INTERVAL_S = 0.2  # the live settings are written at most this often
 
 
 def default_scan() -> ScanSettings:
@@ -57,43 +59,85 @@ class Snapshot:
 class _Entry:
     verdict: Verdict
     analysis_json: dict[bool, bytes] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
 
 
 class _Lru:
     """Verdicts (and their encoded /analysis bodies) by configuration: a slider that goes
-    back and forth, or many clients asking about the same controller, cost one analysis."""
+    back and forth, or many clients asking about the same controller, cost one analysis.
+    Concurrent requests for the same configuration wait for the one computation."""
 
     def __init__(self, size: int = 128):
         self.size = size
         self._d: OrderedDict[tuple, _Entry] = OrderedDict()
+        self._inflight: dict[tuple, Future] = {}
+        self._lock = threading.Lock()
 
     def get(self, key: tuple) -> _Entry | None:
-        e = self._d.get(key)
-        if e is not None:
-            self._d.move_to_end(key)
-        return e
+        with self._lock:
+            e = self._d.get(key)
+            if e is not None:
+                self._d.move_to_end(key)
+            return e
 
     def put(self, key: tuple, verdict: Verdict) -> _Entry:
-        e = self._d.get(key)
-        if e is None or e.verdict is not verdict:
-            e = _Entry(verdict)
-            self._d[key] = e
-        self._d.move_to_end(key)
-        while len(self._d) > self.size:
-            self._d.popitem(last=False)
+        with self._lock:
+            e = self._d.get(key)
+            if e is None or e.verdict is not verdict:
+                e = _Entry(verdict)
+                self._d[key] = e
+            self._d.move_to_end(key)
+            while len(self._d) > self.size:
+                self._d.popitem(last=False)
+            return e
+
+    def get_or_compute(self, key: tuple, compute) -> _Entry:
+        with self._lock:
+            e = self._d.get(key)
+            if e is not None:
+                self._d.move_to_end(key)
+                return e
+            fut = self._inflight.get(key)
+            owner = fut is None
+            if owner:
+                fut = self._inflight[key] = Future()
+        if not owner:
+            return fut.result()
+        try:
+            e = self.put(key, compute())
+        except BaseException as exc:
+            fut.set_exception(exc)
+            raise
+        finally:
+            with self._lock:
+                self._inflight.pop(key, None)
+        fut.set_result(e)
         return e
 
     def clear(self) -> None:
-        self._d.clear()
+        with self._lock:
+            self._d.clear()
 
 
 class Live:
+    """Locks: ``_lock`` guards the fields and is only ever held briefly (the scanner
+    worker snapshots under it every line); analyses run outside it, one at a time
+    (``_compute``), so that they do not starve the worker of the GIL; a change commits
+    only if nothing else changed meanwhile (else it is evaluated again on the new state)."""
+
     def __init__(self, limits: SafetyLimits, store=None, publish=None, sample_rate_hz=1e5):
         self.limits = limits
         self.store = store
         self._publish = publish or (lambda msg: None)
         self.sample_rate_hz = float(sample_rate_hz)
         self._lock = threading.RLock()
+        self._persist_lock = threading.Lock()
+        self._flush_lock = threading.Lock()
+        self._persist_wake = threading.Event()
+        self._persister: threading.Thread | None = None
+        self._dirty = False
+        self._closed = threading.Event()
+        self._compute = threading.Semaphore(1)
         self._profile = paper_scanner_profile()
         self._profile_source = "paper"
         self._profile_version = 0
@@ -102,7 +146,7 @@ class Live:
         self._scan = default_scan()
         self._version = 0
         self._cache = _Lru()
-        self._model_json: bytes | None = None
+        self._model_info: tuple[int, dict] | None = None
         self._restore()
 
     # --- persistence ----------------------------------------------------------------------
@@ -132,18 +176,54 @@ class Live:
         self._cache.put(self._key(), verdict)
 
     def _persist(self) -> None:
+        """Schedule a write of the current settings (coalesced, off the request path: the
+        live settings are a convenience restored at start-up, unlike runs and designs)."""
         if self.store is None:
             return
-        self.store.put_kv(
-            "live",
-            {
-                "profile": clean_json(self._profile.to_dict()),
-                "profile_source": self._profile_source,
-                "fit": self._fit,
-                "controller": self._controller.model_dump(),
-                "scan": self._scan.model_dump(),
-            },
-        )
+        with self._persist_lock:
+            self._dirty = True
+            if self._persister is None or not self._persister.is_alive():
+                self._persister = threading.Thread(
+                    target=self._persist_loop, name="afmtune-persist", daemon=True
+                )
+                self._persister.start()
+            self._persist_wake.set()
+
+    def _persist_loop(self) -> None:
+        while True:
+            self._persist_wake.wait()
+            self._persist_wake.clear()
+            self.flush()
+            if self._closed.wait(PERSIST_INTERVAL_S):  # coalesce; close() cuts it short
+                return
+
+    def flush(self) -> None:
+        """Write the *current* settings now if they changed (so the newest always wins)."""
+        if self.store is None:
+            return
+        with self._flush_lock:
+            with self._persist_lock:
+                if not self._dirty:
+                    return
+                self._dirty = False
+            with self._lock:
+                data = {
+                    "profile": clean_json(self._profile.to_dict()),
+                    "profile_source": self._profile_source,
+                    "fit": self._fit,
+                    "controller": self._controller.model_dump(),
+                    "scan": self._scan.model_dump(),
+                }
+            self.store.put_kv("live", data)
+
+    def close(self) -> None:
+        """Flush pending settings and stop the persister."""
+        self._closed.set()
+        self._persist_wake.set()
+        t = self._persister
+        if t is not None and t is not threading.current_thread():
+            t.join(timeout=5)
+        self.flush()
 
     # --- reading --------------------------------------------------------------------------
     def _key(self, controller=None, scan=None, profile_version=None) -> tuple:
@@ -160,11 +240,11 @@ class Live:
             self._cache.clear()
 
     def _evaluate(self, key, profile, controller, scan) -> Verdict:
-        e = self._cache.get(key)
-        if e is None:
-            v = evaluate(profile, controller, scan, self.limits, n_points=ANALYSIS_POINTS)
-            e = self._cache.put(key, v)
-        return e.verdict
+        def compute():
+            with self._compute:
+                return evaluate(profile, controller, scan, self.limits, n_points=ANALYSIS_POINTS)
+
+        return self._cache.get_or_compute(key, compute).verdict
 
     def snapshot(self) -> Snapshot:
         with self._lock:
@@ -189,23 +269,28 @@ class Live:
     def profile(self) -> ScannerProfile:
         return self._profile
 
+    def _active(self):
+        with self._lock:
+            return self._key(), self._profile, self._controller, self._scan
+
     def verdict(self) -> Verdict:
         """The safety verdict of the active configuration (cached)."""
-        with self._lock:
-            return self._evaluate(self._key(), self._profile, self._controller, self._scan)
+        key, profile, controller, scan = self._active()
+        return self._evaluate(key, profile, controller, scan)
 
     def analysis_json(self, bode: bool = True) -> bytes:
         """GET /analysis for the active controller, encoded once per configuration."""
-        with self._lock:
-            key = self._key()
-            v = self._evaluate(key, self._profile, self._controller, self._scan)
-            entry = self._cache.get(key)
-            controller = self._controller
-        cached = entry.analysis_json.get(bode)
-        if cached is None:  # encode outside the lock; a duplicate encode is harmless
-            body = analysis_body(v, controller, bode)
-            cached = json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
-            entry.analysis_json[bode] = cached
+        key, profile, controller, scan = self._active()
+        self._evaluate(key, profile, controller, scan)
+        entry = self._cache.get(key)
+        if entry is None:  # evicted meanwhile (very unlikely): encode without caching
+            entry = _Entry(self._evaluate(key, profile, controller, scan))
+        with entry.lock:  # one encode per entry, the other requests wait for it
+            cached = entry.analysis_json.get(bode)
+            if cached is None:
+                body = analysis_body(entry.verdict, controller, bode)
+                cached = json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
+                entry.analysis_json[bode] = cached
         return cached
 
     def propose(self, controller: ControllerConfig) -> Verdict:
@@ -213,40 +298,45 @@ class Live:
         with self._lock:
             key = self._key(controller=controller)
             profile, scan = self._profile, self._scan
-        e = self._cache.get(key)
-        if e is not None:
-            return e.verdict
-        v = evaluate(profile, controller, scan, self.limits, n_points=ANALYSIS_POINTS)
-        with self._lock:
-            if key[0] == self._profile_version:
-                self._cache.put(key, v)
-        return v
+        return self._evaluate(key, profile, controller, scan)
 
     def analysis_summary(self) -> dict:
         return _safety_summary(self.verdict())
 
     def model_info(self) -> dict:
         with self._lock:
-            p = self._profile
-            try:
-                res = p.g_sensor.resonance_hz()
-            except ValueError:
-                res = None
-            try:
-                dc = p.g_sensor.dc_gain()
-            except ValueError:
-                dc = None
-            return clean_json(
-                {
-                    "profile": p.to_dict(),
-                    "source": self._profile_source,
-                    "version": self._profile_version,
-                    "resonance_hz": res,
-                    "dc_gain": dc,
-                    "bode": model_bode(p),
-                    "fit": self._fit,
-                }
+            version, p, source, fit = (
+                self._profile_version,
+                self._profile,
+                self._profile_source,
+                self._fit,
             )
+            cached = self._model_info
+        if cached is not None and cached[0] == version:
+            return cached[1]
+        try:
+            res = p.g_sensor.resonance_hz()
+        except ValueError:
+            res = None
+        try:
+            dc = p.g_sensor.dc_gain()
+        except ValueError:
+            dc = None
+        info = clean_json(
+            {
+                "profile": p.to_dict(),
+                "source": source,
+                "version": version,
+                "resonance_hz": res,
+                "dc_gain": dc,
+                "bode": model_bode(p),
+                "fit": fit,
+            }
+        )
+        with self._lock:
+            if version == self._profile_version:
+                self._model_info = (version, info)
+        return info
 
     # --- validation helpers ---------------------------------------------------------------
     def check_scan_geometry(self, scan: ScanSettings) -> None:
@@ -269,67 +359,86 @@ class Live:
         profile: ScannerProfile | None = None,
         profile_source: str | None = None,
         fit: dict | None = None,
-        reason: str = "",
     ) -> Verdict:
-        """Commit the given parts if the resulting configuration is safe, else 409."""
-        with self._lock:
-            new_c = controller or self._controller
-            new_s = scan or self._scan
-            new_p = profile or self._profile
+        """Commit the given parts if the resulting configuration is safe, else 409.
+
+        The resulting combination is evaluated outside the lock; it is committed only if
+        the state it was evaluated on is still the active one (otherwise it is evaluated
+        again), so a commit is always of a checked combination.
+        """
+        while True:
+            with self._lock:
+                base = self._version
+                new_c = controller or self._controller
+                new_s = scan or self._scan
+                new_p = profile or self._profile
+                new_pv = self._profile_version + (1 if profile is not None else 0)
+                active = self._controller
+            key = self._key(controller=new_c, scan=new_s, profile_version=new_pv)
             if profile is None:
-                key = self._key(controller=new_c, scan=new_s)
                 verdict = self._evaluate(key, new_p, new_c, new_s)
             else:
-                verdict = evaluate(new_p, new_c, new_s, self.limits, n_points=ANALYSIS_POINTS)
+                with self._compute:
+                    verdict = evaluate(new_p, new_c, new_s, self.limits, n_points=ANALYSIS_POINTS)
             if not verdict.ok:
                 raise Refused(
                     f"refused: {verdict.message()}",
                     reasons=verdict.reasons,
                     analysis=analysis_body(verdict, new_c, bode=True),
-                    active_controller=self._controller.model_dump(),
+                    active_controller=active.model_dump(),
                 )
-            changed = []
-            if controller is not None and controller != self._controller:
-                self._controller = controller
-                changed.append("controller")
-            if scan is not None and scan != self._scan:
-                self._scan = scan
-                changed.append("scan")
-            if profile is not None:
-                self._profile = profile
-                self._profile_version += 1
-                self._profile_source = profile_source or "custom"
-                self._fit = fit
-                changed.append("model")
+            with self._lock:
+                if self._version != base:
+                    continue  # changed meanwhile: check against the new state
+                changed = self._commit(controller, scan, profile, profile_source, fit, verdict)
             if changed:
-                self._version += 1
-                if "model" in changed:
-                    self._cache.clear()
-                self._cache.put(self._key(), verdict)
                 self._persist()
-                now = time.time()
-                if "controller" in changed:
-                    self._publish(
-                        {
-                            "type": "controller",
-                            "controller": self._controller.model_dump(),
-                            "safety": _safety_summary(verdict),
-                            "time": now,
-                        }
-                    )
-                if "model" in changed:
-                    self._publish(
-                        {
-                            "type": "model",
-                            "source": self._profile_source,
-                            "version": self._profile_version,
-                            "profile": clean_json(self._profile.to_dict()),
-                            "time": now,
-                        }
-                    )
-                if "scan" in changed:
-                    self._publish({"type": "scan_settings", "scan": self._scan.model_dump()})
             return verdict
+
+    def _commit(self, controller, scan, profile, profile_source, fit, verdict) -> list[str]:
+        """Under ``_lock``: set the fields and broadcast, in commit order."""
+        changed = []
+        if controller is not None and controller != self._controller:
+            self._controller = controller
+            changed.append("controller")
+        if scan is not None and scan != self._scan:
+            self._scan = scan
+            changed.append("scan")
+        if profile is not None:
+            self._profile = profile
+            self._profile_version += 1
+            self._profile_source = profile_source or "custom"
+            self._fit = fit
+            changed.append("model")
+        if not changed:
+            return changed
+        self._version += 1
+        if "model" in changed:
+            self._cache.clear()
+        self._cache.put(self._key(), verdict)
+        now = time.time()
+        if "controller" in changed:
+            self._publish(
+                {
+                    "type": "controller",
+                    "controller": self._controller.model_dump(),
+                    "safety": _safety_summary(verdict),
+                    "time": now,
+                }
+            )
+        if "model" in changed:
+            self._publish(
+                {
+                    "type": "model",
+                    "source": self._profile_source,
+                    "version": self._profile_version,
+                    "profile": clean_json(self._profile.to_dict()),
+                    "time": now,
+                }
+            )
+        if "scan" in changed:
+            self._publish({"type": "scan_settings", "scan": self._scan.model_dump()})
+        return changed
 
 
 def _safety_summary(v: Verdict) -> dict:
