@@ -246,3 +246,48 @@ def test_feedforward_preview(client):
     for bad, field in (({"cutoff_hz": "nan"}, "cutoff_hz"), ({"r_low": 0, "q_low": 0}, "r_low")):
         r = client.get(API + "/feedforward", params=bad)
         assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", field]
+
+
+def test_concurrent_changes_never_commit_an_unchecked_combination(tmp_path):
+    """Alone, a 40 µm scan (3.7 V) and a 5 kHz cutoff (1 V) are safe; together the
+    feedforward needs 16 V. Racing both, at most one may win, whatever the timing."""
+    import threading
+
+    from server.errors import Refused
+    from server.live import Live
+    from server.safety import SafetyLimits, evaluate
+    from server.schemas import ScanSettings
+
+    live = Live(SafetyLimits(amp_limit_v=10.0))
+    base_c, base_s = (
+        live.controller,
+        ScanSettings(scan_rate_hz=30.0, scan_size_um=2.4, pixels=64, seed=0),
+    )
+    wide = base_s.model_copy(update={"scan_size_um": 40.0})
+    sharp = base_c.model_copy(
+        update={"inversion": base_c.inversion.model_copy(update={"cutoff_hz": 5000.0})}
+    )
+    for _ in range(12):
+        live.apply(controller=base_c, scan=base_s)
+        barrier = threading.Barrier(2)
+        won = []
+
+        def change(**kw):
+            barrier.wait()
+            try:
+                live.apply(**kw)
+                won.append(kw)
+            except Refused:
+                pass
+
+        threads = [
+            threading.Thread(target=change, kwargs={"scan": wide}),
+            threading.Thread(target=change, kwargs={"controller": sharp}),
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert len(won) == 1
+        snap = live.snapshot()
+        assert evaluate(snap.profile, snap.controller, snap.scan, live.limits).ok
