@@ -50,7 +50,7 @@ class BridgeClient:
         host: str,
         port: int,
         heartbeat_period_s: float = 0.1,
-        link_timeout_s: float = 1.0,
+        link_timeout_s: float = 2.0,
         on_link_change: Callable[[bool, str], None] | None = None,
     ) -> None:
         self.host, self.port = host, port

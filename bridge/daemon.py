@@ -179,23 +179,20 @@ class BridgeDaemon:
                             }
                         )
                         continue
-                    try:
-                        applied = await asyncio.to_thread(
-                            self._locked, self.driver.configure, float(fs), header.get("controller")
-                        )
-                    except ValueError as exc:
+                    if block_task is not None and not block_task.done():
                         await send(
                             {
                                 "type": P.ERROR,
                                 "seq": seq,
-                                "code": "bad_request",
-                                "message": str(exc),
+                                "code": "busy",
+                                "message": "a block or configure is running",
                             }
                         )
                         continue
-                    state["configured"] = True
-                    self.last_applied = {"applied": applied, "controller": header.get("controller")}
-                    await send({"type": P.CONFIGURE_ACK, "seq": seq, "applied": applied})
+                    # off the read loop: heartbeats keep flowing while the device configures
+                    block_task = asyncio.create_task(
+                        self._configure(header, float(fs), state, send)
+                    )
                 elif kind == P.RUN_BLOCK:
                     if not state["configured"]:
                         await send(
@@ -213,7 +210,7 @@ class BridgeDaemon:
                                 "type": P.ERROR,
                                 "seq": seq,
                                 "code": "busy",
-                                "message": "a block is running",
+                                "message": "a block or configure is running",
                             }
                         )
                         continue
@@ -281,6 +278,23 @@ class BridgeDaemon:
             if len(arrays[name]) != n:
                 return f"{name}: length {len(arrays[name])} differs from x_ref_v ({n})"
         return None
+
+    async def _configure(self, header, fs: float, state: dict, send) -> None:
+        seq = header.get("seq")
+        try:
+            applied = await asyncio.to_thread(
+                self._locked, self.driver.configure, fs, header.get("controller")
+            )
+        except (ValueError, TypeError, KeyError) as exc:
+            with contextlib.suppress(Exception):
+                await send(
+                    {"type": P.ERROR, "seq": seq, "code": "bad_request", "message": str(exc)}
+                )
+            return
+        state["configured"] = True
+        self.last_applied = {"applied": applied, "controller": header.get("controller")}
+        with contextlib.suppress(Exception):
+            await send({"type": P.CONFIGURE_ACK, "seq": seq, "applied": applied})
 
     async def _run_block(self, header, arrays, send) -> None:
         seq = header.get("seq")

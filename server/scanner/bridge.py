@@ -43,7 +43,7 @@ class BridgeBackend:
         sample_rate_hz: float = 100_000.0,
         reconnect_period_s: float = 0.25,
         heartbeat_period_s: float = 0.1,
-        link_timeout_s: float = 1.0,
+        link_timeout_s: float = 2.0,
     ) -> None:
         self.name = f"bridge://{host}:{port}"
         self.host, self.port = host, int(port)
