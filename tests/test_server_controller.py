@@ -272,7 +272,7 @@ def test_concurrent_changes_never_commit_an_unchecked_combination(tmp_path):
         barrier = threading.Barrier(2)
         won = []
 
-        def change(**kw):
+        def change(barrier=barrier, won=won, **kw):
             barrier.wait()
             try:
                 live.apply(**kw)
