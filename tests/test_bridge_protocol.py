@@ -207,3 +207,25 @@ def test_second_client_is_refused(daemon):
             c2.connect(timeout_s=1.0)
     finally:
         c.close()
+
+
+def test_slow_configure_does_not_starve_heartbeats(daemon):
+    d, driver = daemon
+    orig = driver.configure
+
+    def slow(fs, ctrl):
+        time.sleep(0.9)  # longer than the 0.3 s heartbeat timeout
+        return orig(fs, ctrl)
+
+    driver.configure = slow
+    c = BridgeClient("127.0.0.1", d.port, heartbeat_period_s=0.05, link_timeout_s=0.5)
+    c.connect()
+    try:
+        c.run_block  # noqa: B018 - the link is up
+        c.configure(10_000.0, None)
+        assert c.connected  # replies kept flowing during the slow configure
+        before = d.failsafe_count
+        c.run_block(np.ones(4), np.ones(4), np.ones(4))
+        assert d.failsafe_count == before
+    finally:
+        c.close()
