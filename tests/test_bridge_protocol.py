@@ -221,7 +221,6 @@ def test_slow_configure_does_not_starve_heartbeats(daemon):
     c = BridgeClient("127.0.0.1", d.port, heartbeat_period_s=0.05, link_timeout_s=0.5)
     c.connect()
     try:
-        c.run_block  # noqa: B018 - the link is up
         c.configure(10_000.0, None)
         assert c.connected  # replies kept flowing during the slow configure
         before = d.failsafe_count
