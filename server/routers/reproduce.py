@@ -89,7 +89,8 @@ async def reproduce(
     jobs: JobsDep,
     source: Annotated[Literal["model", "twin"], Query()] = "model",
     wait: Annotated[
-        float, Query(ge=0, le=600, description="seconds to wait for a running job")
+        float,
+        Query(ge=0, le=600, allow_inf_nan=False, description="seconds to wait for a running job"),
     ] = 0.0,
 ):
     state, payload = jobs.status(source)
