@@ -92,6 +92,7 @@ def create_app(
         hub,
         speed_factor=settings.speed_factor,
         stream_points=settings.stream_points,
+        resume_after_reconnect=settings.resume_after_reconnect,
     )
 
     @asynccontextmanager

@@ -83,6 +83,13 @@ class Settings(BaseSettings):
     speed_factor: float = Field(
         default=1.0, ge=0.01, le=10_000.0, description="Scanner seconds per wall second."
     )
+    resume_after_reconnect: bool = Field(
+        default=True,
+        description=(
+            "After a scan stopped because the scanner link was lost, start a fresh scan "
+            "(current settings, new frame) when the link returns."
+        ),
+    )
     amp_limit_v: float = Field(
         default=10.0, gt=0.0, le=200.0, description="Amplifier range ±V for the safety check."
     )

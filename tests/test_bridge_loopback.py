@@ -4,7 +4,7 @@
 - kill -9 the bridge mid-scan: the server stays healthy, reports the fault (REST and
   stream), and loses nothing saved;
 - restart the bridge: the server reconnects, re-configures from the *current* settings
-  (nothing stale replayed), and scanning resumes;
+  (nothing stale replayed), and scanning resumes by itself with a fresh frame;
 - after link loss the bridge's outputs reach 0 V (the sim device's recorded output).
 """
 
@@ -152,11 +152,13 @@ def test_scan_kill_restart_and_failsafe(rig):
     ctrl["kc"] = 0.5
     assert c.put("/api/v1/controller", json=ctrl).status_code == 200
     rig["bridge"] = _start_bridge(rig["port"], rec)
-    assert _wait(lambda: c.get("/api/v1/scan").json()["connected"], 30)
-    assert c.post("/api/v1/scan/stop").status_code == 200  # acknowledge the fault
     n_before = len(c.get("/api/v1/runs").json()["runs"])
-    assert c.post("/api/v1/scan/start").status_code == 200
+    assert _wait(lambda: c.get("/api/v1/scan").json()["connected"], 30)
+    # scanning resumes by itself after the reconnect, with a fresh frame
+    st = _wait(lambda: (s := c.get("/api/v1/scan").json())["state"] == "running" and s, 30)
+    assert st and st["fault"] is None
     assert _wait(lambda: len(c.get("/api/v1/runs").json()["runs"]) > n_before, 60)
+    assert rig["app"].state.scanner.resumes == 1
     backend = rig["app"].state.scanner.backend
     status = backend._client.status()
     # the new link was configured from the current settings, not replayed old ones

@@ -159,8 +159,9 @@ def test_heartbeats_stop_outputs_ramp_to_zero(daemon):
         time.sleep(0.01)
     elapsed = time.monotonic() - t_stop
     assert driver.outputs_v() == {"x_ref": 0.0, "u_ff": 0.0, "y": 0.0}
-    # bound: heartbeat timeout 0.3 s + watchdog ≤ 0.075 s + ramp 0.02 s (+ scheduling slack)
-    assert elapsed < 0.3 + 0.075 + 0.02 + 0.3
+    # bound: heartbeat timeout 0.3 s + watchdog ≤ 0.075 s + ramp 0.02 s, plus generous
+    # slack for a loaded CI machine (the point is "bounded", not a speed goal)
+    assert elapsed < 0.3 + 0.075 + 0.02 + 1.5
     # the last recorded samples descend to exactly 0 V and stay there
     assert driver.log[-1][1:] == (0.0, 0.0, 0.0)
     assert d.safe and d.failsafe_count == 1

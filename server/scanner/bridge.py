@@ -83,7 +83,8 @@ class BridgeBackend:
             self.port,
             heartbeat_period_s=self.heartbeat_period_s,
             link_timeout_s=self.link_timeout_s,
-            on_link_change=self._on_link,
+            # "up" is announced below, once this client is the live one
+            on_link_change=lambda up, why: None if up else self._on_link(False, why),
         )
         try:
             info = client.connect(timeout_s=2.0)
@@ -98,6 +99,7 @@ class BridgeBackend:
             self._link_epoch += 1
             self._k_dc.clear()
         self.reconnects += 1
+        self._on_link(True, "connected")
         return True
 
     def _connect_loop(self) -> None:

@@ -77,6 +77,7 @@ class ScannerService:
         *,
         speed_factor: float = 1.0,
         stream_points: int = 256,
+        resume_after_reconnect: bool = True,
     ):
         self.backend = backend
         self.live = live
@@ -84,6 +85,9 @@ class ScannerService:
         self.hub = hub
         self.speed_factor = float(speed_factor)
         self.stream_points = int(stream_points)
+        self.resume_after_reconnect = bool(resume_after_reconnect)
+        self._lost_link = False  # the current fault is a lost link (resumable)
+        self.resumes = 0
         self._lock = threading.RLock()
         self._state = "idle"
         self._fault: str | None = None
@@ -108,6 +112,24 @@ class ScannerService:
         """The backend's link went up or down (any thread): tell every client at once."""
         self.hub.publish({"type": "link", "up": bool(up), "reason": str(reason)})
         self._publish_state()
+        if up and self.resume_after_reconnect:
+            threading.Thread(target=self._resume, daemon=True, name="afmtune-resume").start()
+
+    def _resume(self) -> None:
+        """The link is back after it was lost mid-scan: start a fresh scan from the
+        *current* settings (a new frame; the partial one was discarded), never a replay."""
+        with self._lock:
+            if not (self._state == "fault" and self._lost_link):
+                return
+            self._state, self._fault, self._lost_link = "idle", None, False
+        try:
+            self.start()
+            self.resumes += 1
+            log.info("scan resumed after the scanner link returned")
+        except Refused as exc:
+            with self._lock:
+                self._state, self._fault = "fault", f"could not resume after reconnect: {exc}"
+            self._publish_state()
 
     # --- lifecycle --------------------------------------------------------------------------
     def open(self) -> None:
@@ -194,6 +216,7 @@ class ScannerService:
                 raise Refused("scanner is not connected", state=self._state)
             self._stop.clear()
             self._fault = None
+            self._lost_link = False
             self._frame = None
             self._frames_target = frames
             self._frames_done = 0
@@ -210,6 +233,7 @@ class ScannerService:
             if self._state == "fault":  # acknowledge the fault
                 self._state = "idle"
                 self._fault = None
+                self._lost_link = False
                 thread = None
             else:
                 self._stop.set()
@@ -326,8 +350,12 @@ class ScannerService:
             with self._lock:
                 self._state = "fault"
                 self._fault = msg or type(exc).__name__
+                self._lost_link = (not self._connected()) or "link lost" in (msg or "")
                 self._frame = None
             self._publish_state()
+            if self._lost_link and self.resume_after_reconnect and self._connected():
+                # the link came back before the fault was recorded
+                threading.Thread(target=self._resume, daemon=True, name="afmtune-resume").start()
             return
         try:
             if self._frame is not None and not self._frame.complete:
