@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import signal
 import subprocess
 import sys
 
@@ -65,6 +66,7 @@ def _start_ui(api_url: str, ui_port: int, token: str | None, host: str = "127.0.
         print("afmtune serve: 'afmtune ui' is not available yet; API only.")
         return None
     env = os.environ.copy()
+    env["AFM_PARENT_PID"] = str(os.getpid())  # the dashboard exits if we die (even SIGKILL)
     if token:
         env["AFM_API_TOKEN"] = token
     cmd = [sys.executable, "-m", "afmtune", "ui", "--api", api_url, "--port", str(ui_port)]
@@ -113,6 +115,9 @@ def run(args) -> int:
         # compressing every scan line costs more CPU than the bandwidth it saves here
         ws_per_message_deflate=False,
     )
+    # uvicorn re-raises SIGTERM after its graceful shutdown; with the default handler that
+    # would kill us before the dashboard child is stopped, so make it a clean SystemExit.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     try:
         uvicorn.Server(config).run()
     except KeyboardInterrupt:  # uvicorn re-raises Ctrl-C after its graceful shutdown

@@ -44,6 +44,7 @@ def run(args) -> int:
         print(f"afmtune ui: --port: must be in [1, 65535], got {args.port}", file=sys.stderr)
         return 2
     token = args.token or os.environ.get("AFM_API_TOKEN") or None
+    _exit_with_parent(os.environ.get("AFM_PARENT_PID"))
     from frontend.app import run_dashboard
 
     print(f"afmtune ui: dashboard on http://{args.host}:{args.port} (API {args.api})", flush=True)
@@ -51,3 +52,21 @@ def run(args) -> int:
         args.api, port=args.port, host=args.host, token=token, block=True, verbose=args.verbose
     )
     return 0
+
+
+def _exit_with_parent(pid_text: str | None) -> None:
+    """Started by ``afmtune serve``: exit when that process is gone (even after SIGKILL)."""
+    if not pid_text or not pid_text.isdigit():
+        return
+    import threading
+    import time
+
+    pid = int(pid_text)
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != pid:
+                os._exit(0)
+
+    threading.Thread(target=watch, daemon=True, name="afmtune-ui-parent").start()
