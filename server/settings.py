@@ -93,8 +93,15 @@ class Settings(BaseSettings):
     amp_limit_v: float = Field(
         default=10.0, gt=0.0, le=200.0, description="Amplifier range ±V for the safety check."
     )
-    min_gain_margin_db: float = Field(default=0.0, ge=0.0, le=40.0)
-    min_phase_margin_deg: float = Field(default=0.0, ge=0.0, le=90.0)
+    # A real scanner departs from its model (the paper's by up to 27 % below 1 kHz; the
+    # default twin's loop goes unstable at K_C ≈ 1.8 where the model says 3.03), so the live
+    # scanner keeps the textbook robustness margins by default.
+    min_gain_margin_db: float = Field(
+        default=6.0, ge=0.0, le=40.0, description="Refuse controllers with less gain margin."
+    )
+    min_phase_margin_deg: float = Field(
+        default=30.0, ge=0.0, le=90.0, description="Refuse controllers with less phase margin."
+    )
     sample_rate_hz: float = Field(default=100_000.0, ge=10_000.0, le=2_000_000.0)
 
     # --- stream -------------------------------------------------------------------------

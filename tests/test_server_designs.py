@@ -19,7 +19,26 @@ def client(tmp_path):
         yield c
 
 
-def test_design_crud_and_apply(client):
+def test_default_margins_refuse_the_paper_low_gain_design(client):
+    # K_C = 0.00685 without notch has only 1.03 dB of gain margin (pole-verified limit
+    # 0.00771): the live scanner's default 6 dB requirement refuses it, naming why
+    low = dict(client.get(API + "/controller").json(), kc=0.00685, notch_enabled=False, mode="fb")
+    before = client.get(API + "/controller").json()
+    r = client.put(API + "/controller", json=low)
+    assert r.status_code == 409
+    assert "gain margin" in r.text and "6 dB" in r.text
+    assert client.get(API + "/controller").json() == before
+    # it can still be analysed
+    a = client.post(API + "/analysis", json=low)
+    assert a.status_code == 200 and a.json()["gain_margin_db"] == pytest.approx(1.03, abs=0.01)
+
+
+def test_design_crud_and_apply(tmp_path):
+    with TestClient(make_app(tmp_path, min_gain_margin_db=0.0, min_phase_margin_deg=0.0)) as client:
+        _crud_and_apply(client)
+
+
+def _crud_and_apply(client):
     assert client.get(API + "/designs").json() == []
     r = client.post(API + "/designs", json={"name": "paper K_C=1", "notes": "Eq. 5-6"})
     assert r.status_code == 201, r.text
