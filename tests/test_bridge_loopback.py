@@ -46,7 +46,7 @@ def _start_bridge(port, record, timeout=60):
             "--record",
             str(record),
             "--heartbeat-timeout",
-            "0.5",
+            "1.0",
             "--ramp",
             "0.05",
         ],
