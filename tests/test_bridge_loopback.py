@@ -165,16 +165,23 @@ def test_scan_kill_restart_and_failsafe(rig):
     assert status["last_configure"]["controller"]["kc"] == 0.5
     assert backend.reconnects >= 2
 
-    # 4. link loss with a live bridge: its outputs ramp to 0 V and hold
+    # 4. link loss with a live bridge: its outputs ramp to 0 V and hold. (The server then
+    # reconnects and resumes, so look for the ramp in the record, not at its end.)
     n_rec = len(_records(rec))
     t_cut = time.monotonic()
     backend._client._sock.shutdown(socket.SHUT_RDWR)  # the wire is cut, no 'safe' sent
-    rows = _wait(
-        lambda: (r := _records(rec)) and r[-1][1:] == (0.0, 0.0, 0.0, 0.0) and len(r) > n_rec and r,
-        5,
-    )
-    assert rows, "bridge outputs did not reach 0 V"
-    assert time.monotonic() - t_cut < 5.0  # bound: 1 s timeout + ramp, plus CI slack
-    last_drive = [r for r in rows[n_rec:]]
-    assert abs(last_drive[-1][4]) == 0.0
+
+    def ramp_seen():
+        new = _records(rec)[n_rec:]
+        zero = next((i for i, r in enumerate(new) if r[1:] == (0.0, 0.0, 0.0, 0.0)), None)
+        return (new, zero) if zero is not None else None
+
+    found = _wait(ramp_seen, 5)
+    assert found, "bridge outputs did not reach 0 V"
+    assert time.monotonic() - t_cut < 5.0  # bound: link drop → ramp (50 ms), plus CI slack
+    new, zero = found
+    # the drive descends monotonically to exactly 0 V (a ramp, not a jump)
+    ramp = [abs(r[4]) for r in new[: zero + 1]][-11:]
+    assert ramp[-1] == 0.0 and len(ramp) >= 5
+    assert all(a >= b - 1e-3 for a, b in zip(ramp, ramp[1:], strict=False))
     c.post("/api/v1/scan/stop")
