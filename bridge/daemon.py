@@ -122,6 +122,11 @@ class BridgeDaemon:
                 writer.write(P.encode(header, arrays))
                 await writer.drain()
 
+        seq = None  # the request being answered; fail() replies to it
+
+        async def fail(code: str, message: str) -> None:
+            await send({"type": P.ERROR, "seq": seq, "code": code, "message": message})
+
         async def watchdog():
             period = min(0.05, self.heartbeat_timeout_s / 4)
             while True:
@@ -141,14 +146,7 @@ class BridgeDaemon:
                     await send({"type": P.HEARTBEAT_ACK, "seq": seq, "safe": self.safe})
                 elif kind == P.HELLO:
                     if header.get("protocol_version") != P.PROTOCOL_VERSION:
-                        await send(
-                            {
-                                "type": P.ERROR,
-                                "seq": seq,
-                                "code": "version",
-                                "message": f"protocol_version must be {P.PROTOCOL_VERSION}",
-                            }
-                        )
+                        await fail("version", f"protocol_version must be {P.PROTOCOL_VERSION}")
                         continue
                     state["hello"] = True
                     await send(
@@ -164,30 +162,14 @@ class BridgeDaemon:
                     )
                 elif kind == P.CONFIGURE:
                     if not state["hello"]:
-                        await send(
-                            {"type": P.ERROR, "seq": seq, "code": "order", "message": "hello first"}
-                        )
+                        await fail("order", "hello first")
                         continue
                     fs = header.get("sample_rate_hz")
                     if not isinstance(fs, int | float) or not (1e3 <= fs <= 10e6):
-                        await send(
-                            {
-                                "type": P.ERROR,
-                                "seq": seq,
-                                "code": "bad_request",
-                                "message": "sample_rate_hz: must be in [1e3, 1e7]",
-                            }
-                        )
+                        await fail("bad_request", "sample_rate_hz: must be in [1e3, 1e7]")
                         continue
                     if block_task is not None and not block_task.done():
-                        await send(
-                            {
-                                "type": P.ERROR,
-                                "seq": seq,
-                                "code": "busy",
-                                "message": "a block or configure is running",
-                            }
-                        )
+                        await fail("busy", "a block or configure is running")
                         continue
                     # off the read loop: heartbeats keep flowing while the device configures
                     block_task = asyncio.create_task(
@@ -195,30 +177,16 @@ class BridgeDaemon:
                     )
                 elif kind == P.RUN_BLOCK:
                     if not state["configured"]:
-                        await send(
-                            {
-                                "type": P.ERROR,
-                                "seq": seq,
-                                "code": "order",
-                                "message": "configure before run_block (required again after a fail-safe)",
-                            }
+                        await fail(
+                            "order", "configure before run_block (required again after a fail-safe)"
                         )
                         continue
                     if block_task is not None and not block_task.done():
-                        await send(
-                            {
-                                "type": P.ERROR,
-                                "seq": seq,
-                                "code": "busy",
-                                "message": "a block or configure is running",
-                            }
-                        )
+                        await fail("busy", "a block or configure is running")
                         continue
                     err = self._check_block(arrays)
                     if err:
-                        await send(
-                            {"type": P.ERROR, "seq": seq, "code": "bad_request", "message": err}
-                        )
+                        await fail("bad_request", err)
                         continue
                     block_task = asyncio.create_task(self._run_block(header, arrays, send))
                 elif kind == P.SAFE:
@@ -240,14 +208,7 @@ class BridgeDaemon:
                         }
                     )
                 else:
-                    await send(
-                        {
-                            "type": P.ERROR,
-                            "seq": seq,
-                            "code": "bad_request",
-                            "message": f"type: {kind!r} is not a request",
-                        }
-                    )
+                    await fail("bad_request", f"type: {kind!r} is not a request")
         except (asyncio.IncompleteReadError, ConnectionError):
             log.warning("link to %s dropped", peer)
         except P.ProtocolError as exc:
