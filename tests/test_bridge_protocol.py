@@ -131,6 +131,8 @@ def test_block_round_trip_and_order(daemon):
     try:
         with pytest.raises(BridgeError, match="order"):
             c.run_block(np.zeros(4), np.zeros(4), np.zeros(4))
+        with pytest.raises(BridgeError, match="sample_rate_hz"):
+            c.configure(5.0, None)  # bad input is refused with the field named
         c.configure(10_000.0, {"kc": 1.0})
         x = np.linspace(0, 1, 100)
         reply, arrs = c.run_block(x, np.full(100, 0.25), np.full(100, 0.1), block_id=7)
