@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
 import socket
@@ -64,17 +63,6 @@ def test_serve_refuses_an_exposed_bind_without_token(tmp_path, capsys, monkeypat
 def test_serve_refuses_a_bad_scanner_url(tmp_path, capsys):
     assert main(["serve", "--no-ui", "--scanner", "tcp://x", "--data-dir", str(tmp_path)]) == 2
     assert "scanner" in capsys.readouterr().err
-
-
-@pytest.mark.skipif(
-    importlib.util.find_spec("server.scanner.bridge") is not None,
-    reason="the bridge backend exists (issue 6 tests it)",
-)
-def test_serve_bridge_not_yet_available(tmp_path, capsys):
-    rc = main(
-        ["serve", "--no-ui", "--scanner", "bridge://127.0.0.1:7700", "--data-dir", str(tmp_path)]
-    )
-    assert rc == 2 and "not yet available" in capsys.readouterr().err
 
 
 def test_serve_starts_and_answers_on_loopback(tmp_path):

@@ -79,17 +79,6 @@ def run(args) -> int:
     settings = _settings(args)
     if settings is None:
         return 2
-    from server.settings import parse_scanner_url
-
-    kind, host, port = parse_scanner_url(settings.scanner)
-    if kind == "bridge" and importlib.util.find_spec("server.scanner.bridge") is None:
-        print(
-            f"afmtune serve: --scanner {settings.scanner}: the bridge backend is not yet "
-            "available in this build; use --scanner sim",
-            file=sys.stderr,
-        )
-        return 2
-
     import uvicorn
 
     from server.app import create_app
