@@ -24,7 +24,13 @@ from afmcore.validation import (
     check_positive,
 )
 
-__all__ = ["InversionWeights", "InverseResult", "optimal_inverse", "dc_gain_input"]
+__all__ = [
+    "InversionWeights",
+    "InverseResult",
+    "optimal_inverse",
+    "dc_gain_input",
+    "mode_feedforward",
+]
 
 
 @dataclass(frozen=True)
@@ -152,3 +158,22 @@ def dc_gain_input(x_opt_um, g_position: ZpkModel) -> np.ndarray:
     if not (abs(k) > 0):
         raise ValueError("g_position: DC gain is zero")
     return x / k
+
+
+def mode_feedforward(mode: str, inverse: InverseResult, k_dc_um_per_v: float) -> np.ndarray:
+    """The input added at the plant (Fig. 3) in each operating mode, over one period (V):
+
+    * ``"dc"``  — u_DC = x_opt / k, open loop (Eq. 11), k in µm/V;
+    * ``"fb"``  — none (feedback alone tracks x̂_ref);
+    * ``"inv"`` — u_opt of Eq. 9, added to the feedback input (Eq. 12).
+    """
+    if mode == "dc":
+        k = float(k_dc_um_per_v)
+        if not (abs(k) > 0) or k != k or abs(k) == float("inf"):
+            raise ValueError(f"k_dc_um_per_v: must be finite and non-zero, got {k_dc_um_per_v}")
+        return inverse.x_opt_um / k
+    if mode == "fb":
+        return np.zeros_like(inverse.x_opt_um)
+    if mode == "inv":
+        return np.ascontiguousarray(inverse.u_opt_v)
+    raise ValueError(f"mode: must be 'dc', 'fb' or 'inv', got {mode!r}")

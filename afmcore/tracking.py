@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from afmcore.feedback import ControllerDesign
-from afmcore.inversion import InverseResult, InversionWeights, dc_gain_input, optimal_inverse
+from afmcore.inversion import InverseResult, InversionWeights, mode_feedforward, optimal_inverse
 from afmcore.metrics import TrackingMetrics, tracking_metrics
 from afmcore.models import ScannerProfile
 from afmcore.trajectory import triangle_wave
@@ -65,13 +65,13 @@ def predict_tracking(
     )
     f = inv.freq_hz
     if mode == "dc":
-        u_ff = dc_gain_input(inv.x_opt_um, gx)
+        u_ff = mode_feedforward("dc", inv, gx.dc_gain())
         u = u_ff
         x = np.fft.irfft(gx.freqresp(f) * np.fft.rfft(u), n=n)
     else:
         g = gs.freqresp(f)
         k = design.model().freqresp(f) if design.kc > 0 else np.zeros_like(g)
-        u_ff = inv.u_opt_v if mode == "inv" else np.zeros(n)
+        u_ff = mode_feedforward(mode, inv, gx.dc_gain())
         r = np.fft.rfft(inv.x_ref_v)
         uf = np.fft.rfft(u_ff)
         xh = g * (uf + k * r) / (1 + g * k)

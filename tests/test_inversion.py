@@ -100,3 +100,19 @@ def test_dc_gain_input_eq11():
 def test_bad_arguments(call, field):
     with pytest.raises(ValueError, match=field):
         call()
+
+
+def test_mode_feedforward_per_mode():
+    from afmcore.inversion import mode_feedforward
+
+    r = optimal_inverse(triangle_wave(1024, 2.4), 1024 * 50.0, GX)
+    k = GX.dc_gain()
+    np.testing.assert_allclose(mode_feedforward("dc", r, k), dc_gain_input(r.x_opt_um, GX))
+    assert not np.any(mode_feedforward("fb", r, k))
+    np.testing.assert_array_equal(mode_feedforward("inv", r, k), r.u_opt_v)
+    with pytest.raises(ValueError, match="mode"):
+        mode_feedforward("open", r, k)
+    with pytest.raises(ValueError, match="k_dc_um_per_v"):
+        mode_feedforward("dc", r, float("nan"))
+    with pytest.raises(ValueError, match="k_dc_um_per_v"):
+        mode_feedforward("dc", r, 0.0)

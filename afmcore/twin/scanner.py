@@ -17,7 +17,7 @@ from functools import cached_property
 import numpy as np
 
 from afmcore.feedback import ControllerDesign, paper_design
-from afmcore.inversion import InversionWeights, optimal_inverse
+from afmcore.inversion import InversionWeights, mode_feedforward, optimal_inverse
 from afmcore.metrics import TrackingMetrics, tracking_metrics
 from afmcore.models import ZpkModel
 from afmcore.trajectory import RasterScan, triangle_wave
@@ -448,12 +448,7 @@ class TwinScanner:
                 reference_scale=self.profile.scanner.reference_scale,
             )
             x_opt = np.ascontiguousarray(inv.x_opt_um)
-            if self._mode == "dc":
-                u_ff = x_opt / k_dc
-            elif self._mode == "fb":
-                u_ff = np.zeros(n)
-            else:
-                u_ff = np.ascontiguousarray(inv.u_opt_v)
+            u_ff = mode_feedforward(self._mode, inv, k_dc)
             cfg = _LineConfig(
                 x_opt,
                 u_ff,

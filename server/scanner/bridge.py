@@ -21,7 +21,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from afmcore.inversion import optimal_inverse
+from afmcore.inversion import mode_feedforward, optimal_inverse
 from afmcore.metrics import tracking_metrics
 from afmcore.trajectory import RasterScan, triangle_wave
 from bridge.client import BridgeClient, BridgeError, BridgeUnavailable
@@ -212,12 +212,7 @@ class BridgeBackend:
                 c.weights(),
                 reference_scale=cmd.profile.reference_scale,
             )
-            if c.mode == "dc":
-                u_ff = inv.x_opt_um / k_dc
-            elif c.mode == "fb":
-                u_ff = np.zeros(raster.samples_per_line)
-            else:
-                u_ff = inv.u_opt_v
+            u_ff = mode_feedforward(c.mode, inv, k_dc)
             hit = (inv.x_opt_um, inv.x_ref_v, u_ff)
             if len(self._cache) > 32:
                 self._cache.clear()
