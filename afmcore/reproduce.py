@@ -48,10 +48,13 @@ def _loop_summary(profile: ScannerProfile, design: ControllerDesign) -> dict:
 
 def _py_control_margin_db(profile: ScannerProfile, design: ControllerDesign) -> float | None:
     """What ``control.margin()`` reports for the same loop (single crossover)."""
+    return _single_crossover_margin_db(design.model() * profile.g_sensor)
+
+
+def _single_crossover_margin_db(loop) -> float | None:
     import control
 
-    loop = (design.model() * profile.g_sensor).to_control()
-    gm = control.margin(loop)[0]
+    gm = control.margin(loop.to_control())[0]
     return float(20 * np.log10(gm)) if np.isfinite(gm) and gm > 0 else None
 
 
@@ -91,9 +94,7 @@ def model_reproduction(
             "peak_db": float(20 * np.log10(np.abs(g.freqresp(resonance)) / abs(g.dc_gain()))),
             "dc_gain": g.dc_gain(),
             "dc_gain_um_per_v": profile.g_position.dc_gain(),
-            "margin_py_control_db": float(
-                20 * np.log10(__import__("control").margin(g.to_control())[0])
-            ),
+            "margin_py_control_db": _single_crossover_margin_db(g),
         },
         "notch_only": {
             "gain_margin_db": notch_only.gain_margin_db,
