@@ -77,7 +77,7 @@ def create_app(
     settings = settings or Settings()
     backend = backend if backend is not None else make_backend(settings)
 
-    store = Store(settings.db_path, max_runs=settings.max_runs)
+    store = Store(settings.db_path, keep_runs=settings.keep_runs)
     hub = Hub(queue_size=settings.stream_queue_size)
     limits = SafetyLimits(
         amp_limit_v=settings.amp_limit_v,

@@ -4,6 +4,10 @@ Every change goes through :meth:`Live.apply`, which evaluates the *resulting* co
 (controller × scan × model) with :func:`server.safety.evaluate` under one lock, and
 either commits it (persisted, broadcast) or raises :class:`~server.errors.Refused` (409)
 leaving everything unchanged. The scanner worker reads a consistent snapshot per line.
+
+A committed change is written to the store (a committed SQLite transaction) before
+:meth:`Live.apply` returns, so a change acknowledged with 200 survives a SIGKILL right
+after; the write happens outside the lock the scanner worker takes every line.
 """
 
 from __future__ import annotations
@@ -25,7 +29,6 @@ from server.schemas.scan import ScanSettings
 __all__ = ["Live", "Snapshot", "default_scan", "model_bode"]
 
 ANALYSIS_POINTS = 400
-PERSIST_INTERVAL_S = 0.2  # the live settings are written at most this often
 
 
 def default_scan() -> ScanSettings:
@@ -131,12 +134,8 @@ class Live:
         self._publish = publish or (lambda msg: None)
         self.sample_rate_hz = float(sample_rate_hz)
         self._lock = threading.RLock()
-        self._persist_lock = threading.Lock()
-        self._flush_lock = threading.Lock()
-        self._persist_wake = threading.Event()
-        self._persister: threading.Thread | None = None
-        self._dirty = False
-        self._closed = threading.Event()
+        self._save_lock = threading.Lock()  # persistence only; never held with _lock waiting
+        self._saved_version = 0  # the newest ``_version`` known to be in the store
         self._compute = threading.Semaphore(1)
         self._profile = paper_scanner_profile()
         self._profile_source = "paper"
@@ -175,54 +174,35 @@ class Live:
         self._fit = saved.get("fit")
         self._cache.put(self._key(), verdict)
 
-    def _persist(self) -> None:
-        """Schedule a write of the current settings (coalesced, off the request path: the
-        live settings are a convenience restored at start-up, unlike runs and designs)."""
-        if self.store is None:
-            return
-        with self._persist_lock:
-            self._dirty = True
-            if self._persister is None or not self._persister.is_alive():
-                self._persister = threading.Thread(
-                    target=self._persist_loop, name="afmtune-persist", daemon=True
-                )
-                self._persister.start()
-            self._persist_wake.set()
-
-    def _persist_loop(self) -> None:
-        while True:
-            self._persist_wake.wait()
-            self._persist_wake.clear()
-            self.flush()
-            if self._closed.wait(PERSIST_INTERVAL_S):  # coalesce; close() cuts it short
-                return
-
     def flush(self) -> None:
-        """Write the *current* settings now if they changed (so the newest always wins)."""
+        """Write the current settings to the store unless a write of this (or a newer)
+        version already committed. Returns after the commit.
+
+        Writers take ``_save_lock`` and read the current state under ``_lock`` only long
+        enough to copy references (the models are immutable), then serialize and commit
+        outside it: the scanner worker never waits for a disk write. Each writer writes the
+        *newest* state, so concurrent changes can never leave an older one on disk."""
         if self.store is None:
             return
-        with self._flush_lock:
-            with self._persist_lock:
-                if not self._dirty:
-                    return
-                self._dirty = False
+        with self._save_lock:
             with self._lock:
-                data = {
-                    "profile": clean_json(self._profile.to_dict()),
-                    "profile_source": self._profile_source,
-                    "fit": self._fit,
-                    "controller": self._controller.model_dump(),
-                    "scan": self._scan.model_dump(),
-                }
+                version = self._version
+                if version <= self._saved_version:
+                    return  # a concurrent writer already stored this state (or a newer one)
+                profile, source, fit = self._profile, self._profile_source, self._fit
+                controller, scan = self._controller, self._scan
+            data = {
+                "profile": clean_json(profile.to_dict()),
+                "profile_source": source,
+                "fit": fit,
+                "controller": controller.model_dump(),
+                "scan": scan.model_dump(),
+            }
             self.store.put_kv("live", data)
+            self._saved_version = version
 
     def close(self) -> None:
-        """Flush pending settings and stop the persister."""
-        self._closed.set()
-        self._persist_wake.set()
-        t = self._persister
-        if t is not None and t is not threading.current_thread():
-            t.join(timeout=5)
+        """Write anything not yet stored (normally nothing: every change is written)."""
         self.flush()
 
     # --- reading --------------------------------------------------------------------------
@@ -392,7 +372,7 @@ class Live:
                     continue  # changed meanwhile: check against the new state
                 changed = self._commit(controller, scan, profile, profile_source, fit, verdict)
             if changed:
-                self._persist()
+                self.flush()  # committed to disk before the caller can acknowledge it
             return verdict
 
     def _commit(self, controller, scan, profile, profile_source, fit, verdict) -> list[str]:

@@ -8,6 +8,7 @@ non-loopback bind without an API token.
 from __future__ import annotations
 
 import ipaddress
+import os
 import re
 from pathlib import Path
 from typing import Annotated
@@ -20,6 +21,7 @@ __all__ = ["Settings", "get_default_data_dir", "parse_scanner_url"]
 _ORIGIN_RE = re.compile(r"^https?://[A-Za-z0-9.\-\[\]:]+(:\d{1,5})?$")
 _TOKEN_RE = re.compile(r"^[A-Za-z0-9._~+/=\-]+$")
 MIN_TOKEN_CHARS = 16
+DEFAULT_KEEP_RUNS = 1000  # ≈ 262 MB of 256 × 256 frames
 
 
 def get_default_data_dir() -> Path:
@@ -74,8 +76,14 @@ class Settings(BaseSettings):
 
     # --- storage ------------------------------------------------------------------------
     data_dir: Path = Field(default_factory=get_default_data_dir)
-    max_runs: int = Field(
-        default=0, ge=0, le=10_000_000, description="Keep at most this many runs (0 = all)."
+    keep_runs: int = Field(
+        default=DEFAULT_KEEP_RUNS,
+        ge=1,
+        le=10_000_000,
+        description=(
+            "Keep the newest this many runs that are neither named nor pinned (named and "
+            "pinned runs are always kept). A 256 × 256 run takes about 262 kB."
+        ),
     )
 
     # --- live scanner -------------------------------------------------------------------
@@ -146,6 +154,31 @@ class Settings(BaseSettings):
         if not _TOKEN_RE.match(s):
             raise ValueError("api_token: use letters, digits and . _ ~ + / = - only")
         return v
+
+    @field_validator("keep_runs", mode="before")
+    @classmethod
+    def _check_keep_runs(cls, v):
+        # a whole number only: "2.5", "1e3", "true" or 0 must not become some other count
+        text = v.strip() if isinstance(v, str) else v
+        if isinstance(text, str) and re.fullmatch(r"\+?[0-9]{1,9}", text):
+            v = int(text)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(
+                f"keep_runs: AFM_KEEP_RUNS must be a whole number >= 1 (the newest unnamed, "
+                f"unpinned runs to keep), got {v!r}"
+            )
+        return v
+
+    @model_validator(mode="before")
+    @classmethod
+    def _refuse_max_runs(cls, data):
+        if "AFM_MAX_RUNS" in os.environ or (isinstance(data, dict) and "max_runs" in data):
+            raise ValueError(
+                "max_runs: AFM_MAX_RUNS was replaced by AFM_KEEP_RUNS (keep the newest N "
+                "unnamed, unpinned runs, N >= 1; named and pinned runs are always kept); "
+                "unset AFM_MAX_RUNS"
+            )
+        return data
 
     @field_validator("scanner")
     @classmethod

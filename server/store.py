@@ -4,6 +4,10 @@ Durability: WAL journal, ``synchronous=FULL``, one ``BEGIN IMMEDIATE … COMMIT`
 A write method returns only after the commit, so an id it returned (an *acknowledged*
 write) survives a crash or SIGKILL of the process right after. Each thread uses its own
 connection (readers never block the writer in WAL mode).
+
+Retention: with ``keep_runs = N`` the store keeps the newest N runs that are neither named
+nor pinned, plus every named or pinned run; older ones are deleted when a run is added,
+and their pages are returned to the file system (``auto_vacuum=INCREMENTAL``).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import json
 import sqlite3
 import threading
 import time
+import unicodedata
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -20,9 +25,10 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Store", "DuplicateName", "encode_npy", "decode_npy"]
+__all__ = ["Store", "DuplicateName", "check_run_name", "encode_npy", "decode_npy"]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+RUN_NAME_MAX_CHARS = 100
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
@@ -35,7 +41,9 @@ CREATE TABLE IF NOT EXISTS runs (
     info TEXT NOT NULL,
     image_rows INTEGER NOT NULL,
     image_cols INTEGER NOT NULL,
-    image BLOB NOT NULL
+    image BLOB NOT NULL,
+    name TEXT,
+    pinned INTEGER NOT NULL DEFAULT 0
 );
 CREATE TABLE IF NOT EXISTS designs (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -67,6 +75,23 @@ def decode_npy(data: bytes) -> np.ndarray:
     return np.load(io.BytesIO(data), allow_pickle=False)
 
 
+_KEEP: Any = object()  # "leave this field as it is"
+
+
+def check_run_name(name: Any) -> str:
+    """A run name: 1–100 characters, not only spaces, no control characters."""
+    if not isinstance(name, str):
+        raise ValueError(f"name: expected a string, got {type(name).__name__}")
+    if not (1 <= len(name) <= RUN_NAME_MAX_CHARS):
+        raise ValueError(f"name: must have 1 to {RUN_NAME_MAX_CHARS} characters, got {len(name)}")
+    if not name.strip():
+        raise ValueError("name: must not be blank")
+    bad = next((c for c in name if unicodedata.category(c) in ("Cc", "Cf", "Zl", "Zp")), None)
+    if bad is not None:
+        raise ValueError(f"name: control character U+{ord(bad):04X} is not allowed")
+    return name
+
+
 def _dumps(obj: Any) -> str:
     return json.dumps(obj, allow_nan=False, separators=(",", ":"))
 
@@ -74,20 +99,45 @@ def _dumps(obj: Any) -> str:
 class Store:
     """The AFMTune database at ``path`` (created with its directory if missing)."""
 
-    def __init__(self, path: str | Path, max_runs: int = 0):
+    def __init__(self, path: str | Path, keep_runs: int | None = None):
+        if keep_runs is not None and (
+            isinstance(keep_runs, bool) or not isinstance(keep_runs, int) or keep_runs < 1
+        ):
+            raise ValueError(
+                f"keep_runs: must be an integer >= 1 (or None to keep all), got {keep_runs!r}"
+            )
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.max_runs = int(max_runs)
+        self.keep_runs = keep_runs
         self._local = threading.local()
         self._conns: list[sqlite3.Connection] = []
         self._conns_lock = threading.Lock()
         self._write_lock = threading.Lock()
         conn = self._conn()
+        fresh = conn.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()[0] == 0
+        if fresh:  # must be chosen before the first table exists
+            conn.execute("PRAGMA auto_vacuum=INCREMENTAL")
         mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
         if str(mode).lower() != "wal":
             raise RuntimeError(f"store: could not enable WAL mode on {self.path} (got {mode})")
         conn.executescript(_SCHEMA)
-        conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+        with self._write() as c:
+            cols = {r[1] for r in c.execute("PRAGMA table_info(runs)")}
+            if "name" not in cols:  # schema 1 → 2: runs can be named and pinned
+                c.execute("ALTER TABLE runs ADD COLUMN name TEXT")
+            if "pinned" not in cols:
+                c.execute("ALTER TABLE runs ADD COLUMN pinned INTEGER NOT NULL DEFAULT 0")
+            c.execute(
+                "CREATE INDEX IF NOT EXISTS runs_unkept ON runs(id)"
+                " WHERE name IS NULL AND pinned = 0"
+            )
+            c.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+            self._retain(c)
+        if conn.execute("PRAGMA auto_vacuum").fetchone()[0] != 2:
+            # a database from before retention: convert once, so that dropped runs give
+            # their space back (VACUUM rebuilds the file; the runs beyond N are gone by now)
+            conn.execute("PRAGMA auto_vacuum=INCREMENTAL")
+            conn.execute("VACUUM")
 
     # --- connections --------------------------------------------------------------------
     def _conn(self) -> sqlite3.Connection:
@@ -166,13 +216,22 @@ class Store:
                 ),
             )
             run_id = int(cur.lastrowid)
-            if self.max_runs > 0:
-                conn.execute(
-                    "DELETE FROM runs WHERE id <= (SELECT id FROM runs ORDER BY id DESC"
-                    " LIMIT 1 OFFSET ?)",
-                    (self.max_runs,),
-                )
+            self._retain(conn)
         return run_id
+
+    def _retain(self, conn: sqlite3.Connection) -> int:
+        """In a write transaction: drop the unnamed, unpinned runs beyond the newest
+        ``keep_runs`` and give their pages back to the file system. Returns how many."""
+        if self.keep_runs is None:
+            return 0
+        n = conn.execute(
+            "DELETE FROM runs WHERE name IS NULL AND pinned = 0 AND id <= (SELECT id FROM runs"
+            " WHERE name IS NULL AND pinned = 0 ORDER BY id DESC LIMIT 1 OFFSET ?)",
+            (self.keep_runs,),
+        ).rowcount
+        if n > 0:
+            conn.execute("PRAGMA incremental_vacuum").fetchall()  # one page per step
+        return n
 
     @staticmethod
     def _run_row(row: sqlite3.Row) -> dict:
@@ -185,16 +244,47 @@ class Store:
             "metrics": json.loads(row["metrics"]),
             "info": json.loads(row["info"]),
             "image_shape": [row["image_rows"], row["image_cols"]],
+            "name": row["name"],
+            "pinned": bool(row["pinned"]),
         }
 
-    _RUN_COLS = "id, created_at, frame_id, controller, scan, metrics, info, image_rows, image_cols"
+    _RUN_COLS = (
+        "id, created_at, frame_id, controller, scan, metrics, info, image_rows, image_cols,"
+        " name, pinned"
+    )
 
-    def list_runs(self, limit: int = 50, offset: int = 0) -> list[dict]:
+    def list_runs(
+        self, limit: int = 50, offset: int = 0, before_id: int | None = None
+    ) -> list[dict]:
+        """Runs newest first. ``before_id`` (a cursor: the last id of the previous page)
+        pages stably while frames are added and old runs dropped; ``offset`` counts from
+        the newest run (or from ``before_id``)."""
         rows = self._conn().execute(
-            f"SELECT {self._RUN_COLS} FROM runs ORDER BY id DESC LIMIT ? OFFSET ?",
-            (int(limit), int(offset)),
+            f"SELECT {self._RUN_COLS} FROM runs WHERE id < ? ORDER BY id DESC LIMIT ? OFFSET ?",
+            (2**63 - 1 if before_id is None else int(before_id), int(limit), int(offset)),
         )
         return [self._run_row(r) for r in rows]
+
+    def update_run(self, run_id: int, *, name: Any = _KEEP, pinned: bool | None = None):
+        """Name (``None`` clears the name) and/or pin a run; None if there is no such run.
+        A run that is named or pinned is never dropped by retention; once unnamed and
+        unpinned it is subject to retention again from the next added run."""
+        if name is not _KEEP and name is not None:
+            name = check_run_name(name)
+        with self._write() as conn:
+            row = conn.execute("SELECT name, pinned FROM runs WHERE id = ?", (int(run_id),))
+            row = row.fetchone()
+            if row is None:
+                return None
+            conn.execute(
+                "UPDATE runs SET name = ?, pinned = ? WHERE id = ?",
+                (
+                    row["name"] if name is _KEEP else name,
+                    row["pinned"] if pinned is None else int(bool(pinned)),
+                    int(run_id),
+                ),
+            )
+        return self.get_run(run_id)
 
     def count_runs(self) -> int:
         return int(self._conn().execute("SELECT COUNT(*) FROM runs").fetchone()[0])

@@ -43,7 +43,7 @@ def test_store_pragmas_runs_designs_kv(tmp_path):
 
 
 def test_store_keeps_at_most_max_runs(tmp_path):
-    s = Store(tmp_path / "db.sqlite3", max_runs=3)
+    s = Store(tmp_path / "db.sqlite3", keep_runs=3)
     try:
         ids = [
             s.add_run(frame_id=i, controller={}, scan={}, metrics={}, image=np.zeros((2, 2)))

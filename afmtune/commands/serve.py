@@ -79,6 +79,10 @@ def run(args) -> int:
     settings = _settings(args)
     if settings is None:
         return 2
+    from server.datadir_lock import lock_data_dir  # one server per data directory
+
+    if not lock_data_dir(settings.data_dir, "afmtune serve"):
+        return 1
     import uvicorn
 
     from server.app import create_app

@@ -1,4 +1,6 @@
-"""GET /api/v1/runs, /runs/{id}, /runs/{id}/image — every completed frame, as stored."""
+"""GET /api/v1/runs, /runs/{id}, /runs/{id}/image — every completed frame, as stored
+(the newest ``AFM_KEEP_RUNS`` plus every named or pinned one); PATCH /runs/{id} names or
+pins a run."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ from server.deps import StoreDep
 from server.routers import COMMON_RESPONSES, PROTECTED
 from server.routers._images import IMAGE_RESPONSES, ImageFormat, image_response
 from server.schemas.common import ResponseModel
-from server.schemas.runs import RunOut
+from server.schemas.runs import RunOut, RunPatch
 
 router = APIRouter(
     prefix="/runs", tags=["runs"], dependencies=PROTECTED, responses=COMMON_RESPONSES
@@ -25,6 +27,8 @@ class RunList(ResponseModel):
     total: int
     limit: int
     offset: int
+    before_id: int | None = None
+    next_before_id: int | None = None
 
 
 @router.get("", response_model=RunList, summary="Runs, newest first (without images)")
@@ -32,18 +36,45 @@ def list_runs(
     store: StoreDep,
     limit: Annotated[int, Query(ge=1, le=1000)] = 50,
     offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    before_id: Annotated[
+        int | None,
+        Query(
+            ge=1,
+            le=2**62,
+            description="cursor: only runs older than this id (pass the previous page's "
+            "next_before_id; stable while new frames arrive and old runs are dropped)",
+        ),
+    ] = None,
 ) -> dict:
+    runs = store.list_runs(limit, offset, before_id=before_id)
     return {
-        "runs": store.list_runs(limit, offset),
+        "runs": runs,
         "total": store.count_runs(),
         "limit": limit,
         "offset": offset,
+        "before_id": before_id,
+        # null when this page is the last one
+        "next_before_id": runs[-1]["id"] if len(runs) == limit else None,
     }
 
 
 @router.get("/{run_id}", response_model=RunOut, responses={404: {"description": "No such run"}})
 def get_run(run_id: RunId, store: StoreDep) -> dict:
     run = store.get_run(run_id)
+    if run is None:
+        raise HTTPException(404, f"run {run_id} not found")
+    return run
+
+
+@router.patch(
+    "/{run_id}",
+    response_model=RunOut,
+    responses={404: {"description": "No such run"}},
+    summary="Name and/or pin a run (named and pinned runs are kept by retention)",
+)
+def patch_run(run_id: RunId, body: RunPatch, store: StoreDep) -> dict:
+    changes = {k: getattr(body, k) for k in body.model_fields_set}
+    run = store.update_run(run_id, **changes)
     if run is None:
         raise HTTPException(404, f"run {run_id} not found")
     return run
