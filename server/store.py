@@ -113,6 +113,7 @@ class Store:
         self._conns: list[sqlite3.Connection] = []
         self._conns_lock = threading.Lock()
         self._write_lock = threading.Lock()
+        self._incremental = False  # auto_vacuum=INCREMENTAL (set below once it is true)
         conn = self._conn()
         fresh = conn.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()[0] == 0
         if fresh:  # must be chosen before the first table exists
@@ -138,6 +139,7 @@ class Store:
             # their space back (VACUUM rebuilds the file; the runs beyond N are gone by now)
             conn.execute("PRAGMA auto_vacuum=INCREMENTAL")
             conn.execute("VACUUM")
+        self._incremental = conn.execute("PRAGMA auto_vacuum").fetchone()[0] == 2
 
     # --- connections --------------------------------------------------------------------
     def _conn(self) -> sqlite3.Connection:
@@ -229,8 +231,12 @@ class Store:
             " WHERE name IS NULL AND pinned = 0 ORDER BY id DESC LIMIT 1 OFFSET ?)",
             (self.keep_runs,),
         ).rowcount
-        if n > 0:
-            conn.execute("PRAGMA incremental_vacuum").fetchall()  # one page per step
+        if n > 0 and self._incremental:
+            # each step of incremental_vacuum frees one page and yields a row without
+            # columns, which Python's sqlite3 does not step past: one statement per page
+            free = conn.execute("PRAGMA freelist_count").fetchone()[0]
+            for _ in range(int(free)):
+                conn.execute("PRAGMA incremental_vacuum(1)")
         return n
 
     @staticmethod
