@@ -1,7 +1,9 @@
 """Blocking client for the bridge protocol, used by the server's bridge scanner backend.
 
 A reader thread dispatches replies by ``seq``; a heartbeat thread keeps the daemon's
-watchdog fed and notices a dead link. Nothing is ever queued for later: a request made
+watchdog fed and notices a dead link. On connect the client reads the daemon's
+``challenge`` and answers it in ``hello`` with HMAC-SHA256(token, nonce) (the token itself
+never crosses the wire). Nothing is ever queued for later: a request made
 while the link is down fails at once with :class:`BridgeUnavailable`, so a reconnect
 never replays stale commands.
 """
@@ -52,8 +54,10 @@ class BridgeClient:
         heartbeat_period_s: float = 0.1,
         link_timeout_s: float = 2.0,
         on_link_change: Callable[[bool, str], None] | None = None,
+        token: str | None = None,
     ) -> None:
         self.host, self.port = host, port
+        self._token = token or None
         self.heartbeat_period_s = heartbeat_period_s
         self.link_timeout_s = link_timeout_s
         self.on_link_change = on_link_change
@@ -77,8 +81,13 @@ class BridgeClient:
         """Open the link and say hello; returns the daemon's hello_ack."""
         self._closing = False
         sock = socket.create_connection((self.host, self.port), timeout=timeout_s)
-        sock.settimeout(None)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        try:
+            auth = self._answer_challenge(sock)
+        except BaseException:
+            sock.close()
+            raise
+        sock.settimeout(None)
         self._sock = sock
         self._last_rx = time.monotonic()
         self._connected.set()
@@ -92,6 +101,7 @@ class BridgeClient:
                     "type": P.HELLO,
                     "protocol_version": P.PROTOCOL_VERSION,
                     "client": "afmtune-server",
+                    **({"auth": auth} if auth else {}),
                 },
                 timeout_s=timeout_s,
             )[0]
@@ -102,6 +112,30 @@ class BridgeClient:
         if self.on_link_change:
             self.on_link_change(True, "connected")
         return self.hello_info
+
+    def _answer_challenge(self, sock: socket.socket) -> str | None:
+        """Read the daemon's first frame (a challenge, or an error such as busy)."""
+        try:
+            header, _ = P.read_message_sync(sock)
+        except P.ProtocolError as exc:
+            raise BridgeError("protocol", f"bad challenge from bridge: {exc}") from None
+        except (OSError, ConnectionError) as exc:
+            raise BridgeUnavailable(f"bridge link lost: no challenge ({exc})") from None
+        if header["type"] == P.ERROR:
+            raise BridgeError(str(header.get("code", "error")), str(header.get("message", "")))
+        nonce = header.get("nonce")
+        if header["type"] != P.CHALLENGE or not (
+            isinstance(nonce, str) and len(nonce) == 2 * P.NONCE_BYTES
+        ):
+            raise BridgeError("protocol", f"expected a challenge, got {header['type']!r}")
+        if header.get("auth") == "none":
+            return None
+        if self._token is None:
+            raise BridgeError("auth", "the bridge requires AFM_BRIDGE_TOKEN and none is set")
+        try:
+            return P.auth_response(self._token, nonce)
+        except ValueError:
+            raise BridgeError("protocol", "challenge nonce is not hex") from None
 
     def close(self) -> None:
         self._closing = True

@@ -1,6 +1,27 @@
-"""The bridge daemon: one TCP client at a time, blocks through a DAQ driver, fail-safe.
+"""The bridge daemon: one authenticated controller at a time, blocks through a DAQ driver,
+its own output limits, fail-safe.
 
-Fail-safe rules (docs/bridge-protocol.md §Fail-safe):
+Access (docs/bridge-protocol.md §Authentication):
+
+* every link starts with a ``challenge`` carrying a fresh random nonce; the client's
+  ``hello`` must carry ``auth = hex(HMAC-SHA256(token, nonce))`` (checked in constant
+  time) when the daemon has a token (``AFM_BRIDGE_TOKEN``); a wrong or missing answer
+  gets ``error auth`` and the link is closed. Without a token the daemon only binds a
+  loopback address;
+* a link that has not completed ``hello`` within ``hello_timeout_s`` (2 s) is dropped,
+  and unauthenticated links never hold the controller slot; at most
+  ``max_pending`` of them are kept at once;
+* while one client is in control, a further one gets ``error busy`` and is closed;
+* a controller that sends nothing for ``idle_drop_s`` is disconnected (its outputs have
+  long been ramped to 0 V by then), so a dead peer cannot hold the slot for ever.
+
+Limits (§Limits): every ``run_block`` is checked against the daemon's own
+``max_output_v`` and ``max_slew_v_per_s`` — whatever the client claims — before any of
+it reaches the driver; a block that breaks them is refused (``error limit``), never
+clipped. The step from the last commanded output to a block's first sample is ramped by
+the daemon at the slew limit (``entry_ramp_samples`` in the reply).
+
+Fail-safe rules (§Fail-safe):
 
 * any message from the client counts as a heartbeat; if none arrives for
   ``heartbeat_timeout_s``, or the link drops, the daemon ramps every output to 0 V over
@@ -14,7 +35,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import ipaddress
 import logging
+import math
+import secrets
+import threading
 import time
 
 import numpy as np
@@ -23,6 +48,28 @@ from bridge import protocol as P
 from bridge.drivers.base import DaqDriver
 
 log = logging.getLogger("afmtune.bridge")
+
+MIN_TOKEN_CHARS = 16
+HELLO_MAX_HEADER_BYTES = 4096  # before authentication: small headers, no payload
+CHANNELS = ("x_ref_v", "u_ff_v", "y_v")
+DEFAULT_SLEW_FULL_SCALE_S = 1e-3  # default slew: the full range (2·limit) in 1 ms
+
+
+def is_loopback(host: str) -> bool:
+    if host in ("localhost", "localhost.localdomain"):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def _positive(name: str, v) -> float | None:
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+        raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
+    return float(v)
 
 
 class BridgeDaemon:
@@ -34,37 +81,104 @@ class BridgeDaemon:
         heartbeat_timeout_s: float = 0.5,
         ramp_s: float = 0.05,
         max_block_samples: int = 2_000_000,
+        token: str | None = None,
+        max_output_v: float | None = None,
+        max_slew_v_per_s: float | None = None,
+        hello_timeout_s: float = 2.0,
+        idle_drop_s: float = 10.0,
+        max_pending: int = 8,
     ) -> None:
         if not (0.01 <= heartbeat_timeout_s <= 60):
             raise ValueError("heartbeat_timeout_s: must be in [0.01, 60]")
         if not (0.0 <= ramp_s <= 5):
             raise ValueError("ramp_s: must be in [0, 5]")
+        if not (0.05 <= hello_timeout_s <= 60):
+            raise ValueError("hello_timeout_s: must be in [0.05, 60]")
+        if not (heartbeat_timeout_s < idle_drop_s <= 3600):
+            raise ValueError("idle_drop_s: must be > heartbeat_timeout_s and ≤ 3600")
+        if not (1 <= max_pending <= 1024):
+            raise ValueError("max_pending: must be in [1, 1024]")
+        token = token or None
+        if token is not None and len(token) < MIN_TOKEN_CHARS:
+            raise ValueError(f"AFM_BRIDGE_TOKEN: must be at least {MIN_TOKEN_CHARS} characters")
+        if token is None and not is_loopback(host):
+            raise ValueError(
+                f"AFM_BRIDGE_TOKEN: required to listen on the non-loopback address {host!r} "
+                "(set a shared token of ≥ 16 characters on the bridge and the server)"
+            )
         self.driver = driver
         self.host = host
         self.port = port
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.ramp_s = ramp_s
         self.max_block_samples = max_block_samples
+        self.hello_timeout_s = hello_timeout_s
+        self.idle_drop_s = idle_drop_s
+        self.max_pending = max_pending
+        self._token = token
+        self._req_max_output_v = _positive("max_output_v", max_output_v)
+        self._req_max_slew = _positive("max_slew_v_per_s", max_slew_v_per_s)
+        self.max_output_v: float | None = None  # resolved in start() from the driver's range
+        self.max_slew_v_per_s: float | None = None
         self.device_info: dict = {}
         self.safe = True  # outputs at 0 V
         self.failsafe_count = 0
         self.last_applied: dict | None = None  # what the last configure applied
         self.blocks_run = 0
-        self._busy = asyncio.Lock()
-        self._client_active = False
+        self.refused = {"auth": 0, "busy": 0, "idle": 0, "limit": 0, "protocol": 0}
+        self._controller = None  # the task of the authenticated client, if any
+        self._pending = 0
+        self._sample_rate_hz: float | None = None
+        self._last_cmd = np.zeros(len(CHANNELS))  # last value commanded on each output
         self._server: asyncio.AbstractServer | None = None
         self._handlers: set[asyncio.Task] = set()
-        self._drive_lock = None  # threading lock around driver calls
+        self._drive_lock = threading.Lock()  # around driver calls
+
+    @property
+    def auth_required(self) -> bool:
+        return self._token is not None
+
+    def limits(self) -> dict:
+        return {"max_output_v": self.max_output_v, "max_slew_v_per_s": self.max_slew_v_per_s}
 
     # -- lifecycle -------------------------------------------------------------------
-    async def start(self) -> None:
-        import threading
+    def _resolve_limits(self) -> None:
+        rng = self.device_info.get("limit_v")
+        rng = (
+            float(rng) if isinstance(rng, int | float) and math.isfinite(rng) and rng > 0 else None
+        )
+        if self._req_max_output_v is not None:
+            if rng is not None and self._req_max_output_v > rng:
+                raise ValueError(
+                    f"max_output_v: {self._req_max_output_v:g} V exceeds the driver's "
+                    f"output range ±{rng:g} V"
+                )
+            self.max_output_v = self._req_max_output_v
+        elif rng is not None:
+            self.max_output_v = rng
+        else:
+            raise ValueError("max_output_v: the driver declares no output range; set it")
+        full = rng if rng is not None else self.max_output_v
+        self.max_slew_v_per_s = self._req_max_slew or 2 * full / DEFAULT_SLEW_FULL_SCALE_S
 
-        self._drive_lock = threading.Lock()
+    async def start(self) -> None:
         self.device_info = self.driver.open()
+        try:
+            self._resolve_limits()
+        except ValueError:
+            self.driver.close()
+            raise
         self._server = await asyncio.start_server(self._handle, self.host, self.port)
         self.port = self._server.sockets[0].getsockname()[1]
-        log.info("bridge listening on %s:%d (driver %s)", self.host, self.port, self.driver.name)
+        log.info(
+            "bridge listening on %s:%d (driver %s, auth %s, limits ±%g V, %g V/s)",
+            self.host,
+            self.port,
+            self.driver.name,
+            "hmac-sha256" if self.auth_required else "none (loopback only)",
+            self.max_output_v,
+            self.max_slew_v_per_s,
+        )
 
     async def serve_forever(self) -> None:
         if self._server is None:
@@ -90,6 +204,7 @@ class BridgeDaemon:
             return
         log.warning("fail-safe: %s — ramping outputs to 0 V over %.3f s", reason, self.ramp_s)
         await asyncio.to_thread(self._locked, self.driver.ramp_to_zero, self.ramp_s)
+        self._last_cmd = np.zeros(len(CHANNELS))
         self.safe = True
         self.failsafe_count += 1
 
@@ -97,23 +212,114 @@ class BridgeDaemon:
         with self._drive_lock:
             return fn(*args)
 
-    # -- one client ------------------------------------------------------------------
+    # -- one link --------------------------------------------------------------------
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         peer = writer.get_extra_info("peername")
-        if self._client_active:
-            writer.write(
-                P.encode(
-                    {"type": P.ERROR, "code": "busy", "message": "another client is connected"}
-                )
-            )
-            await writer.drain()
-            writer.close()
-            return
-        self._client_active = True
         me = asyncio.current_task()
         self._handlers.add(me)
-        log.info("client connected: %s", peer)
-        state = {"hello": False, "configured": False, "last_seen": time.monotonic()}
+        try:
+            if self._controller is not None or self._pending >= self.max_pending:
+                why = (
+                    "another client is in control"
+                    if self._controller is not None
+                    else "too many unauthenticated links"
+                )
+                self.refused["busy"] += 1
+                log.warning("refused %s: %s", peer, why)
+                await self._reply_and_close(
+                    writer, {"type": P.ERROR, "code": "busy", "message": why}
+                )
+                return
+            self._pending += 1
+            try:
+                ok = await self._handshake(reader, writer, peer)
+            finally:
+                self._pending -= 1
+            if not ok:
+                return
+            try:
+                await self._serve_controller(reader, writer, peer)
+            finally:
+                self._controller = None
+        finally:
+            self._handlers.discard(me)
+            writer.close()
+            with contextlib.suppress(Exception):
+                await writer.wait_closed()
+
+    async def _reply_and_close(self, writer, header) -> None:
+        with contextlib.suppress(Exception):
+            writer.write(P.encode(header))
+            await asyncio.wait_for(writer.drain(), 1.0)
+
+    async def _handshake(self, reader, writer, peer) -> bool:
+        """challenge → hello within hello_timeout_s; True when this link is now in control."""
+        nonce = secrets.token_hex(P.NONCE_BYTES)
+        writer.write(
+            P.encode(
+                {
+                    "type": P.CHALLENGE,
+                    "protocol_version": P.PROTOCOL_VERSION,
+                    "nonce": nonce,
+                    "auth": "hmac-sha256" if self.auth_required else "none",
+                    "hello_timeout_s": self.hello_timeout_s,
+                }
+            )
+        )
+
+        async def refuse(code: str, message: str, seq=None) -> bool:
+            self.refused[code] = self.refused.get(code, 0) + 1
+            log.warning("refused %s: %s: %s", peer, code, message)
+            await self._reply_and_close(
+                writer, {"type": P.ERROR, "seq": seq, "code": code, "message": message}
+            )
+            return False
+
+        try:
+            header, _ = await asyncio.wait_for(
+                P.read_message(reader, HELLO_MAX_HEADER_BYTES, 0), self.hello_timeout_s
+            )
+        except TimeoutError:
+            return await refuse("idle", f"no hello within {self.hello_timeout_s:g} s")
+        except (asyncio.IncompleteReadError, ConnectionError):
+            log.info("link from %s closed before hello", peer)
+            return False
+        except P.ProtocolError as exc:
+            return await refuse("protocol", str(exc))
+        seq = header.get("seq")
+        if header["type"] != P.HELLO:
+            return await refuse("order", "hello first (answering the challenge)", seq)
+        try:
+            P.validate_request(header)
+        except P.ProtocolError as exc:
+            return await refuse("protocol", str(exc), seq)
+        if header["protocol_version"] != P.PROTOCOL_VERSION:
+            return await refuse("version", f"protocol_version must be {P.PROTOCOL_VERSION}", seq)
+        if self.auth_required and not P.check_auth(self._token, nonce, header.get("auth")):
+            return await refuse("auth", "authentication failed (AFM_BRIDGE_TOKEN mismatch)", seq)
+        if self._controller is not None:
+            return await refuse("busy", "another client is in control", seq)
+        self._controller = asyncio.current_task()
+        log.info("client %s in control (%s)", peer, header.get("client"))
+        writer.write(
+            P.encode(
+                {
+                    "type": P.HELLO_ACK,
+                    "seq": seq,
+                    "protocol_version": P.PROTOCOL_VERSION,
+                    "device": self.device_info,
+                    "heartbeat_timeout_s": self.heartbeat_timeout_s,
+                    "ramp_s": self.ramp_s,
+                    "idle_drop_s": self.idle_drop_s,
+                    "limits": self.limits(),
+                    "safe": self.safe,
+                }
+            )
+        )
+        return True
+
+    async def _serve_controller(self, reader, writer, peer) -> None:
+        state = {"configured": False, "last_seen": time.monotonic()}
         send_lock = asyncio.Lock()
         block_task: asyncio.Task | None = None
 
@@ -125,47 +331,45 @@ class BridgeDaemon:
         seq = None  # the request being answered; fail() replies to it
 
         async def fail(code: str, message: str) -> None:
+            if code in self.refused:
+                self.refused[code] += 1
             await send({"type": P.ERROR, "seq": seq, "code": code, "message": message})
 
         async def watchdog():
             period = min(0.05, self.heartbeat_timeout_s / 4)
             while True:
                 await asyncio.sleep(period)
-                if time.monotonic() - state["last_seen"] > self.heartbeat_timeout_s:
+                silent = time.monotonic() - state["last_seen"]
+                if silent > self.heartbeat_timeout_s:
                     await self._fail_safe("heartbeat timeout")
                     state["configured"] = False  # must reconfigure before driving again
+                if silent > self.idle_drop_s:
+                    log.warning("dropping %s: silent for %.1f s", peer, silent)
+                    writer.close()  # the read below ends; the slot is freed
+                    return
 
         wd = asyncio.create_task(watchdog())
         try:
             while True:
-                header, arrays = await P.read_message(reader)
-                state["last_seen"] = time.monotonic()
+                try:
+                    header, arrays = await P.read_message(reader)
+                    state["last_seen"] = time.monotonic()
+                    seq = header.get("seq")
+                    P.validate_request(header)
+                except P.FramingError:
+                    raise
+                except P.ProtocolError as exc:  # the frame was whole: answer and go on
+                    log.warning("bad request from %s: %s", peer, exc)
+                    await fail("protocol", str(exc))
+                    continue
                 kind = header["type"]
-                seq = header.get("seq")
                 if kind == P.HEARTBEAT:
                     await send({"type": P.HEARTBEAT_ACK, "seq": seq, "safe": self.safe})
                 elif kind == P.HELLO:
-                    if header.get("protocol_version") != P.PROTOCOL_VERSION:
-                        await fail("version", f"protocol_version must be {P.PROTOCOL_VERSION}")
-                        continue
-                    state["hello"] = True
-                    await send(
-                        {
-                            "type": P.HELLO_ACK,
-                            "seq": seq,
-                            "protocol_version": P.PROTOCOL_VERSION,
-                            "device": self.device_info,
-                            "heartbeat_timeout_s": self.heartbeat_timeout_s,
-                            "ramp_s": self.ramp_s,
-                            "safe": self.safe,
-                        }
-                    )
+                    await fail("order", "hello was already said on this link")
                 elif kind == P.CONFIGURE:
-                    if not state["hello"]:
-                        await fail("order", "hello first")
-                        continue
-                    fs = header.get("sample_rate_hz")
-                    if not isinstance(fs, int | float) or not (1e3 <= fs <= 10e6):
+                    fs = header["sample_rate_hz"]
+                    if not (1e3 <= fs <= 10e6):
                         await fail("bad_request", "sample_rate_hz: must be in [1e3, 1e7]")
                         continue
                     if block_task is not None and not block_task.done():
@@ -188,6 +392,11 @@ class BridgeDaemon:
                     if err:
                         await fail("bad_request", err)
                         continue
+                    err = self._check_limits(arrays)
+                    if err:
+                        log.warning("refused block from %s: %s", peer, err)
+                        await fail("limit", err)
+                        continue
                     block_task = asyncio.create_task(self._run_block(header, arrays, send))
                 elif kind == P.SAFE:
                     await self._fail_safe("client request")
@@ -205,40 +414,76 @@ class BridgeDaemon:
                             "configured": state["configured"],
                             "last_configure": self.last_applied,
                             "outputs_v": self.driver.outputs_v(),
+                            "limits": self.limits(),
+                            "refused": dict(self.refused),
                         }
                     )
-                else:
-                    await fail("bad_request", f"type: {kind!r} is not a request")
         except (asyncio.IncompleteReadError, ConnectionError):
             log.warning("link to %s dropped", peer)
-        except P.ProtocolError as exc:
+        except P.ProtocolError as exc:  # framing lost: answer, then close the link
+            self.refused["protocol"] += 1
             log.warning("protocol error from %s: %s", peer, exc)
             with contextlib.suppress(Exception):
-                await send({"type": P.ERROR, "code": "protocol", "message": str(exc)})
+                await asyncio.wait_for(
+                    send({"type": P.ERROR, "seq": None, "code": "protocol", "message": str(exc)}),
+                    1.0,
+                )
         finally:
             wd.cancel()
             if block_task is not None and not block_task.done():
                 with contextlib.suppress(BaseException):
                     await block_task
             await self._fail_safe("link closed")
-            self._client_active = False
-            self._handlers.discard(me)
-            writer.close()
-            with contextlib.suppress(Exception):
-                await writer.wait_closed()
 
     def _check_block(self, arrays: dict[str, np.ndarray]) -> str | None:
-        need = ("x_ref_v", "u_ff_v", "y_v")
-        for name in need:
+        for name in CHANNELS:
             if name not in arrays:
                 return f"{name}: missing array"
+        extra = sorted(set(arrays) - set(CHANNELS))
+        if extra:
+            return f"{extra[0]}: unexpected array in run_block"
         n = len(arrays["x_ref_v"])
         if not (1 <= n <= self.max_block_samples):
             return f"x_ref_v: length must be in [1, {self.max_block_samples}]"
-        for name in need:
+        for name in CHANNELS:
             if len(arrays[name]) != n:
                 return f"{name}: length {len(arrays[name])} differs from x_ref_v ({n})"
         return None
+
+    def _check_limits(self, arrays: dict[str, np.ndarray]) -> str | None:
+        """The daemon's own output range and slew limits (never the client's)."""
+        fs = self._sample_rate_hz
+        for name in CHANNELS:
+            a = arrays[name]
+            if not np.all(np.isfinite(a)):
+                return f"{name}: non-finite sample"
+            i = int(np.argmax(np.abs(a)))
+            if abs(a[i]) > self.max_output_v:
+                return (
+                    f"{name}: sample {i} = {a[i]:.6g} V exceeds the bridge's output limit "
+                    f"±{self.max_output_v:g} V"
+                )
+            if len(a) > 1:
+                d = np.abs(np.diff(a)) * fs
+                j = int(np.argmax(d))
+                if d[j] > self.max_slew_v_per_s:
+                    return (
+                        f"{name}: slew {d[j]:.6g} V/s between samples {j} and {j + 1} exceeds "
+                        f"the bridge's limit {self.max_slew_v_per_s:g} V/s at {fs:g} Hz"
+                    )
+        return None
+
+    def _entry_ramp(self, arrays) -> dict[str, np.ndarray] | None:
+        """Samples that move each output from its last commanded value to the block's first
+        sample at no more than the slew limit (None when the step is already within it)."""
+        first = np.array([arrays[name][0] for name in CHANNELS])
+        step = first - self._last_cmd
+        per_sample = self.max_slew_v_per_s / self._sample_rate_hz
+        k = int(math.ceil(float(np.max(np.abs(step))) / per_sample - 1e-9))
+        if k <= 1:
+            return None
+        frac = np.arange(1, k) / k  # k−1 samples strictly between; the block's first is the k-th
+        return {name: self._last_cmd[i] + step[i] * frac for i, name in enumerate(CHANNELS)}
 
     async def _configure(self, header, fs: float, state: dict, send) -> None:
         seq = header.get("seq")
@@ -246,12 +491,14 @@ class BridgeDaemon:
             applied = await asyncio.to_thread(
                 self._locked, self.driver.configure, fs, header.get("controller")
             )
-        except (ValueError, TypeError, KeyError) as exc:
+        except Exception as exc:  # the driver refused the parameters
             with contextlib.suppress(Exception):
                 await send(
                     {"type": P.ERROR, "seq": seq, "code": "bad_request", "message": str(exc)}
                 )
             return
+        got = applied.get("sample_rate_hz") if isinstance(applied, dict) else None
+        self._sample_rate_hz = float(got) if isinstance(got, int | float) and got > 0 else fs
         state["configured"] = True
         self.last_applied = {"applied": applied, "controller": header.get("controller")}
         with contextlib.suppress(Exception):
@@ -259,15 +506,17 @@ class BridgeDaemon:
 
     async def _run_block(self, header, arrays, send) -> None:
         seq = header.get("seq")
+        ramp = self._entry_ramp(arrays)
         try:
             self.safe = False
+            if ramp is not None:
+                await asyncio.to_thread(
+                    self._locked, self.driver.run_block, *(ramp[c] for c in CHANNELS)
+                )
             res = await asyncio.to_thread(
-                self._locked,
-                self.driver.run_block,
-                arrays["x_ref_v"],
-                arrays["u_ff_v"],
-                arrays["y_v"],
+                self._locked, self.driver.run_block, *(arrays[c] for c in CHANNELS)
             )
+            self._last_cmd = np.array([arrays[c][-1] for c in CHANNELS])
         except Exception as exc:  # a driver fault: report, and fail safe
             log.exception("driver fault")
             await self._fail_safe(f"driver fault: {exc}")
@@ -285,6 +534,7 @@ class BridgeDaemon:
                     "seq": seq,
                     "block_id": header.get("block_id"),
                     "saturated_samples": int(res.saturated_samples),
+                    "entry_ramp_samples": 0 if ramp is None else len(ramp[CHANNELS[0]]),
                     "info": res.info,
                 },
                 out,
@@ -292,14 +542,35 @@ class BridgeDaemon:
 
 
 def run_daemon(
-    driver: DaqDriver, host: str, port: int, heartbeat_timeout_s: float = 0.5, ramp_s: float = 0.05
+    driver: DaqDriver,
+    host: str,
+    port: int,
+    heartbeat_timeout_s: float = 0.5,
+    ramp_s: float = 0.05,
+    token: str | None = None,
+    max_output_v: float | None = None,
+    max_slew_v_per_s: float | None = None,
 ) -> None:
-    """Blocking entry point used by ``afmtune bridge``."""
+    """Blocking entry point used by ``afmtune bridge`` (raises ValueError on bad settings)."""
+    d = BridgeDaemon(
+        driver,
+        host,
+        port,
+        heartbeat_timeout_s,
+        ramp_s,
+        token=token,
+        max_output_v=max_output_v,
+        max_slew_v_per_s=max_slew_v_per_s,
+    )
 
     async def main():
-        d = BridgeDaemon(driver, host, port, heartbeat_timeout_s, ramp_s)
         await d.start()
-        print(f"afmtune bridge: listening on {d.host}:{d.port} (driver {driver.name})", flush=True)
+        print(
+            f"afmtune bridge: listening on {d.host}:{d.port} (driver {driver.name}, "
+            f"auth {'hmac-sha256' if d.auth_required else 'none'}, "
+            f"limits ±{d.max_output_v:g} V, {d.max_slew_v_per_s:g} V/s)",
+            flush=True,
+        )
         try:
             await d.serve_forever()
         finally:

@@ -11,25 +11,45 @@ Every message is one frame::
             little-endian float32 (dtype "<f4") in the order listed
 
 ``header["arrays"]`` is a list of ``{"name": str, "n": int}``; arrays are 1-D.
+
+The decoder trusts nothing: lengths are bounded before anything is read, the JSON
+nesting depth is bounded before it is parsed, every field of the header structure is
+type-checked, and any defect raises :class:`ProtocolError` (a :class:`FramingError`
+when the byte stream itself can no longer be followed). Request fields are checked by
+:func:`validate_request`.
+
+Authentication (version 2): on connect the daemon sends ``challenge {nonce, auth}``;
+the client answers in ``hello`` with ``auth = hex(HMAC-SHA256(token, nonce))`` (see
+:func:`auth_response`), so the shared token never crosses the wire.
 """
 
 from __future__ import annotations
 
 import asyncio
+import hashlib
+import hmac
 import json
 import math
+import re
 import struct
 
 import numpy as np
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 MAGIC = b"AFMB"
 _PREFIX = struct.Struct("<4sBII")
+PREFIX_BYTES = _PREFIX.size
 MAX_HEADER_BYTES = 64 * 1024
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 MAX_ARRAY_LEN = 16 * 1024 * 1024
+MAX_ARRAYS = 16
+MAX_JSON_DEPTH = 16
+MAX_NAME_CHARS = 64
+NONCE_BYTES = 32
+AUTH_HEX_CHARS = 64  # SHA-256 digest, hex
 
 # message types
+CHALLENGE = "challenge"  # daemon → client, first frame on every link
 HELLO = "hello"
 HELLO_ACK = "hello_ack"
 CONFIGURE = "configure"
@@ -44,25 +64,43 @@ STATUS = "status"
 STATUS_ACK = "status_ack"
 ERROR = "error"
 
-MESSAGE_TYPES = {
-    HELLO,
+REQUEST_TYPES = {HELLO, CONFIGURE, RUN_BLOCK, HEARTBEAT, SAFE, STATUS}
+REPLY_TYPES = {
+    CHALLENGE,
     HELLO_ACK,
-    CONFIGURE,
     CONFIGURE_ACK,
-    RUN_BLOCK,
     BLOCK_DATA,
-    HEARTBEAT,
     HEARTBEAT_ACK,
-    SAFE,
     SAFE_ACK,
-    STATUS,
     STATUS_ACK,
     ERROR,
 }
+MESSAGE_TYPES = REQUEST_TYPES | REPLY_TYPES
+
+_MAX_SEQ = 2**63 - 1
+_HEX_RE = re.compile(r"[0-9a-f]+")
+# JSON strings (with their escapes), removed before the brackets are counted
+_JSON_STRING_RE = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
 
 
 class ProtocolError(ValueError):
-    """A frame that does not follow the protocol."""
+    """A frame or a field that does not follow the protocol (the message names the field)."""
+
+
+class FramingError(ProtocolError):
+    """The byte stream cannot be followed any further (bad magic, version or lengths)."""
+
+
+def auth_response(token: str, nonce_hex: str) -> str:
+    """``hex(HMAC-SHA256(key=token, msg=nonce))`` — the client's answer to a challenge."""
+    return hmac.new(token.encode("utf-8"), bytes.fromhex(nonce_hex), hashlib.sha256).hexdigest()
+
+
+def check_auth(token: str, nonce_hex: str, answer) -> bool:
+    """Constant-time check of a client's ``hello.auth`` against the expected HMAC."""
+    if not isinstance(answer, str) or len(answer) != AUTH_HEX_CHARS:
+        return False
+    return hmac.compare_digest(auth_response(token, nonce_hex), answer)
 
 
 def _finite(header: dict) -> None:
@@ -99,63 +137,191 @@ def encode(header: dict, arrays: dict[str, np.ndarray] | None = None) -> bytes:
     return _PREFIX.pack(MAGIC, PROTOCOL_VERSION, len(hb), len(payload)) + hb + payload
 
 
-def decode_prefix(prefix: bytes) -> tuple[int, int]:
+def decode_prefix(
+    prefix: bytes,
+    max_header_bytes: int = MAX_HEADER_BYTES,
+    max_payload_bytes: int = MAX_PAYLOAD_BYTES,
+) -> tuple[int, int]:
+    """(hlen, plen) of a 13-byte prefix, each checked against its bound."""
+    if len(prefix) != _PREFIX.size:
+        raise FramingError(f"prefix: need {_PREFIX.size} bytes, got {len(prefix)}")
     magic, version, hlen, plen = _PREFIX.unpack(prefix)
     if magic != MAGIC:
-        raise ProtocolError("bad magic: not an AFMTune bridge frame")
+        raise FramingError("bad magic: not an AFMTune bridge frame")
     if version != PROTOCOL_VERSION:
-        raise ProtocolError(f"protocol version {version} not supported (need {PROTOCOL_VERSION})")
-    if hlen > MAX_HEADER_BYTES or plen > MAX_PAYLOAD_BYTES:
-        raise ProtocolError("frame too large")
+        raise FramingError(f"protocol version {version} not supported (need {PROTOCOL_VERSION})")
+    if hlen < 2 or hlen > max_header_bytes:
+        raise FramingError(f"hlen: header length {hlen} outside [2, {max_header_bytes}]")
+    if plen > max_payload_bytes:
+        raise FramingError(f"plen: payload length {plen} exceeds {max_payload_bytes}")
+    if plen % 4:
+        raise FramingError(f"plen: payload length {plen} is not a whole number of float32")
     return hlen, plen
 
 
-def decode_body(hbytes: bytes, payload: bytes) -> tuple[dict, dict[str, np.ndarray]]:
-    try:
-        header = json.loads(hbytes.decode("utf-8"), parse_constant=_reject_constant)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ProtocolError(f"header: invalid JSON ({exc})") from None
-    if not isinstance(header, dict) or header.get("type") not in MESSAGE_TYPES:
-        raise ProtocolError(
-            f"type: unknown message type {header.get('type') if isinstance(header, dict) else None!r}"
-        )
-    arrays: dict[str, np.ndarray] = {}
-    off = 0
-    for item in header.get("arrays", []):
-        name, n = item.get("name"), item.get("n")
-        if not isinstance(name, str) or not isinstance(n, int) or not (0 <= n <= MAX_ARRAY_LEN):
-            raise ProtocolError("arrays: each entry needs a name and a length n")
-        nbytes = 4 * n
-        if off + nbytes > len(payload):
-            raise ProtocolError(f"array {name}: payload too short")
-        arrays[name] = np.frombuffer(payload, dtype="<f4", count=n, offset=off).astype(float)
-        off += nbytes
-    if off != len(payload):
-        raise ProtocolError("payload length does not match the arrays listed")
-    return header, arrays
+def json_depth(raw: bytes) -> int:
+    """Maximum nesting depth of ``[``/``{`` in a JSON text (brackets inside strings ignored)."""
+    stripped = _JSON_STRING_RE.sub(b"", raw)
+    b = np.frombuffer(stripped, dtype=np.uint8)
+    if b.size == 0:
+        return 0
+    step = (b == ord("[")).astype(np.int32) + (b == ord("{")) - (b == ord("]")) - (b == ord("}"))
+    return int(np.max(np.cumsum(step), initial=0))
 
 
 def _reject_constant(name: str):
     raise ProtocolError(f"header: {name} is not allowed")
 
 
+def _parse_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):
+        raise ProtocolError(f"header: number {text[:20]} is not finite")
+    return v
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return (_is_int(v) or isinstance(v, float)) and math.isfinite(v)
+
+
+def _check_structure(header) -> list[tuple[str, int]]:
+    """Type-check the fields every message shares; return the array list."""
+    if not isinstance(header, dict):
+        raise ProtocolError(f"header: must be a JSON object, got {type(header).__name__}")
+    kind = header.get("type")
+    if not isinstance(kind, str):
+        raise ProtocolError("type: missing or not a string")
+    if kind not in MESSAGE_TYPES:
+        raise ProtocolError(f"type: unknown message type {kind[:40]!r}")
+    seq = header.get("seq")
+    if seq is not None and not (_is_int(seq) and 0 <= seq <= _MAX_SEQ):
+        raise ProtocolError(f"seq: must be an integer in [0, {_MAX_SEQ}] or null")
+    items = header.get("arrays", [])
+    if not isinstance(items, list):
+        raise ProtocolError("arrays: must be a list")
+    if len(items) > MAX_ARRAYS:
+        raise ProtocolError(f"arrays: at most {MAX_ARRAYS} arrays per frame")
+    out: list[tuple[str, int]] = []
+    for i, item in enumerate(items):
+        if not isinstance(item, dict) or set(item) != {"name", "n"}:
+            raise ProtocolError(f"arrays[{i}]: must be an object with exactly name and n")
+        name, n = item["name"], item["n"]
+        if not isinstance(name, str) or not (1 <= len(name) <= MAX_NAME_CHARS):
+            raise ProtocolError(f"arrays[{i}].name: a string of 1..{MAX_NAME_CHARS} characters")
+        if not (_is_int(n) and 0 <= n <= MAX_ARRAY_LEN):
+            raise ProtocolError(f"arrays[{i}].n: an integer in [0, {MAX_ARRAY_LEN}]")
+        if any(name == prev for prev, _ in out):
+            raise ProtocolError(f"arrays[{i}].name: {name!r} listed twice")
+        out.append((name, n))
+    return out
+
+
+def decode_body(hbytes: bytes, payload: bytes) -> tuple[dict, dict[str, np.ndarray]]:
+    if len(hbytes) > MAX_HEADER_BYTES:
+        raise ProtocolError(f"header: longer than {MAX_HEADER_BYTES} bytes")
+    depth = json_depth(hbytes)
+    if depth > MAX_JSON_DEPTH:
+        raise ProtocolError(f"header: JSON nested {depth} deep (at most {MAX_JSON_DEPTH})")
+    try:
+        header = json.loads(
+            hbytes.decode("utf-8"), parse_constant=_reject_constant, parse_float=_parse_float
+        )
+    except ProtocolError:
+        raise
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # JSONDecodeError ⊂ ValueError
+        raise ProtocolError(f"header: invalid JSON ({str(exc)[:120]})") from None
+    items = _check_structure(header)
+    arrays: dict[str, np.ndarray] = {}
+    off = 0
+    for name, n in items:
+        nbytes = 4 * n
+        if off + nbytes > len(payload):
+            raise ProtocolError(f"array {name}: payload too short")
+        a = np.frombuffer(payload, dtype="<f4", count=n, offset=off).astype(float)
+        if not np.all(np.isfinite(a)):
+            bad = int(np.flatnonzero(~np.isfinite(a))[0])
+            raise ProtocolError(f"array {name}: non-finite sample at index {bad}")
+        arrays[name] = a
+        off += nbytes
+    if off != len(payload):
+        raise ProtocolError("payload length does not match the arrays listed")
+    return header, arrays
+
+
+# -- request fields (daemon side) --------------------------------------------------------
+def _opt_str(header, key, max_chars=256) -> None:
+    v = header.get(key)
+    if v is not None and not (isinstance(v, str) and len(v) <= max_chars):
+        raise ProtocolError(f"{key}: must be a string of at most {max_chars} characters")
+
+
+def validate_request(header: dict) -> None:
+    """Check the fields of a request the daemon acts on; raise ProtocolError naming one."""
+    kind = header["type"]
+    if kind not in REQUEST_TYPES:
+        raise ProtocolError(f"type: {kind!r} is not a request")
+    if kind == HELLO:
+        if not _is_int(header.get("protocol_version")):
+            raise ProtocolError("protocol_version: must be an integer")
+        _opt_str(header, "client")
+        auth = header.get("auth")
+        if auth is not None and not (
+            isinstance(auth, str) and len(auth) == AUTH_HEX_CHARS and _HEX_RE.fullmatch(auth)
+        ):
+            raise ProtocolError(f"auth: must be {AUTH_HEX_CHARS} lowercase hex characters")
+    elif kind == CONFIGURE:
+        if not _is_number(header.get("sample_rate_hz")):
+            raise ProtocolError("sample_rate_hz: must be a finite number")
+        ctrl = header.get("controller")
+        if ctrl is not None and not isinstance(ctrl, dict):
+            raise ProtocolError("controller: must be an object or null")
+    elif kind == RUN_BLOCK:
+        bid = header.get("block_id")
+        if bid is not None and not (
+            _is_int(bid) or (isinstance(bid, str) and len(bid) <= MAX_NAME_CHARS)
+        ):
+            raise ProtocolError(f"block_id: an integer or a string of ≤ {MAX_NAME_CHARS} chars")
+
+
 def decode(frame: bytes) -> tuple[dict, dict[str, np.ndarray]]:
     """Parse one complete frame (tests and the blocking client use this)."""
     if len(frame) < _PREFIX.size:
-        raise ProtocolError("frame shorter than its prefix")
+        raise FramingError("frame shorter than its prefix")
     hlen, plen = decode_prefix(frame[: _PREFIX.size])
     body = frame[_PREFIX.size :]
     if len(body) != hlen + plen:
-        raise ProtocolError("frame length does not match its prefix")
+        raise FramingError("frame length does not match its prefix")
     return decode_body(body[:hlen], body[hlen:])
 
 
-async def read_message(reader: asyncio.StreamReader) -> tuple[dict, dict[str, np.ndarray]]:
-    prefix = await reader.readexactly(_PREFIX.size)
-    hlen, plen = decode_prefix(prefix)
-    hb = await reader.readexactly(hlen)
-    payload = await reader.readexactly(plen) if plen else b""
+async def read_message(
+    reader: asyncio.StreamReader,
+    max_header_bytes: int = MAX_HEADER_BYTES,
+    max_payload_bytes: int = MAX_PAYLOAD_BYTES,
+) -> tuple[dict, dict[str, np.ndarray]]:
+    """Read one frame. A stream that ends mid-frame raises FramingError (a clean end
+    between frames raises asyncio.IncompleteReadError)."""
+    prefix = await _read_prefix(reader)
+    hlen, plen = decode_prefix(prefix, max_header_bytes, max_payload_bytes)
+    try:
+        hb = await reader.readexactly(hlen)
+        payload = await reader.readexactly(plen) if plen else b""
+    except asyncio.IncompleteReadError:
+        raise FramingError("frame truncated: the stream ended inside a frame") from None
     return decode_body(hb, payload)
+
+
+async def _read_prefix(reader: asyncio.StreamReader) -> bytes:
+    try:
+        return await reader.readexactly(_PREFIX.size)
+    except asyncio.IncompleteReadError as exc:
+        if exc.partial:
+            raise FramingError("frame truncated: the stream ended inside a prefix") from None
+        raise
 
 
 def read_message_sync(sock) -> tuple[dict, dict[str, np.ndarray]]:

@@ -6,6 +6,8 @@
 - restart the bridge: the server reconnects, re-configures from the *current* settings
   (nothing stale replayed), and scanning resumes by itself with a fresh frame;
 - after link loss the bridge's outputs reach 0 V (the sim device's recorded output).
+
+Both ends share AFM_BRIDGE_TOKEN (challenge–response, docs/bridge-protocol.md).
 """
 
 import os
@@ -25,6 +27,7 @@ from server.settings import Settings
 
 _STARTED: list = []
 
+TOKEN = "loopback-test-token-0123456789"
 SCAN = {"scan_rate_hz": 50.0, "scan_size_um": 2.4, "pixels": 16, "seed": 3}
 
 
@@ -53,6 +56,7 @@ def _start_bridge(port, record, timeout=60):
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        env={**os.environ, "AFM_BRIDGE_TOKEN": TOKEN},
     )
     _STARTED.append(p)
     deadline = time.monotonic() + timeout
@@ -87,7 +91,8 @@ def _records(path: Path):
 
 
 @pytest.fixture
-def rig(tmp_path):
+def rig(tmp_path, monkeypatch):
+    monkeypatch.setenv("AFM_BRIDGE_TOKEN", TOKEN)  # read by the server's bridge backend
     port = _free_port()
     record = tmp_path / "bridge-outputs.csv"
     bridge = _start_bridge(port, record)

@@ -26,7 +26,7 @@ class RecordingDriver(DaqDriver):
         self.configured = []
 
     def open(self):
-        return {"driver": self.name, "sample_rate_hz": 10_000.0}
+        return {"driver": self.name, "sample_rate_hz": 10_000.0, "limit_v": 10.0}
 
     def close(self):
         pass
@@ -89,7 +89,7 @@ def test_frame_round_trip():
     np.testing.assert_allclose(arrays["u_ff_v"], -x, rtol=1e-7)
     # layout: magic, version, uint32 LE lengths, then JSON, then float32 LE samples
     magic, ver, hlen, plen = struct.unpack("<4sBII", frame[:13])
-    assert magic == b"AFMB" and ver == 1 and plen == 2 * 7 * 4
+    assert magic == b"AFMB" and ver == P.PROTOCOL_VERSION and plen == 2 * 7 * 4
     assert np.frombuffer(frame[13 + hlen : 13 + hlen + 28], "<f4")[0] == pytest.approx(-1.0)
 
 

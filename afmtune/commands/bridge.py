@@ -1,8 +1,22 @@
-"""``afmtune bridge --port P [--device sim|nidaqmx]``: the hardware bridge daemon."""
+"""``afmtune bridge --port P [--device sim|nidaqmx]``: the hardware bridge daemon.
+
+The shared secret comes from ``AFM_BRIDGE_TOKEN`` (never a command-line flag, which other
+users could read in the process list); without it the daemon only binds loopback.
+"""
 
 from __future__ import annotations
 
 import logging
+import math
+import os
+import sys
+
+TOKEN_ENV = "AFM_BRIDGE_TOKEN"
+
+
+def _env_float(name: str):
+    v = os.environ.get(name)
+    return float(v) if v not in (None, "") else None
 
 
 def add_arguments(p) -> None:
@@ -28,6 +42,22 @@ def add_arguments(p) -> None:
         metavar="S",
         help="ramp outputs to 0 V over this many seconds on fail-safe (default 0.05)",
     )
+    p.add_argument(
+        "--max-output-v",
+        type=float,
+        default=None,
+        metavar="V",
+        help="refuse blocks with any output beyond ±V (default: the driver's output range; "
+        "env AFM_BRIDGE_MAX_OUTPUT_V)",
+    )
+    p.add_argument(
+        "--max-slew-v-per-s",
+        type=float,
+        default=None,
+        metavar="V_PER_S",
+        help="refuse blocks stepping faster than this (default: the driver's full range "
+        "2·limit per 1 ms; env AFM_BRIDGE_MAX_SLEW_V_PER_S)",
+    )
     p.add_argument("--seed", type=int, default=0, help="(sim) random seed of the twin")
     p.add_argument(
         "--record",
@@ -46,12 +76,46 @@ def make_driver(args):
     return NidaqmxDriver()
 
 
+def _fail(msg: str) -> int:
+    print(f"afmtune bridge: {msg}", file=sys.stderr, flush=True)
+    return 2
+
+
 def run(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if not (1 <= args.port <= 65535) and args.port != 0:
-        print("afmtune bridge: --port must be in 1..65535")
-        return 2
+        return _fail("--port must be in 1..65535")
+    try:
+        max_out = (
+            args.max_output_v
+            if args.max_output_v is not None
+            else _env_float("AFM_BRIDGE_MAX_OUTPUT_V")
+        )
+        max_slew = (
+            args.max_slew_v_per_s
+            if args.max_slew_v_per_s is not None
+            else _env_float("AFM_BRIDGE_MAX_SLEW_V_PER_S")
+        )
+    except ValueError as exc:
+        return _fail(f"limit from the environment: {exc}")
+    for name, v in (("--max-output-v", max_out), ("--max-slew-v-per-s", max_slew)):
+        if v is not None and not (math.isfinite(v) and v > 0):
+            return _fail(f"{name}: must be a finite number > 0, got {v}")
     from bridge.daemon import run_daemon
 
-    run_daemon(make_driver(args), args.host, args.port, args.heartbeat_timeout, args.ramp)
+    token = os.environ.get(TOKEN_ENV) or None
+    try:
+        # the token, bind address and limits are checked before the daemon listens
+        run_daemon(
+            make_driver(args),
+            args.host,
+            args.port,
+            args.heartbeat_timeout,
+            args.ramp,
+            token=token,
+            max_output_v=max_out,
+            max_slew_v_per_s=max_slew,
+        )
+    except ValueError as exc:
+        return _fail(f"refusing to start: {exc}")
     return 0

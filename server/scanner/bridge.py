@@ -9,12 +9,17 @@ Link loss: a line in flight fails with :class:`BackendError` (the service stops 
 reports the fault to every client; completed runs are already committed). A background
 connector reconnects; after a reconnect nothing is replayed — the next line configures the
 bridge afresh from the *current* settings and starts a new frame.
+
+Authentication: the shared token comes from ``AFM_BRIDGE_TOKEN`` (or ``token=``); the
+client answers the bridge's challenge with HMAC-SHA256(token, nonce). A refused token is
+logged once per distinct reason and retried only every ``AUTH_RETRY_S``.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -31,6 +36,8 @@ __all__ = ["BridgeBackend"]
 
 log = logging.getLogger("afmtune.scanner.bridge")
 
+TOKEN_ENV = "AFM_BRIDGE_TOKEN"
+AUTH_RETRY_S = 5.0  # back off after the bridge refused our token (it logs every attempt)
 CALIBRATION_RATE_HZ = 5.0  # slow triangle for the DC-gain calibration (§4.2)
 SETTLE_LINES = 2
 
@@ -44,8 +51,12 @@ class BridgeBackend:
         reconnect_period_s: float = 0.25,
         heartbeat_period_s: float = 0.1,
         link_timeout_s: float = 2.0,
+        token: str | None = None,
     ) -> None:
         self.name = f"bridge://{host}:{port}"
+        self._token = token if token is not None else (os.environ.get(TOKEN_ENV) or None)
+        self._last_refusal: str | None = None
+        self._auth_refused = False
         self.host, self.port = host, int(port)
         self.sample_rate_hz = float(sample_rate_hz)
         self.reconnect_period_s = reconnect_period_s
@@ -85,12 +96,21 @@ class BridgeBackend:
             link_timeout_s=self.link_timeout_s,
             # "up" is announced below, once this client is the live one
             on_link_change=lambda up, why: None if up else self._on_link(False, why),
+            token=self._token,
         )
         try:
             info = client.connect(timeout_s=2.0)
-        except (OSError, BridgeError, BridgeUnavailable) as exc:
+        except BridgeError as exc:
+            self._auth_refused = exc.code == "auth"
+            if str(exc) != self._last_refusal:  # log each distinct refusal once
+                log.warning("bridge %s refused the connection: %s", self.name, exc)
+                self._last_refusal = str(exc)
+            return False
+        except (OSError, BridgeUnavailable) as exc:
             log.debug("bridge connect failed: %s", exc)
             return False
+        self._last_refusal = None
+        self._auth_refused = False
         with self._lock:
             self._client = client
             self._device = info.get("device", {})
@@ -107,7 +127,8 @@ class BridgeBackend:
             c = self._client
             if c is None or not c.connected:
                 self._try_connect()
-            self._closing.wait(self.reconnect_period_s)
+            wait = AUTH_RETRY_S if self._auth_refused else self.reconnect_period_s
+            self._closing.wait(wait)
 
     def open(self) -> None:
         """Start the background connector (the API runs whether or not the bridge is up)."""
