@@ -1,10 +1,13 @@
 # docker compose up — the dashboard (API + UI) driving the bridge's simulated scanner.
-# Set AFM_API_TOKEN in your shell or an .env file next to this file.
+# Set AFM_API_TOKEN and AFM_BRIDGE_TOKEN (≥ 16 characters; the bridge refuses to listen on
+# 0.0.0.0 without it) in your shell or an .env file next to this file.
 services:
   bridge:
     build: .
     image: afmtune:latest
     command: ["afmtune", "bridge", "--host", "0.0.0.0", "--port", "7700", "--device", "sim"]
+    environment:
+      AFM_BRIDGE_TOKEN: ${AFM_BRIDGE_TOKEN:?set AFM_BRIDGE_TOKEN}
     expose:
       - "7700"
     healthcheck:
@@ -21,6 +24,7 @@ services:
               "--scanner", "bridge://bridge:7700", "--data-dir", "/data"]
     environment:
       AFM_API_TOKEN: ${AFM_API_TOKEN:?set AFM_API_TOKEN}
+      AFM_BRIDGE_TOKEN: ${AFM_BRIDGE_TOKEN:?set AFM_BRIDGE_TOKEN}
       AFM_ALLOWED_ORIGINS: ${AFM_ALLOWED_ORIGINS:-http://localhost:8080}
     ports:
       - "127.0.0.1:8000:8000"

@@ -202,8 +202,10 @@ class BridgeDaemon:
     async def _fail_safe(self, reason: str) -> None:
         if self.safe:
             return
-        log.warning("fail-safe: %s — ramping outputs to 0 V over %.3f s", reason, self.ramp_s)
-        await asyncio.to_thread(self._locked, self.driver.ramp_to_zero, self.ramp_s)
+        # never faster than the slew limit, whatever ramp_s says
+        ramp_s = max(self.ramp_s, float(np.max(np.abs(self._last_cmd))) / self.max_slew_v_per_s)
+        log.warning("fail-safe: %s — ramping outputs to 0 V over %.3f s", reason, ramp_s)
+        await asyncio.to_thread(self._locked, self.driver.ramp_to_zero, ramp_s)
         self._last_cmd = np.zeros(len(CHANNELS))
         self.safe = True
         self.failsafe_count += 1
@@ -351,6 +353,7 @@ class BridgeDaemon:
         wd = asyncio.create_task(watchdog())
         try:
             while True:
+                seq = None
                 try:
                     header, arrays = await P.read_message(reader)
                     state["last_seen"] = time.monotonic()
@@ -359,6 +362,8 @@ class BridgeDaemon:
                 except P.FramingError:
                     raise
                 except P.ProtocolError as exc:  # the frame was whole: answer and go on
+                    if exc.seq is not None:  # a header that decoded far enough to name it
+                        seq = exc.seq
                     log.warning("bad request from %s: %s", peer, exc)
                     await fail("protocol", str(exc))
                     continue

@@ -84,7 +84,11 @@ _JSON_STRING_RE = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
 
 
 class ProtocolError(ValueError):
-    """A frame or a field that does not follow the protocol (the message names the field)."""
+    """A frame or a field that does not follow the protocol (the message names the field).
+
+    ``seq`` is the offending request's seq when its header could be read, else None."""
+
+    seq: int | None = None
 
 
 class FramingError(ProtocolError):
@@ -234,6 +238,15 @@ def decode_body(hbytes: bytes, payload: bytes) -> tuple[dict, dict[str, np.ndarr
         raise
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # JSONDecodeError ⊂ ValueError
         raise ProtocolError(f"header: invalid JSON ({str(exc)[:120]})") from None
+    seq = header.get("seq") if isinstance(header, dict) else None
+    try:
+        return _decode_checked(header, payload)
+    except ProtocolError as exc:  # let the error reply name the request it answers
+        exc.seq = seq if _is_int(seq) and 0 <= seq <= _MAX_SEQ else None
+        raise
+
+
+def _decode_checked(header, payload: bytes) -> tuple[dict, dict[str, np.ndarray]]:
     items = _check_structure(header)
     arrays: dict[str, np.ndarray] = {}
     off = 0
