@@ -661,3 +661,33 @@ def test_compose_passes_the_bridge_token_to_both_ends():
     with pytest.raises(ValueError, match="AFM_BRIDGE_TOKEN"):
         BridgeDaemon(TapeDriver(), args.host, args.port)  # as compose would be without it
     BridgeDaemon(TapeDriver(), args.host, args.port, token=TOKEN)  # with it: accepted
+
+
+def test_server_backend_reads_token_from_env(daemon, monkeypatch, caplog):
+    from server.scanner.bridge import BridgeBackend
+
+    d, _ = daemon
+    caplog.set_level(logging.WARNING, logger="afmtune.scanner.bridge")
+    bad = BridgeBackend(
+        "127.0.0.1", d.port, token="wrong-token-wrong-token", reconnect_period_s=0.05
+    )
+    bad.open()
+    try:
+        time.sleep(0.8)  # many reconnect periods; the auth refusal backs off instead
+        assert not bad.connected()
+        refusals = [r for r in caplog.records if "refused the connection" in r.getMessage()]
+        assert len(refusals) == 1 and "auth" in refusals[0].getMessage()
+        assert d.refused["auth"] == 1
+    finally:
+        bad.close()
+    wait_free(d)
+    monkeypatch.setenv("AFM_BRIDGE_TOKEN", TOKEN)
+    good = BridgeBackend("127.0.0.1", d.port)  # as `afmtune serve --scanner bridge://…`
+    good.open()
+    try:
+        deadline = time.monotonic() + 5
+        while not good.connected() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert good.connected()
+    finally:
+        good.close()

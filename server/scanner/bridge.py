@@ -57,6 +57,12 @@ class BridgeBackend:
         self._token = token if token is not None else (os.environ.get(TOKEN_ENV) or None)
         self._last_refusal: str | None = None
         self._auth_refused = False
+        if self._token is None and host not in ("127.0.0.1", "::1", "localhost"):
+            log.warning(
+                "%s: %s is not set; a bridge on another host refuses unauthenticated links",
+                self.name,
+                TOKEN_ENV,
+            )
         self.host, self.port = host, int(port)
         self.sample_rate_hz = float(sample_rate_hz)
         self.reconnect_period_s = reconnect_period_s
@@ -123,12 +129,13 @@ class BridgeBackend:
         return True
 
     def _connect_loop(self) -> None:
-        while not self._closing.is_set():
+        # open() made the first attempt; wait, then retry (slowly after an auth refusal)
+        while not self._closing.wait(
+            AUTH_RETRY_S if self._auth_refused else self.reconnect_period_s
+        ):
             c = self._client
             if c is None or not c.connected:
                 self._try_connect()
-            wait = AUTH_RETRY_S if self._auth_refused else self.reconnect_period_s
-            self._closing.wait(wait)
 
     def open(self) -> None:
         """Start the background connector (the API runs whether or not the bridge is up)."""
