@@ -216,6 +216,12 @@ class BridgeDaemon:
 
     # -- one link --------------------------------------------------------------------
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        # stop() cancels handlers; end quietly (asyncio 3.11's stream callback would
+        # otherwise log the CancelledError as an unhandled exception)
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._handle_link(reader, writer)
+
+    async def _handle_link(self, reader, writer) -> None:
         peer = writer.get_extra_info("peername")
         me = asyncio.current_task()
         self._handlers.add(me)
