@@ -18,11 +18,12 @@ import numpy as np
 from afmcore.feedback import ControllerDesign
 from afmcore.models import ZpkModel
 from afmcore.trajectory import triangle_wave
+from afmcore.twin import loop_layout as L
 from afmcore.twin.amplifier import SATURATION_KEYS
 from afmcore.twin.creep import creep_coefficients
 from afmcore.twin.dynamics import true_scanner_position
 from afmcore.twin.hysteresis import pi_operators
-from afmcore.twin.loop import I_INDEX, N_INTS, P_INDEX, P_NAMES, run_loop
+from afmcore.twin.loop import _loop_core, run_loop
 from afmcore.twin.profile import TwinProfile
 from afmcore.twin.realize import SectionBank, cascade_bank, parallel_bank
 from afmcore.twin.sample import CollagenSample
@@ -39,12 +40,6 @@ __all__ = [
 #: Length of the table of standard-normal draws the loop reads its noise from (each
 #: segment starts at a fresh random offset drawn from the engine's Generator).
 NOISE_TABLE_SIZE = 1 << 18
-_P_Y = P_INDEX["y_um"]
-_I_FB = I_INDEX["fb"]
-_I_NIMG = I_INDEX["n_img"]
-_I_PIX = I_INDEX["pixels"]
-_I_OFF_S = I_INDEX["noise_off_s"]
-_I_OFF_D = I_INDEX["noise_off_d"]
 
 
 @dataclass(slots=True)
@@ -142,8 +137,11 @@ class TwinEngine:
         self.samples = 0
         self.acc = np.zeros(2)
         self._topo = np.zeros((2, 2))
-        self.pf = np.zeros(len(P_NAMES))
-        self.pi = np.zeros(N_INTS, np.int64)
+        #: packed parameters of the compiled loop, slots ``F_*`` / ``I_*`` of
+        #: :mod:`afmcore.twin.loop_layout`
+        self.float_params = np.zeros(L.N_FLOAT)
+        self.int_params = np.zeros(L.N_INT, np.int64)
+        self.int_params[L.I_LAYOUT_SIG] = L.LAYOUT_SIG
         self._fill_params()
         self.design: ControllerDesign | None = None
         self.controller: SectionBank | None = None
@@ -158,54 +156,52 @@ class TwinEngine:
         """(Re)build the packed coefficient/state vectors the loop takes, and point the
         engine's named arrays (``psec``, ``pst``, ``cst``, ``h_y``, ``counts`` …) at views
         into them, so that both sides always see the same memory."""
-        pi = self.pi
+        ip = self.int_params
         coef_blocks = [
-            ("psec", self.psec),
-            ("csec", self.csec),
-            ("hr", self.h_r),
-            ("hw", self.h_w),
-            ("ca", self.c_a),
-            ("cb", self.c_b),
+            ("psec", self.psec, L.I_O_PSEC),
+            ("csec", self.csec, L.I_O_CSEC),
+            ("hr", self.h_r, L.I_O_HR),
+            ("hw", self.h_w, L.I_O_HW),
+            ("ca", self.c_a, L.I_O_CA),
+            ("cb", self.c_b, L.I_O_CB),
         ]
         state_blocks = [
-            ("pst", self.pst),
-            ("cst", self.cst),
-            ("hy", self.h_y),
-            ("cz", self.c_z),
-            ("dbuf", self.dbuf),
-            ("fstate", self.fstate),
-            ("acc", self.acc),
+            ("pst", self.pst, L.I_O_PST),
+            ("cst", self.cst, L.I_O_CST),
+            ("hy", self.h_y, L.I_O_HY),
+            ("cz", self.c_z, L.I_O_CZ),
+            ("dbuf", self.dbuf, L.I_O_DBUF),
+            ("fstate", self.fstate, L.I_O_FSTATE),
+            ("acc", self.acc, L.I_O_ACC),
         ]
         counts = self.counts.copy()
         widx = int(self.istate[0])
 
         def build(blocks):
-            total = sum(b.size for _, b in blocks)
+            total = sum(b.size for _, b, _ in blocks)
             vec = np.zeros(max(total, 1))
             off = 0
             views = {}
-            for name, b in blocks:
-                pi[I_INDEX["o_" + name]] = off
+            for name, b, slot in blocks:
+                ip[slot] = off
                 vec[off : off + b.size] = b.ravel()
                 views[name] = vec[off : off + b.size].reshape(b.shape)
                 off += b.size
             return vec, views
 
-        self.co, cv = build(coef_blocks)
-        self.st, sv = build(state_blocks)
-        pi[I_INDEX["nps"]] = self.psec.shape[0]
-        pi[I_INDEX["ncs"]] = self.csec.shape[0]
-        pi[I_INDEX["nh"]] = len(self.h_r)
-        pi[I_INDEX["ncr"]] = len(self.c_a)
-        pi[I_INDEX["nbuf"]] = len(self.dbuf)
+        self.coefs, cv = build(coef_blocks)
+        self.states, sv = build(state_blocks)
+        ip[L.I_NPS] = self.psec.shape[0]
+        ip[L.I_NCS] = self.csec.shape[0]
+        ip[L.I_NH] = len(self.h_r)
+        ip[L.I_NCR] = len(self.c_a)
+        ip[L.I_NBUF] = len(self.dbuf)
         self.psec, self.csec = cv["psec"], cv["csec"]
         self.h_r, self.h_w, self.c_a, self.c_b = cv["hr"], cv["hw"], cv["ca"], cv["cb"]
         self.pst, self.cst, self.h_y, self.c_z = sv["pst"], sv["cst"], sv["hy"], sv["cz"]
         self.dbuf, self.fstate, self.acc = sv["dbuf"], sv["fstate"], sv["acc"]
-        w = I_INDEX["widx"]
-        c0 = I_INDEX["cnt_drive"]
-        self.istate = pi[w : w + 1]
-        self.counts = pi[c0 : c0 + len(SATURATION_KEYS)]
+        self.istate = ip[L.I_WIDX : L.I_WIDX + 1]
+        self.counts = ip[L.I_CNT_DRIVE : L.I_CNT_DRIVE + L.N_COUNTS]
         self.istate[0] = widx
         self.counts[:] = counts
 
@@ -242,9 +238,9 @@ class TwinEngine:
             "ctrl_gain": 0.0,
         }
         for k, v in vals.items():
-            self.pf[P_INDEX[k]] = v
-        self.pi[I_INDEX["delay_int"]] = self.d_int
-        self.pi[I_INDEX["err_sensor"]] = 1 if p.metrics_on == "sensor" else 0
+            self.float_params[L.FLOAT_SLOTS[k]] = v
+        self.int_params[L.I_DELAY_INT] = self.d_int
+        self.int_params[L.I_ERR_SENSOR] = 1 if p.metrics_on == "sensor" else 0
 
     def set_design(self, design: ControllerDesign) -> None:
         """Install a controller. The section states are kept when the new bank has the same
@@ -258,7 +254,7 @@ class TwinEngine:
             self.csec = np.ascontiguousarray(cd.coef)
             self.cst = np.zeros((cd.n_sections, 2))
             self._pack()
-        self.pf[P_INDEX["ctrl_gain"]] = cd.gain
+        self.float_params[L.F_CTRL_GAIN] = cd.gain
         self.controller = cd
         self.design = design
 
@@ -269,14 +265,14 @@ class TwinEngine:
         """The (tip-dilated) surface the deflection reads; heights in nm."""
         if traced is None:
             self._topo = np.zeros((2, 2))
-            self.pf[P_INDEX["topo_x0"]] = 0.0
-            self.pf[P_INDEX["topo_y0"]] = 0.0
-            self.pf[P_INDEX["topo_inv_dx"]] = 1.0
+            self.float_params[L.F_TOPO_X0] = 0.0
+            self.float_params[L.F_TOPO_Y0] = 0.0
+            self.float_params[L.F_TOPO_INV_DX] = 1.0
             return
         self._topo = np.ascontiguousarray(traced.height_nm, dtype=float)
-        self.pf[P_INDEX["topo_x0"]] = traced.x0_um
-        self.pf[P_INDEX["topo_y0"]] = traced.y0_um
-        self.pf[P_INDEX["topo_inv_dx"]] = 1.0 / traced.dx_um
+        self.float_params[L.F_TOPO_X0] = traced.x0_um
+        self.float_params[L.F_TOPO_Y0] = traced.y0_um
+        self.float_params[L.F_TOPO_INV_DX] = 1.0 / traced.dx_um
 
     @property
     def t_s(self) -> float:
@@ -325,25 +321,29 @@ class TwinEngine:
             self.reset_controller()
         self._fb_was_on = fb
         n = x_opt.shape[0]
-        pf, pi = self.pf, self.pi
-        pf[_P_Y] = y_um
-        pi[_I_FB] = 1 if fb else 0
-        pi[_I_NIMG] = n_img
-        pi[_I_PIX] = pixels if n_img > 0 else 0
+        fp, ip = self.float_params, self.int_params
+        fp[L.F_Y_UM] = y_um
+        ip[L.I_FB] = 1 if fb else 0
+        ip[L.I_N_IMG] = n_img
+        ip[L.I_PIXELS] = pixels if n_img > 0 else 0
         offs = self._offsets
         if self._off_i + 2 > len(offs):
             self._offsets = offs = self.rng.integers(0, NOISE_TABLE_SIZE, size=512)
             self._off_i = 0
         j = self._off_i
-        pi[_I_OFF_S] = offs[j]
-        pi[_I_OFF_D] = offs[j + 1]
+        ip[L.I_NOISE_OFF_S] = offs[j]
+        ip[L.I_NOISE_OFF_D] = offs[j + 1]
         self._off_i = j + 2
         out = np.empty((4, n))
         row = np.empty(pixels if n_img > 0 else 1)
         counts = self.counts
         before = counts.tolist()
         t0 = self.samples / self.sample_rate_hz
-        run_loop(x_opt, u_ff, pf, pi, self.co, self.st, self.noise, self._topo, out, row)
+        args = (x_opt, u_ff, fp, ip, self.coefs, self.states, self.noise, self._topo, out, row)
+        if run_loop(*args) < 0:
+            _recompile_stale_loop()
+            if run_loop(*args) < 0:
+                raise RuntimeError("twin loop: compiled layout differs from loop_layout")
         self.samples += n
         after = counts.tolist()
         acc = self.acc
@@ -362,6 +362,13 @@ class TwinEngine:
     def saturation_total(self) -> dict:
         c = self.counts.tolist()
         return {k: c[i] for i, k in enumerate(SATURATION_KEYS)}
+
+
+def _recompile_stale_loop() -> None:
+    """Recompile the loop when numba's cache held a build against an older
+    :mod:`afmcore.twin.loop_layout` (numba does not track globals from other files)."""
+    _loop_core.recompile()
+    run_loop.recompile()
 
 
 _CAL_CACHE: dict = {}

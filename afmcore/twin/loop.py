@@ -18,8 +18,8 @@ Per sample k, at t_k = k/f_s:
 6. delay line (integer + linear-interpolated fractional samples);
 7. Prandtl–Ishlinskii hysteresis, creep elements, then the plant sections advance.
 
-Parameters, coefficients and states travel in a few packed vectors (see
-:data:`I_LAYOUT`) to keep the per-line call cheap. ``nogil=True`` lets a server thread run it without holding the GIL.
+Parameters, coefficients and states travel in a few packed vectors, laid out by the
+named slots of :mod:`afmcore.twin.loop_layout`, to keep the per-line call cheap. ``nogil=True`` lets a server thread run it without holding the GIL.
 """
 
 from __future__ import annotations
@@ -27,92 +27,52 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["run_loop", "P_NAMES", "I_NAMES", "I_LAYOUT", "P_INDEX", "I_INDEX", "N_INTS"]
+from afmcore.twin import loop_layout as L
 
-P_NAMES = (
-    "ref_scale",  # x̂_ref = ref_scale · x_opt
-    "u_lo",
-    "u_hi",
-    "slew_per_sample",  # V per sample (inf: off)
-    "dac_lsb",
-    "sens_gain",  # V per µm of the true sensor
-    "sens_sigma",  # V rms
-    "adc_lsb",
-    "adc_lo",
-    "adc_hi",
-    "defl_gain",  # V per nm
-    "defl_offset",  # V (setpoint deflection)
-    "defl_sigma",  # V rms
-    "defl_lsb",
-    "defl_lo",
-    "defl_hi",
-    "delay_frac",
-    "topo_x0",
-    "topo_y0",
-    "topo_inv_dx",
-    "y_um",  # y of the imaged part of the segment
-    "hyst_w0",
-    "plant_direct",  # feedthrough of a biproper plant (applied one sample late)
-    "ctrl_gain",  # K_C × section normalisations
-)
-#: Integer parameters: feedback on/off, integer delay (samples), samples imaged from the
-#: segment start (0: none), pixels per row, offsets of the sensor / deflection noise in
-#: the noise table, and whether the error accumulators use the sensor reading (1) or the
-#: true position (0).
-I_NAMES = ("fb", "delay_int", "n_img", "pixels", "noise_off_s", "noise_off_d", "err_sensor")
-P_INDEX = {name: i for i, name in enumerate(P_NAMES)}
-I_INDEX = {name: i for i, name in enumerate(I_NAMES)}
-
-
-#: Integer-vector layout beyond the parameters above: section/operator counts, offsets of
-#: each coefficient block in ``co`` and each state block in ``st``, the delay line's write
-#: index and the four saturation counters (mutated by the loop).
-I_LAYOUT = (
-    "nps", "ncs", "nh", "ncr", "nbuf",
-    "o_psec", "o_csec", "o_hr", "o_hw", "o_ca", "o_cb",
-    "o_pst", "o_cst", "o_hy", "o_cz", "o_dbuf", "o_fstate", "o_acc",
-    "widx", "cnt_drive", "cnt_slew", "cnt_adc", "cnt_defl",
-)  # fmt: skip
-I_INDEX.update({name: len(I_NAMES) + i for i, name in enumerate(I_LAYOUT)})
-N_INTS = len(I_NAMES) + len(I_LAYOUT)
-PSEC_COLS = 12
-CSEC_COLS = 9
+__all__ = ["run_loop"]
 
 
 @njit(cache=True, nogil=True)
-def run_loop(x_opt, u_ff, pf, pi, co, st, noise, topo, out, row):  # pragma: no cover
-    """Simulate ``len(x_opt)`` samples (see the module docstring).
+def run_loop(
+    x_opt, u_ff, float_params, int_params, coefs, states, noise, topo, out, row
+):  # pragma: no cover
+    """Simulate ``len(x_opt)`` samples (see the module docstring); returns that count, or
+    −1 without touching anything when ``int_params[I_LAYOUT_SIG]`` is not the layout
+    this code was compiled against (a stale numba cache).
 
-    Packed arguments keep the call cheap: ``pf`` float parameters (``P_NAMES``), ``pi``
-    integer parameters, layout, delay index and counters (``I_NAMES`` + ``I_LAYOUT``),
-    ``co`` all coefficients, ``st`` all states, ``out`` a (4, n) block receiving x (µm),
-    x_opt − x (µm), the drive (V) and the sensor reading (V); ``row`` the pixel row."""
-    b = 7
-    nps = pi[b]
-    ncs = pi[b + 1]
-    nh = pi[b + 2]
-    ncr = pi[b + 3]
-    nbuf = pi[b + 4]
-    psec = co[pi[b + 5] : pi[b + 5] + nps * 12].reshape((nps, 12))
-    csec = co[pi[b + 6] : pi[b + 6] + ncs * 9].reshape((ncs, 9))
-    h_r = co[pi[b + 7] : pi[b + 7] + nh]
-    h_w = co[pi[b + 8] : pi[b + 8] + nh]
-    c_a = co[pi[b + 9] : pi[b + 9] + ncr]
-    c_b = co[pi[b + 10] : pi[b + 10] + ncr]
-    pst = st[pi[b + 11] : pi[b + 11] + nps * 2].reshape((nps, 2))
-    cst = st[pi[b + 12] : pi[b + 12] + ncs * 2].reshape((ncs, 2))
-    h_y = st[pi[b + 13] : pi[b + 13] + nh]
-    c_z = st[pi[b + 14] : pi[b + 14] + ncr]
-    dbuf = st[pi[b + 15] : pi[b + 15] + nbuf]
-    fstate = st[pi[b + 16] : pi[b + 16] + 3]
-    acc = st[pi[b + 17] : pi[b + 17] + 2]
-    istate = pi[b + 18 : b + 19]
-    counts = pi[b + 19 : b + 23]
+    Packed arguments keep the call cheap (slots: :mod:`afmcore.twin.loop_layout`):
+    ``float_params`` float parameters, ``int_params`` integer parameters, block sizes and
+    offsets, delay index and counters, ``coefs`` all coefficients, ``states`` all states,
+    ``out`` a (4, n) block receiving x (µm), x_opt − x (µm), the drive (V) and the sensor
+    reading (V); ``row`` the pixel row."""
+    ip = int_params
+    if ip[L.I_LAYOUT_SIG] != L.LAYOUT_SIG:
+        return -1
+    nps = ip[L.I_NPS]
+    ncs = ip[L.I_NCS]
+    nh = ip[L.I_NH]
+    ncr = ip[L.I_NCR]
+    nbuf = ip[L.I_NBUF]
+    o = ip[L.I_O_PSEC]
+    psec = coefs[o : o + nps * L.PSEC_COLS].reshape((nps, L.PSEC_COLS))
+    o = ip[L.I_O_CSEC]
+    csec = coefs[o : o + ncs * L.CSEC_COLS].reshape((ncs, L.CSEC_COLS))
+    h_r = coefs[ip[L.I_O_HR] : ip[L.I_O_HR] + nh]
+    h_w = coefs[ip[L.I_O_HW] : ip[L.I_O_HW] + nh]
+    c_a = coefs[ip[L.I_O_CA] : ip[L.I_O_CA] + ncr]
+    c_b = coefs[ip[L.I_O_CB] : ip[L.I_O_CB] + ncr]
+    pst = states[ip[L.I_O_PST] : ip[L.I_O_PST] + nps * 2].reshape((nps, 2))
+    cst = states[ip[L.I_O_CST] : ip[L.I_O_CST] + ncs * 2].reshape((ncs, 2))
+    h_y = states[ip[L.I_O_HY] : ip[L.I_O_HY] + nh]
+    c_z = states[ip[L.I_O_CZ] : ip[L.I_O_CZ] + ncr]
+    dbuf = states[ip[L.I_O_DBUF] : ip[L.I_O_DBUF] + nbuf]
+    fstate = states[ip[L.I_O_FSTATE] : ip[L.I_O_FSTATE] + L.N_FSTATE]
+    acc = states[ip[L.I_O_ACC] : ip[L.I_O_ACC] + L.N_ACC]
     return _loop_core(
         x_opt,
         u_ff,
-        pf,
-        pi,
+        float_params,
+        int_params,
         noise,
         psec,
         pst,
@@ -125,7 +85,6 @@ def run_loop(x_opt, u_ff, pf, pi, co, st, noise, topo, out, row):  # pragma: no 
         c_b,
         c_z,
         dbuf,
-        istate,
         fstate,
         topo,
         out[0],
@@ -133,7 +92,6 @@ def run_loop(x_opt, u_ff, pf, pi, co, st, noise, topo, out, row):  # pragma: no 
         out[2],
         out[3],
         row,
-        counts,
         acc,
     )
 
@@ -142,8 +100,8 @@ def run_loop(x_opt, u_ff, pf, pi, co, st, noise, topo, out, row):  # pragma: no 
 def _loop_core(  # pragma: no cover - compiled
     x_opt,
     u_ff,
-    pf,
-    pi,
+    float_params,
+    int_params,
     noise,
     psec,
     pst,
@@ -156,7 +114,6 @@ def _loop_core(  # pragma: no cover - compiled
     c_b,
     c_z,
     dbuf,
-    istate,
     fstate,
     topo,
     out_x,
@@ -164,7 +121,6 @@ def _loop_core(  # pragma: no cover - compiled
     out_u,
     out_s,
     row,
-    counts,
     acc,
 ):
     """Simulate ``len(x_opt)`` samples; see the module docstring for the per-sample order.
@@ -174,10 +130,11 @@ def _loop_core(  # pragma: no cover - compiled
     is C·A·ξ + C·B·v: one multiply-add once v is known); ``csec`` the controller's cascade
     bank, rows (a11, a12, a21, a22, b1, b2, c1, c2, d). ``pst``/``cst`` are their (n, 2)
     states. Mutated in place: ``pst``, ``cst``, ``h_y`` (play operators), ``c_z`` (creep),
-    ``dbuf``/``istate[0]`` (delay line, write index), ``fstate`` = [last drive, last plant
-    input, current true position]. Outputs: ``out_x`` (µm), ``out_e`` = x_opt − x (µm), ``out_u`` (V), ``out_s``
-    (sensor reading, V), ``row`` (pixel means, V), ``counts`` (+= saturations), ``acc`` =
-    [max |e|, Σ e²] of the true or (``err_sensor``) the sensor-measured error.
+    ``dbuf`` and ``int_params[I_WIDX]`` (delay line, write index), ``fstate`` = [last
+    drive, last plant input, current true position], ``int_params[I_CNT_*]`` (+=
+    saturations). Outputs: ``out_x`` (µm), ``out_e`` = x_opt − x (µm), ``out_u`` (V),
+    ``out_s`` (sensor reading, V), ``row`` (pixel means, V), ``acc`` = [max |e|, Σ e²] of
+    the true or (``err_sensor``) the sensor-measured error.
     """
     n = x_opt.shape[0]
     nps = psec.shape[0]
@@ -187,48 +144,48 @@ def _loop_core(  # pragma: no cover - compiled
     nbuf = dbuf.shape[0]
     mask = noise.shape[0] - 1
 
-    ref_scale = pf[0]
-    u_lo = pf[1]
-    u_hi = pf[2]
-    slew = pf[3]
-    dac_lsb = pf[4]
-    sens_gain = pf[5]
-    sens_sigma = pf[6]
-    adc_lsb = pf[7]
-    adc_lo = pf[8]
-    adc_hi = pf[9]
-    defl_gain = pf[10]
-    defl_offset = pf[11]
-    defl_sigma = pf[12]
-    defl_lsb = pf[13]
-    defl_lo = pf[14]
-    defl_hi = pf[15]
-    dfrac = pf[16]
-    tx0 = pf[17]
-    ty0 = pf[18]
-    tinv = pf[19]
-    y0 = pf[20]
-    w0 = pf[21]
-    p_direct = pf[22]
-    c_gain = pf[23]
+    ref_scale = float_params[L.F_REF_SCALE]
+    u_lo = float_params[L.F_U_LO]
+    u_hi = float_params[L.F_U_HI]
+    slew = float_params[L.F_SLEW_PER_SAMPLE]
+    dac_lsb = float_params[L.F_DAC_LSB]
+    sens_gain = float_params[L.F_SENS_GAIN]
+    sens_sigma = float_params[L.F_SENS_SIGMA]
+    adc_lsb = float_params[L.F_ADC_LSB]
+    adc_lo = float_params[L.F_ADC_LO]
+    adc_hi = float_params[L.F_ADC_HI]
+    defl_gain = float_params[L.F_DEFL_GAIN]
+    defl_offset = float_params[L.F_DEFL_OFFSET]
+    defl_sigma = float_params[L.F_DEFL_SIGMA]
+    defl_lsb = float_params[L.F_DEFL_LSB]
+    defl_lo = float_params[L.F_DEFL_LO]
+    defl_hi = float_params[L.F_DEFL_HI]
+    dfrac = float_params[L.F_DELAY_FRAC]
+    tx0 = float_params[L.F_TOPO_X0]
+    ty0 = float_params[L.F_TOPO_Y0]
+    tinv = float_params[L.F_TOPO_INV_DX]
+    y0 = float_params[L.F_Y_UM]
+    w0 = float_params[L.F_HYST_W0]
+    p_direct = float_params[L.F_PLANT_DIRECT]
+    c_gain = float_params[L.F_CTRL_GAIN]
     dac_inv = 1.0 / dac_lsb if dac_lsb > 0.0 else 0.0
     adc_inv = 1.0 / adc_lsb if adc_lsb > 0.0 else 0.0
     defl_inv = 1.0 / defl_lsb if defl_lsb > 0.0 else 0.0
 
-    fb = pi[0]
-    dint = pi[1]
-    n_img = pi[2]
-    pixels = pi[3]
-    off_s = pi[4]
-    off_d = pi[5]
-    err_sensor = pi[6]
+    fb = int_params[L.I_FB]
+    dint = int_params[L.I_DELAY_INT]
+    n_img = int_params[L.I_N_IMG]
+    pixels = int_params[L.I_PIXELS]
+    off_s = int_params[L.I_NOISE_OFF_S]
+    off_d = int_params[L.I_NOISE_OFF_D]
+    err_sensor = int_params[L.I_ERR_SENSOR]
     um_per_v = 1.0 / sens_gain if sens_gain != 0.0 else 0.0
 
     nyt = topo.shape[0]
     nxt = topo.shape[1]
-    widx = istate[0]
-    u_prev = fstate[0]
-    v_prev = fstate[1]
+    widx = int_params[L.I_WIDX]
+    u_prev = fstate[L.FS_U_PREV]
+    v_prev = fstate[L.FS_V_PREV]
     e_max = 0.0
     e_ss = 0.0
     n_drive = 0
@@ -238,7 +195,7 @@ def _loop_core(  # pragma: no cover - compiled
     use_delay = dint > 0 or dfrac > 0.0
     cb_tot = p_direct
     for i in range(nps):
-        cb_tot += psec[i, 11]
+        cb_tot += psec[i, L.PSEC_CB]
     pre_c = np.empty(ncs)
 
     # imaging: y is constant over the imaged (forward) part
@@ -259,13 +216,13 @@ def _loop_core(  # pragma: no cover - compiled
 
     # 1. true position at the segment start (carried over exactly from the last sample of
     # the previous segment, so that segmenting a run does not change a single bit)
-    x = fstate[2]
+    x = fstate[L.FS_X]
 
     for k in range(n):
         # part of the next output that does not depend on this sample's input
         x_next = 0.0
         for i in range(nps):
-            x_next += psec[i, 9] * pst[i, 0] + psec[i, 10] * pst[i, 1]
+            x_next += psec[i, L.PSEC_CA1] * pst[i, 0] + psec[i, L.PSEC_CA2] * pst[i, 1]
         # 2. sensor
         xs = x * sens_gain
         if sens_sigma > 0.0:
@@ -322,14 +279,18 @@ def _loop_core(  # pragma: no cover - compiled
         u = u_ff[k]
         if fb != 0:
             for i in range(ncs):
-                pre_c[i] = csec[i, 6] * cst[i, 0] + csec[i, 7] * cst[i, 1]
+                pre_c[i] = csec[i, L.SEC_C1] * cst[i, 0] + csec[i, L.SEC_C2] * cst[i, 1]
             sig = ref_scale * x_opt[k] - xs
             for i in range(ncs):
                 s1 = cst[i, 0]
                 s2 = cst[i, 1]
-                cst[i, 0] = csec[i, 0] * s1 + csec[i, 1] * s2 + csec[i, 4] * sig
-                cst[i, 1] = csec[i, 2] * s1 + csec[i, 3] * s2 + csec[i, 5] * sig
-                sig = pre_c[i] + csec[i, 8] * sig
+                cst[i, 0] = (
+                    csec[i, L.SEC_A11] * s1 + csec[i, L.SEC_A12] * s2 + csec[i, L.SEC_B1] * sig
+                )
+                cst[i, 1] = (
+                    csec[i, L.SEC_A21] * s1 + csec[i, L.SEC_A22] * s2 + csec[i, L.SEC_B2] * sig
+                )
+                sig = pre_c[i] + csec[i, L.SEC_D] * sig
             u += c_gain * sig
         # 5. DAC, slew, rails
         if dac_lsb > 0.0:
@@ -377,8 +338,8 @@ def _loop_core(  # pragma: no cover - compiled
         for i in range(nps):
             s1 = pst[i, 0]
             s2 = pst[i, 1]
-            pst[i, 0] = psec[i, 0] * s1 + psec[i, 1] * s2 + psec[i, 4] * v
-            pst[i, 1] = psec[i, 2] * s1 + psec[i, 3] * s2 + psec[i, 5] * v
+            pst[i, 0] = psec[i, L.SEC_A11] * s1 + psec[i, L.SEC_A12] * s2 + psec[i, L.SEC_B1] * v
+            pst[i, 1] = psec[i, L.SEC_A21] * s1 + psec[i, L.SEC_A22] * s2 + psec[i, L.SEC_B2] * v
         x = x_next + cb_tot * v
         v_prev = v
 
@@ -390,14 +351,14 @@ def _loop_core(  # pragma: no cover - compiled
             cnt = k_hi - k_lo
             if cnt > 0:
                 row[j] /= cnt
-    istate[0] = widx
-    fstate[0] = u_prev
-    fstate[1] = v_prev
-    fstate[2] = x
-    counts[0] += n_drive
-    counts[1] += n_slew
-    counts[2] += n_adc
-    counts[3] += n_defl
-    acc[0] = e_max
-    acc[1] = e_ss
+    int_params[L.I_WIDX] = widx
+    fstate[L.FS_U_PREV] = u_prev
+    fstate[L.FS_V_PREV] = v_prev
+    fstate[L.FS_X] = x
+    int_params[L.I_CNT_DRIVE] += n_drive
+    int_params[L.I_CNT_SLEW] += n_slew
+    int_params[L.I_CNT_ADC] += n_adc
+    int_params[L.I_CNT_DEFL] += n_defl
+    acc[L.ACC_E_MAX] = e_max
+    acc[L.ACC_E_SUMSQ] = e_ss
     return n
