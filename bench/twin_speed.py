@@ -9,10 +9,27 @@ constant-height imaging of the collagen sample — consumed line by line through
 ``realtime_factor`` is the median over several runs, after a warm-up run that compiles
 (or loads from numba's cache) the loop; ``kernel_only_realtime_factor`` times the compiled
 loop over the same samples in one call (what per-line Python costs is the difference);
-``load_average_1min`` tells whether other work shared the machine. In the same run, python-control's
-``forced_response`` simulates the *linear* closed loop alone (x̂_ref and u_ff in, x̂ out;
-no hysteresis, noise or imaging) over the same time grid; ``ratio`` is its wall time over
-the twin's.
+``load_average_1min`` tells whether other work shared the machine.
+
+Peers, all on the *linear* closed loop alone (model G_sensor with the paper's controller;
+x̂_ref and u_ff in, x̂ out; no hysteresis, creep, noise, converters or imaging), over the
+same samples:
+
+* ``scipy_modal`` (the named peer): the closed loop (both inputs' paths) ZOH-discretized
+  at the twin's sample rate and realized in modal (parallel) form, one
+  ``scipy.signal.sosfilt`` (``sosfilt``) or ``scipy.signal.lfilter`` (``lfilter``) per
+  real pole or complex pole pair, summed — checked against ``scipy.signal.dlsim`` of the
+  same discrete system (``max_error_vs_dlsim_frac``); the peer is the faster of the two.
+  ``twin_over_scipy`` = the twin's full nonlinear frame wall time over the peer's (goal
+  ≤ 2, bar ≤ 2.5).
+* ``scipy_sosfilt_cascade``: the same discrete system as one cascade (``zpk2sos``, the
+  usual route): one sosfilt call per input, cheaper, but at 100 kHz the zeros near z = 1
+  are ill-determined and its output is wrong (``max_error_vs_dlsim_frac`` says by how
+  much), so it is reported as a lower bound on what scipy needs, not as the peer.
+* ``python_control``: ``forced_response`` on the continuous loop (a Python loop per
+  sample); ``ratio`` is its wall time over the twin's.
+
+Every time is the median over ``--runs`` repeats (``*_runs`` hold them all).
 
 Usage: ``python bench/twin_speed.py [--json] [--runs N]``.
 """
@@ -76,6 +93,135 @@ def _twin_runs(runs: int) -> dict:
     }
 
 
+def _cascade_ss(model):
+    """python-control state space of a ZpkModel as a series of first/second-order factors
+    (the single-polynomial companion form of the 9th-order plant is too ill-conditioned)."""
+    import control
+
+    def groups(roots):
+        pairs = [np.array([x, np.conj(x)]) for x in roots if x.imag > 0]
+        real = [x.real for x in roots if x.imag == 0]
+        pairs += [np.array(real[i : i + 2]) for i in range(0, len(real), 2)]
+        return sorted(pairs, key=len, reverse=True)
+
+    pg = groups(np.asarray(model.poles_hz) * 2 * np.pi)
+    zg = groups(np.asarray(model.zeros_hz) * 2 * np.pi)
+    sys = control.ss([], [], [], [[model.gain]])
+    for i, pk in enumerate(pg):
+        num = np.real(np.poly(zg[i])) if i < len(zg) else np.array([1.0])
+        sys = control.series(sys, control.ss(control.tf(num, np.real(np.poly(pk)))))
+    return sys
+
+
+def _linear_inputs(sc):
+    from afmcore.inversion import InversionWeights, optimal_inverse
+    from afmcore.trajectory import triangle_wave
+
+    prof = sc.profile
+    n = sc.scan.samples_per_line
+    inv = optimal_inverse(
+        triangle_wave(n, 2.4), sc.fs, prof.scanner.g_position, InversionWeights(cutoff_hz=650.0)
+    )
+    return np.tile(inv.x_ref_v, 256), np.tile(inv.u_opt_v, 256)
+
+
+def _modal_sections(ad, bd, cd):
+    """SISO discrete (A, B, C) as parallel sections: rows (b0, b1, b2, 1, a1, a2)."""
+    lam, v = np.linalg.eig(ad)
+    rho = (cd[0] @ v) * np.linalg.solve(v, bd[:, 0])
+    rows = []
+    for lk, rk in zip(lam, rho, strict=True):
+        if lk.imag > 0:
+            rows.append(
+                [0.0, 2 * rk.real, -2 * (rk * np.conj(lk)).real, 1.0, -2 * lk.real, abs(lk) ** 2]
+            )
+        elif lk.imag == 0:
+            rows.append([0.0, rk.real, 0.0, 1.0, -lk.real, 0.0])
+    return [np.array([r]) for r in rows]
+
+
+def _scipy_peer(sc, runs: int) -> dict:
+    import control
+    import scipy
+    import scipy.linalg
+    from scipy import signal
+
+    fs = sc.fs
+    r, u_ff = _linear_inputs(sc)
+    g = _cascade_ss(sc.profile.scanner.g_sensor)
+    k = _cascade_ss(sc.design.model())
+    loops = [(control.feedback(g * k, 1), r), (control.feedback(g, k), u_ff)]  # x̂_ref, u_ff → x̂
+    disc = []
+    for cl, u in loops:
+        ad, bd, cd, dd, _ = signal.cont2discrete((cl.A, cl.B, cl.C, cl.D), 1.0 / fs, "zoh")
+        assert dd[0, 0] == 0.0
+        n = ad.shape[0]
+        pencil = np.block([[ad, bd], [cd, dd]])
+        mask = np.zeros_like(pencil)
+        mask[:n, :n] = np.eye(n)
+        ev = scipy.linalg.eigvals(pencil, mask)
+        z = ev[np.isfinite(ev)]
+        m = n - len(z)  # relative degree: zpk2sos pads zeros at z = 0, so delay by m
+        gain = (cd @ np.linalg.matrix_power(ad, m - 1) @ bd).item()
+        disc.append(
+            {
+                "u": u,
+                "sys": (ad, bd, cd, dd, 1.0 / fs),
+                "modal": _modal_sections(ad, bd, cd),
+                "cascade": signal.zpk2sos(z, np.linalg.eigvals(ad), gain),
+                "m": m,
+            }
+        )
+
+    def modal():
+        y = np.zeros(len(r))
+        for d in disc:
+            for sec in d["modal"]:
+                y += signal.sosfilt(sec, d["u"])
+        return y
+
+    def modal_lfilter():
+        y = np.zeros(len(r))
+        for d in disc:
+            for sec in d["modal"]:
+                y += signal.lfilter(sec[0, :3], sec[0, 3:], d["u"])
+        return y
+
+    def cascade():
+        y = np.zeros(len(r))
+        for d in disc:
+            m = d["m"]
+            y[m:] += signal.sosfilt(d["cascade"], d["u"][:-m])
+        return y
+
+    def timed(fn):
+        walls, y = [], None
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            y = fn()
+            walls.append(time.perf_counter() - t0)
+        return walls, y
+
+    # reference: dlsim (a Python loop) of the same discrete systems on the first 20 000 samples
+    nchk = 20000
+    y_ref = sum(signal.dlsim(d["sys"], d["u"][:nchk])[1][:, 0] for d in disc)
+    out = {"scipy_version": scipy.__version__}
+    for name, fn, nsec in (
+        ("modal", modal, sum(len(d["modal"]) for d in disc)),
+        ("modal_lfilter", modal_lfilter, sum(len(d["modal"]) for d in disc)),
+        ("cascade", cascade, sum(len(d["cascade"]) for d in disc)),
+    ):
+        walls, y = timed(fn)
+        out[name] = {
+            "sections": nsec,
+            "calls": len(disc) if name == "cascade" else nsec,
+            "wall_s_runs": walls,
+            "wall_s_median": statistics.median(walls),
+            "max_error_vs_dlsim_frac": float(np.max(np.abs(y[:nchk] - y_ref)) / np.ptp(y_ref)),
+        }
+    return out
+
+
 def _python_control(sc, runs: int) -> dict:
     import control
 
@@ -124,7 +270,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     tw = _twin_runs(max(1, args.runs))
     sc = tw.pop("_scanner")
+    sp = _scipy_peer(sc, max(1, args.runs))
     pc = _python_control(sc, max(1, args.control_runs))
+    peer_name = min(("modal", "modal_lfilter"), key=lambda k: sp[k]["wall_s_median"])
+    peer_s = sp[peer_name]["wall_s_median"]
     out = {
         "workload": {
             "frame_lines": 256,
@@ -135,6 +284,18 @@ def main(argv=None) -> int:
             "imaging": True,
         },
         **{k: v for k, v in tw.items() if k != "line_rate_hz"},
+        "scipy_modal": {
+            "peer": "sosfilt" if peer_name == "modal" else "lfilter",
+            "wall_s_median": peer_s,
+            "sosfilt": sp["modal"],
+            "lfilter": sp["modal_lfilter"],
+            "scipy_version": sp["scipy_version"],
+        },
+        "scipy_sosfilt_cascade": sp["cascade"],
+        "twin_over_scipy": tw["wall_s_median"] / peer_s,
+        "twin_over_scipy_cascade": tw["wall_s_median"] / sp["cascade"]["wall_s_median"],
+        "twin_over_scipy_goal": 2.0,
+        "twin_over_scipy_bar": 2.5,
         "python_control_forced_response_s": pc["wall_s_median"],
         "python_control": pc,
         "ratio": pc["wall_s_median"] / tw["wall_s_median"],
@@ -158,6 +319,13 @@ def main(argv=None) -> int:
         print(
             f"compiled loop alone: {tw['kernel_only_realtime_factor']:.0f}×; "
             f"1-min load average {out['load_average_1min']}"
+        )
+        print(
+            f"scipy {out['scipy_modal']['peer']}, modal form (linear loop only, "
+            f"{sp['modal']['sections']} sections): {peer_s * 1e3:.1f} ms → twin/scipy {out['twin_over_scipy']:.2f} "
+            f"(goal ≤ 2, bar ≤ 2.5); cascade form {sp['cascade']['wall_s_median'] * 1e3:.1f} "
+            f"ms (error {sp['cascade']['max_error_vs_dlsim_frac']:.2g} of peak-to-peak) → "
+            f"{out['twin_over_scipy_cascade']:.2f}"
         )
         print(
             f"python-control forced_response (linear loop only): "
