@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from afmcore.twin.provenance import ParameterProvenance as _P
 from afmcore.validation import check_finite_scalar, check_int, check_nonnegative, check_positive
 
 __all__ = [
@@ -81,6 +82,16 @@ class AmplifierParams:
         return cls(**d)
 
 
+#: Where each :class:`AmplifierParams` default comes from (:mod:`afmcore.twin.provenance`).
+AMPLIFIER_PROVENANCE = (
+    _P("v_min", "V", "physical", "±10 V drive rails: a standard ±10 V DAC/amplifier input."),
+    _P("v_max", "V", "physical", "±10 V drive rails: a standard ±10 V DAC/amplifier input."),
+    _P("slew_v_per_s", "V/s", "choice", "No slew limit by default (inf)."),
+    _P("dac_bits", "bit", "physical", "16-bit DAC, typical of a data-acquisition card."),
+    _P("dac_range_v", "V", "physical", "DAC range ±10 V."),
+)
+
+
 @dataclass(frozen=True)
 class SensorParams:
     """The x position sensor: white noise of ``noise_nm`` rms (position-equivalent, over the
@@ -107,6 +118,26 @@ class SensorParams:
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
+
+
+#: Where each :class:`SensorParams` default comes from (:mod:`afmcore.twin.provenance`).
+SENSOR_PROVENANCE = (
+    _P(
+        "noise_nm",
+        "nm",
+        "table",
+        "Table 1, inversion-based e_rms 0.26 % of 2.4 µm at 5 Hz (≈ 6 nm): the noise floor "
+        "those errors imply for a sensor-measured error.",
+    ),
+    _P("adc_bits", "bit", "physical", "16-bit ADC, typical of a data-acquisition card."),
+    _P("adc_range_v", "V", "physical", "ADC range ±10 V."),
+    _P(
+        "gain_ratio",
+        "",
+        "paper",
+        "1: the sensor's 18.9 µm/V static gain (Eq. 4) is taken as exact.",
+    ),
+)
 
 
 def saturation_dict(counts) -> dict:

@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from afmcore.twin.provenance import ParameterProvenance as _P
 from afmcore.validation import check_nonnegative, check_positive
 
 __all__ = ["CreepParams", "creep_coefficients", "apply_creep"]
@@ -40,6 +41,24 @@ class CreepParams:
         d = asdict(self)
         d["time_constants_s"] = list(self.time_constants_s)
         return d
+
+
+#: Where each :class:`CreepParams` default comes from (:mod:`afmcore.twin.provenance`).
+PROVENANCE = (
+    _P("enabled", "", "choice", "Creep on by default."),
+    _P(
+        "gain_per_decade",
+        "1/decade",
+        "physical",
+        "≈ 1 % drift per decade of time after a step: the textbook figure for piezo stacks.",
+    ),
+    _P(
+        "time_constants_s",
+        "s",
+        "physical",
+        "0.3 / 3 / 30 s spans the log-drift law over the seconds-to-minutes range of a scan.",
+    ),
+)
 
 
 def creep_coefficients(p: CreepParams, sample_rate_hz: float) -> tuple[np.ndarray, np.ndarray]:

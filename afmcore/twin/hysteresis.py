@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from numba import njit
 
+from afmcore.twin.provenance import ParameterProvenance as _P
 from afmcore.validation import check_int, check_nonnegative, check_positive
 
 __all__ = ["HysteresisParams", "pi_operators", "apply_hysteresis", "midstroke_error_fraction"]
@@ -60,6 +61,29 @@ class HysteresisParams:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+#: Where each :class:`HysteresisParams` default comes from (:mod:`afmcore.twin.provenance`).
+PROVENANCE = (
+    _P("enabled", "", "choice", "Hysteresis on by default (piezo scanners have it; §1, Fig. 9)."),
+    _P(
+        "density_per_v",
+        "1/V",
+        "table",
+        "Table 2, DC-gain e_max 5.9 % at 32 µm, 5 Hz: chosen so that the open-loop mid-stroke "
+        "error of a 32 µm scan is ≈ 4 %, the rest being linear lag (Table 1's 2.01 % at 2.4 µm).",
+    ),
+    _P("linear_weight", "", "choice", "w₀ = 1 keeps the small-signal gain equal to the model's."),
+    _P("n_operators", "", "choice", "Number of play operators (a resolution choice)."),
+    _P("r_min_v", "V", "choice", "Smallest threshold (a resolution choice)."),
+    _P(
+        "r_max_v",
+        "V",
+        "physical",
+        "Rayleigh's law holds at low/medium fields only; 4 V ≈ ±21 µm on this scanner keeps the "
+        "large-signal gain below the true loop's K_C margin.",
+    ),
+)
 
 
 def pi_operators(p: HysteresisParams) -> tuple[np.ndarray, np.ndarray, float]:

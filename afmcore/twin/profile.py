@@ -36,6 +36,7 @@ from afmcore.twin.creep import CreepParams
 from afmcore.twin.dynamics import MismatchParams
 from afmcore.twin.hysteresis import HysteresisParams
 from afmcore.twin.imaging import ImagingParams
+from afmcore.twin.provenance import ParameterProvenance as _P
 from afmcore.twin.sample import CollagenParams
 from afmcore.validation import check_positive, check_range
 
@@ -151,6 +152,69 @@ class TwinProfile:
             if key in d:
                 kw[key] = d[key]
         return replace(base, **kw)
+
+
+# --- provenance (afmcore.twin.provenance) of the defaults of groups this module assembles --
+#: The profile's own scalar fields.
+PROVENANCE = (
+    _P("name", "", "choice", "Label of the default profile."),
+    _P(
+        "sample_rate_hz",
+        "Hz",
+        "choice",
+        "100 kHz loop: ≈ 200 samples per period of the 486 Hz resonance.",
+    ),
+    _P("calibrate_dc_gain", "", "paper", "§4.2: the DC gain is calibrated before each experiment."),
+    _P("calibration_rate_hz", "Hz", "choice", "Rate of the slow calibration scan."),
+    _P("prewarp_hz", "Hz", "choice", "None: Tustin prewarp at the notch zero frequency."),
+    _P(
+        "metrics_on",
+        "",
+        "paper",
+        "Errors from the position sensor, as the paper measured them (§4).",
+    ),
+)
+#: The nominal scanner (afmcore.models.ScannerProfile).
+SCANNER_PROVENANCE = (
+    _P("name", "", "paper", "Burleigh Metris 2000NC x axis (§2)."),
+    _P("g_sensor", "V/V", "paper", "Eq. 1: the model fitted to the measured response (Fig. 2)."),
+    _P("sensor_um_per_v", "µm/V", "paper", "Optical sensor static gain 18.9 µm/V (§2, Eq. 4)."),
+    _P("reference_scale", "V/µm", "paper", "x̂_ref = 0.053·x_opt (§4)."),
+)
+_FIG2 = "Fig. 2 / Eq. 2: model error < 27 % below 1 kHz"
+#: The true scanner's linear mismatch (afmcore.twin.dynamics.MismatchParams).
+MISMATCH_PROVENANCE = (
+    _P(
+        "resonance_shift_hz",
+        "Hz",
+        "fig2",
+        "486 → 484 Hz, the resonance §4.3.2 quotes for the measured scanner; with the others: "
+        + _FIG2
+        + ".",
+    ),
+    _P("damping_scale", "", "fig2", _FIG2 + " (resonance peak height)."),
+    _P("second_mode_shift_frac", "", "fig2", _FIG2 + "."),
+    _P("extra_mode_hz", "Hz", "fig2", "An unmodelled mode above the fitted band; " + _FIG2 + "."),
+    _P("extra_mode_damping", "", "fig2", _FIG2 + "."),
+    _P("extra_mode_strength", "", "fig2", _FIG2 + " (+3 dB near 2.9 kHz)."),
+    _P("delay_s", "s", "physical", "10 µs of sensor, converter and computation delay."),
+    _P(
+        "amplifier_bandwidth_hz",
+        "Hz",
+        "physical",
+        "Roll-off of a high-voltage piezo amplifier loaded by the scanner's capacitance.",
+    ),
+    _P("dc_gain_ratio", "", "paper", "1: §4.2 calibrates the DC gain before each experiment."),
+)
+#: Imaging (afmcore.twin.imaging.ImagingParams).
+IMAGING_PROVENANCE = (
+    _P("tip_radius_nm", "nm", "physical", "A standard sharp AFM tip, 10 nm radius."),
+    _P("deflection_v_per_nm", "V/nm", "physical", "Typical optical-lever deflection sensitivity."),
+    _P("setpoint_nm", "nm", "choice", "Setpoint deflection of the constant-height image."),
+    _P("noise_nm", "nm", "physical", "Deflection noise floor of an optical lever, 0.15 nm rms."),
+    _P("adc_bits", "bit", "physical", "16-bit ADC, typical of a data-acquisition card."),
+    _P("adc_range_v", "V", "physical", "ADC range ±10 V."),
+)
 
 
 def default_twin_profile() -> TwinProfile:

@@ -14,7 +14,13 @@ reproduction's schema (:mod:`afmcore.reproduce`) with ``"source": "twin"``, plus
   position and normalised jointly by Eq. 13; ``distortion`` compares each with the
   ideal-scanner image at the same pixels;
 * ``paper``: the paper's Tables 1–2; ``differences``: sentences saying where the twin
-  and the paper differ.
+  and the paper differ;
+* ``parameters``: every twin parameter with its value, unit and where it came from
+  (:func:`afmcore.twin.provenance.twin_parameter_provenance`: the paper, Fig. 2, a
+  physical reference, a table entry, or a modelling choice);
+* ``sensitivity`` (only with ``sensitivity=True``): :func:`twin_sensitivity` — the
+  Table 1–2 e_max columns with each parameter that was set from a table entry at 0.5× and
+  2× its value.
 
 With ``out_dir`` it writes ``image_<mode>_<rate>hz.png``, ``truth.png``,
 ``figs5_6.png`` (mosaic: DC row, INV row, truth), ``table1.csv``, ``table2.csv``,
@@ -40,10 +46,17 @@ from afmcore.twin.dynamics import model_error, true_scanner_position, true_scann
 from afmcore.twin.imaging import normalize_eq13
 from afmcore.twin.png import to_rgb, write_png
 from afmcore.twin.profile import TwinProfile, default_twin_profile
+from afmcore.twin.provenance import twin_parameter_provenance
 from afmcore.twin.sample import generate_collagen
 from afmcore.twin.scanner import TwinScanner
 
-__all__ = ["run_twin_reproduction", "format_twin_report", "twin_table"]
+__all__ = [
+    "run_twin_reproduction",
+    "format_twin_report",
+    "twin_table",
+    "twin_sensitivity",
+    "table_fitted_parameters",
+]
 
 _KEYS = ("e_max_pct", "e_rms_pct", "e_s_db", "f_n_hz", "e_n_db")
 
@@ -87,6 +100,60 @@ def twin_table(
             row[mode + "_saturation"] = lr.saturation
         rows.append(row)
     return rows
+
+
+def table_fitted_parameters(profile: TwinProfile | None = None) -> list[dict]:
+    """The provenance rows of the parameters that were set from a Table 1/2 entry."""
+    return [r for r in twin_parameter_provenance(profile) if r["kind"] == "table"]
+
+
+def _with_parameter(profile: TwinProfile, path: str, value) -> TwinProfile:
+    group, name = path.split(".")
+    return replace(profile, **{group: replace(getattr(profile, group), **{name: value})})
+
+
+def _e_max_columns(rows: list[dict]) -> list[dict]:
+    return [
+        {
+            "scan_rate_hz": r["scan_rate_hz"],
+            "dc_e_max_pct": r["dc"]["e_max_pct"],
+            "inv_e_max_pct": r["inv"]["e_max_pct"],
+        }
+        for r in rows
+    ]
+
+
+def twin_sensitivity(
+    profile: TwinProfile | None = None,
+    factors=(0.5, 1.0, 2.0),
+    scan_rates_hz=paper.SCAN_RATES_HZ,
+) -> dict:
+    """Table 1 (2.4 µm) and Table 2 (32 µm) e_max, DC-gain and inversion-based, at the
+    paper's scan rates, with each table-fitted parameter (:func:`table_fitted_parameters`)
+    scaled by each of ``factors`` (the others at their defaults)."""
+    profile = profile or default_twin_profile()
+    out = {"factors": [float(f) for f in factors], "parameters": []}
+    for row in table_fitted_parameters(profile):
+        entry = {k: row[k] for k in ("path", "value", "unit", "source")}
+        runs = []
+        for f in factors:
+            v = row["value"] * f
+            prof = _with_parameter(profile, row["path"], v)
+            runs.append(
+                {
+                    "factor": float(f),
+                    "value": v,
+                    "table1": _e_max_columns(
+                        twin_table(prof, paper.SCAN_SIZE_TABLE1_UM, scan_rates_hz)
+                    ),
+                    "table2": _e_max_columns(
+                        twin_table(prof, paper.SCAN_SIZE_TABLE2_UM, scan_rates_hz)
+                    ),
+                }
+            )
+        entry["runs"] = runs
+        out["parameters"].append(entry)
+    return out
 
 
 def _scanner_summary(profile: TwinProfile) -> dict:
@@ -219,9 +286,10 @@ def _clean(o):
 
 
 def run_twin_reproduction(
-    out_dir=None, fast: bool = False, profile: TwinProfile | None = None
+    out_dir=None, fast: bool = False, profile: TwinProfile | None = None, sensitivity=False
 ) -> dict:
-    """Run Table 1 (2.4 µm), Table 2 (32 µm) and the Figs. 5–6 images on the twin."""
+    """Run Table 1 (2.4 µm), Table 2 (32 µm) and the Figs. 5–6 images on the twin (and,
+    with ``sensitivity``, :func:`twin_sensitivity`)."""
     profile = profile or default_twin_profile()
     table1 = twin_table(profile, paper.SCAN_SIZE_TABLE1_UM)
     table2 = twin_table(profile, paper.SCAN_SIZE_TABLE2_UM)
@@ -259,7 +327,10 @@ def run_twin_reproduction(
         "images": images,
         "linear_only_32um_5hz_dc": lin32["dc"],
         "paper": {"table1": paper.TABLE1, "table2": paper.TABLE2},
+        "parameters": twin_parameter_provenance(profile),
     }
+    if sensitivity:
+        report["sensitivity"] = twin_sensitivity(profile)
     report["differences"] = compare_twin_with_paper(report)
     if out_dir is not None:
         _write_outputs(Path(out_dir), report, frames, normalized, truth_norm)
@@ -279,8 +350,17 @@ def compare_twin_with_paper(r: dict) -> list[str]:
         f"the model by at most {sc['model_error_max_pct_below_1khz']:.0f} % in magnitude "
         f"below 1 kHz (Fig. 2 reports < 27 %), with the resonance at "
         f"{sc['true_resonance_hz']:.1f} Hz instead of {sc['model_resonance_hz']:.1f} Hz; "
-        f"these choices were made from Fig. 2, not fitted to the tables."
+        f"this linear mismatch was chosen from Fig. 2, not fitted to the tables."
     )
+    fitted = [p for p in r.get("parameters", []) if p["kind"] == "table"]
+    if fitted:
+        parts = [
+            f"{p['path']} = {p['value']:g} {p['unit']} ({p['source'].rstrip('.')})" for p in fitted
+        ]
+        out.append(
+            f"{len(fitted)} twin parameters were set from table entries, so those entries "
+            f"are not an independent check of the twin: " + "; ".join(parts)
+        )
     for name, prows in (("Table 1", paper.TABLE1), ("Table 2", paper.TABLE2)):
         key = "table1" if name == "Table 1" else "table2"
         for row, prow in zip(r[key], prows, strict=True):
@@ -395,6 +475,40 @@ def format_twin_report(d: dict) -> str:
             f"{_f(dd.get('correlation'), '.3f'):>6s} {_f(dd.get('shift_nm'), '.1f'):>9s} | "
             f"{im['file'] or '—'}"
         )
+    if d.get("parameters"):
+        lines += [
+            "",
+            "Twin parameters and where they come from (paper, fig2, table, physical, choice)",
+        ]
+        for p in d["parameters"]:
+            v = p["value"]
+            vs = json.dumps(v, ensure_ascii=False) if isinstance(v, dict | list) else str(v)
+            if len(vs) > 40:
+                vs = vs[:37] + "..."
+            lines.append(
+                f"  {p['path']:<34s} {vs:>40s} {p['unit']:<8s} {p['kind']:<8s} {p['source']}"
+            )
+    if d.get("sensitivity"):
+        lines += ["", "Sensitivity of the Table 1–2 e_max (%) to the table-fitted parameters"]
+        for p in d["sensitivity"]["parameters"]:
+            for tname, size in (
+                ("table1", d["scan_size_um"]),
+                ("table2", d["scan_size_table2_um"]),
+            ):
+                lines.append(f"  {p['path']} ({p['unit']}), {size} µm: DC / INV e_max at")
+                rates = [c["scan_rate_hz"] for c in p["runs"][0][tname]]
+                lines.append(
+                    f"    {'factor':>6s} {'value':>8s} | "
+                    + " | ".join(f"{rt:>5g} Hz DC/INV" for rt in rates)
+                )
+                for run in p["runs"]:
+                    lines.append(
+                        f"    {run['factor']:6.2f} {run['value']:8.4g} | "
+                        + " | ".join(
+                            f"{c['dc_e_max_pct']:6.2f}/{c['inv_e_max_pct']:<6.2f}"
+                            for c in run[tname]
+                        )
+                    )
     lines += ["", "Where the twin and the paper differ:"]
     lines += [f"  - {s}" for s in d["differences"]]
     return "\n".join(lines)

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from numba import njit
 
+from afmcore.twin.provenance import ParameterProvenance as _P
 from afmcore.validation import check_positive, check_range
 
 __all__ = ["CollagenParams", "CollagenSample", "generate_collagen", "dilate_paraboloid"]
@@ -74,6 +75,32 @@ class CollagenParams:
             if isinstance(v, tuple):
                 d[k] = list(v)
         return d
+
+
+_FIB = "typical dimensions of collagen type I fibrils imaged by AFM (an illustrative sample)"
+#: Where each :class:`CollagenParams` default comes from (:mod:`afmcore.twin.provenance`).
+PROVENANCE = (
+    _P("density_per_um2", "1/µm²", "choice", "Fibril count per area: " + _FIB + "."),
+    _P("width_nm", "nm", "physical", "Fibril widths: " + _FIB + "."),
+    _P("aspect", "", "physical", "Height/width of a fibril lying on a substrate: " + _FIB + "."),
+    _P("height_nm", "nm", "physical", "Fibril heights: " + _FIB + "."),
+    _P("length_um", "µm", "choice", "Fibril lengths within the scan area."),
+    _P("curvature_radius_um", "µm", "choice", "Fibril path curvature."),
+    _P("orientation_deg", "deg", "choice", "Mean fibril orientation."),
+    _P("orientation_spread_deg", "deg", "choice", "Spread of fibril orientations."),
+    _P("d_period_nm", "nm", "physical", "The collagen D-band period, 67 nm."),
+    _P("d_band_depth_frac", "", "physical", "D-band corrugation relative to fibril height."),
+    _P("d_band_depth_nm", "nm", "physical", "D-band corrugation depth range."),
+    _P("drape", "", "choice", "How much a fibril drapes over those beneath it."),
+    _P(
+        "substrate_rms_nm", "nm", "physical", "Substrate roughness of a flat support (mica, glass)."
+    ),
+    _P("substrate_corr_nm", "nm", "choice", "Substrate roughness correlation length."),
+    _P("grid_spacing_nm", "nm", "choice", "Height-map grid step (numerical)."),
+    _P("margin_frac", "", "choice", "Sample area beyond the scan, for overshoot (numerical)."),
+    _P("max_grid", "", "choice", "Height-map size limit (numerical)."),
+    _P("max_fibrils", "", "choice", "Fibril count limit (numerical)."),
+)
 
 
 @dataclass

@@ -17,6 +17,12 @@ def add_arguments(p) -> None:
     p.add_argument(
         "--fast", action="store_true", help="(with --twin) fewer image lines, for a quick look"
     )
+    p.add_argument(
+        "--sensitivity",
+        action="store_true",
+        help="(with --twin) also rerun the Table 1-2 e_max columns with each table-fitted "
+        "twin parameter at 0.5x and 2x (slower)",
+    )
 
 
 def _clean(o):
@@ -33,11 +39,13 @@ def run(args) -> int:
     if args.twin:
         from afmcore.twin.reproduce_twin import format_twin_report, run_twin_reproduction
 
-        report = run_twin_reproduction(out_dir=args.out, fast=args.fast)
+        report = run_twin_reproduction(
+            out_dir=args.out, fast=args.fast, sensitivity=args.sensitivity
+        )
         print(json.dumps(_clean(report), indent=2) if args.json else format_twin_report(report))
         return 0
-    if args.out:
-        print("afmtune reproduce: --out needs --twin")
+    if args.out or args.sensitivity:
+        print(f"afmtune reproduce: {'--out' if args.out else '--sensitivity'} needs --twin")
         return 2
     from afmcore.reproduce import format_report, model_reproduction
 
