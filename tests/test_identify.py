@@ -99,8 +99,12 @@ def test_paper_model_fit_error_below_5_percent_up_to_1khz(paper_fit):
     # E_mag against the *noise-free* truth is smaller than the noise level
     e_true, _ = fit_errors(true.freqresp(res.freq_hz), res.model_response)
     assert np.median(e_true) < 0.005
-    assert res.e_mag_median == pytest.approx(np.median(res.e_mag))
-    assert res.e_mag_p90 == pytest.approx(np.percentile(res.e_mag, 90))
+    # Eq. 2 recomputed from the fixture's data and the fitted model, not from res.e_mag
+    g_mea = noisy(true, res.freq_hz, 0.02, seed=2024)
+    g_mod = res.model.freqresp(res.freq_hz)
+    e2 = np.abs(np.abs(g_mea) - np.abs(g_mod)) / np.abs(g_mea)
+    assert res.e_mag_median == pytest.approx(np.median(e2), rel=1e-6)
+    assert res.e_mag_p90 == pytest.approx(np.percentile(e2, 90), rel=1e-6)
     # the 2 % noise sets the floor: median |relative error| of 2 % complex noise ≈ 1.2 %
     assert 0.004 < res.e_mag_median < 0.02
 

@@ -31,13 +31,34 @@ def test_exact_inverse_of_non_minimum_phase_model_stays_bounded():
     xd = triangle_wave(n, 2.4)
     r = optimal_inverse(xd, n * rate, nmp, InversionWeights.exact())
     assert np.all(np.isfinite(r.u_opt_v))
-    # bounded by the bin-wise inverse: |u| ≤ Σ |X_d|/|G| over bins
+    # it is the bin-wise inverse U = X_d / G (Eq. 7 with no weights), computed here directly
     f = np.fft.rfftfreq(n, 1 / (n * rate))
-    bound = 2 * np.sum(np.abs(np.fft.rfft(xd)) / np.abs(nmp.freqresp(f))) / n
-    assert np.max(np.abs(r.u_opt_v)) <= bound
+    u_ref = np.fft.irfft(np.fft.rfft(xd) / nmp.freqresp(f), n=n)
+    np.testing.assert_allclose(r.u_opt_v, u_ref, atol=1e-9 * np.max(np.abs(u_ref)))
     np.testing.assert_allclose(_apply(nmp, r.u_opt_v, n * rate), xd, atol=1e-9)
-    # the inverse is non-causal: it acts before the turn-around (energy at the end of the period)
-    assert np.abs(r.u_opt_v[-n // 20 :]).max() > 0
+
+
+def test_exact_inverse_of_non_minimum_phase_model_acts_before_the_motion():
+    """A smooth bump of compact support: the inverse of the minimum-phase model is zero
+    (to rounding) in the 10 ms before the bump starts; that of its mirror with
+    right-half-plane zeros is not — the zeros at 25 ± 1059j Hz give an anti-causal tail
+    decaying backwards in time with τ = 1/(2π·25 Hz) ≈ 6 ms. (Measured: 2e-12 and 7e-4 of
+    the peak drive; the thresholds sit orders of magnitude from both.)"""
+    poles = [-411, -5 + 486j, -5 - 486j, -1200]
+    mp = ZpkModel(1e7, [-25 + 1059j, -25 - 1059j], poles)
+    nmp = ZpkModel(1e7, [25 + 1059j, 25 - 1059j], poles)
+    n, rate = 20000, 5.0  # a 200 ms period, ≫ the 6 ms tails
+    fs = n * rate
+    k = np.arange(n)
+    c, w = n // 2, 400  # bump at 100 ms, 8 ms wide
+    xd = np.where(np.abs(k - c) < w, (0.5 + 0.5 * np.cos(np.pi * (k - c) / w)) ** 3, 0.0)
+    before = slice(c - w - int(0.010 * fs), c - w)  # the 10 ms before the bump starts
+    ahead = {}
+    for name, g in (("mp", mp), ("nmp", nmp)):
+        u = optimal_inverse(xd, fs, g, InversionWeights.exact()).u_opt_v
+        ahead[name] = np.max(np.abs(u[before])) / np.max(np.abs(u))
+    assert ahead["mp"] < 1e-9
+    assert ahead["nmp"] > 1e-4
 
 
 def test_paper_cutoff_removes_content_above_650_hz():

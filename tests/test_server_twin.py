@@ -7,10 +7,7 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
-from server.scanner.sim import twin_available
 from server.testing import make_app, recv
-
-pytestmark = pytest.mark.skipif(not twin_available(), reason="afmcore.twin not available")
 
 API = "/api/v1"
 

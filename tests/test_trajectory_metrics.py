@@ -59,7 +59,12 @@ def test_metrics_by_hand():
     e = a1 * np.cos(2 * np.pi * rate * t) + a9 * np.sin(2 * np.pi * 9 * rate * t)
     m = tracking_metrics(e, x_opt, rate, fs, 486.0)
     A = np.ptp(x_opt)
-    assert m.e_max_pct == pytest.approx(100 * np.max(np.abs(e)) / A)
+    assert A == pytest.approx(2.0)  # triangle_wave(n, 2.0): 2 µm peak to peak
+    # e_max by hand: a1·cos alone peaks at t = 0 with |e| = a1 → 100·0.01/2 = 0.5 %
+    m1 = tracking_metrics(a1 * np.cos(2 * np.pi * rate * t), x_opt, rate, fs, 486.0)
+    assert m1.e_max_pct == pytest.approx(0.5, rel=1e-12)
+    # with the 9th harmonic the peak lies between a1 and a1 + a9 (0.5 % … 0.6 %)
+    assert 0.5 < m.e_max_pct < 0.6
     assert m.e_rms_pct == pytest.approx(100 * np.sqrt(a1**2 / 2 + a9**2 / 2) / A, rel=1e-9)
     assert m.e_s_db == pytest.approx(20 * np.log10(a1), abs=1e-9)
     assert m.harmonic == 9 and m.f_n_hz == pytest.approx(450.0)

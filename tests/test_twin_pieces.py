@@ -126,8 +126,16 @@ def test_creep_drifts_logarithmically_after_a_step_and_feedback_removes_it():
     # after the resonance has rung down the position keeps creeping up …
     assert x_at[1.0] > x_at[0.3] * 1.002
     assert x_at[3.0] > x_at[1.0] * 1.002
-    # … by about γ = 1 % per decade of time
-    assert (x_at[3.0] - x_at[0.3]) == pytest.approx(0.01, rel=0.5)
+
+    # … as the creep model's analytic step response v_c(t) = 1 + Σⱼ γ·(1 − exp(−t/τⱼ))
+    # (averaged over the same 10 ms windows; the plant passes it at its DC gain)
+    def v_c(t_end):
+        tt = np.arange(int((t_end - 0.01) * fs), int(t_end * fs)) / fs
+        g = prof.creep.gain_per_decade
+        return np.mean(1 + sum(g * (1 - np.exp(-tt / tau)) for tau in prof.creep.time_constants_s))
+
+    assert x_at[3.0] - x_at[0.3] == pytest.approx(v_c(3.0) - v_c(0.3), rel=1e-3)
+    assert x_at[1.0] == pytest.approx(v_c(1.0), rel=1e-4)
     # the vectorised reference implementation agrees with the compiled loop's creep
     vc, _ = apply_creep(u, prof.creep, fs)
     assert vc[-1] == pytest.approx(x[-1] / k, rel=2e-3)

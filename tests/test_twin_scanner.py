@@ -39,7 +39,9 @@ def test_scan_frame_yields_one_line_per_row_with_the_documented_fields():
     assert fr.complete and fr.lines == 32 and fr.image_v.shape == (32, 32)
     assert np.all(np.isfinite(fr.image_v))
     assert fr.distortion["correlation"] > 0.8
-    assert np.nanmax(np.abs(fr.normalized)) <= 1.0
+    # Eq. 13 by hand on this frame alone: (V − mean V) / max |V|
+    v = fr.image_v
+    np.testing.assert_allclose(fr.normalized, (v - v.mean()) / np.max(np.abs(v)), rtol=1e-12)
 
 
 def test_changes_between_lines_stop_event_and_close():
@@ -91,11 +93,8 @@ def test_state_is_continuous_across_segments():
     rng = np.random.default_rng(0)
     x_opt = np.cumsum(rng.standard_normal(2 * n)) * 1e-3
     u_ff = x_opt / prof.scanner.g_position.dc_gain()
-    a = TwinEngine(prof, paper_design(), np.random.default_rng(5))
-    whole = a.run(x_opt, u_ff, fb=True)
-    b = TwinEngine(prof, paper_design(), np.random.default_rng(5))
-    # same noise offsets: one long segment reads the table contiguously, so compare with
-    # noise off instead
+    # one long segment reads the noise table contiguously, two segments from two offsets,
+    # so compare with the sensor noise off
     from dataclasses import replace
 
     from afmcore.twin import SensorParams
