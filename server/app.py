@@ -37,7 +37,7 @@ from server.routers.reproduce import ReproduceJobs
 from server.safety import SafetyLimits
 from server.scanner.base import ScannerBackend
 from server.scanner.service import ScannerService
-from server.security import OriginCheckMiddleware
+from server.security import HostCheckMiddleware, OriginCheckMiddleware, allowed_host_names
 from server.settings import Settings, parse_scanner_url
 from server.store import Store
 
@@ -131,7 +131,8 @@ def create_app(
     app.state.jobs = ReproduceJobs(twin_fast=settings.reproduce_twin_fast)
 
     install_handlers(app)
-    # inner to outer: Origin check, CORS (answers preflights), body limit, Allow header
+    # inner to outer: Origin check, CORS (answers preflights), body limit, Allow header,
+    # Host check (first of all: a re-bound DNS name gets nothing, not even a preflight)
     app.add_middleware(OriginCheckMiddleware, allowed_origins=list(settings.allowed_origins))
     app.add_middleware(
         CORSMiddleware,
@@ -143,6 +144,7 @@ def create_app(
     )
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(AllowHeaderMiddleware, fastapi_app=app)
+    app.add_middleware(HostCheckMiddleware, allowed_hosts=allowed_host_names(settings))
 
     for r in (
         health.router,

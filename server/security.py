@@ -6,10 +6,16 @@
   :func:`websocket_denial` checks the Origin against ``AFM_ALLOWED_ORIGINS`` and the token
   (``Authorization: Bearer …`` header, or a ``bearer.<token>`` subprotocol for browsers)
   before anything is sent.
+* Host header: :class:`HostCheckMiddleware` answers 400 to HTTP and WebSocket requests
+  whose Host is not loopback, the bind address or one of ``AFM_ALLOWED_HOSTS``, so a page
+  that re-binds its own DNS name to 127.0.0.1 (DNS rebinding) cannot drive the API.
 """
 
 from __future__ import annotations
 
+import ipaddress
+import json
+import re
 import secrets
 from typing import Annotated
 
@@ -18,7 +24,16 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from server.settings import Settings
 
-__all__ = ["require_token", "token_ok", "websocket_denial", "WS_SUBPROTOCOL_PREFIX"]
+__all__ = [
+    "HostCheckMiddleware",
+    "LOOPBACK_HOSTS",
+    "allowed_host_names",
+    "host_name",
+    "require_token",
+    "token_ok",
+    "websocket_denial",
+    "WS_SUBPROTOCOL_PREFIX",
+]
 
 WS_SUBPROTOCOL_PREFIX = "bearer."
 
@@ -125,3 +140,95 @@ class OriginCheckMiddleware:
                     await send({"type": "http.response.body", "body": body})
                     return
         await self.app(scope, receive, send)
+
+
+#: always accepted in the Host header (any port): a re-bound DNS name is never one of these
+LOOPBACK_HOSTS = frozenset({"localhost", "127.0.0.1", "::1"})
+_WILDCARD_BINDS = frozenset({"", "0.0.0.0", "::"})
+_HOST_RE = re.compile(r"(?:\[(?P<v6>[0-9A-Fa-f:.]+)\]|(?P<name>[A-Za-z0-9._\-]+))(?::\d{1,5})?")
+
+
+def host_name(header: str) -> str | None:
+    """The host of a Host header value, lower-case, without port or brackets (IPs
+    normalised, e.g. ``[0:0::1]:8000`` → ``::1``); None when it is malformed."""
+    m = _HOST_RE.fullmatch(header)
+    if m is None:
+        try:  # a bare IPv6 literal without brackets (malformed, but unambiguous)
+            return ipaddress.IPv6Address(header).compressed
+        except ValueError:
+            return None
+    name = m.group("v6") or m.group("name")
+    try:
+        return ipaddress.ip_address(name).compressed
+    except ValueError:
+        return None if m.group("v6") else name.lower()
+
+
+def allowed_host_names(settings: Settings) -> frozenset[str]:
+    """Loopback names, ``AFM_ALLOWED_HOSTS`` and the bind address (unless a wildcard)."""
+    names = set(LOOPBACK_HOSTS) | set(settings.allowed_hosts)
+    bind = host_name(settings.host)
+    if bind is not None and bind not in _WILDCARD_BINDS:
+        names.add(bind)
+    return frozenset(names)
+
+
+class HostCheckMiddleware:
+    """Refuse (400) HTTP requests and WebSocket handshakes with a Host that is not allowed.
+
+    Allowed: :data:`LOOPBACK_HOSTS`, ``AFM_ALLOWED_HOSTS``, the bind address, and the local
+    address the connection arrived on; any port.
+
+    Starlette's ``TrustedHostMiddleware`` (1.10) gets ports, ``[::1]`` and WebSockets right,
+    but answers a bare ``Invalid host header`` and needs ``[::1]`` spelled with brackets;
+    this one names the setting to change and normalises IP literals.
+    """
+
+    def __init__(self, app, allowed_hosts):
+        self.app = app
+        self.allowed = frozenset(allowed_hosts)
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        raw = [v for k, v in scope.get("headers", []) if k == b"host"]
+        if len(raw) == 1:
+            value = raw[0].decode("latin-1")
+            name = host_name(value)
+            if name is not None and (name in self.allowed or name == _local_address(scope)):
+                await self.app(scope, receive, send)
+                return
+            detail = (
+                f"Host header {value[:100]!r} is not allowed: this server answers to "
+                "localhost, 127.0.0.1, [::1] and the names in AFM_ALLOWED_HOSTS"
+            )
+        else:
+            detail = "exactly one Host header is required" if raw else "missing Host header"
+        await _deny(scope, send, detail)
+
+
+def _local_address(scope) -> str | None:
+    """The address this connection arrived on (the server's side of the socket).
+
+    An IP literal cannot be re-bound, so a Host naming the very address the client
+    connected to is safe to accept; this makes ``http://<LAN or container IP>:<port>`` work
+    behind a wildcard bind. (Under Starlette's TestClient it is ``testserver``.)
+    """
+    server = scope.get("server")
+    if not server or not isinstance(server[0], str):
+        return None
+    return host_name(server[0])
+
+
+async def _deny(scope, send, detail: str) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    if scope["type"] == "http":
+        await send({"type": "http.response.start", "status": 400, "headers": headers})
+        await send({"type": "http.response.body", "body": body})
+    elif "websocket.http.response" in scope.get("extensions", {}):
+        await send({"type": "websocket.http.response.start", "status": 400, "headers": headers})
+        await send({"type": "websocket.http.response.body", "body": body})
+    else:  # the server cannot send a denial response: a plain refusal (403)
+        await send({"type": "websocket.close", "code": 1008, "reason": detail[:120]})

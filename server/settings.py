@@ -72,6 +72,41 @@ class Settings(BaseSettings):
     )
     max_body_bytes: int = Field(default=1 << 20, ge=1024, le=64 << 20)
 
+    # --- Host header (DNS rebinding) --------------------------------------------------------
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default=[],
+        description=(
+            "Host names or addresses accepted in the Host header besides localhost, 127.0.0.1, "
+            "::1 and an explicit bind address (comma-separated, no ports, no wildcards)."
+        ),
+    )
+
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _split_hosts(cls, v):
+        if isinstance(v, str):
+            v = [s.strip() for s in v.split(",") if s.strip()]
+        return v
+
+    @field_validator("allowed_hosts")
+    @classmethod
+    def _check_hosts(cls, v: list[str]) -> list[str]:
+        out = []
+        for h in v:
+            name = h.strip().lower()
+            if name.startswith("[") and name.endswith("]"):
+                name = name[1:-1]
+            try:
+                name = ipaddress.ip_address(name).compressed
+            except ValueError:
+                if not re.fullmatch(r"[a-z0-9_](?:[a-z0-9_\-.]{0,251}[a-z0-9_])?", name):
+                    raise ValueError(
+                        f"allowed_hosts: {h!r} is not a host name or IP address "
+                        "(list names without port or wildcard)"
+                    ) from None
+            out.append(name)
+        return out
+
     # --- storage ------------------------------------------------------------------------
     data_dir: Path = Field(default_factory=get_default_data_dir)
     max_runs: int = Field(

@@ -82,12 +82,15 @@ def run(args) -> int:
     import uvicorn
 
     from server.app import create_app
+    from server.httpserver import connection_cap, raise_fd_limit, uvicorn_options
 
     try:
         app = create_app(settings)
     except RuntimeError as exc:
         print(f"afmtune serve: {exc}", file=sys.stderr)
         return 2
+    fd_soft, _ = raise_fd_limit()
+    max_connections = connection_cap(fd_soft)
     api_host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
     api_url = f"http://{api_host}:{settings.port}"
     ui = None if args.no_ui else _start_ui(api_url, args.ui_port, settings.token, settings.host)
@@ -95,6 +98,9 @@ def run(args) -> int:
         f"afmtune serve: API on http://{settings.host}:{settings.port}/api/v1 "
         f"(docs /docs), scanner {app.state.scanner.backend.name}, data {settings.data_dir}"
     )
+    print(f"afmtune serve: at most {max_connections} connections (open-file limit {fd_soft})")
+    if settings.allowed_hosts:
+        print(f"afmtune serve: Host names also accepted: {', '.join(settings.allowed_hosts)}")
     config = uvicorn.Config(
         app,
         host=settings.host,
@@ -103,6 +109,8 @@ def run(args) -> int:
         ws="auto",
         # compressing every scan line costs more CPU than the bandwidth it saves here
         ws_per_message_deflate=False,
+        # header/body read timeouts and a connection cap (see server.httpserver)
+        **uvicorn_options(max_connections),
     )
     # uvicorn re-raises SIGTERM after its graceful shutdown; with the default handler that
     # would kill us before the dashboard child is stopped, so make it a clean SystemExit.

@@ -1,0 +1,255 @@
+"""The HTTP server side of ``afmtune serve``: uvicorn, plus the slow-client defences it lacks.
+
+uvicorn (checked in its 0.57 source, ``protocols/http/httptools_impl.py``) arms a timer only
+*after* a response, for keep-alive (``timeout_keep_alive``). A client that connects and sends
+nothing, half a request head, or a head and then part of a body, is kept open for ever: there
+is no header-read or body-read timeout. ``h11_max_incomplete_event_size`` applies to the h11
+parser only (uvicorn uses httptools when it is installed, which has no limit on the size of a
+request head), and ``limit_concurrency`` counts *every* open connection, stalled ones
+included, and answers 503 to new requests once reached — so under a slow-client flood it
+would refuse ``/health`` too rather than protect it.
+
+:class:`GuardedHttpToolsProtocol` is uvicorn's own httptools protocol (passed through
+uvicorn's ``http=`` setting) with:
+
+* a header deadline: the whole request head must arrive within :data:`HEADER_TIMEOUT_S` of the
+  connection being opened (or of the first byte of a keep-alive request); a client that
+  trickles a byte now and then is dropped all the same. The reply is ``408`` and a close;
+* a head size limit (:data:`MAX_HEAD_BYTES`, ``431``);
+* a body idle timeout: while the application is waiting for request body, each chunk must
+  arrive within :data:`BODY_IDLE_TIMEOUT_S` of the last (``408`` and close). Time in which the
+  server itself has paused reading, or has not yet asked for the body of an
+  ``Expect: 100-continue`` request, does not count;
+* a connection cap: when a new connection would exceed ``max_connections``, the connection
+  that has waited longest on its client (head or body not complete, or idle keep-alive) is
+  closed to make room, so a flood of stalled sockets cannot keep a prompt request such as
+  ``/health`` out. If no connection is waiting on its client, the new one is closed.
+
+:func:`raise_fd_limit` raises the soft limit on open files to the hard limit, and
+:func:`connection_cap` sizes the cap below it, so that accepting never fails for want of fds.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+__all__ = [
+    "BODY_IDLE_TIMEOUT_S",
+    "FD_RESERVE",
+    "GuardedHttpToolsProtocol",
+    "HEADER_TIMEOUT_S",
+    "KEEP_ALIVE_TIMEOUT_S",
+    "MAX_CONNECTIONS",
+    "MAX_HEAD_BYTES",
+    "connection_cap",
+    "raise_fd_limit",
+    "uvicorn_options",
+]
+
+log = logging.getLogger("afmtune.server.http")
+
+#: the request head (request line and headers) must be complete this long after it started
+HEADER_TIMEOUT_S = 10.0
+#: while the application waits for body, the next chunk must come within this
+BODY_IDLE_TIMEOUT_S = 15.0
+#: uvicorn's own timer for an idle keep-alive connection between requests
+KEEP_ALIVE_TIMEOUT_S = 5
+#: largest request head accepted (bytes); the API's heads are a few hundred bytes
+MAX_HEAD_BYTES = 64 * 1024
+#: upper bound of the connection cap, whatever the fd limit
+MAX_CONNECTIONS = 4096
+#: file descriptors kept free for the database, the scanner link, logs and the dashboard
+FD_RESERVE = 256
+
+
+def raise_fd_limit() -> tuple[int, int]:
+    """Raise the soft ``RLIMIT_NOFILE`` to the hard limit (where possible); (soft, hard) after."""
+    try:
+        import resource
+    except ImportError:  # not POSIX
+        return (MAX_CONNECTIONS + FD_RESERVE, MAX_CONNECTIONS + FD_RESERVE)
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    target = hard if hard != resource.RLIM_INFINITY else max(soft, 1 << 20)
+    if soft != resource.RLIM_INFINITY and soft < target:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+            soft = target
+        except (ValueError, OSError) as exc:
+            log.warning("could not raise the open-file limit from %d to %d: %s", soft, target, exc)
+    return soft, hard
+
+
+def connection_cap(fd_soft_limit: int) -> int:
+    """Connections allowed at once: :data:`MAX_CONNECTIONS`, less if the fd limit is low."""
+    return max(32, min(MAX_CONNECTIONS, fd_soft_limit - FD_RESERVE))
+
+
+def _simple_response(status: bytes, msg: str) -> bytes:
+    body = msg.encode("ascii")
+    return (
+        b"HTTP/1.1 " + status + b"\r\ncontent-type: text/plain; charset=utf-8\r\n"
+        b"content-length: " + str(len(body)).encode() + b"\r\nconnection: close\r\n\r\n" + body
+    )
+
+
+class GuardedHttpToolsProtocol(HttpToolsProtocol):
+    """uvicorn's httptools protocol with header/body timeouts and a connection cap."""
+
+    header_timeout_s: float = HEADER_TIMEOUT_S
+    body_idle_timeout_s: float = BODY_IDLE_TIMEOUT_S
+    max_head_bytes: int = MAX_HEAD_BYTES
+    max_connections: int = MAX_CONNECTIONS
+
+    # per-connection guard state, set up in connection_made
+    _guard_timer = None
+    _guard_state: str | None = None  # "head", "body" or None
+    _head_bytes = 0
+
+    # -- the registry of connections waiting on their client (oldest first) -------------------
+    def _waiting(self) -> dict:
+        reg = getattr(self.server_state, "_afm_waiting", None)
+        if reg is None:
+            reg = {}
+            self.server_state._afm_waiting = reg
+        return reg
+
+    def _mark_waiting(self) -> None:
+        reg = self._waiting()
+        reg.pop(self, None)
+        reg[self] = time.monotonic()
+
+    def _unmark_waiting(self) -> None:
+        self._waiting().pop(self, None)
+
+    # -- timers ---------------------------------------------------------------------------------
+    def _cancel_guard(self) -> None:
+        if self._guard_timer is not None:
+            self._guard_timer.cancel()
+            self._guard_timer = None
+        self._guard_state = None
+
+    def _arm(self, state: str, delay: float) -> None:
+        if self._guard_timer is not None:
+            self._guard_timer.cancel()
+        self._guard_state = state
+        self._guard_timer = self.loop.call_later(delay, self._on_guard_timeout)
+
+    def _refuse(self, status: bytes, msg: str) -> None:
+        """Answer ``status`` (unless a response is under way) and close the connection."""
+        self._cancel_guard()
+        self._unmark_waiting()
+        if self.transport is None or self.transport.is_closing():
+            return
+        cycle = self.cycle
+        if cycle is None or cycle.response_complete or not cycle.response_started:
+            self.transport.write(_simple_response(status, msg))
+        if cycle is not None and not cycle.response_complete:
+            cycle.disconnected = True  # the application sees http.disconnect, sends nothing
+            cycle.message_event.set()
+        self.transport.close()
+
+    def _on_guard_timeout(self) -> None:
+        self._guard_timer = None
+        if self._guard_state == "head":
+            log.debug("%s: request head not complete in %.0f s", self.client, self.header_timeout_s)
+            self._refuse(b"408 Request Timeout", "request head not received in time")
+        elif self._guard_state == "body":
+            cycle = self.cycle
+            if cycle is None or not cycle.more_body:
+                self._guard_state = None
+                return
+            waiting_on_server = self.flow.read_paused or cycle.waiting_for_100_continue
+            if waiting_on_server and not cycle.response_complete:
+                # the server is not reading (back-pressure, or the app has not asked yet)
+                self._arm("body", self.body_idle_timeout_s)
+                return
+            log.debug("%s: request body stalled for %.0f s", self.client, self.body_idle_timeout_s)
+            self._refuse(b"408 Request Timeout", "request body not received in time")
+
+    # -- uvicorn protocol hooks -----------------------------------------------------------------
+    def connection_made(self, transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self._head_bytes = 0
+        self._arm("head", self.header_timeout_s)
+        self._mark_waiting()
+        if len(self.connections) > self.max_connections:
+            self._make_room()
+
+    def _make_room(self) -> None:
+        reg = self._waiting()
+        for victim in list(reg):
+            if victim is self:
+                continue
+            log.debug("connection cap %d reached: closing %s", self.max_connections, victim.client)
+            victim._refuse(b"503 Service Unavailable", "too many connections")
+            return
+        self._refuse(b"503 Service Unavailable", "too many connections")
+
+    def connection_lost(self, exc) -> None:
+        self._cancel_guard()
+        self._unmark_waiting()
+        super().connection_lost(exc)
+
+    def data_received(self, data: bytes) -> None:
+        if self._guard_state == "head":
+            self._head_bytes += len(data)
+        super().data_received(data)
+        if self._guard_state == "head" and self._head_bytes > self.max_head_bytes:
+            self._refuse(b"431 Request Header Fields Too Large", "request head too large")
+
+    def on_message_begin(self) -> None:
+        super().on_message_begin()
+        if self._guard_state != "head":  # a keep-alive request: its own head deadline
+            self._head_bytes = 0
+            self._arm("head", self.header_timeout_s)
+            self._mark_waiting()
+
+    def on_headers_complete(self) -> None:
+        self._cancel_guard()
+        self._unmark_waiting()
+        super().on_headers_complete()
+
+    def _start_asgi_task(self, cycle, app) -> None:
+        super()._start_asgi_task(cycle, app)
+        if cycle.more_body and not cycle.response_complete:
+            self._arm("body", self.body_idle_timeout_s)
+            self._mark_waiting()
+
+    def on_body(self, body: bytes) -> None:
+        super().on_body(body)
+        if self._guard_state == "body":
+            self._arm("body", self.body_idle_timeout_s)
+
+    def on_message_complete(self) -> None:
+        super().on_message_complete()
+        if self._guard_state == "body":
+            self._cancel_guard()
+            self._unmark_waiting()
+
+    def on_response_complete(self) -> None:
+        super().on_response_complete()
+        if not self.transport.is_closing() and self._guard_state is None and not self.pipeline:
+            self._mark_waiting()  # idle keep-alive: uvicorn's own timer closes it
+
+    def handle_websocket_upgrade(self) -> None:
+        self._cancel_guard()
+        self._unmark_waiting()
+        super().handle_websocket_upgrade()
+
+
+def uvicorn_options(max_connections: int) -> dict:
+    """The uvicorn.Config keyword arguments for the HTTP layer."""
+    protocol = type(
+        "GuardedHttpToolsProtocol",
+        (GuardedHttpToolsProtocol,),
+        {"max_connections": max_connections},
+    )
+    return {
+        "http": protocol,
+        "timeout_keep_alive": KEEP_ALIVE_TIMEOUT_S,
+        # an explicit backlog: connections wait in the kernel queue while the loop is busy
+        "backlog": 2048,
+    }
