@@ -22,6 +22,9 @@ services:
     environment:
       AFM_API_TOKEN: ${AFM_API_TOKEN:?set AFM_API_TOKEN}
       AFM_ALLOWED_ORIGINS: ${AFM_ALLOWED_ORIGINS:-http://localhost:8080}
+      # Host names the API answers to besides localhost/127.0.0.1/::1 and the container's own
+      # IP (DNS-rebinding guard): the service name, for clients on the compose network
+      AFM_ALLOWED_HOSTS: ${AFM_ALLOWED_HOSTS:-dashboard}
     ports:
       - "127.0.0.1:8000:8000"
       - "127.0.0.1:8080:8080"

@@ -24,7 +24,7 @@ from server.errors import Refused, unprocessable
 from server.routers import COMMON_RESPONSES, PROTECTED
 from server.safety import clean_json
 from server.schemas.analysis import RefusalOut
-from server.schemas.common import ResponseModel
+from server.schemas.common import ResponseModel, clean_name
 from server.schemas.model import IdentifyRequest, ModelOut, ProfileIn
 
 router = APIRouter(
@@ -211,7 +211,7 @@ def fit(
     except ValueError as exc:
         raise unprocessable("file", str(exc)) from None
     result = _fit(frf, n_poles, n_zeros, fmin_hz, fmax_hz)
-    body, profile = _fit_payload(frf, result, live.profile, f"fit:{name}"[:100])
+    body, profile = _fit_payload(frf, result, live.profile, clean_name(f"fit:{name}"))
     return _activate(live, body, profile, "fit", activate)
 
 

@@ -2,11 +2,32 @@
 
 from __future__ import annotations
 
+import re
 from typing import Annotated
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    WithJsonSchema,
+)
 
-__all__ = ["StrictModel", "ResponseModel", "Point", "ErrorBody", "Int", "bounded_int"]
+__all__ = [
+    "StrictModel",
+    "ResponseModel",
+    "Point",
+    "ErrorBody",
+    "Int",
+    "bounded_int",
+    "Name",
+    "Notes",
+    "NAME_MAX_CHARS",
+    "NOTES_MAX_CHARS",
+    "clean_name",
+]
 
 
 def _integral(v):
@@ -48,3 +69,78 @@ Point = Annotated[list[float], Field(min_length=2, max_length=2)]
 
 class ErrorBody(BaseModel):
     detail: object
+
+
+# --- names and free text ----------------------------------------------------------------------
+# Names (designs, scanner profiles) are one line of printable text: no C0/C1 control
+# characters or DEL (a terminal escape, a NUL, a newline), no line/paragraph separators and no
+# bidirectional overrides/isolates (which make a name display as something else). Notes are
+# free text: tab, newline and carriage return are allowed there, the other controls are not.
+NAME_MAX_CHARS = 100
+NOTES_MAX_CHARS = 10_000
+_BIDI = "\u202a-\u202e\u2066-\u2069"
+_NAME_BAD = "\x00-\x1f\x7f-\x9f\u2028\u2029" + _BIDI
+_NOTES_BAD = "\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f" + _BIDI
+_NAME_BAD_RE = re.compile(f"[{_NAME_BAD}]")
+_NOTES_BAD_RE = re.compile(f"[{_NOTES_BAD}]")
+#: the same rules as JSON-Schema patterns (ECMA-262 syntax), for clients and schemathesis
+NAME_PATTERN = f"^[^{_NAME_BAD}]*[^\\s{_NAME_BAD}][^{_NAME_BAD}]*$"
+NOTES_PATTERN = f"^[^{_NOTES_BAD}]*$"
+
+
+def _bad_char(m: re.Match) -> str:
+    return f"U+{ord(m.group()):04X}"
+
+
+def _check_name(v: str) -> str:
+    m = _NAME_BAD_RE.search(v)
+    if m:
+        raise ValueError(
+            f"control or format character {_bad_char(m)} at position {m.start()}: a name is "
+            "one line of printable text"
+        )
+    if not v.strip():
+        raise ValueError("a name must not be blank")
+    return v
+
+
+def _check_notes(v: str) -> str:
+    m = _NOTES_BAD_RE.search(v)
+    if m:
+        raise ValueError(
+            f"control or format character {_bad_char(m)} at position {m.start()} "
+            "(tab, newline and carriage return are allowed)"
+        )
+    return v
+
+
+#: a one-line name, 1-100 characters, no control characters, not blank
+Name = Annotated[
+    str,
+    StringConstraints(min_length=1, max_length=NAME_MAX_CHARS),
+    AfterValidator(_check_name),
+    WithJsonSchema(
+        {
+            "type": "string",
+            "minLength": 1,
+            "maxLength": NAME_MAX_CHARS,
+            "pattern": NAME_PATTERN,
+            "description": "one line of printable text (no control characters), not blank",
+        }
+    ),
+]
+
+#: free text up to 10 000 characters; tab/newline/CR allowed, other control characters not
+Notes = Annotated[
+    str,
+    StringConstraints(max_length=NOTES_MAX_CHARS),
+    AfterValidator(_check_notes),
+    WithJsonSchema({"type": "string", "maxLength": NOTES_MAX_CHARS, "pattern": NOTES_PATTERN}),
+]
+
+
+def clean_name(text: str, fallback: str = "unnamed") -> str:
+    """``text`` made into a valid :data:`Name` (for names the server derives, e.g. from an
+    uploaded file's name): bad characters become ``?``, cut to the length limit."""
+    out = _NAME_BAD_RE.sub("?", text)[:NAME_MAX_CHARS]
+    return out if out.strip() else fallback

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from server.schemas.common import Point, ResponseModel, StrictModel, bounded_int
+from server.schemas.common import Name, Point, ResponseModel, StrictModel, bounded_int
 
 __all__ = ["ZpkIn", "ProfileIn", "IdentifyRequest", "ModelOut"]
 
@@ -35,7 +35,7 @@ class ZpkIn(StrictModel):
 class ProfileIn(StrictModel):
     """A scanner: G_x̂ (drive V → sensor V) plus the sensor gain and reference scale."""
 
-    name: str = Field(..., min_length=1, max_length=100)
+    name: Name
     g_sensor: ZpkIn
     sensor_um_per_v: float = Field(..., gt=0.0, le=1e4, description="µm per sensor V (Eq. 4)")
     reference_scale: float = Field(..., gt=0.0, le=1e3, description="x̂_ref = scale·x_opt")

@@ -1,0 +1,236 @@
+"""HTTP layer: the Host-header check (DNS rebinding) and the slow-client defences.
+
+The fast tests use the ASGI app in-process; the slow one starts ``afmtune serve`` and opens
+stalled sockets against it (the defences live in the server, not the app).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import select
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+from pydantic import ValidationError
+from starlette.testclient import WebSocketDenialResponse
+
+from server.httpserver import BODY_IDLE_TIMEOUT_S, HEADER_TIMEOUT_S, connection_cap
+from server.security import HostCheckMiddleware, allowed_host_names, host_name
+from server.settings import Settings
+from server.testing import make_app
+
+ROOT = Path(__file__).resolve().parents[1]
+API = "/api/v1"
+EVIL = "rebind.attacker.example:8000"
+
+
+@pytest.fixture()
+def client(tmp_path):
+    with TestClient(make_app(tmp_path)) as c:  # no token: the loopback default
+        yield c
+
+
+# --- Host header ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "header, name",
+    [
+        ("localhost", "localhost"),
+        ("LocalHost:8000", "localhost"),
+        ("127.0.0.1:65535", "127.0.0.1"),
+        ("[::1]", "::1"),
+        ("[::1]:8000", "::1"),
+        ("[0:0:0:0:0:0:0:1]:80", "::1"),  # the same address, spelled out
+        ("::1", "::1"),  # bare IPv6 (malformed but unambiguous)
+        ("rebind.attacker.example:8000", "rebind.attacker.example"),
+        ("[not-an-ip]:80", None),
+        ("host:port", None),
+        ("a b", None),
+        ("", None),
+        ("example.com:123456", None),
+    ],
+)
+def test_host_name_parses_port_and_brackets(header, name):
+    assert host_name(header) == name
+
+
+def test_dns_rebinding_request_is_refused_and_changes_nothing(client):
+    r = client.post(f"{API}/scan/start", headers={"Host": EVIL, "Origin": f"http://{EVIL}"})
+    assert r.status_code == 400
+    assert "AFM_ALLOWED_HOSTS" in r.json()["detail"]
+    assert "rebind.attacker.example" in r.json()["detail"]
+    # GETs too (a rebinding page could read the API otherwise)
+    assert client.get(f"{API}/scan", headers={"Host": EVIL}).status_code == 400
+    assert client.get(f"{API}/scan", headers={"Host": "localhost"}).json()["state"] == "idle"
+
+
+@pytest.mark.parametrize(
+    "host", ["localhost", "localhost:8000", "127.0.0.1:1", "[::1]:8000", "[::1]", "testserver"]
+)
+def test_loopback_names_and_the_local_address_are_accepted(client, host):
+    # "testserver" is the TestClient's local (server) address, like a container's own IP
+    assert client.get(f"{API}/health", headers={"Host": host}).status_code == 200
+
+
+def test_websocket_with_a_foreign_host_is_refused(client):
+    with pytest.raises(WebSocketDenialResponse) as ei:
+        with client.websocket_connect(f"{API}/stream", headers={"Host": EVIL}):
+            pass
+    assert ei.value.status_code == 400
+    with client.websocket_connect(f"{API}/stream", headers={"Host": "127.0.0.1:8000"}) as ws:
+        assert ws.receive_json()["type"] == "snapshot"
+
+
+def test_configured_hosts_and_an_explicit_bind_address_are_accepted(tmp_path):
+    app = make_app(tmp_path, allowed_hosts="Dashboard, 10.0.0.7,[FD00::1]")
+    with TestClient(app) as c:
+        for h in ("dashboard:8000", "10.0.0.7", "[fd00::1]:8000"):
+            assert c.get(f"{API}/health", headers={"Host": h}).status_code == 200, h
+        assert c.get(f"{API}/health", headers={"Host": "other:8000"}).status_code == 400
+    tok = "t" * 20
+    assert "192.168.1.5" in allowed_host_names(Settings(host="192.168.1.5", api_token=tok))
+    wild = allowed_host_names(Settings(host="0.0.0.0", api_token=tok))
+    assert wild == {"localhost", "127.0.0.1", "::1"}
+    assert allowed_host_names(Settings(host="::", api_token=tok)) == wild
+
+
+@pytest.mark.parametrize("bad", ["*", "*.example.com", "example.com:80", "a b", "http://x"])
+def test_allowed_hosts_setting_refuses_wildcards_ports_and_junk(bad):
+    with pytest.raises(ValidationError, match="allowed_hosts"):
+        Settings(allowed_hosts=bad)
+
+
+def _asgi_status(headers: list[tuple[bytes, bytes]]) -> tuple[int, bytes]:
+    sent = []
+
+    async def app(scope, receive, send):  # pragma: no cover - must not be reached
+        raise AssertionError("passed")
+
+    async def send(m):
+        sent.append(m)
+
+    async def receive():
+        return {"type": "http.request", "body": b""}
+
+    scope = {"type": "http", "method": "GET", "path": "/", "headers": headers, "server": None}
+    asyncio.run(HostCheckMiddleware(app, {"localhost"})(scope, receive, send))
+    return sent[0]["status"], sent[1]["body"]
+
+
+def test_missing_or_duplicate_host_header_is_refused():
+    assert _asgi_status([]) == (400, b'{"detail": "missing Host header"}')
+    status, body = _asgi_status([(b"host", b"localhost"), (b"host", b"evil.example")])
+    assert status == 400 and b"exactly one Host" in body
+
+
+def test_connection_cap_leaves_fds_for_the_server():
+    assert connection_cap(1024) == 1024 - 256
+    assert connection_cap(1 << 20) == 4096
+    assert connection_cap(100) == 32
+
+
+# --- a real server under stalled clients -------------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _health_s(port: int) -> float:
+    """Seconds for one GET /health on a fresh connection (fails on anything but 200)."""
+    t = time.monotonic()
+    r = httpx.get(f"http://127.0.0.1:{port}{API}/health", timeout=10.0)
+    assert r.status_code == 200
+    return time.monotonic() - t
+
+
+@pytest.mark.slow
+def test_stalled_clients_are_dropped_and_health_still_answers(tmp_path):
+    port = _free_port()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("AFM_API_TOKEN", None)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "afmtune", "serve", "--no-ui", "--port", str(port)]
+        + ["--data-dir", str(tmp_path)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    socks: list[socket.socket] = []
+    try:
+        for _ in range(600):
+            try:
+                _health_s(port)
+                break
+            except (httpx.HTTPError, AssertionError):
+                if p.poll() is not None:
+                    raise AssertionError(p.stdout.read().decode()) from None
+                time.sleep(0.1)
+        else:
+            raise AssertionError("server did not come up")
+
+        # the DNS-rebinding reproduction of the issue
+        r = httpx.post(
+            f"http://127.0.0.1:{port}{API}/scan/start",
+            headers={"Host": f"rebind.attacker.example:{port}", "Origin": f"http://{EVIL}"},
+        )
+        assert r.status_code == 400
+        assert httpx.get(f"http://127.0.0.1:{port}{API}/scan").json()["state"] == "idle"
+
+        t0 = time.monotonic()
+        for i in range(300):
+            s = socket.create_connection(("127.0.0.1", port), timeout=5)
+            if i % 3:  # 200 with half a request head
+                s.sendall(b"GET /api/v1/health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ")
+            else:  # 100 with a full head and a stalled body
+                s.sendall(
+                    b"POST /api/v1/designs HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+                    b'Content-Type: application/json\r\nContent-Length: 100\r\n\r\n{"na'
+                )
+            socks.append(s)
+        latencies = [_health_s(port) for _ in range(3)]
+        assert max(latencies) < 2.0, latencies
+
+        # the server closes every stalled socket (EOF), after its 408 reply
+        pending = {s: b"" for s in socks}
+        closed_after = []
+        while pending and time.monotonic() - t0 < 45.0:
+            ready, _, _ = select.select(list(pending), [], [], 1.0)
+            for s in ready:
+                try:
+                    data = s.recv(4096)
+                except ConnectionError:
+                    data = b""
+                if data:
+                    pending[s] += data
+                else:
+                    assert pending.pop(s).startswith(b"HTTP/1.1 408 "), "reply before close"
+                    closed_after.append(time.monotonic() - t0)
+        assert not pending, f"{len(pending)} of 300 stalled sockets still open after 45 s"
+        # no earlier than the timeouts, and not much later
+        assert min(closed_after) >= HEADER_TIMEOUT_S - 1.0
+        assert max(closed_after) <= BODY_IDLE_TIMEOUT_S + 15.0
+        print(
+            f"/health under 300 stalled sockets: max {max(latencies) * 1e3:.0f} ms; "
+            f"all closed by the server within {max(closed_after):.1f} s"
+        )
+        assert _health_s(port) < 2.0
+    finally:
+        for s in socks:
+            s.close()
+        p.terminate()
+        try:
+            p.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
