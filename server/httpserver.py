@@ -240,8 +240,35 @@ class GuardedHttpToolsProtocol(HttpToolsProtocol):
         super().handle_websocket_upgrade()
 
 
+#: the uvicorn (HttpToolsProtocol) methods the guard hooks into; checked at start
+_HOOKS = (
+    "connection_made",
+    "connection_lost",
+    "data_received",
+    "on_message_begin",
+    "on_headers_complete",
+    "_start_asgi_task",
+    "on_body",
+    "on_message_complete",
+    "on_response_complete",
+    "handle_websocket_upgrade",
+)
+
+
 def uvicorn_options(max_connections: int) -> dict:
-    """The uvicorn.Config keyword arguments for the HTTP layer."""
+    """The uvicorn.Config keyword arguments for the HTTP layer.
+
+    Raises RuntimeError if the installed uvicorn lacks a method the guard relies on (its
+    httptools protocol is an internal class), rather than serving without the timeouts.
+    """
+    missing = [h for h in _HOOKS if not callable(getattr(HttpToolsProtocol, h, None))]
+    if missing:
+        import uvicorn
+
+        raise RuntimeError(
+            f"uvicorn {uvicorn.__version__}: HttpToolsProtocol lacks {', '.join(missing)}; "
+            "the slow-client guard (server/httpserver.py) needs updating"
+        )
     protocol = type(
         "GuardedHttpToolsProtocol",
         (GuardedHttpToolsProtocol,),

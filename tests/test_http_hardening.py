@@ -137,6 +137,148 @@ def test_connection_cap_leaves_fds_for_the_server():
     assert connection_cap(100) == 32
 
 
+def test_raise_fd_limit_lifts_the_soft_limit_to_the_hard_one():
+    code = (
+        "import resource; from server.httpserver import raise_fd_limit;"
+        "h = resource.getrlimit(resource.RLIMIT_NOFILE)[1];"
+        "resource.setrlimit(resource.RLIMIT_NOFILE, (256, h));"
+        "print(raise_fd_limit() == (h, h), resource.getrlimit(resource.RLIMIT_NOFILE)[0] == h)"
+    )
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.split() == ["True", "True"], out.stderr
+
+
+# --- the guard on a real uvicorn, with small limits (fast) --------------------------------------
+
+
+async def _tiny_app(scope, receive, send):
+    if scope["type"] != "http":
+        return
+    while (await receive()).get("more_body"):
+        pass
+    await send({"type": "http.response.start", "status": 200, "headers": []})
+    await send({"type": "http.response.body", "body": b"ok"})
+
+
+@pytest.fixture()
+def tiny_server():
+    """uvicorn in a thread with the guard at 1 s head / 1 s body timeouts and 20 connections."""
+    import threading
+
+    import uvicorn
+
+    from server.httpserver import uvicorn_options
+
+    opts = uvicorn_options(20)
+    opts["http"] = type(
+        "Fast", (opts["http"],), {"header_timeout_s": 1.0, "body_idle_timeout_s": 1.0}
+    )
+    port = _free_port()
+    config = uvicorn.Config(_tiny_app, port=port, log_level="error", lifespan="off", **opts)
+    server = uvicorn.Server(config)
+    t = threading.Thread(target=server.run, daemon=True)
+    t.start()
+    for _ in range(100):
+        if server.started:
+            break
+        time.sleep(0.05)
+    yield port, server
+    server.should_exit = True
+    t.join(10)
+
+
+def _read_until_closed(s: socket.socket, timeout_s: float) -> tuple[bytes, float]:
+    t0 = time.monotonic()
+    s.settimeout(timeout_s)
+    data = b""
+    while True:
+        try:
+            chunk = s.recv(4096)
+        except ConnectionResetError:  # closed with our unread bytes in its buffer
+            chunk = b""
+        if not chunk:
+            return data, time.monotonic() - t0
+        data += chunk
+
+
+def _get(port: int) -> bytes:
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as c:
+        c.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+        return _read_until_closed(c, 5)[0]
+
+
+def test_guard_head_deadline_is_total_not_idle(tiny_server):
+    port, _ = tiny_server
+    s = socket.create_connection(("127.0.0.1", port), timeout=5)
+    t0 = time.monotonic()
+    s.sendall(b"GET / HTTP/1.1\r\n")
+    for _ in range(4):  # a byte every 0.4 s would keep an idle timer from ever firing
+        time.sleep(0.4)
+        try:
+            s.sendall(b"X")
+        except OSError:
+            break
+    data, _ = _read_until_closed(s, 5)
+    assert data.startswith(b"HTTP/1.1 408 ")
+    assert 0.9 <= time.monotonic() - t0 < 3.0
+    s.close()
+
+
+def test_guard_keep_alive_request_gets_its_own_head_deadline(tiny_server):
+    port, _ = tiny_server
+    s = socket.create_connection(("127.0.0.1", port), timeout=5)
+    s.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n")
+    assert s.recv(4096).startswith(b"HTTP/1.1 200 ")
+    s.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nX-Half: ")
+    data, dt = _read_until_closed(s, 5)
+    assert data.startswith(b"HTTP/1.1 408 ") and dt < 3.0
+    s.close()
+
+
+def test_guard_body_idle_timeout_and_progress(tiny_server):
+    port, _ = tiny_server
+    s = socket.create_connection(("127.0.0.1", port), timeout=5)
+    s.sendall(b"POST / HTTP/1.1\r\nHost: x\r\nContent-Length: 6\r\n\r\nab")
+    for chunk in (b"cd", b"ef"):  # progress within the idle timeout is fine
+        time.sleep(0.6)
+        s.sendall(chunk)
+    assert s.recv(4096).startswith(b"HTTP/1.1 200 ")
+    s.sendall(b"POST / HTTP/1.1\r\nHost: x\r\nContent-Length: 6\r\n\r\nab")
+    data, dt = _read_until_closed(s, 5)
+    assert data.startswith(b"HTTP/1.1 408 ") and dt < 3.0
+    s.close()
+
+
+def test_guard_head_size_limit(tiny_server):
+    port, _ = tiny_server
+    s = socket.create_connection(("127.0.0.1", port), timeout=5)
+    t0 = time.monotonic()
+    # 67 KiB of header lines in one go, never finished
+    s.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n" + 33 * (b"X-Pad: " + b"a" * 2040 + b"\r\n"))
+    data, _ = _read_until_closed(s, 5)
+    assert time.monotonic() - t0 < 0.9  # closed before the 1 s head deadline
+    assert data.startswith(b"HTTP/1.1 431 ") or data == b""  # b"": reset, reply lost
+    s.close()
+
+
+def test_guard_cap_evicts_the_longest_waiting_connection(tiny_server):
+    port, server = tiny_server
+    stalled = []
+    for _ in range(50):
+        c = socket.create_connection(("127.0.0.1", port), timeout=5)
+        c.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nX-Slow: ")
+        stalled.append(c)
+    time.sleep(0.2)
+    assert len(server.server_state.connections) <= 20
+    assert _get(port).startswith(b"HTTP/1.1 200 ")  # a prompt request still gets in
+    # the oldest were the ones closed, with a 503
+    first, _ = _read_until_closed(stalled[0], 5)
+    assert first.startswith(b"HTTP/1.1 503 ")
+    for c in stalled:
+        c.close()
+
+
 # --- a real server under stalled clients -------------------------------------------------------
 
 

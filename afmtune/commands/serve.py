@@ -84,13 +84,14 @@ def run(args) -> int:
     from server.app import create_app
     from server.httpserver import connection_cap, raise_fd_limit, uvicorn_options
 
+    fd_soft, _ = raise_fd_limit()
+    max_connections = connection_cap(fd_soft)
     try:
+        http_options = uvicorn_options(max_connections)
         app = create_app(settings)
     except RuntimeError as exc:
         print(f"afmtune serve: {exc}", file=sys.stderr)
         return 2
-    fd_soft, _ = raise_fd_limit()
-    max_connections = connection_cap(fd_soft)
     api_host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
     api_url = f"http://{api_host}:{settings.port}"
     ui = None if args.no_ui else _start_ui(api_url, args.ui_port, settings.token, settings.host)
@@ -110,7 +111,7 @@ def run(args) -> int:
         # compressing every scan line costs more CPU than the bandwidth it saves here
         ws_per_message_deflate=False,
         # header/body read timeouts and a connection cap (see server.httpserver)
-        **uvicorn_options(max_connections),
+        **http_options,
     )
     # uvicorn re-raises SIGTERM after its graceful shutdown; with the default handler that
     # would kill us before the dashboard child is stopped, so make it a clean SystemExit.
