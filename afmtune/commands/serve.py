@@ -86,8 +86,12 @@ def run(args) -> int:
     import uvicorn
 
     from server.app import create_app
+    from server.httpserver import connection_cap, raise_fd_limit, uvicorn_options
 
+    fd_soft, _ = raise_fd_limit()
+    max_connections = connection_cap(fd_soft)
     try:
+        http_options = uvicorn_options(max_connections)
         app = create_app(settings)
     except RuntimeError as exc:
         print(f"afmtune serve: {exc}", file=sys.stderr)
@@ -99,6 +103,9 @@ def run(args) -> int:
         f"afmtune serve: API on http://{settings.host}:{settings.port}/api/v1 "
         f"(docs /docs), scanner {app.state.scanner.backend.name}, data {settings.data_dir}"
     )
+    print(f"afmtune serve: at most {max_connections} connections (open-file limit {fd_soft})")
+    if settings.allowed_hosts:
+        print(f"afmtune serve: Host names also accepted: {', '.join(settings.allowed_hosts)}")
     config = uvicorn.Config(
         app,
         host=settings.host,
@@ -107,6 +114,8 @@ def run(args) -> int:
         ws="auto",
         # compressing every scan line costs more CPU than the bandwidth it saves here
         ws_per_message_deflate=False,
+        # header/body read timeouts and a connection cap (see server.httpserver)
+        **http_options,
     )
     # uvicorn re-raises SIGTERM after its graceful shutdown; with the default handler that
     # would kill us before the dashboard child is stopped, so make it a clean SystemExit.
