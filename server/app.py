@@ -24,6 +24,7 @@ from server.routers import (
     analysis,
     controller,
     designs,
+    export,
     feedforward,
     health,
     image,
@@ -31,6 +32,7 @@ from server.routers import (
     reproduce,
     runs,
 )
+from server.routers import limits as limits_router
 from server.routers import scan as scan_router
 from server.routers import stream as stream_router
 from server.routers.reproduce import ReproduceJobs
@@ -157,6 +159,8 @@ def create_app(
         reproduce.router,
         stream_router.router,
         stream_router.stats_router,
+        limits_router.router,
+        export.router,
     ):
         app.include_router(r, prefix=API_PREFIX)
     return app
