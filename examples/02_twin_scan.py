@@ -16,8 +16,8 @@ import threading
 
 import numpy as np
 
+from afmcore.colormap import to_rgb
 from afmcore.twin import TwinScanner
-from afmcore.twin.png import to_rgb, write_png
 
 
 def main(out_png: str | None = None, pixels: int = 128, rate_hz: float = 90.0):
@@ -45,6 +45,8 @@ def main(out_png: str | None = None, pixels: int = 128, rate_hz: float = 90.0):
     print(f"  DC-gain half:         {distortion(top, t_top, px)}")
     print(f"  inversion-based half: {distortion(bottom, t_bot, px)}")
     if out_png:
+        from afmtune.images import write_png  # Pillow, at the edge
+
         img = fr.normalized
         write_png(out_png, to_rgb(img, float(np.nanmin(img)), float(np.nanmax(img)), scale=2))
         print(f"wrote {out_png}")

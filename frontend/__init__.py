@@ -5,7 +5,7 @@
 * :mod:`frontend.state` — controller as shown vs active, the live frame;
 * :mod:`frontend.coalesce` — slider-drag coalescing (latest wins, one request in flight);
 * :mod:`frontend.panels` — Model, Feedback, Feedforward, Scan, Image, Paper & export;
-* :mod:`frontend.plots`, :mod:`frontend.colormap`, :mod:`frontend.render`,
+* :mod:`frontend.plots`, :mod:`afmcore.colormap`, :mod:`frontend.render`,
   :mod:`frontend.surface`, :mod:`frontend.export`, :mod:`frontend.fmt` — pure helpers;
 * :mod:`frontend.testing` — start API + dashboard and Chromium for tests and benchmarks.
 """

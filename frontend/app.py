@@ -24,6 +24,7 @@ import viser
 
 from frontend.client import ApiClient, ApiError, StreamClient
 from frontend.fmt import esc
+from frontend.limits import Limits
 from frontend.panels.feedback import FeedbackPanel
 from frontend.panels.feedforward import FeedforwardPanel
 from frontend.panels.image import ImagePanel
@@ -57,6 +58,7 @@ class Dashboard:
         self.pool = ThreadPoolExecutor(max_workers=8, thread_name_prefix="afmtune-ui")
         self.controller = ControllerSync(self.api, executor=self.pool)
         self.live = LiveFrame()
+        self.limits = Limits()  # filled from GET /limits once the API answers
         self.model: dict | None = None
         self.scan_status: dict = {}
         self.scan_settings: dict = {}
@@ -203,6 +205,11 @@ class Dashboard:
     def _load_all(self) -> None:
         """Fetch everything the panels show (start-up and after a stream reconnect)."""
         self._last_load = time.monotonic()
+        try:
+            self.limits = Limits(self.api.get_limits())
+            self._emit("limits", self.limits)
+        except Exception as exc:
+            log.warning("GET /limits failed: %s", exc)
         try:
             self.controller.load()
         except Exception as exc:

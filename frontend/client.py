@@ -224,6 +224,17 @@ class ApiClient:
     def get_feedforward(self, params: dict | None = None) -> dict:
         return self._json("GET", "/feedforward", params=params or None)
 
+    def get_limits(self) -> dict:
+        """Field bounds and the paper's reference values (``GET /limits``)."""
+        return self._json("GET", "/limits")
+
+    def export_sos(self, sample_rate_hz: float, prewarp_hz: float | None = None) -> dict:
+        """The active controller as Tustin second-order sections (the server's math)."""
+        params: dict = {"sample_rate_hz": sample_rate_hz}
+        if prewarp_hz is not None:
+            params["prewarp_hz"] = prewarp_hz
+        return self._json("GET", "/controller/export/sos", params=params)
+
     # --- scan ---------------------------------------------------------------------------
 
     def get_scan(self) -> dict:

@@ -8,9 +8,26 @@ from functools import lru_cache
 
 import numpy as np
 
-from frontend.colormap import colorbar, to_rgb
+from afmcore.colormap import colorbar, to_rgb
 
-__all__ = ["nice_length", "render_frame", "side_by_side", "upscale"]
+__all__ = ["normalize_deflection", "nice_length", "render_frame", "side_by_side", "upscale"]
+
+
+def normalize_deflection(v: np.ndarray, mean: float | None = None, peak: float | None = None):
+    """V̂ = (V − V̄)/max|V| (Eq. 13) for display, NaN (not yet scanned) kept as NaN.
+
+    ``mean`` and ``peak`` default to the finite values of ``v``; pass common values to
+    put several images on one z-scale, as the paper does for Figs. 5 and 6.
+    """
+    v = np.asarray(v, dtype=float)
+    finite = v[np.isfinite(v)]
+    if finite.size == 0:
+        return np.full(v.shape, np.nan)
+    m = float(np.mean(finite)) if mean is None else float(mean)
+    p = float(np.max(np.abs(finite))) if peak is None else float(peak)
+    if not np.isfinite(p) or p <= 0:
+        p = 1.0
+    return (v - m) / p
 
 
 def nice_length(size_um: float, fraction: float = 0.25) -> float:

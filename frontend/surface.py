@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from frontend.colormap import to_rgb, value_range
+from afmcore.colormap import to_rgb, value_range
 
 __all__ = ["downsample", "height_mesh", "surface_geometry"]
 

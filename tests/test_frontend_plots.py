@@ -2,39 +2,15 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
+from afmcore.colormap import lut, to_rgb
 from frontend import plots
-from frontend.colormap import lut, normalize_deflection, to_rgb
-from frontend.export import controller_sos, traces_csv
-from frontend.render import nice_length, render_frame, side_by_side
+from frontend.export import traces_csv
+from frontend.render import nice_length, normalize_deflection, render_frame, side_by_side
 from frontend.state import LiveFrame
 from frontend.surface import downsample, surface_geometry
-
-PAPER_CONTROLLER = {
-    "kc": 1.0,
-    "mode": "inv",
-    "notch_enabled": True,
-    "notch": {
-        "gain": 2.22,
-        "zero_freq_hz": 475.0,
-        "zero_damping_hz": 5.0,
-        "pole1_hz": 100.0,
-        "pole2_hz": 5000.0,
-    },
-    "pid": {"kp": 20.0, "ki": 1000.0, "kd": 6.56e-3, "pi_hz": 0.1, "sigma_hz": 5000.0},
-    "inversion": {
-        "cutoff_hz": 650.0,
-        "transition_hz": 0.0,
-        "r_low": 0.0,
-        "q_low": 1.0,
-        "r_high": 1.0,
-        "q_high": 0.0,
-    },
-}
 
 
 def _analysis(kc=1.0, n=50):
@@ -181,38 +157,6 @@ def test_render_frame_and_scale_bar():
     assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[1] > 256
     both = side_by_side([img, img])
     assert both.shape[1] > 2 * img.shape[1]
-
-
-def _continuous(ctrl, f):
-    from afmcore.feedback import ControllerDesign, NotchParams, PidParams
-
-    d = ControllerDesign(
-        kc=ctrl["kc"],
-        pid=PidParams(**ctrl["pid"]),
-        notch=NotchParams(**ctrl["notch"]),
-        notch_enabled=ctrl["notch_enabled"],
-    )
-    return d.model().freqresp(f)
-
-
-def test_sos_export_matches_the_continuous_controller():
-    from scipy import signal
-
-    fs = 100_000.0
-    out = controller_sos(PAPER_CONTROLLER, fs)
-    sos = np.asarray(out["sos"])
-    assert sos.shape == (3, 6)  # order 5 (PID 3 + notch 2 poles) → 3 sections
-    json.dumps(out)  # JSON-able
-    f = np.array([1.0, 10.0, 100.0, 475.0, 1000.0])
-    _, hd = signal.sosfreqz(sos, worN=f, fs=fs)
-    hc = _continuous(PAPER_CONTROLLER, f)
-    assert np.allclose(20 * np.log10(np.abs(hd)), 20 * np.log10(np.abs(hc)), atol=0.05)
-    # pre-warped at the notch: exact there
-    assert abs(hd[3]) == pytest.approx(abs(hc[3]), rel=1e-6)
-    no_notch = dict(PAPER_CONTROLLER, notch_enabled=False)
-    assert len(controller_sos(no_notch, fs)["sos"]) == 2
-    with pytest.raises(ValueError):
-        controller_sos(PAPER_CONTROLLER, 500.0)  # notch above Nyquist
 
 
 def test_traces_csv_and_live_frame():

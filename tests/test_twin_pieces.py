@@ -3,8 +3,6 @@ counting, realizations, the discretization check, the collagen sample, imaging h
 
 from __future__ import annotations
 
-import struct
-import zlib
 from dataclasses import replace
 
 import numpy as np
@@ -29,7 +27,6 @@ from afmcore.twin.creep import CreepParams, apply_creep
 from afmcore.twin.dynamics import MismatchParams, model_error, true_scanner_position
 from afmcore.twin.hysteresis import apply_hysteresis, midstroke_error_fraction
 from afmcore.twin.imaging import bin_row, distortion
-from afmcore.twin.png import encode_png
 from afmcore.twin.realize import cascade_bank, parallel_bank
 
 # --- hysteresis ------------------------------------------------------------------------
@@ -293,15 +290,3 @@ def test_eq13_normalisation_and_distortion_figures():
     shifted = np.roll(a, 2, axis=1)
     assert distortion(shifted, a, 10.0)["shift_nm"] == pytest.approx(20.0, abs=2.0)
     assert bin_row(np.arange(10.0), 5).tolist() == [0.5, 2.5, 4.5, 6.5, 8.5]
-
-
-def test_png_writer():
-    img = (np.arange(12, dtype=np.uint8).reshape(3, 4) * 20).astype(np.uint8)
-    data = encode_png(img)
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    w, h = struct.unpack(">II", data[16:24])
-    assert (w, h) == (4, 3)
-    idat = data.index(b"IDAT")
-    length = struct.unpack(">I", data[idat - 4 : idat])[0]
-    raw = zlib.decompress(data[idat + 4 : idat + 4 + length])
-    assert raw == b"".join(b"\x00" + bytes(r) for r in img)

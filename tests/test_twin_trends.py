@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from afmcore.twin.reproduce_twin import format_twin_report, run_twin_reproduction
+from afmtune.images import write_png
 
 RATES = [5.0, 30.0, 50.0, 90.0, 150.0]
 
@@ -16,7 +17,7 @@ RATES = [5.0, 30.0, 50.0, 90.0, 150.0]
 @pytest.fixture(scope="module")
 def rep(tmp_path_factory):
     out = tmp_path_factory.mktemp("twin")
-    return run_twin_reproduction(out_dir=out, fast=True), out
+    return run_twin_reproduction(out_dir=out, fast=True, write_image=write_png), out
 
 
 def _col(table, mode, key="e_max_pct"):

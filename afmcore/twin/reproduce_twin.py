@@ -33,12 +33,12 @@ from pathlib import Path
 import numpy as np
 
 from afmcore import paper
+from afmcore.colormap import to_rgb
 from afmcore.feedback import paper_design
 from afmcore.loop_analysis import analyze_loop
 from afmcore.twin.check import discretization_check
 from afmcore.twin.dynamics import model_error, true_scanner_position, true_scanner_sensor_pade
 from afmcore.twin.imaging import normalize_eq13
-from afmcore.twin.png import to_rgb, write_png
 from afmcore.twin.profile import TwinProfile, default_twin_profile
 from afmcore.twin.sample import generate_collagen
 from afmcore.twin.scanner import TwinScanner
@@ -149,7 +149,7 @@ def _fmt_png_name(mode: str, rate: float) -> str:
     return f"image_{mode}_{int(round(rate)):03d}hz.png"
 
 
-def _write_outputs(out: Path, report: dict, frames, normalized, truth_norm) -> None:
+def _write_outputs(out: Path, report: dict, frames, normalized, truth_norm, write_png) -> None:
     out.mkdir(parents=True, exist_ok=True)
     lo = float(min(np.nanmin(n) for n in normalized + [truth_norm]))
     hi = float(max(np.nanmax(n) for n in normalized + [truth_norm]))
@@ -157,11 +157,11 @@ def _write_outputs(out: Path, report: dict, frames, normalized, truth_norm) -> N
     tiles = []
     for (mode, rate, _), img, entry in zip(frames, normalized, report["images"], strict=True):
         path = out / _fmt_png_name(mode, rate)
-        rgb = to_rgb(img, lo, hi, scale)
+        rgb = to_rgb(img, lo, hi, scale=scale)
         write_png(path, rgb)
         entry["file"] = str(path)
         tiles.append(rgb)
-    truth_rgb = to_rgb(truth_norm, lo, hi, scale)
+    truth_rgb = to_rgb(truth_norm, lo, hi, scale=scale)
     write_png(out / "truth.png", truth_rgb)
     # mosaic: DC row, INV row, truth at the end of the first row
     gap = 4
@@ -219,9 +219,14 @@ def _clean(o):
 
 
 def run_twin_reproduction(
-    out_dir=None, fast: bool = False, profile: TwinProfile | None = None
+    out_dir=None, fast: bool = False, profile: TwinProfile | None = None, write_image=None
 ) -> dict:
-    """Run Table 1 (2.4 µm), Table 2 (32 µm) and the Figs. 5–6 images on the twin."""
+    """Run Table 1 (2.4 µm), Table 2 (32 µm) and the Figs. 5–6 images on the twin.
+
+    With ``out_dir``, ``write_image(path, rgb)`` stores each (H, W, 3) uint8 image (the CLI
+    passes a Pillow PNG writer; afmcore encodes no image files itself)."""
+    if out_dir is not None and write_image is None:
+        raise ValueError("write_image: needed with out_dir, to write the PNG images")
     profile = profile or default_twin_profile()
     table1 = twin_table(profile, paper.SCAN_SIZE_TABLE1_UM)
     table2 = twin_table(profile, paper.SCAN_SIZE_TABLE2_UM)
@@ -262,7 +267,7 @@ def run_twin_reproduction(
     }
     report["differences"] = compare_twin_with_paper(report)
     if out_dir is not None:
-        _write_outputs(Path(out_dir), report, frames, normalized, truth_norm)
+        _write_outputs(Path(out_dir), report, frames, normalized, truth_norm, write_image)
     return _clean(report)
 
 

@@ -32,8 +32,9 @@ def _clean(o):
 def run(args) -> int:
     if args.twin:
         from afmcore.twin.reproduce_twin import format_twin_report, run_twin_reproduction
+        from afmtune.images import write_png
 
-        report = run_twin_reproduction(out_dir=args.out, fast=args.fast)
+        report = run_twin_reproduction(out_dir=args.out, fast=args.fast, write_image=write_png)
         print(json.dumps(_clean(report), indent=2) if args.json else format_twin_report(report))
         return 0
     if args.out:

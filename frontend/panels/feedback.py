@@ -11,95 +11,71 @@ import time
 from frontend import fmt
 from frontend.client import ApiError
 from frontend.coalesce import Coalescer
+from frontend.limits import Limits, apply_bounds, decade_marks, paper_hint, set_marks
 from frontend.panels.base import Panel, client_id, user_event
 from frontend.plots import apply_spec, fig4_specs
 
-KC_LOG_MIN, KC_LOG_MAX = -4.0, 1.0
-PAPER_KC_NO_NOTCH = 0.00685
-
-#: (path, label, hint, min, max, step) of the PID and notch number inputs
+#: (path, label, hint, unit of the paper value, step) of the PID and notch number inputs;
+#: their bounds, defaults and the paper's values come from ``GET /limits``
 PID_FIELDS = (
-    (
-        "kp",
-        "K_P (V/V)",
-        "Proportional gain K_P of Eq. 6 (dimensionless, V/V). Paper: 20.",
-        0.0,
-        1e4,
-        0.01,
-    ),
-    ("ki", "K_I (1/s)", "Integral gain K_I of Eq. 6, in 1/s. Paper: 1000.", 0.0, 1e7, 1.0),
-    (
-        "kd",
-        "K_D (s)",
-        "Derivative gain K_D of Eq. 6, in seconds. Paper: 6.56·10⁻³ s.",
-        0.0,
-        10.0,
-        1e-5,
-    ),
+    ("kp", "K_P (V/V)", "Proportional gain K_P of Eq. 6 (dimensionless, V/V).", "", 0.01),
+    ("ki", "K_I (1/s)", "Integral gain K_I of Eq. 6, in 1/s.", "1/s", 1.0),
+    ("kd", "K_D (s)", "Derivative gain K_D of Eq. 6, in seconds.", "s", 1e-5),
     (
         "pi_hz",
         "p_i (Hz)",
-        "Integral filter pole p_i of Eq. 6, in Hz (K_I/(s + 2πp_i)). Paper: 0.1 Hz.",
-        0.0,
-        1e4,
+        "Integral filter pole p_i of Eq. 6, in Hz (K_I/(s + 2πp_i)).",
+        "Hz",
         0.01,
     ),
     (
         "sigma_hz",
         "σ (Hz)",
-        "Derivative filter pole σ of Eq. 6, in Hz ((2πσ)²/(s + 2πσ)²). Paper: 5000 Hz.",
-        1.0,
-        1e5,
+        "Derivative filter pole σ of Eq. 6, in Hz ((2πσ)²/(s + 2πσ)²).",
+        "Hz",
         1.0,
     ),
 )
 NOTCH_FIELDS = (
-    (
-        "gain",
-        "k_D gain (V/V)",
-        "Notch gain k_D of Eq. 5 (dimensionless). Paper: 2.22.",
-        1e-3,
-        1e3,
-        0.01,
-    ),
+    ("gain", "k_D gain (V/V)", "Notch gain k_D of Eq. 5 (dimensionless).", "", 0.01),
     (
         "zero_freq_hz",
         "Zero freq (Hz)",
-        "Notch zeros z₁,₂ = −d ± j·f: this is f, in Hz, placed near the 486 Hz resonance. Paper: 475 Hz.",
-        1.0,
-        1e5,
+        "Notch zeros z₁,₂ = −d ± j·f: this is f, in Hz, placed near the scanner resonance.",
+        "Hz",
         1.0,
     ),
     (
         "zero_damping_hz",
         "Zero damp. (Hz)",
-        "Notch zeros z₁,₂ = −d ± j·f: this is d, in Hz (smaller = sharper notch). Paper: 5 Hz.",
-        0.0,
-        1e4,
+        "Notch zeros z₁,₂ = −d ± j·f: this is d, in Hz (smaller = sharper notch).",
+        "Hz",
         0.1,
     ),
-    ("pole1_hz", "Pole p₁ (Hz)", "First notch pole, at −p₁ (Hz). Paper: 100 Hz.", 1.0, 1e5, 1.0),
-    ("pole2_hz", "Pole p₂ (Hz)", "Second notch pole, at −p₂ (Hz). Paper: 5000 Hz.", 1.0, 1e5, 1.0),
+    ("pole1_hz", "Pole p₁ (Hz)", "First notch pole, at −p₁ (Hz).", "Hz", 1.0),
+    ("pole2_hz", "Pole p₂ (Hz)", "Second notch pole, at −p₂ (Hz).", "Hz", 1.0),
 )
-
-PAPER = {
-    "kc": 1.0,
-    "notch_enabled": True,
-    "pid": {"kp": 20.0, "ki": 1000.0, "kd": 6.56e-3, "pi_hz": 0.1, "sigma_hz": 5000.0},
-    "notch": {
-        "gain": 2.22,
-        "zero_freq_hz": 475.0,
-        "zero_damping_hz": 5.0,
-        "pole1_hz": 100.0,
-        "pole2_hz": 5000.0,
-    },
-}
+KC_HINT = (
+    "Loop gain K_C of Eq. 6 (V/V) on a log scale: the slider value is log₁₀ K_C. "
+    "Drags are coalesced: the latest value reaches the scanner at the next line."
+)
+CMP_HINT = "K_C (V/V) of the dashed comparison curve: the same PID with the notch toggled."
 
 
-def kc_to_slider(kc: float) -> float:
+def paper_feedback(limits: Limits) -> dict | None:
+    """The paper's K_C, notch switch, PID and notch (Eqs. 5–6), as the server reports them."""
+    ctrl = limits.paper("controller")
+    if not isinstance(ctrl, dict):
+        return None
+    return {k: copy.deepcopy(ctrl[k]) for k in ("kc", "notch_enabled", "pid", "notch") if k in ctrl}
+
+
+def kc_to_slider(kc: float, log_bounds: tuple[float, float] | None = None) -> float:
+    """log₁₀ K_C clipped to the slider's range (``log_bounds``, from the server's K_C bounds)."""
+    lo, hi = log_bounds or (-math.inf, math.inf)
     if not (isinstance(kc, int | float) and kc > 0):
-        return KC_LOG_MIN
-    return round(min(KC_LOG_MAX, max(KC_LOG_MIN, math.log10(kc))), 2)
+        return lo if math.isfinite(lo) else 0.0
+    return round(min(hi, max(lo, math.log10(kc))), 2)
 
 
 def readout_html(
@@ -182,22 +158,19 @@ class FeedbackPanel(Panel):
 
     def build_summary(self) -> None:
         gui = self.gui
+        # ranges, marks and the paper's values arrive with GET /limits (apply_limits)
+        self._kc_log: tuple[float, float] | None = None
         self.kc_slider = gui.add_slider(
             "K_C (log₁₀)",
-            min=KC_LOG_MIN,
-            max=KC_LOG_MAX,
+            min=-1.0,
+            max=1.0,
             step=0.01,
             initial_value=0.0,
-            marks=((-4, "10⁻⁴"), (-3, "10⁻³"), (-2, "0.01"), (-1, "0.1"), (0, "1"), (1, "10")),
-            hint="Loop gain K_C of Eq. 6 (V/V) on a log scale: the slider value is log₁₀ K_C. "
-            "Paper: K_C = 1 with the notch (stable up to 2.70), 0.00685 without (up to 0.0069). "
-            "Drags are coalesced: the latest value reaches the scanner at the next line.",
+            hint=KC_HINT,
         )
         self.kc_number = gui.add_number(
             "K_C (V/V)",
             1.0,
-            min=1e-6,
-            max=1e3,
             step=1e-5,
             hint="Loop gain K_C of Eq. 6 (dimensionless), exact value; same as the slider above.",
         )
@@ -220,7 +193,7 @@ class FeedbackPanel(Panel):
             kc = float(self.kc_number.value)
             if not kc > 0:
                 return
-            self.kc_slider.value = kc_to_slider(kc)
+            self.kc_slider.value = kc_to_slider(kc, self._kc_log)
             self.app.controller.propose({"kc": kc}, client_id(event))
 
     # --- the tab ------------------------------------------------------------------------
@@ -229,18 +202,17 @@ class FeedbackPanel(Panel):
         gui = self.gui
         gui.add_markdown(
             "Feedback path of Fig. 3: **K_C·C₀(s)·D(s)** — PID C₀ (Eq. 6) with the notch D "
-            "(Eq. 5) that flattens the 486 Hz resonance so K_C can be high. The margins come "
+            "(Eq. 5) that flattens the scanner resonance so K_C can be high. The margins come "
             "from the closed-loop poles (server analysis)."
         )
         with gui.add_folder("PID C₀(s), Eq. 6"):
-            for key, label, hint, lo, hi, step in PID_FIELDS:
-                self._number(("pid", key), label, hint, lo, hi, step, PAPER["pid"][key])
+            for key, label, hint, _unit, step in PID_FIELDS:
+                self._number(("pid", key), label, hint, step)
         with gui.add_folder("Notch D(s), Eq. 5"):
             cb = gui.add_checkbox(
                 "Notch on",
                 True,
-                hint="Cascade the notch filter D(s) with the PID (on/off). Paper: on; "
-                "without it K_C must stay below 0.0069.",
+                hint="Cascade the notch filter D(s) with the PID (on/off).",
             )
             self.fields[("notch_enabled",)] = cb
 
@@ -249,18 +221,10 @@ class FeedbackPanel(Panel):
                 if user_event(event):
                     self.app.controller.propose({"notch_enabled": bool(cb.value)}, client_id(event))
 
-            for key, label, hint, lo, hi, step in NOTCH_FIELDS:
-                self._number(("notch", key), label, hint, lo, hi, step, PAPER["notch"][key])
+            for key, label, hint, _unit, step in NOTCH_FIELDS:
+                self._number(("notch", key), label, hint, step)
         with gui.add_folder("Fig. 4 comparison"):
-            self.cmp_kc = gui.add_number(
-                "Compare K_C (V/V)",
-                PAPER_KC_NO_NOTCH,
-                min=1e-6,
-                max=1e3,
-                step=1e-5,
-                hint="K_C (V/V) of the dashed comparison curve: the same PID with the notch "
-                "toggled. Paper Fig. 4: 0.00685 without the notch.",
-            )
+            self.cmp_kc = gui.add_number("Compare K_C (V/V)", 1.0, step=1e-5, hint=CMP_HINT)
             self.cmp_kc.on_update(lambda e: self._refresh_comparison(force=True))
             reset = gui.add_button(
                 "Paper values (Eqs. 5–6)",
@@ -269,7 +233,14 @@ class FeedbackPanel(Panel):
 
             @reset.on_click
             def _(event) -> None:
-                self.app.controller.propose(copy.deepcopy(PAPER), client_id(event))
+                paper = paper_feedback(self.app.limits)
+                if paper is None:
+                    self.app.notify(
+                        "No paper values", "The server has not sent /limits yet.",
+                        color="yellow", client_id=client_id(event),
+                    )  # fmt: skip
+                    return
+                self.app.controller.propose(paper, client_id(event))
 
         with gui.add_folder("Saved designs", expand_by_default=False):
             self.design_name = gui.add_text(
@@ -347,9 +318,54 @@ class FeedbackPanel(Panel):
     def on_event(self, kind: str, payload) -> None:
         if kind == "initial":
             self.refresh_designs()
+        elif kind == "limits":
+            self.apply_limits(payload)
 
-    def _number(self, path, label, hint, lo, hi, step, initial) -> None:
-        h = self.gui.add_number(label, initial, min=lo, max=hi, step=step, hint=hint)
+    def apply_limits(self, limits: Limits) -> None:
+        """Ranges, defaults and the "Paper: …" hints from ``GET /limits``."""
+        paper = paper_feedback(limits) or {}
+        kc_log = limits.log_bounds("controller", "kc")
+        with self.server.atomic():
+            if kc_log is not None:
+                self._kc_log = kc_log
+                self.kc_slider.min, self.kc_slider.max = kc_log
+                set_marks(self.kc_slider, decade_marks(*kc_log))
+                apply_bounds(self.kc_number, *limits.bounds("controller", "kc"))
+                apply_bounds(self.cmp_kc, *limits.bounds("controller", "kc"))
+            kc_paper = paper.get("kc")
+            if isinstance(kc_paper, int | float) and self._last_controller is None:
+                self.kc_number.value = float(kc_paper)
+                self.kc_slider.value = kc_to_slider(float(kc_paper), self._kc_log)
+            kc_max, kc0 = limits.paper("kc_max_with_notch"), limits.paper("kc_without_notch")
+            kc0_max = limits.paper("kc_max_without_notch")
+            if kc_paper is not None:
+                self.kc_slider.hint = (
+                    f"{KC_HINT} Paper: K_C = {fmt.num(kc_paper, '.4g')} with the notch "
+                    f"(stable up to {fmt.num(kc_max, '.3g')}), {fmt.num(kc0, '.4g')} without "
+                    f"(up to {fmt.num(kc0_max, '.2g')})."
+                )
+            if kc0 is not None:
+                self.cmp_kc.hint = (
+                    f"{CMP_HINT} Paper Fig. 4: {fmt.num(kc0, '.4g')} without the notch."
+                )
+                self.cmp_kc.value = float(kc0)
+            if "notch_enabled" in paper:
+                self.fields[("notch_enabled",)].hint = (
+                    "Cascade the notch filter D(s) with the PID (on/off). Paper: "
+                    f"{'on' if paper['notch_enabled'] else 'off'}; without it K_C must stay "
+                    f"below {fmt.num(kc0_max, '.2g')}."
+                )
+            for group, spec in (("pid", PID_FIELDS), ("notch", NOTCH_FIELDS)):
+                for key, _label, hint, unit, _step in spec:
+                    h = self.fields[(group, key)]
+                    apply_bounds(h, *limits.bounds("controller", group, key))
+                    value = (paper.get(group) or {}).get(key)
+                    h.hint = paper_hint(hint, value, unit)
+                    if value is not None and self._last_controller is None:
+                        h.value = float(value)  # default until the active controller arrives
+
+    def _number(self, path, label, hint, step) -> None:
+        h = self.gui.add_number(label, 0.0, step=step, hint=hint)
         self.fields[path] = h
 
         def cb(event, path=path, h=h) -> None:
@@ -395,7 +411,7 @@ class FeedbackPanel(Panel):
         kc = ctrl.get("kc")
         if isinstance(kc, int | float):
             self.kc_number.value = float(kc)
-            self.kc_slider.value = kc_to_slider(float(kc))
+            self.kc_slider.value = kc_to_slider(float(kc), self._kc_log)
         for path, h in self.fields.items():
             node = ctrl
             for p in path:

@@ -3,94 +3,54 @@ u_ff over one scan period."""
 
 from __future__ import annotations
 
+import math
 import time
-
-import numpy as np
 
 from frontend import fmt
 from frontend.client import ApiError
 from frontend.coalesce import Coalescer
+from frontend.limits import Limits, apply_bounds, decade_marks, paper_hint, set_marks
 from frontend.panels.base import Panel, client_id, user_event
 from frontend.plots import apply_spec, feedforward_spec
 
+#: (key, label, hint, step) of the weight inputs; bounds, defaults and the paper's values
+#: come from ``GET /limits``
 INV_FIELDS = (
     (
         "transition_hz",
         "Transition (Hz)",
-        "Width of a raised-cosine blend of the weights around the cutoff, in Hz; 0 = the paper's hard switch.",
-        0.0,
-        1e5,
+        "Width of a raised-cosine blend of the weights around the cutoff, in Hz; 0 = a hard switch.",
         1.0,
-        0.0,
     ),
     (
         "r_low",
         "R below (–)",
-        "Input-energy weight R(ω) below the cutoff (Eq. 8, dimensionless). Paper: 0 (invert exactly).",
-        0.0,
-        1e6,
+        "Input-energy weight R(ω) below the cutoff (Eq. 8, dimensionless); 0 = invert exactly.",
         0.01,
-        0.0,
     ),
     (
         "q_low",
         "Q below (–)",
-        "Tracking-error weight Q(ω) below the cutoff (Eq. 8, dimensionless). Paper: 1.",
-        0.0,
-        1e6,
+        "Tracking-error weight Q(ω) below the cutoff (Eq. 8, dimensionless).",
         0.01,
-        1.0,
     ),
     (
         "r_high",
         "R above (–)",
-        "Input-energy weight R(ω) above the cutoff (dimensionless). Paper: 1 (do not invert).",
-        0.0,
-        1e6,
+        "Input-energy weight R(ω) above the cutoff (dimensionless); with Q = 0: do not invert.",
         0.01,
-        1.0,
     ),
     (
         "q_high",
         "Q above (–)",
-        "Tracking-error weight Q(ω) above the cutoff (dimensionless). Paper: 0.",
-        0.0,
-        1e6,
+        "Tracking-error weight Q(ω) above the cutoff (dimensionless).",
         0.01,
-        0.0,
     ),
 )
-
-
-def local_preview(model: dict, inversion: dict, scan: dict, n: int = 2048) -> dict:
-    """x_d, x_opt and u_opt over one period from the model the API reported.
-
-    Used only when the server offers no feedforward preview: it evaluates Eqs. 9–10 on one
-    period (two FFTs of ``n`` points), nothing is simulated.
-    """
-    from afmcore.inversion import InversionWeights, optimal_inverse
-    from afmcore.models import ScannerProfile
-    from afmcore.trajectory import triangle_wave
-
-    profile = ScannerProfile.from_dict(model["profile"])
-    rate = float(scan.get("scan_rate_hz", 30.0))
-    size = float(scan.get("scan_size_um", 2.4))
-    weights = InversionWeights(**{k: float(v) for k, v in inversion.items()})
-    fs = n * rate
-    res = optimal_inverse(
-        triangle_wave(n, size),
-        fs,
-        profile.g_position,
-        weights,
-        reference_scale=profile.reference_scale,
-    )
-    return {
-        "t_s": (np.arange(n) / fs).tolist(),
-        "x_d_um": res.x_d_um.tolist(),
-        "x_opt_um": res.x_opt_um.tolist(),
-        "u_ff_v": res.u_opt_v.tolist(),
-        "source": "dashboard (Eqs. 9–10 on the active model)",
-    }
+CUTOFF_HINT = (
+    "Inversion cutoff frequency on a log scale (the slider value is log₁₀ of the cutoff in "
+    "Hz): R, Q switch from the 'below' to the 'above' values here."
+)
 
 
 class FeedforwardPanel(Panel):
@@ -111,26 +71,33 @@ class FeedforwardPanel(Panel):
             "x_opt and keeps u_ff free of high-frequency content. Used in mode *feedback + "
             "inversion*; the server refuses a u_ff beyond the amplifier range."
         )
+        self._cut_log: tuple[float, float] | None = None
         self.cutoff = gui.add_slider(
+            "Cutoff (log₁₀ Hz)", min=1.0, max=4.0, step=0.01, initial_value=3.0, hint=CUTOFF_HINT
+        )
+        self.cutoff_hz = gui.add_number(
             "Cutoff (Hz)",
-            min=50.0,
-            max=5000.0,
-            step=10.0,
-            initial_value=650.0,
-            marks=((486, "486"), (650, "650"), (2000, "2k"), (5000, "5k")),
-            hint="Inversion cutoff frequency in Hz: R, Q switch from the 'below' to the "
-            "'above' values here. Paper: 650 Hz (the resonance is at 486 Hz).",
+            1000.0,
+            step=1.0,
+            hint="Inversion cutoff frequency in Hz, exact value; same as the slider above.",
         )
 
         @self.cutoff.on_update
         def _(event) -> None:
             if user_event(event):
-                self.app.controller.propose(
-                    {"inversion": {"cutoff_hz": float(self.cutoff.value)}}, client_id(event)
-                )
+                hz = float(f"{10 ** float(self.cutoff.value):.4g}")
+                self.cutoff_hz.value = hz
+                self.app.controller.propose({"inversion": {"cutoff_hz": hz}}, client_id(event))
 
-        for key, label, hint, lo, hi, step, init in INV_FIELDS:
-            h = gui.add_number(label, init, min=lo, max=hi, step=step, hint=hint)
+        @self.cutoff_hz.on_update
+        def _(event) -> None:
+            if user_event(event) and float(self.cutoff_hz.value) > 0:
+                hz = float(self.cutoff_hz.value)
+                self.cutoff.value = self._to_slider(hz)
+                self.app.controller.propose({"inversion": {"cutoff_hz": hz}}, client_id(event))
+
+        for key, label, hint, step in INV_FIELDS:
+            h = gui.add_number(label, 0.0, step=step, hint=hint)
             self.fields[key] = h
 
             def cb(event, key=key, h=h) -> None:
@@ -151,9 +118,10 @@ class FeedforwardPanel(Panel):
     def on_controller(self, ev) -> None:
         inv = (ev.controller or {}).get("inversion") or {}
         if ev.source != "local":
-            if "cutoff_hz" in inv:
+            if isinstance(inv.get("cutoff_hz"), int | float):
                 try:
-                    self.cutoff.value = float(min(5000.0, max(50.0, inv["cutoff_hz"])))
+                    self.cutoff_hz.value = float(inv["cutoff_hz"])
+                    self.cutoff.value = self._to_slider(float(inv["cutoff_hz"]))
                 except Exception:
                     pass
             for k, h in self.fields.items():
@@ -177,8 +145,45 @@ class FeedforwardPanel(Panel):
             )
         self.request_preview()
 
+    def _to_slider(self, hz: float) -> float:
+        lo, hi = self._cut_log or (-math.inf, math.inf)
+        return round(min(hi, max(lo, math.log10(hz))), 2) if hz > 0 else lo
+
+    def apply_limits(self, limits: Limits) -> None:
+        """Ranges, defaults and the "Paper: …" hints from ``GET /limits``."""
+        paper = limits.paper("controller", "inversion") or {}
+        res_hz = limits.paper("resonance_hz")
+        cut_log = limits.log_bounds("controller", "inversion", "cutoff_hz")
+        fresh = self.app.controller.snapshot() is None
+        with self.server.atomic():
+            if cut_log is not None:
+                self._cut_log = cut_log
+                self.cutoff.min, self.cutoff.max = cut_log
+                marks = list(decade_marks(*cut_log))
+                cut = paper.get("cutoff_hz")
+                if isinstance(cut, int | float) and cut > 0:  # the paper's cutoff, labelled
+                    marks = [m for m in marks if abs(m[0] - math.log10(cut)) > 0.3]
+                    marks.append((math.log10(cut), f"{cut:g}"))
+                set_marks(self.cutoff, sorted(marks))
+            apply_bounds(self.cutoff_hz, *limits.bounds("controller", "inversion", "cutoff_hz"))
+            cut = paper.get("cutoff_hz")
+            if isinstance(cut, int | float):
+                extra = f" (the resonance is at {res_hz:g} Hz)" if res_hz else ""
+                self.cutoff.hint = paper_hint(CUTOFF_HINT, cut, "Hz" + extra)
+                if fresh:
+                    self.cutoff_hz.value = float(cut)
+                    self.cutoff.value = self._to_slider(float(cut))
+            for key, _label, hint, _step in INV_FIELDS:
+                h = self.fields[key]
+                apply_bounds(h, *limits.bounds("controller", "inversion", key))
+                h.hint = paper_hint(hint, paper.get(key))
+                if fresh and isinstance(paper.get(key), int | float):
+                    h.value = float(paper[key])
+
     def on_event(self, kind: str, payload) -> None:
-        if kind in ("model", "scan_settings"):
+        if kind == "limits":
+            self.apply_limits(payload)
+        elif kind in ("model", "scan_settings"):
             self.request_preview()
 
     def request_preview(self) -> None:
@@ -221,11 +226,8 @@ class FeedforwardPanel(Panel):
                     self.source.content = f"Preview refused ({exc.status}): {fmt.esc(exc.message)}"
                     return
         if data is None:
-            try:
-                data = local_preview(model, inv, scan)
-            except Exception as exc:
-                self.source.content = f"No preview: {fmt.esc(exc)}"
-                return
+            self.source.content = "No preview: the server offers no GET /feedforward."
+            return
         specs = feedforward_spec(data)
         with self.server.atomic():
             if "position" in specs:

@@ -8,11 +8,11 @@ import time
 
 import numpy as np
 
+from afmcore.colormap import COLORMAPS
 from frontend import fmt
 from frontend.client import ApiError
-from frontend.colormap import COLORMAPS, normalize_deflection
 from frontend.panels.base import Panel, client_id
-from frontend.render import render_frame, side_by_side
+from frontend.render import normalize_deflection, render_frame, side_by_side
 from frontend.surface import height_mesh
 
 IMAGE_HZ = 5.0  # live image refresh cap (JPEG: small and quick to decode)

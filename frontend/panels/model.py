@@ -5,8 +5,12 @@ from __future__ import annotations
 
 from frontend import fmt
 from frontend.client import ApiError
+from frontend.limits import Limits, apply_bounds, paper_hint
 from frontend.panels.base import Panel, client_id
 from frontend.plots import apply_spec, fig2_from_fit, fig2_from_model, fig2_specs
+
+POLES_HINT = "Model order: number of poles of G_x̂ (Eq. 1)."
+ZEROS_HINT = "Number of zeros of G_x̂ (Eq. 1)."
 
 
 def _roots_text(roots) -> str:
@@ -76,22 +80,9 @@ class ModelPanel(Panel):
                 hint="A measured frequency response: columns freq_hz and the response "
                 "(re/im or mag/phase), as afmtune fit reads it.",
             )
-            self.n_poles = gui.add_number(
-                "Poles (count)",
-                6,
-                min=1,
-                max=20,
-                step=1,
-                hint="Model order: number of poles of G_x̂ (Eq. 1). Paper: 6.",
-            )
-            self.n_zeros = gui.add_number(
-                "Zeros (count)",
-                2,
-                min=0,
-                max=20,
-                step=1,
-                hint="Number of zeros of G_x̂ (Eq. 1). Paper: 2.",
-            )
+            # bounds, defaults and the paper's orders arrive with GET /limits
+            self.n_poles = gui.add_number("Poles (count)", 1, step=1, hint=POLES_HINT)
+            self.n_zeros = gui.add_number("Zeros (count)", 0, step=1, hint=ZEROS_HINT)
             self.fmin = gui.add_number(
                 "Fit f_min (Hz)",
                 0.0,
@@ -122,27 +113,15 @@ class ModelPanel(Panel):
                 hint="Test signal applied to the scanner drive (the scan must be stopped).",
             )
             self.id_fmin = gui.add_number(
-                "f_min (Hz)",
-                10.0,
-                min=0.1,
-                max=2e4,
-                step=0.1,
-                hint="Lowest excited frequency (Hz).",
+                "f_min (Hz)", 1.0, step=0.1, hint="Lowest excited frequency (Hz)."
             )
             self.id_fmax = gui.add_number(
-                "f_max (Hz)",
-                3000.0,
-                min=1.0,
-                max=4e4,
-                step=1.0,
-                hint="Highest excited frequency (Hz).",
+                "f_max (Hz)", 1.0, step=1.0, hint="Highest excited frequency (Hz)."
             )
             self.id_amp = gui.add_number(
-                "Amplitude (V)", 0.5, min=0.01, max=10.0, step=0.01, hint="Peak excitation (V)."
+                "Amplitude (V)", 0.1, step=0.01, hint="Peak excitation (V)."
             )
-            self.id_dur = gui.add_number(
-                "Duration (s)", 1.0, min=0.05, max=20.0, step=0.05, hint="Record length (s)."
-            )
+            self.id_dur = gui.add_number("Duration (s)", 0.1, step=0.05, hint="Record length (s).")
             self.id_btn = gui.add_button(
                 "Identify from the live scanner",
                 hint="Measure the FRF on the live scanner and fit it with the orders above "
@@ -285,8 +264,28 @@ class ModelPanel(Panel):
         self.e_mag.visible = has_err
         self.e_pha.visible = has_err
 
+    def apply_limits(self, limits: Limits) -> None:
+        """Bounds and defaults of the identify/fit inputs and the paper's model order."""
+        with self.server.atomic():
+            for h, key in (
+                (self.n_poles, "n_poles"),
+                (self.n_zeros, "n_zeros"),
+                (self.id_fmin, "fmin_hz"),
+                (self.id_fmax, "fmax_hz"),
+                (self.id_amp, "amplitude_v"),
+                (self.id_dur, "duration_s"),
+            ):
+                spec = limits.field("identify", key)
+                apply_bounds(h, spec.get("min"), spec.get("max"))
+                if isinstance(spec.get("default"), int | float):
+                    h.value = spec["default"]
+            self.n_poles.hint = paper_hint(POLES_HINT, limits.paper("model_n_poles"))
+            self.n_zeros.hint = paper_hint(ZEROS_HINT, limits.paper("model_n_zeros"))
+
     def on_event(self, kind: str, payload) -> None:
-        if kind == "model" and isinstance(payload, dict):
+        if kind == "limits":
+            self.apply_limits(payload)
+        elif kind == "model" and isinstance(payload, dict):
             fit = self._last_fit or {}
             if fit and (payload.get("profile") or {}).get("g_sensor") == (
                 fit.get("model") or {}

@@ -8,6 +8,7 @@ import time
 from frontend import fmt
 from frontend.client import ApiError
 from frontend.export import controller_json, sos_json, traces_csv
+from frontend.limits import apply_bounds
 from frontend.panels.base import Panel
 
 POLL_S = 3.0
@@ -181,11 +182,10 @@ class PaperPanel(Panel):
             b_ctrl = gui.add_button(
                 "Controller (JSON)", hint="The active controller as JSON, with its margins."
             )
+            # its bounds and default arrive with GET /limits
             self.fs = gui.add_number(
                 "Sample rate (Hz)",
-                100_000.0,
-                min=100.0,
-                max=1e8,
+                1.0,
                 step=1.0,
                 hint="Sample rate of the digital controller (Hz) for the second-order sections.",
             )
@@ -197,7 +197,8 @@ class PaperPanel(Panel):
             )
             b_sos = gui.add_button(
                 "Controller SOS (JSON)",
-                hint="K_C·C₀(s)·D(s) discretized at the sample rate: scipy zpk → bilinear → zpk2sos.",
+                hint="The active K_C·C₀(s)·D(s) discretized by the server at the sample rate "
+                "(GET /controller/export/sos: Tustin, scipy zpk2sos).",
             )
             b_png = gui.add_button(
                 "Image (PNG)", hint="The latest completed frame (GET /image?format=png)."
@@ -213,6 +214,13 @@ class PaperPanel(Panel):
         b_png.on_click(lambda e: self.app.pool.submit(self._export, "png", e.client))
         b_gsf.on_click(lambda e: self.app.pool.submit(self._export, "gsf", e.client))
         b_csv.on_click(lambda e: self.app.pool.submit(self._export, "csv", e.client))
+
+    def on_event(self, kind: str, payload) -> None:
+        if kind == "limits":
+            spec = payload.field("analysis", "sos_sample_rate_hz")
+            apply_bounds(self.fs, spec.get("min"), spec.get("max"))
+            if isinstance(spec.get("default"), int | float):
+                self.fs.value = float(spec["default"])
 
     # --- reproduction -------------------------------------------------------------------
 
@@ -251,10 +259,10 @@ class PaperPanel(Panel):
                     controller_json(ctrl, self.api.get_analysis()),
                 )
             elif what == "sos":
-                ctrl = self.api.get_controller()
                 prewarp = None if self.prewarp.value else 0.0
                 fs = float(self.fs.value)
-                name, data = f"afmtune-controller-sos-{fs:g}Hz.json", sos_json(ctrl, fs, prewarp)
+                sos = self.api.export_sos(fs, prewarp)
+                name, data = f"afmtune-controller-sos-{fs:g}Hz.json", sos_json(sos)
             elif what in ("png", "gsf"):
                 name, data = f"afmtune-image.{what}", self.api.get_image(what)
             elif what == "csv":

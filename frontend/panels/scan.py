@@ -10,6 +10,7 @@ import numpy as np
 from frontend import fmt
 from frontend.client import ApiError
 from frontend.coalesce import Coalescer
+from frontend.limits import Limits, apply_bounds, set_marks
 from frontend.panels.base import Panel, client_id, user_event
 from frontend.plots import apply_spec, trace_specs
 
@@ -19,9 +20,15 @@ MODES = {
     "inv": "Feedback + inversion (Eq. 12)",
 }
 MODE_BY_LABEL = {v: k for k, v in MODES.items()}
-PIXELS = ("32", "64", "128", "256", "512")
-PAPER_RATES = (5, 30, 50, 90, 150)
+RATE_HINT = "Line (fast x) scan rate ω_s in Hz. Applies from the next line."
+SIZE_HINT = "Side of the square scan area in µm. A change starts a new frame."
 TRACE_HZ = 8.0  # trace/metrics refresh rate cap
+
+
+def pixel_choices(lo: int, hi: int) -> list[int]:
+    """The powers of two in the server's pixel bounds [lo, hi] (and hi itself)."""
+    out = [2**k for k in range(0, 31) if lo <= 2**k <= hi]
+    return out if out and out[-1] == hi else out + [hi]
 
 
 def _count_text(d) -> str:
@@ -96,36 +103,19 @@ class ScanPanel(Panel):
 
     def build(self) -> None:
         gui = self.gui
+        # ranges, options and the paper's values arrive with GET /limits (apply_limits)
         self.rate = gui.add_slider(
-            "Scan rate (Hz)",
-            min=1.0,
-            max=200.0,
-            step=1.0,
-            initial_value=30.0,
-            marks=tuple((r, str(r)) for r in PAPER_RATES),
-            hint="Line (fast x) scan rate ω_s in Hz; the paper's Table 1 uses 5, 30, 50, 90 "
-            "and 150 Hz. Applies from the next line.",
+            "Scan rate (Hz)", min=0.0, max=1.0, step=0.5, initial_value=0.0, hint=RATE_HINT
         )
-        self.size = gui.add_number(
-            "Scan size (µm)",
-            2.4,
-            min=0.05,
-            max=100.0,
-            step=0.01,
-            hint="Side of the square scan area in µm (paper: 2.4 µm for collagen, 32 µm for "
-            "the large-range test). A change starts a new frame.",
-        )
+        self.size = gui.add_number("Scan size (µm)", 1.0, step=0.01, hint=SIZE_HINT)
         self.pixels = gui.add_dropdown(
             "Pixels (per side)",
-            PIXELS,
-            initial_value="256",
+            ("—",),
             hint="Pixels per line and lines per frame (count). A change starts a new frame.",
         )
         self.seed = gui.add_number(
             "Sample seed (#)",
             0,
-            min=0,
-            max=2**31 - 1,
             step=1,
             hint="Seed of the simulated collagen sample (integer); a change starts a new frame.",
         )
@@ -227,7 +217,40 @@ class ScanPanel(Panel):
         elif mode in MODES and ev.refusal is not None:
             pass  # keep what the user chose visible next to the warning
 
+    def apply_limits(self, limits: Limits) -> None:
+        """Ranges, the pixel choices, defaults and the paper's values from ``GET /limits``."""
+        rates = [r for r in (limits.paper("scan_rates_hz") or []) if isinstance(r, int | float)]
+        sizes = [limits.paper(k) for k in ("scan_size_table1_um", "scan_size_table2_um")]
+        default = limits.paper("default_scan") or {}
+        fresh = not self.app.scan_settings
+        with self.server.atomic():
+            lo, hi = limits.bounds("scan", "scan_rate_hz")
+            if isinstance(lo, int | float) and isinstance(hi, int | float):
+                self.rate.min, self.rate.max = lo, hi
+            set_marks(self.rate, [(r, f"{r:g}") for r in rates])
+            if rates:
+                self.rate.hint = (
+                    f"{RATE_HINT} The paper's Table 1 uses "
+                    + ", ".join(f"{r:g}" for r in rates)
+                    + " Hz."
+                )
+            apply_bounds(self.size, *limits.bounds("scan", "scan_size_um"))
+            if all(isinstance(v, int | float) for v in sizes):
+                self.size.hint = (
+                    f"{SIZE_HINT} Paper: {sizes[0]:g} µm (Table 1, collagen) and "
+                    f"{sizes[1]:g} µm (Table 2, large range)."
+                )
+            apply_bounds(self.seed, *limits.bounds("scan", "seed"))
+            p_lo, p_hi = limits.bounds("scan", "pixels")
+            if isinstance(p_lo, int) and isinstance(p_hi, int) and 0 < p_lo <= p_hi:
+                choices = pixel_choices(p_lo, p_hi)
+                self.pixels.options = tuple(str(n) for n in choices)
+            if fresh and default:
+                self._set_controls(default)
+
     def on_event(self, kind: str, payload) -> None:
+        if kind == "limits":
+            self.apply_limits(payload)
         if kind == "scan" and isinstance(payload, dict):
             self.status = payload
             self._show_state(payload)
@@ -239,10 +262,10 @@ class ScanPanel(Panel):
     def _set_controls(self, s: dict) -> None:
         try:
             if "scan_rate_hz" in s:
-                self.rate.value = float(min(200.0, max(1.0, s["scan_rate_hz"])))
+                self.rate.value = float(min(self.rate.max, max(self.rate.min, s["scan_rate_hz"])))
             if "scan_size_um" in s:
                 self.size.value = float(s["scan_size_um"])
-            if "pixels" in s and str(s["pixels"]) in PIXELS:
+            if "pixels" in s and str(s["pixels"]) in self.pixels.options:
                 self.pixels.value = str(s["pixels"])
             if "seed" in s:
                 self.seed.value = int(s["seed"])

@@ -1,4 +1,4 @@
-"""Encoding a frame as PNG, .npy or Gwyddion .gsf."""
+"""Encoding a frame as PNG (afmhot, Pillow), .npy or Gwyddion .gsf."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from typing import Literal
 import numpy as np
 from fastapi.responses import Response
 
+from afmcore.colormap import to_rgb
 from server.gsf import write_gsf
 from server.store import encode_npy
 
@@ -16,19 +17,14 @@ ImageFormat = Literal["png", "npy", "gsf"]
 MEDIA = {"png": "image/png", "npy": "application/octet-stream", "gsf": "application/octet-stream"}
 
 
-def png_bytes(image: np.ndarray) -> bytes:
+def png_bytes(image: np.ndarray, colormap: str = "afmhot") -> bytes:
+    """The frame colour-mapped (:mod:`afmcore.colormap`, the dashboard's colours) from its
+    0.5–99.5 percentile range, NaN (unscanned) in the no-data colour, encoded by Pillow."""
     from PIL import Image
 
-    a = np.asarray(image, dtype=float)
-    finite = np.isfinite(a)
-    out = np.zeros(a.shape, dtype=np.uint8)
-    if finite.any():
-        lo, hi = np.percentile(a[finite], [0.5, 99.5])
-        if not hi > lo:
-            hi = lo + 1.0
-        out[finite] = np.clip((a[finite] - lo) / (hi - lo) * 255.0, 0, 255).astype(np.uint8)
+    rgb = to_rgb(np.asarray(image, dtype=float), name=colormap)
     buf = io.BytesIO()
-    Image.fromarray(out, mode="L").save(buf, format="PNG")
+    Image.fromarray(rgb).save(buf, format="PNG")
     return buf.getvalue()
 
 
