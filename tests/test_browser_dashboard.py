@@ -13,6 +13,7 @@ a missing browser is a failure.
 from __future__ import annotations
 
 import io
+import math
 import os
 import re
 from pathlib import Path
@@ -160,8 +161,15 @@ def test_a_slider_drag_ends_on_the_value_where_the_hand_stopped(page, stack):
     slider.scroll_into_view_if_needed()
     track = slider.bounding_box()
 
-    def x_of(v: float) -> float:  # the K_C (log₁₀) slider spans −4 … 1
-        return track["x"] + (v + 4.0) / 5.0 * track["width"]
+    # the K_C (log₁₀) slider spans log₁₀ of the server's K_C bounds (GET /limits)
+    kc = httpx.get(stack.api("/limits"), timeout=10).json()["controller"]["kc"]
+    lo, hi = math.log10(kc["min"]), math.log10(kc["max"])
+    thumb = slider.locator("[role=slider]").first
+    assert float(thumb.get_attribute("aria-valuemin")) == pytest.approx(lo)
+    assert float(thumb.get_attribute("aria-valuemax")) == pytest.approx(hi)
+
+    def x_of(v: float) -> float:
+        return track["x"] + (v - lo) / (hi - lo) * track["width"]
 
     y = track["y"] + track["height"] / 2
     page.mouse.move(x_of(0.0), y)
@@ -170,12 +178,27 @@ def test_a_slider_drag_ends_on_the_value_where_the_hand_stopped(page, stack):
         page.mouse.move(x_of(-0.5 * i / 40), y)
         page.wait_for_timeout(10)
     page.mouse.up()
-    page.wait_for_function(
-        "() => { const e = document.getElementById('afm-readout');"
-        " return e && Math.abs(Math.log10(+e.dataset.kc) + 0.5) < 0.015; }"
-    )
-    final = float(page.evaluate("document.getElementById('afm-readout').dataset.kc"))
-    page.wait_for_timeout(300)
+    tol = 0.015 + 1.5 * (hi - lo) / track["width"]  # the hand is placed to ±1 pixel
+    try:
+        page.wait_for_function(
+            "(tol) => { const e = document.getElementById('afm-readout');"
+            " return e && Math.abs(Math.log10(+e.dataset.kc) + 0.5) < tol; }",
+            arg=tol,
+        )
+    except Exception:
+        got = page.evaluate("document.getElementById('afm-readout').dataset.kc")
+        raise AssertionError(
+            f"K_C after the drag: {got} (wanted 10^-0.5 ± {tol:.3f} dec)"
+        ) from None
+    # the last coalesced value may still be on its way: wait until the readout settles
+    final = None
+    for _ in range(20):  # bounded: ≤ 20 × 0.3 s
+        now = page.evaluate("document.getElementById('afm-readout').dataset.kc")
+        if now == final:
+            break
+        final = now
+        page.wait_for_timeout(300)
+    final = float(final)
     assert _controller(stack)["kc"] == pytest.approx(final, rel=1e-6)
     stats = page.evaluate(
         "() => { const d = document.getElementById('afm-readout').dataset;"
