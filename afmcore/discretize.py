@@ -109,14 +109,23 @@ def discretize_controller(
     f_chk = f_chk[f_chk < fs / 2]
     _, hd = signal.sosfreqz(sos, worN=f_chk, fs=fs)
     hc = m.freqresp(f_chk)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c_db, d_db = 20 * np.log10(np.abs(hc)), 20 * np.log10(np.abs(hd))
     check = [
-        {
-            "freq_hz": float(f),
-            "continuous_db": float(20 * np.log10(abs(c))),
-            "discrete_db": float(20 * np.log10(abs(d))),
-        }
-        for f, c, d in zip(f_chk, hc, hd, strict=True)
+        {"freq_hz": float(f), "continuous_db": float(c), "discrete_db": float(d)}
+        for f, c, d in zip(f_chk, c_db, d_db, strict=True)
     ]
+    off = [
+        f
+        for f, c, d in zip(f_chk, c_db, d_db, strict=True)
+        if f <= fs / 10 and not (np.isfinite(d) and np.isfinite(c) and abs(d - c) <= 1.0)
+    ]
+    if off:
+        warnings.append(
+            "the sections differ from the continuous controller by more than 1 dB (or are "
+            f"not finite) at {', '.join(f'{f:g}' for f in off)} Hz: numerically inaccurate "
+            "at this sample rate"
+        )
     return DiscreteController(
         sample_rate_hz=fs,
         prewarp_hz=prewarp_hz,

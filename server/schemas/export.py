@@ -18,9 +18,11 @@ DEFAULT_SAMPLE_RATE_HZ = 100_000.0
 
 
 class SosCheck(ResponseModel):
+    """|H| at one frequency; null where it is not finite (e.g. a zero at that frequency)."""
+
     freq_hz: float
-    continuous_db: float
-    discrete_db: float
+    continuous_db: float | None = None
+    discrete_db: float | None = None
 
 
 class SosOut(ResponseModel):
