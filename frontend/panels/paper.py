@@ -22,6 +22,8 @@ def section31_rows(rep: dict) -> list[tuple[str, str, str]]:
     p = (rep.get("paper") or {}).get("section_3_1") or {}
     sc, no, po, pn = (rep.get(k) or {} for k in ("scanner", "notch_only", "pid_only", "pid_notch"))
     ps, pno, ppo, ppn = (p.get(k) or {} for k in ("scanner", "notch_only", "pid_only", "pid_notch"))
+    kc0 = fmt.num(ppo.get("kc"), ".3g")  # the paper's K_C without the notch (§3.1)
+    kc1 = fmt.num(ppn.get("kc"), ".3g")  # … and with it
     return [
         (
             "G_x̂ gain margin (dB)",
@@ -50,12 +52,12 @@ def section31_rows(rep: dict) -> list[tuple[str, str, str]]:
         ),
         ("C₀G max K_C", fmt.num(po.get("kc_max"), ".3g"), fmt.num(ppo.get("kc_max"), ".3g")),
         (
-            "DC gain, K_C = 0.00685",
+            f"DC gain, K_C = {kc0}",
             fmt.num(po.get("closed_loop_dc_gain"), ".3f"),
             fmt.num(ppo.get("closed_loop_dc_gain"), ".3f"),
         ),
         (
-            "Bandwidth, K_C = 0.00685 (Hz)",
+            f"Bandwidth, K_C = {kc0} (Hz)",
             fmt.num(po.get("bandwidth_hz"), ".3g"),
             fmt.num(ppo.get("bandwidth_hz"), ".3g"),
         ),
@@ -66,12 +68,12 @@ def section31_rows(rep: dict) -> list[tuple[str, str, str]]:
         ),
         ("C₀DG max K_C", fmt.num(pn.get("kc_max"), ".3g"), fmt.num(ppn.get("kc_max"), ".3g")),
         (
-            "DC gain, K_C = 1",
+            f"DC gain, K_C = {kc1}",
             fmt.num(pn.get("closed_loop_dc_gain"), ".4f"),
             fmt.num(ppn.get("closed_loop_dc_gain"), ".3f"),
         ),
         (
-            "Bandwidth, K_C = 1 (Hz)",
+            f"Bandwidth, K_C = {kc1} (Hz)",
             fmt.num(pn.get("bandwidth_hz"), ".4g"),
             fmt.num(ppn.get("bandwidth_hz"), ".4g"),
         ),
