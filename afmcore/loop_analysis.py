@@ -5,12 +5,28 @@ loops whose phase crosses −180° several times. For the paper's C₀·G_x̂ it
 −5.4 dB while the loop actually goes unstable at K_C ≈ 0.0077 (−42.3 dB).
 
 Method. With s = ω₀·σ (ω₀ = 2π·1 kHz, for conditioning) write the loop shape
-C₀·D·G = N(σ)/D(σ). The closed-loop poles are the roots of D(σ) + k·N(σ). A root crosses the
-imaginary axis only at a gain k = −D(jν)/N(jν) that is real and positive, i.e. at a phase
-crossover of the loop. We find *every* crossover (roots of Im{D(jν)·N*(jν)}, polished in
-the well-conditioned product form, plus a dense-grid sign-change search as a safety
-net), sort the candidate gains, and decide stability between them from the closed-loop
-poles themselves. The result is the exact set of stabilizing K_C intervals.
+C₀·D·G = N(σ)/D(σ), deg N ≤ deg D. The closed-loop poles are the roots of the
+characteristic polynomial P_k(σ) = D(σ) + k·N(σ); they depend continuously on k, so the
+number of right-half-plane poles can change only at a real gain k where a pole lies *on*
+the boundary of the left half-plane of the Riemann sphere, i.e.
+
+1. on the imaginary axis, σ = jν with ν ≥ 0 (ν = 0 included): D(jν) + k·N(jν) = 0, so
+   k = −D(jν)/N(jν) is real — ν is a phase crossover of the loop, a root of
+   Im{D(jν)·N*(jν)} (found as polynomial roots, polished in the well-conditioned product
+   form, plus a dense-grid sign-change search as a safety net);
+2. at σ = ∞: a pole passes through infinity (from one side of the plane to the other)
+   exactly where the degree of P_k drops. That happens only for a biproper loop
+   (deg N = deg D), at k = −D_lead/N_lead = −1/L(∞); a strictly proper loop has
+   none, since its leading coefficient is D's for every k.
+
+Every such k > 0 is a boundary candidate (spurious candidates are harmless, they only split
+an interval in two). Between consecutive candidates the RHP pole count is constant, so each
+interval is classified by the closed-loop poles at one interior point (geometric mean of
+its ends; half the first end, twice the last), and adjacent stable intervals are merged (a
+candidate where a pole only touches the axis). A pole that sits on the axis for every k
+(pole–zero cancellation on the axis) makes every interval unstable, as it should. The
+result is the exact set of stabilizing K_C intervals, up to floating point near the
+boundaries; closed-loop poles within a relative 1e-9 of the axis count as unstable.
 """
 
 from __future__ import annotations
@@ -244,38 +260,55 @@ def _phase_crossover_freqs_rad(shape: ZpkModel, grid_w: np.ndarray | None = None
     return np.unique(np.asarray(polished))
 
 
+def _interior_gain(lo: float, hi: float) -> float:
+    """A gain strictly inside (lo, hi), far from both ends on a log scale."""
+    if lo == 0.0:
+        return hi / 2 if np.isfinite(hi) else 1.0
+    if not np.isfinite(hi):
+        return lo * 2
+    return float(np.sqrt(lo) * np.sqrt(hi))  # no overflow for huge ends
+
+
 def stable_gain_intervals(shape: ZpkModel, grid_w: np.ndarray | None = None):
     """Intervals (k_lo, k_hi) of loop gain k > 0 for which 1 + k·shape is stable.
 
-    Boundaries come from every phase crossover of ``shape``; stability inside each
-    interval is decided from the closed-loop poles (roots of D + k·N). ``k_hi`` may be
-    ``inf``. Returns ``(intervals, crossover_freqs_hz, crossover_gains)``.
+    Boundaries are every k > 0 where a closed-loop pole crosses the imaginary axis (at a
+    phase crossover of ``shape``, ω = 0 included) or passes through s = ∞ (a biproper
+    ``shape``, at k = −1/shape(∞)); stability inside each interval is decided from the
+    closed-loop poles (roots of D + k·N) at an interior gain (see the module docstring).
+    ``k_hi`` may be ``inf``. Returns ``(intervals, crossover_freqs_hz, crossover_gains)``,
+    sorted by gain; a crossing at s = ∞ has frequency ``inf``.
     """
     num, den = _scaled_polys(shape)
     w_pc = _phase_crossover_freqs_rad(shape, grid_w)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         vals = _shape_response_rad(shape, w_pc)
         k_cand = -1.0 / vals.real
-    ok = np.isfinite(k_cand) & (k_cand > 0) & (np.abs(vals.imag) <= 1e-6 * np.abs(vals) + 1e-300)
-    w_pc, k_cand = w_pc[ok], k_cand[ok]
-    order = np.argsort(k_cand)
-    w_pc, k_cand = w_pc[order], k_cand[order]
-    bounds = np.unique(k_cand)
+    positive = np.isfinite(k_cand) & (k_cand > 0)
+    # reported crossovers: the loop really is real there; boundaries: every candidate that
+    # may be one (an extra boundary only splits an interval, a missing one would merge two)
+    exact = positive & (np.abs(vals.imag) <= 1e-6 * np.abs(vals) + 1e-300)
+    loose = positive & (np.abs(vals.imag) <= 1e-2 * np.abs(vals) + 1e-300)
+    w_rep, k_rep = w_pc[exact], k_cand[exact]
+    k_bounds = [k_cand[loose]]
+    if len(num) == len(den):  # biproper: a pole passes through s = ∞ at k = −1/L(∞)
+        k_inf = -den[0] / num[0]
+        if np.isfinite(k_inf) and k_inf > 0:
+            w_rep = np.append(w_rep, np.inf)
+            k_rep = np.append(k_rep, k_inf)
+            k_bounds.append([k_inf])
+    order = np.argsort(k_rep, kind="stable")
+    w_rep, k_rep = w_rep[order], k_rep[order]
+    bounds = np.unique(np.concatenate(k_bounds))
     edges = np.concatenate([[0.0], bounds, [np.inf]])
     intervals: list[tuple[float, float]] = []
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
-        if lo == 0.0:
-            test = hi / 2 if np.isfinite(hi) else 1.0
-        elif not np.isfinite(hi):
-            test = lo * 2
-        else:
-            test = np.sqrt(lo * hi)
-        if _is_stable(num, den, test):
+        if _is_stable(num, den, _interior_gain(lo, hi)):
             if intervals and intervals[-1][1] == lo:
-                intervals[-1] = (intervals[-1][0], hi)  # boundary that is only a touch
+                intervals[-1] = (intervals[-1][0], float(hi))  # a pole only touched the axis
             else:
                 intervals.append((float(lo), float(hi)))
-    return intervals, w_pc / TWO_PI, k_cand
+    return intervals, w_rep / TWO_PI, k_rep
 
 
 def closed_loop_poles_hz(shape: ZpkModel, k: float) -> np.ndarray:
@@ -384,11 +417,19 @@ def analyze_open_loop(
             gm_db = 20 * np.log10(edge / kc)
         j = np.flatnonzero(np.isclose(pc_k, edge, rtol=1e-9))
         gm_f = float(pc_f[j[0]]) if len(j) else None
+        if gm_f is not None and not np.isfinite(gm_f):
+            gm_f = None
+            notes.append(
+                "the nearest K_C limit is where a closed-loop pole passes through s = ∞ "
+                "(biproper loop, K_C·L(∞) = −1)"
+            )
     else:
         notes.append("no K_C > 0 stabilizes this loop")
 
     pcs = [
-        Crossover(float(f), float(20 * np.log10(k / kc))) for f, k in zip(pc_f, pc_k, strict=True)
+        Crossover(float(f), float(20 * np.log10(k / kc)))
+        for f, k in zip(pc_f, pc_k, strict=True)
+        if np.isfinite(f)
     ]
     w_gc = _gain_crossovers_rad(shape, kc, grid_w)
     gcs = []
