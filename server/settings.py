@@ -94,7 +94,7 @@ class Settings(BaseSettings):
         default=10.0, gt=0.0, le=200.0, description="Amplifier range ±V for the safety check."
     )
     # A real scanner departs from its model (the paper's by up to 27 % below 1 kHz; the
-    # default twin's loop goes unstable at K_C ≈ 1.8 where the model says 3.03), so the live
+    # default twin's loop goes unstable at K_C ≈ 1.70 where the model says 3.03), so the live
     # scanner keeps the textbook robustness margins by default.
     min_gain_margin_db: float = Field(
         default=6.0, ge=0.0, le=40.0, description="Refuse controllers with less gain margin."

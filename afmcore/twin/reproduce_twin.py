@@ -42,6 +42,7 @@ from afmcore.twin.png import to_rgb, write_png
 from afmcore.twin.profile import TwinProfile, default_twin_profile
 from afmcore.twin.sample import generate_collagen
 from afmcore.twin.scanner import TwinScanner
+from afmcore.twin.stability_limit import bisect_kc_limit
 
 __all__ = ["run_twin_reproduction", "format_twin_report", "twin_table"]
 
@@ -89,6 +90,15 @@ def twin_table(
     return rows
 
 
+def _twin_kc_limit(profile: TwinProfile) -> float | None:
+    """K_C at which the twin's fb loop diverges, bisected by running it (None: outside the
+    bracket 1 … 3 the bisection starts from)."""
+    try:
+        return bisect_kc_limit(profile).kc_limit
+    except ValueError:
+        return None
+
+
 def _scanner_summary(profile: TwinProfile) -> dict:
     s = profile.scanner
     g_true = true_scanner_position(s, profile.mismatch)
@@ -113,7 +123,8 @@ def _scanner_summary(profile: TwinProfile) -> dict:
             str(paper.SCAN_SIZE_TABLE2_UM): sc_small.dc_gain_um_per_v(paper.SCAN_SIZE_TABLE2_UM),
         },
         "kc_max_model": model_loop.kc_max,
-        "kc_max_true": true_loop.kc_max,
+        "kc_max_true": true_loop.kc_max,  # continuous model with a Padé delay
+        "kc_limit_twin": _twin_kc_limit(profile),  # the sampled twin, run
         "gain_margin_true_db": true_loop.gain_margin_db,
         "discretization_check": {
             "max_abs_db": chk["max_abs_db"],
@@ -316,9 +327,12 @@ def compare_twin_with_paper(r: dict) -> list[str]:
         f"(largest at mid-stroke, as the paper describes for Fig. 9)."
     )
     out.append(
-        f"The true loop with the paper's controller is stable up to K_C ≈ {sc['kc_max_true']:.2f}, "
-        f"below the model's {sc['kc_max_model']:.2f}: the unmodelled amplifier roll-off, "
-        f"delay and extra mode cost gain margin (at K_C = 1: {sc['gain_margin_true_db']:.1f} dB)."
+        "The twin's loop with the paper's controller holds up to "
+        f"K_C ≈ {_f(sc['kc_limit_twin'])} "
+        f"(bisected by running it; the continuous true model with a Padé delay says "
+        f"{sc['kc_max_true']:.2f}), below the model's {sc['kc_max_model']:.2f}: the unmodelled "
+        f"amplifier roll-off, delay and extra mode cost gain margin (at K_C = 1: "
+        f"{sc['gain_margin_true_db']:.1f} dB in the continuous true model)."
     )
     dcs = [im for im in r["images"] if im["mode"] == "dc"]
     invs = [im for im in r["images"] if im["mode"] == "inv"]
@@ -348,7 +362,8 @@ def format_twin_report(d: dict) -> str:
         "",
         f"true resonance {sc['true_resonance_hz']:.1f} Hz (model {sc['model_resonance_hz']:.1f}); "
         f"model error ≤ {sc['model_error_max_pct_below_1khz']:.0f} % below 1 kHz; K_C limit "
-        f"{sc['kc_max_true']:.2f} (model {sc['kc_max_model']:.2f}); calibrated DC gain "
+        f"{_f(sc['kc_limit_twin'])} (bisected on the twin; model {sc['kc_max_model']:.2f}); "
+        "calibrated DC gain "
         + ", ".join(f"{v:.3f} µm/V at {k} µm" for k, v in sc["dc_gain_calibrated_um_per_v"].items())
         + f" (model {sc['dc_gain_nominal_um_per_v']:.3f})",
         f"discretization check (ideal twin vs. continuous analysis, ≤ 2 kHz): "
