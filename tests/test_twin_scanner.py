@@ -148,7 +148,7 @@ def test_saturation_is_reported_per_line_and_in_total():
 
 
 def test_loop_recovers_after_an_unstable_gain_excursion():
-    # the true loop is unstable above K_C ≈ 1.8 (the model says ≈ 3): the drive clips at
+    # the true loop is unstable above K_C ≈ 1.70 (the model says ≈ 3): the drive clips at
     # the rails, every clipped sample is counted, and back at K_C = 1 the scan recovers
     sc = TwinScanner(mode="inv", scan_rate_hz=90.0, pixels=32, seed=0, imaging=False)
     sc.update(design=paper_design(kc=2.5))
