@@ -26,6 +26,7 @@ from server.schemas.scan import ScanSettings
 
 __all__ = [
     "BackendError",
+    "LinkLost",
     "FrameSpec",
     "LineCommand",
     "LineData",
@@ -39,6 +40,11 @@ class BackendError(RuntimeError):
     The service stops the scan, sets ``state = "fault"`` with this message and reports it
     to every client; completed runs are already stored.
     """
+
+
+class LinkLost(BackendError):
+    """The link to the scanner (the bridge) is down: the scan stops with a fault and resumes
+    by itself when the link returns (``AFM_RESUME_AFTER_RECONNECT``)."""
 
 
 @dataclass(frozen=True)
