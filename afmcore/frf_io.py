@@ -18,6 +18,19 @@ frequencies in Hz and complex responses. The CSV format is::
 Every problem raises :class:`FrfFormatError` (a ``ValueError``) whose ``line`` (1-based
 line of the file) and ``column`` (column name, or 1-based index when the cell has no
 name) are attributes and appear in the message.
+
+Limits (so that no input, however odd, costs more than linear time; each refusal is an
+:class:`FrfFormatError` that states the limit):
+
+* :data:`MAX_COLUMNS` (256) cells per line (header or data row);
+* :data:`MAX_LINE_CHARS` (8192) characters per line — a cell can be no longer either;
+* :data:`MAX_ROWS` (100 000) data rows;
+* :data:`MAX_LINES` (1 000 000) lines in all, counting comments and blank lines.
+
+An SR785 or DSA export has a few columns and at most a few thousand rows. Parsing is
+linear in the size of the text: every line is looked at once, cells are split only after
+the line passed both per-line caps, duplicate header names are found with a set. Quotes
+have no special meaning (a quoted cell is "not a number"), so there is no quoting state.
 """
 
 from __future__ import annotations
@@ -41,10 +54,23 @@ __all__ = [
     "write_frf_csv",
     "example_frf_path",
     "EXAMPLE_FRF_NAME",
+    "MAX_COLUMNS",
+    "MAX_LINE_CHARS",
+    "MAX_ROWS",
+    "MAX_LINES",
 ]
 
 #: File name of the shipped real FRF (CubeSpec fine steering mirror, CC BY 4.0).
 EXAMPLE_FRF_NAME = "cubespec-fsm-g11-frf.csv"
+
+#: Most cells in one line (header or data row).
+MAX_COLUMNS = 256
+#: Most characters in one line (256 full-precision numbers fit: 256 × 20 < 8192).
+MAX_LINE_CHARS = 8192
+#: Most data rows.
+MAX_ROWS = 100_000
+#: Most lines in all (data, header, comments, blank lines).
+MAX_LINES = 1_000_000
 
 
 class FrfFormatError(ValueError):
@@ -57,6 +83,13 @@ class FrfFormatError(ValueError):
         self.reason = message
         col = f"column '{column}'" if isinstance(column, str) else f"column {column}"
         super().__init__(f"{source}: line {self.line}, {col}: {message}")
+
+    def __reduce__(self):  # picklable across processes (the server's fit worker)
+        return (_rebuild_format_error, (self.reason, self.line, self.column, self.source))
+
+
+def _rebuild_format_error(reason, line, column, source) -> FrfFormatError:
+    return FrfFormatError(reason, line=line, column=column, source=source)
 
 
 @dataclass(frozen=True)
@@ -154,6 +187,16 @@ def _split(line: str, delim: str) -> list[str]:
     return [c.strip() for c in line.split(delim)]
 
 
+def _cut(text: str, n: int = 40) -> str:
+    """``text`` for an error message, cut to ``n`` characters (a cell may be 8 kB long)."""
+    return text if len(text) <= n else text[:n] + f"… ({len(text)} characters)"
+
+
+def _shown(text: str, n: int = 40) -> str:
+    """Like :func:`_cut`, quoted."""
+    return repr(text) if len(text) <= n else repr(text[:n]) + f"… ({len(text)} characters)"
+
+
 def _parse_cell(text: str, *, line: int, column: str, source: str) -> float:
     if text == "":
         raise FrfFormatError("empty cell", line=line, column=column, source=source)
@@ -161,11 +204,37 @@ def _parse_cell(text: str, *, line: int, column: str, source: str) -> float:
         v = float(text)
     except ValueError:
         raise FrfFormatError(
-            f"not a number: {text!r}", line=line, column=column, source=source
+            f"not a number: {_shown(text)}", line=line, column=column, source=source
         ) from None
     if not math.isfinite(v):
-        raise FrfFormatError(f"non-finite value {text!r}", line=line, column=column, source=source)
+        raise FrfFormatError(
+            f"non-finite value {_shown(text)}", line=line, column=column, source=source
+        )
     return v
+
+
+def _check_line_caps(s: str, delim: str, *, line: int, source: str) -> None:
+    """Refuse a line over :data:`MAX_LINE_CHARS` or :data:`MAX_COLUMNS` before splitting it.
+
+    The column named is where the cap is crossed: the cell holding character
+    ``MAX_LINE_CHARS + 1``, or cell ``MAX_COLUMNS + 1``. Cost: linear in the line.
+    """
+    if len(s) > MAX_LINE_CHARS:
+        raise FrfFormatError(
+            f"line is {len(s)} characters long, more than the limit of {MAX_LINE_CHARS} "
+            "characters per line (MAX_LINE_CHARS)",
+            line=line,
+            column=s.count(delim, 0, MAX_LINE_CHARS) + 1,
+            source=source,
+        )
+    n = s.count(delim) + 1
+    if n > MAX_COLUMNS:
+        raise FrfFormatError(
+            f"{n} cells, more than the limit of {MAX_COLUMNS} columns per line (MAX_COLUMNS)",
+            line=line,
+            column=MAX_COLUMNS + 1,
+            source=source,
+        )
 
 
 def parse_frf_csv(text: str, source: str = "<string>", *, min_points: int = 1) -> Frf:
@@ -181,6 +250,13 @@ def parse_frf_csv(text: str, source: str = "<string>", *, min_points: int = 1) -
     header = None
     rows: list[tuple[int, list[str]]] = []
     delim = ","
+    if len(lines) > MAX_LINES:
+        raise FrfFormatError(
+            f"{len(lines)} lines, more than the limit of {MAX_LINES} lines (MAX_LINES)",
+            line=MAX_LINES + 1,
+            column=1,
+            source=source,
+        )
     for i, raw in enumerate(lines, start=1):
         s = raw.strip()
         if s.startswith("\ufeff"):
@@ -190,8 +266,17 @@ def parse_frf_csv(text: str, source: str = "<string>", *, min_points: int = 1) -
         if header is None:
             if "," not in s:
                 delim = ";" if ";" in s else ("\t" if "\t" in s else ",")
+            _check_line_caps(s, delim, line=i, source=source)
             header = (i, [c.lower() for c in _split(s, delim)])
             continue
+        if len(rows) >= MAX_ROWS:
+            raise FrfFormatError(
+                f"more than the limit of {MAX_ROWS} data rows (MAX_ROWS)",
+                line=i,
+                column=1,
+                source=source,
+            )
+        _check_line_caps(s, delim, line=i, source=source)
         rows.append((i, _split(s, delim)))
 
     if header is None:
@@ -202,21 +287,28 @@ def parse_frf_csv(text: str, source: str = "<string>", *, min_points: int = 1) -
             source=source,
         )
     hline, names = header
+    seen: dict[str, int] = {}  # name -> 1-based column: one pass, no list.index per name
     for j, name in enumerate(names, start=1):
         if name == "":
             raise FrfFormatError("empty column name", line=hline, column=j, source=source)
-        if names.index(name) != j - 1:
-            raise FrfFormatError("duplicate column name", line=hline, column=name, source=source)
-    if "freq_hz" not in names:
+        if name in seen:
+            raise FrfFormatError(
+                f"duplicate column name (first in column {seen[name]})",
+                line=hline,
+                column=name,
+                source=source,
+            )
+        seen[name] = j
+    if "freq_hz" not in seen:
         raise FrfFormatError(
-            f"missing required column 'freq_hz' (header has {', '.join(names)})",
+            f"missing required column 'freq_hz' (header has {_shown(', '.join(names), 200)})",
             line=hline,
             column="freq_hz",
             source=source,
         )
-    if "re" in names or "im" in names:
+    if "re" in seen or "im" in seen:
         mode = ("re", "im")
-    elif "mag_db" in names or "phase_deg" in names:
+    elif "mag_db" in seen or "phase_deg" in seen:
         mode = ("mag_db", "phase_deg")
     else:
         raise FrfFormatError(
@@ -226,12 +318,12 @@ def parse_frf_csv(text: str, source: str = "<string>", *, min_points: int = 1) -
             source=source,
         )
     for need in mode:
-        if need not in names:
+        if need not in seen:
             raise FrfFormatError(
                 f"missing required column '{need}'", line=hline, column=need, source=source
             )
-    wanted = ["freq_hz", *mode] + (["coherence"] if "coherence" in names else [])
-    idx = {n: names.index(n) for n in wanted}
+    wanted = ["freq_hz", *mode] + (["coherence"] if "coherence" in seen else [])
+    idx = {n: seen[n] - 1 for n in wanted}
 
     data = {n: np.empty(len(rows)) for n in wanted}
     prev_f = None
@@ -250,7 +342,7 @@ def parse_frf_csv(text: str, source: str = "<string>", *, min_points: int = 1) -
         f = data["freq_hz"][r]
         if not (f > 0):
             raise FrfFormatError(
-                f"frequency must be > 0 Hz, got {cells[idx['freq_hz']]}",
+                f"frequency must be > 0 Hz, got {_cut(cells[idx['freq_hz']])}",
                 line=ln,
                 column="freq_hz",
                 source=source,
@@ -265,7 +357,7 @@ def parse_frf_csv(text: str, source: str = "<string>", *, min_points: int = 1) -
             )
         if "coherence" in data and not (0.0 <= data["coherence"][r] <= 1.0):
             raise FrfFormatError(
-                f"coherence must be in [0, 1], got {cells[idx['coherence']]}",
+                f"coherence must be in [0, 1], got {_cut(cells[idx['coherence']])}",
                 line=ln,
                 column="coherence",
                 source=source,

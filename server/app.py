@@ -19,6 +19,7 @@ from server.allowheader import AllowHeaderMiddleware
 from server.bodylimit import BodyLimitMiddleware
 from server.broadcast import Hub
 from server.errors import SafeJSONResponse, install_handlers
+from server.fit_worker import FitWorker
 from server.live import Live
 from server.routers import (
     analysis,
@@ -94,6 +95,7 @@ def create_app(
         stream_points=settings.stream_points,
         resume_after_reconnect=settings.resume_after_reconnect,
     )
+    fit_worker = FitWorker()  # its process starts on the first fit
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -106,6 +108,7 @@ def create_app(
         try:
             yield
         finally:
+            await asyncio.to_thread(fit_worker.close)
             await asyncio.to_thread(scanner.close)
             await asyncio.to_thread(live.close)
             store.close()
@@ -128,6 +131,7 @@ def create_app(
     app.state.hub = hub
     app.state.live = live
     app.state.scanner = scanner
+    app.state.fit_worker = fit_worker
     app.state.jobs = ReproduceJobs(twin_fast=settings.reproduce_twin_fast)
 
     install_handlers(app)

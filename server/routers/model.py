@@ -7,6 +7,12 @@
 * ``POST /identify``: drive the live scanner open loop with a multisine or a sweep, estimate
   the FRF (periodic lines or Welch H1), fit it. Refused (409) while a scan runs.
 
+Parsing, estimation and fitting run in the app's fit worker (:mod:`server.fit_worker`, a
+separate process), so a heavy upload or a high-order fit cannot take the live scanner's
+CPU time. One fit runs at a time and one may wait; beyond that the answer is 503 (busy,
+``Retry-After``). A fit over the time bound (30 s) is cancelled: 504. The measurement of
+``/identify`` runs in the server (it needs the scanner).
+
 A model only becomes active through the safety gate: if the active controller would be
 unsafe with it, the request is refused (409) and the fit is returned for inspection.
 """
@@ -16,13 +22,22 @@ from __future__ import annotations
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, File, Form, HTTPException, UploadFile
+from fastapi import APIRouter, File, Form, HTTPException, Request, UploadFile
 
 from afmcore.models import ScannerProfile, ZpkModel, paper_scanner_profile
 from server.deps import LiveDep, ScannerDep
 from server.errors import Refused, unprocessable
+from server.fit_worker import (
+    MAX_FIT_POINTS,  # noqa: F401 - re-exported (fits use at most this many points)
+    FieldError,
+    FitBusy,
+    FitTimeout,
+    FitWorker,
+    FitWorkerError,
+    fit_csv_job,
+    identify_fit_job,
+)
 from server.routers import COMMON_RESPONSES, PROTECTED
-from server.safety import clean_json
 from server.schemas.analysis import RefusalOut
 from server.schemas.common import ResponseModel
 from server.schemas.model import IdentifyRequest, ModelOut, ProfileIn
@@ -32,6 +47,11 @@ router = APIRouter(
 )
 
 _409 = {409: {"model": RefusalOut, "description": "The active controller would be unsafe"}}
+_FIT = {
+    **_409,
+    503: {"description": "The fit worker is busy (one fit runs, one waits); retry later"},
+    504: {"description": "The fit exceeded its time bound and was cancelled"},
+}
 
 
 class FitOut(ResponseModel):
@@ -81,77 +101,39 @@ def reset_model(live: LiveDep) -> dict:
     return live.model_info()
 
 
-def _fit_payload(frf, fit, base: ScannerProfile, name: str) -> tuple[dict, ScannerProfile]:
-    profile = ScannerProfile(
-        name=name,
-        g_sensor=fit.model,
-        sensor_um_per_v=base.sensor_um_per_v,
-        reference_scale=base.reference_scale,
+def _frf_format_422(exc) -> HTTPException:
+    return HTTPException(
+        422,
+        [
+            {
+                "type": "frf_format",
+                "loc": ["body", "file"],
+                "msg": str(exc),
+                "line": exc.line,
+                "column": exc.column,
+            }
+        ],
     )
-    with np.errstate(divide="ignore"):
-        e_mag_db = 20 * np.log10(fit.e_mag)
-    body = clean_json(
-        {
-            "fit": fit.to_dict(),
-            "model": profile.to_dict(),
-            "frf": frf.to_dict(),
-            "errors": {
-                "freq_hz": fit.freq_hz,
-                "e_mag": fit.e_mag,
-                "e_mag_db": e_mag_db,
-                "e_pha": fit.e_pha,
-                "model_mag_db": 20 * np.log10(np.abs(fit.model_response)),
-                "model_phase_deg": np.degrees(np.unwrap(np.angle(fit.model_response))),
-            },
-        }
-    )
-    return body, profile
 
 
-MAX_FIT_POINTS = 1000
+def _in_worker(request: Request, job, *args):
+    """Run ``job(*args)`` in the app's fit worker (its own process, so the live scanner and
+    the other requests keep the server's CPU); map its errors to responses."""
+    from afmcore.frf_io import FrfFormatError
 
-
-def _thin(frf, fmin_hz, fmax_hz):
-    """The band [fmin, fmax], thinned to at most MAX_FIT_POINTS log-spaced points (a fit's
-    cost grows with points × parameters²; an SR785 sweep has a few hundred)."""
-    from afmcore.frf_io import Frf
-
-    band = frf.band(fmin_hz, fmax_hz)
-    n = len(band)
-    if n <= MAX_FIT_POINTS:
-        return band, None
-    f = band.freq_hz
-    idx = np.unique(np.searchsorted(f, np.geomspace(f[0], f[-1], MAX_FIT_POINTS)).clip(0, n - 1))
-    thinned = Frf(
-        f[idx], band.response[idx], None if band.coherence is None else band.coherence[idx]
-    )
-    return thinned, f"fitted on {len(idx)} of {n} points in the band (log-spaced)"
-
-
-def _fit(frf, n_poles, n_zeros, fmin_hz, fmax_hz):
-    from afmcore.identify import fit_model
-
-    if fmin_hz is not None and fmax_hz is not None and not (fmin_hz < fmax_hz):
-        raise unprocessable("fmax_hz", f"must be > fmin_hz ({fmin_hz})")
-    if n_zeros > n_poles:
-        raise unprocessable("n_zeros", f"must be ≤ n_poles ({n_poles})")
+    worker: FitWorker = request.app.state.fit_worker
     try:
-        lo, hi = float(frf.freq_hz[0]), float(frf.freq_hz[-1])
-        if fmin_hz is not None and not (lo <= fmin_hz <= hi):
-            raise ValueError(f"fmin_hz: {fmin_hz} Hz is outside the data [{lo}, {hi}] Hz")
-        if fmax_hz is not None and not (lo <= fmax_hz <= hi):
-            raise ValueError(f"fmax_hz: {fmax_hz} Hz is outside the data [{lo}, {hi}] Hz")
-        data, note = _thin(frf, fmin_hz, fmax_hz)
-        with np.errstate(all="ignore"):
-            result = fit_model(data, n_poles, n_zeros)
-        if note:
-            result.notes.append(note)
-        return result
-    except (ValueError, ArithmeticError) as exc:
-        field, _, msg = str(exc).partition(": ")
-        if field in ("fmin_hz", "fmax_hz", "n_poles", "n_zeros"):
-            raise unprocessable(field, msg) from None
-        raise unprocessable("file", str(exc)) from None
+        return worker.call(job, *args)
+    except FrfFormatError as exc:
+        raise _frf_format_422(exc) from None
+    except FieldError as exc:
+        raise unprocessable(exc.field, exc.message) from None
+    except FitBusy as exc:
+        raise HTTPException(503, str(exc), headers={"Retry-After": "2"}) from None
+    except FitTimeout as exc:
+        raise HTTPException(504, str(exc)) from None
+    except FitWorkerError as exc:
+        raise HTTPException(503, str(exc), headers={"Retry-After": "2"}) from None
 
 
 def _activate(live, body: dict, profile: ScannerProfile, source: str, activate: bool) -> dict:
@@ -169,10 +151,11 @@ def _activate(live, body: dict, profile: ScannerProfile, source: str, activate: 
 @router.post(
     "/fit",
     response_model=FitOut,
-    responses=_409,
+    responses=_FIT,
     summary="Fit a model to an uploaded FRF CSV (optionally make it active)",
 )
 def fit(
+    request: Request,
     live: LiveDep,
     file: Annotated[UploadFile, File(description="FRF CSV: freq_hz plus re/im or mag/phase")],
     n_poles: Annotated[int, Form(ge=1, le=12)] = 6,
@@ -182,8 +165,6 @@ def fit(
     fmax_hz: Annotated[float, Form(gt=0, le=1e6, allow_inf_nan=False)] = None,  # type: ignore[assignment]
     activate: Annotated[bool, Form()] = False,
 ) -> dict:
-    from afmcore.frf_io import FrfFormatError, parse_frf_csv
-
     raw = file.file.read()
     try:
         text = raw.decode("utf-8-sig")
@@ -193,36 +174,30 @@ def fit(
             [{"type": "value_error", "loc": ["body", "file"], "msg": f"not UTF-8 text: {exc}"}],
         ) from None
     name = file.filename or "upload.csv"
-    try:
-        frf = parse_frf_csv(text, source=name)
-    except FrfFormatError as exc:
-        raise HTTPException(
-            422,
-            [
-                {
-                    "type": "frf_format",
-                    "loc": ["body", "file"],
-                    "msg": str(exc),
-                    "line": exc.line,
-                    "column": exc.column,
-                }
-            ],
-        ) from None
-    except ValueError as exc:
-        raise unprocessable("file", str(exc)) from None
-    result = _fit(frf, n_poles, n_zeros, fmin_hz, fmax_hz)
-    body, profile = _fit_payload(frf, result, live.profile, f"fit:{name}"[:100])
+    # parse (FrfFormatError: 422 with line and column), check the band and orders, fit
+    body, profile = _in_worker(
+        request,
+        fit_csv_job,
+        text,
+        name,
+        n_poles,
+        n_zeros,
+        fmin_hz,
+        fmax_hz,
+        live.profile,
+        f"fit:{name}"[:100],
+    )
     return _activate(live, body, profile, "fit", activate)
 
 
 @router.post(
     "/identify",
     response_model=FitOut,
-    responses=_409,
+    responses=_FIT,
     summary="Measure the live scanner's FRF and fit it (refused while scanning)",
 )
-def identify(body: IdentifyRequest, live: LiveDep, scanner: ScannerDep) -> dict:
-    from afmcore.identify import estimate_frf_h1, frf_at_lines, multisine, swept_sine
+def identify(body: IdentifyRequest, request: Request, live: LiveDep, scanner: ScannerDep) -> dict:
+    from afmcore.identify import multisine, swept_sine
 
     fs = live.sample_rate_hz
     if not (body.fmin_hz < body.fmax_hz):
@@ -262,19 +237,20 @@ def identify(body: IdentifyRequest, live: LiveDep, scanner: ScannerDep) -> dict:
         )
         raise unprocessable(field, msg or str(exc)) from None
     y = scanner.measure(exc_.u, fs, seed=body.seed)
-    try:
-        if body.method == "multisine":
-            frf = frf_at_lines(
-                exc_.u, y, fs, exc_.freq_hz, period_samples=exc_.period_samples, skip_periods=1
-            )
-        else:  # Welch's default segments (record/8), but no finer than needed for fmin
-            n = exc_.u.size
-            cap = 2 ** int(np.ceil(np.log2(4 * fs / body.fmin_hz)))
-            nperseg = int(min(n, max(256, n // 8), cap))
-            frf = estimate_frf_h1(exc_.u, y, fs, nperseg=nperseg)
-            frf = frf.band(body.fmin_hz, body.fmax_hz)
-    except ValueError as exc:  # e.g. a response drowned in noise or non-finite
-        raise unprocessable([], f"identification failed: {exc}") from None
-    result = _fit(frf, body.n_poles, body.n_zeros, None, None)  # frf spans the excited band
-    out, profile = _fit_payload(frf, result, live.profile, f"identified:{body.method}")
+    out, profile = _in_worker(
+        request,
+        identify_fit_job,
+        body.method,
+        exc_.u,
+        y,
+        fs,
+        exc_.freq_hz if body.method == "multisine" else None,
+        exc_.period_samples if body.method == "multisine" else None,
+        body.fmin_hz,
+        body.fmax_hz,
+        body.n_poles,
+        body.n_zeros,
+        live.profile,
+        f"identified:{body.method}",
+    )
     return _activate(live, out, profile, "identify", body.activate)

@@ -1,0 +1,365 @@
+"""Model fitting off the server process: one spawned worker, a time bound, a short queue.
+
+Fitting a rational model (:func:`afmcore.identify.fit_model`) and parsing an uploaded FRF
+CSV are pure CPU work in Python and NumPy. Done in the server process they hold its GIL
+and starve the live scanner's worker thread (it falls behind real time) and every other
+request. :class:`FitWorker` runs such jobs in **one separate process** (``spawn`` start
+method, started on first use, stopped with the app's lifespan), so the server process
+only waits on a pipe while the job runs.
+
+* **Time bound**: a job that has not answered within ``timeout_s`` (default
+  :data:`FIT_TIMEOUT_S`) is cancelled by killing the worker process (NumPy cannot be
+  interrupted any other way); :class:`FitTimeout` is raised and the next job starts a
+  fresh worker.
+* **Concurrency bound**: one job runs at a time and at most ``max_queued`` (default
+  :data:`MAX_QUEUED`) wait; a request beyond that gets :class:`FitBusy` at once (the
+  route answers 503 with ``Retry-After``).
+* **Errors**: a job's exception is sent back and re-raised in the server process:
+  :class:`afmcore.frf_io.FrfFormatError` (line and column kept) and :class:`FieldError`
+  (the request field to name in the 422).
+
+The jobs themselves (:func:`fit_csv_job`, :func:`identify_fit_job`) are the whole
+CPU-heavy part of ``POST /model/fit`` and ``POST /model/identify`` (the measurement on the
+scanner stays in the server): parse, band and thinning, fit, and the JSON-ready payload.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import threading
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "FitWorker",
+    "FitBusy",
+    "FitTimeout",
+    "FitWorkerError",
+    "FieldError",
+    "fit_csv_job",
+    "identify_fit_job",
+    "FIT_TIMEOUT_S",
+    "MAX_QUEUED",
+    "MAX_FIT_POINTS",
+]
+
+log = logging.getLogger("afmtune.fit_worker")
+
+#: Longest a fit may run before the worker is killed (a 12-pole/12-zero fit on 1000 points
+#: takes ~4 s on a loaded 2-core box).
+FIT_TIMEOUT_S = 30.0
+#: Jobs that may wait while one runs; more get :class:`FitBusy` (503).
+MAX_QUEUED = 1
+#: Longest the worker process may take to start (spawn + imports of NumPy/SciPy).
+STARTUP_TIMEOUT_S = 60.0
+#: A fit uses at most this many (log-spaced) points of the band.
+MAX_FIT_POINTS = 1000
+
+
+class FitWorkerError(RuntimeError):
+    """The fit worker could not run the job (busy, timed out, crashed)."""
+
+
+class FitBusy(FitWorkerError):
+    """One job runs and the queue is full."""
+
+
+class FitTimeout(FitWorkerError):
+    """The job exceeded its time bound; the worker was killed."""
+
+    def __init__(self, timeout_s: float):
+        self.timeout_s = float(timeout_s)
+        super().__init__(
+            f"the fit did not finish within {self.timeout_s:g} s and was cancelled (the fit "
+            "worker was stopped); lower n_poles/n_zeros or narrow the band"
+        )
+
+
+class FieldError(ValueError):
+    """Bad input found by a job: ``field`` is the request field to name in the 422."""
+
+    def __init__(self, field: str | list, message: str):
+        super().__init__(field, message)
+        self.field = field
+        self.message = message
+
+    def __str__(self) -> str:
+        return f"{self.field}: {self.message}"
+
+
+# --- the worker process ------------------------------------------------------------------------
+def _serve(conn) -> None:
+    """Worker main loop: receive ``(fn, args)``, send back ``("ok", result)`` or
+    ``("err", exception)``; ``None`` ends it."""
+    import afmcore.identify  # noqa: F401 - warm the imports before saying ready
+
+    conn.send(("ready", None))
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        fn, args = msg
+        try:
+            out = ("ok", fn(*args))
+        except Exception as exc:  # noqa: BLE001 - every failure goes back to the caller
+            out = ("err", exc)
+        try:
+            conn.send(out)
+        except Exception as exc:  # noqa: BLE001 - e.g. an exception that cannot be pickled
+            conn.send(("err", FitWorkerError(f"{type(exc).__name__}: {exc}")))
+
+
+class FitWorker:
+    """One worker process (spawned lazily) that runs jobs one at a time, time-bounded."""
+
+    def __init__(
+        self,
+        timeout_s: float = FIT_TIMEOUT_S,
+        max_queued: int = MAX_QUEUED,
+        startup_timeout_s: float = STARTUP_TIMEOUT_S,
+    ):
+        if not (timeout_s > 0):
+            raise ValueError(f"timeout_s: must be > 0, got {timeout_s}")
+        if not (isinstance(max_queued, int) and max_queued >= 0):
+            raise ValueError(f"max_queued: must be an int >= 0, got {max_queued!r}")
+        self.timeout_s = float(timeout_s)
+        self.max_queued = max_queued
+        self.startup_timeout_s = float(startup_timeout_s)
+        self._ctx = mp.get_context("spawn")
+        self._slots = threading.BoundedSemaphore(1 + max_queued)  # running + waiting
+        self._run = threading.Lock()  # held by the job that runs
+        self._state = threading.Lock()  # guards _proc/_conn/_closed
+        self._proc = None
+        self._conn = None
+        self._closed = False
+        self.jobs_done = 0
+        self.timeouts = 0
+        self.busy_refusals = 0
+        self.restarts = 0
+
+    # --- lifecycle ---
+    @property
+    def pid(self) -> int | None:
+        p = self._proc
+        return p.pid if p is not None and p.is_alive() else None
+
+    def _ensure(self):
+        with self._state:
+            if self._closed:
+                raise FitWorkerError("the server is shutting down")
+            if self._proc is not None and self._proc.is_alive():
+                return self._conn
+            self._discard_locked()
+            parent, child = self._ctx.Pipe(duplex=True)
+            proc = self._ctx.Process(
+                target=_serve, args=(child,), name="afmtune-fit-worker", daemon=True
+            )
+            proc.start()
+            child.close()
+            self._proc, self._conn = proc, parent
+            self.restarts += 1
+        if not parent.poll(self.startup_timeout_s):
+            self._kill()
+            raise FitWorkerError(f"the fit worker did not start within {self.startup_timeout_s} s")
+        try:
+            kind, _ = parent.recv()
+        except (EOFError, OSError):
+            kind = "dead"
+        if kind != "ready":
+            self._kill()
+            raise FitWorkerError("the fit worker failed to start")
+        return parent
+
+    def _discard_locked(self) -> None:
+        proc, conn = self._proc, self._conn
+        self._proc = self._conn = None
+        if proc is not None and proc.is_alive():
+            proc.kill()
+        if proc is not None:
+            proc.join(5.0)
+        if conn is not None:
+            conn.close()
+
+    def _kill(self) -> None:
+        with self._state:
+            self._discard_locked()
+
+    def close(self) -> None:
+        """Stop the worker (it is asked to exit, then killed if it does not)."""
+        with self._state:
+            self._closed = True
+            proc, conn = self._proc, self._conn
+            if proc is not None and proc.is_alive() and conn is not None:
+                try:
+                    conn.send(None)
+                except (OSError, ValueError):
+                    pass
+                proc.join(2.0)
+            self._discard_locked()
+
+    # --- jobs ---
+    def call(self, fn, *args: Any, timeout_s: float | None = None) -> Any:
+        """Run ``fn(*args)`` in the worker; return its result or re-raise its exception.
+
+        ``fn`` must be a module-level function (it is pickled by name). Raises
+        :class:`FitBusy` if a job runs and ``max_queued`` wait, :class:`FitTimeout` after
+        ``timeout_s`` (default ``self.timeout_s``; the worker is killed)."""
+        timeout = self.timeout_s if timeout_s is None else float(timeout_s)
+        if not self._slots.acquire(blocking=False):
+            self.busy_refusals += 1
+            raise FitBusy(
+                f"the fit worker is busy (1 fit running, {self.max_queued} waiting); "
+                "retry in a few seconds"
+            )
+        try:
+            # the job ahead finishes or is killed within its own bound
+            if not self._run.acquire(timeout=timeout + self.startup_timeout_s):
+                self.busy_refusals += 1
+                raise FitBusy("the fit worker is busy; retry in a few seconds")
+            try:
+                return self._call_locked(fn, args, timeout)
+            finally:
+                self._run.release()
+        finally:
+            self._slots.release()
+
+    def _call_locked(self, fn, args, timeout: float) -> Any:
+        conn = self._ensure()
+        try:
+            conn.send((fn, args))
+        except (OSError, ValueError) as exc:
+            self._kill()
+            raise FitWorkerError(f"the fit worker is gone ({exc})") from None
+        if not conn.poll(timeout):
+            self.timeouts += 1
+            log.warning("fit job %s exceeded %.3g s: killing the fit worker", fn.__name__, timeout)
+            self._kill()
+            raise FitTimeout(timeout)
+        try:
+            kind, value = conn.recv()
+        except (EOFError, OSError):
+            self._kill()
+            raise FitWorkerError("the fit worker died during the fit") from None
+        self.jobs_done += 1
+        if kind == "ok":
+            return value
+        raise value
+
+
+# --- the jobs (run in the worker; no FastAPI here) ---------------------------------------------
+def _thin(frf, fmin_hz, fmax_hz):
+    """The band [fmin, fmax], thinned to at most MAX_FIT_POINTS log-spaced points (a fit's
+    cost grows with points × parameters²; an SR785 sweep has a few hundred)."""
+    from afmcore.frf_io import Frf
+
+    band = frf.band(fmin_hz, fmax_hz)
+    n = len(band)
+    if n <= MAX_FIT_POINTS:
+        return band, None
+    f = band.freq_hz
+    idx = np.unique(np.searchsorted(f, np.geomspace(f[0], f[-1], MAX_FIT_POINTS)).clip(0, n - 1))
+    thinned = Frf(
+        f[idx], band.response[idx], None if band.coherence is None else band.coherence[idx]
+    )
+    return thinned, f"fitted on {len(idx)} of {n} points in the band (log-spaced)"
+
+
+def _fit(frf, n_poles, n_zeros, fmin_hz, fmax_hz):
+    """Fit ``frf`` in [fmin_hz, fmax_hz]; bad input raises :class:`FieldError`."""
+    from afmcore.identify import fit_model
+
+    if fmin_hz is not None and fmax_hz is not None and not (fmin_hz < fmax_hz):
+        raise FieldError("fmax_hz", f"must be > fmin_hz ({fmin_hz})")
+    if n_zeros > n_poles:
+        raise FieldError("n_zeros", f"must be ≤ n_poles ({n_poles})")
+    try:
+        lo, hi = float(frf.freq_hz[0]), float(frf.freq_hz[-1])
+        if fmin_hz is not None and not (lo <= fmin_hz <= hi):
+            raise ValueError(f"fmin_hz: {fmin_hz} Hz is outside the data [{lo}, {hi}] Hz")
+        if fmax_hz is not None and not (lo <= fmax_hz <= hi):
+            raise ValueError(f"fmax_hz: {fmax_hz} Hz is outside the data [{lo}, {hi}] Hz")
+        data, note = _thin(frf, fmin_hz, fmax_hz)
+        with np.errstate(all="ignore"):
+            result = fit_model(data, n_poles, n_zeros)
+        if note:
+            result.notes.append(note)
+        return result
+    except (ValueError, ArithmeticError) as exc:
+        field, _, msg = str(exc).partition(": ")
+        if field in ("fmin_hz", "fmax_hz", "n_poles", "n_zeros"):
+            raise FieldError(field, msg) from None
+        raise FieldError("file", str(exc)) from None
+
+
+def _fit_payload(frf, fit, base, name: str):
+    """The response body (JSON-ready) and the fitted :class:`ScannerProfile`; ``base`` is
+    the active profile (its sensor gain and reference scale are kept)."""
+    from afmcore.models import ScannerProfile
+    from server.safety import clean_json
+
+    profile = ScannerProfile(
+        name=name,
+        g_sensor=fit.model,
+        sensor_um_per_v=base.sensor_um_per_v,
+        reference_scale=base.reference_scale,
+    )
+    with np.errstate(divide="ignore"):
+        e_mag_db = 20 * np.log10(fit.e_mag)
+    body = clean_json(
+        {
+            "fit": fit.to_dict(),
+            "model": profile.to_dict(),
+            "frf": frf.to_dict(),
+            "errors": {
+                "freq_hz": fit.freq_hz,
+                "e_mag": fit.e_mag,
+                "e_mag_db": e_mag_db,
+                "e_pha": fit.e_pha,
+                "model_mag_db": 20 * np.log10(np.abs(fit.model_response)),
+                "model_phase_deg": np.degrees(np.unwrap(np.angle(fit.model_response))),
+            },
+        }
+    )
+    return body, profile
+
+
+def fit_csv_job(text, name, n_poles, n_zeros, fmin_hz, fmax_hz, base, profile_name):
+    """``POST /model/fit``: parse the CSV ``text`` (:class:`FrfFormatError` on a malformed
+    file), fit, and build the payload. Returns ``(body, profile)``."""
+    from afmcore.frf_io import FrfFormatError, parse_frf_csv
+
+    try:
+        frf = parse_frf_csv(text, source=name)
+    except FrfFormatError:
+        raise
+    except ValueError as exc:
+        raise FieldError("file", str(exc)) from None
+    result = _fit(frf, n_poles, n_zeros, fmin_hz, fmax_hz)
+    return _fit_payload(frf, result, base, profile_name)
+
+
+def identify_fit_job(method, u, y, fs, freq_hz, period_samples, fmin_hz, fmax_hz, n_poles,
+                     n_zeros, base, profile_name):  # fmt: skip
+    """``POST /model/identify`` after the measurement: estimate the FRF from drive ``u`` and
+    response ``y`` (periodic lines for a multisine, Welch H1 for a sweep), fit it, build
+    the payload. An estimate that fails raises ``FieldError([], ...)``."""
+    from afmcore.identify import estimate_frf_h1, frf_at_lines
+
+    try:
+        if method == "multisine":
+            frf = frf_at_lines(u, y, fs, freq_hz, period_samples=period_samples, skip_periods=1)
+        else:  # Welch's default segments (record/8), but no finer than needed for fmin
+            n = u.size
+            cap = 2 ** int(np.ceil(np.log2(4 * fs / fmin_hz)))
+            nperseg = int(min(n, max(256, n // 8), cap))
+            frf = estimate_frf_h1(u, y, fs, nperseg=nperseg)
+            frf = frf.band(fmin_hz, fmax_hz)
+    except ValueError as exc:  # e.g. a response drowned in noise or non-finite
+        raise FieldError([], f"identification failed: {exc}") from None
+    result = _fit(frf, n_poles, n_zeros, None, None)  # frf spans the excited band
+    return _fit_payload(frf, result, base, profile_name)
