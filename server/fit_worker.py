@@ -47,11 +47,11 @@ __all__ = [
 
 log = logging.getLogger("afmtune.fit_worker")
 
-#: Longest a fit may run before the worker is killed (a 12-pole/12-zero fit on 1000 points
-#: takes ~4 s on a loaded 2-core box).
-FIT_TIMEOUT_S = 30.0
+#: Longest a job may run before the worker is killed (a 12-pole/12-zero fit on 1000 points
+#: takes ~4 s on an idle 2-core box and ~23 s on one shared with other work).
+FIT_TIMEOUT_S = 60.0
 #: Jobs that may wait while one runs; more get :class:`FitBusy` (503).
-MAX_QUEUED = 1
+MAX_QUEUED = 2
 #: Longest the worker process may take to start (spawn + imports of NumPy/SciPy).
 STARTUP_TIMEOUT_S = 60.0
 #: A fit uses at most this many (log-spaced) points of the band.
@@ -101,6 +101,9 @@ def _serve(conn) -> None:
             msg = conn.recv()
         except (EOFError, OSError):
             return
+        except Exception as exc:  # noqa: BLE001 - a job that cannot be unpickled here
+            conn.send(("err", FitWorkerError(f"bad job: {type(exc).__name__}: {exc}")))
+            continue
         if msg is None:
             return
         fn, args = msg
@@ -206,7 +209,9 @@ class FitWorker:
     def call(self, fn, *args: Any, timeout_s: float | None = None) -> Any:
         """Run ``fn(*args)`` in the worker; return its result or re-raise its exception.
 
-        ``fn`` must be a module-level function (it is pickled by name). Raises
+        ``fn`` must be a module-level function of an importable module (it is pickled by
+        name; like any ``spawn`` child, the worker also re-imports the parent's ``__main__``
+        script, which must guard its entry point with ``if __name__ == "__main__"``). Raises
         :class:`FitBusy` if a job runs and ``max_queued`` wait, :class:`FitTimeout` after
         ``timeout_s`` (default ``self.timeout_s``; the worker is killed)."""
         timeout = self.timeout_s if timeout_s is None else float(timeout_s)

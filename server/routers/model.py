@@ -9,8 +9,8 @@
 
 Parsing, estimation and fitting run in the app's fit worker (:mod:`server.fit_worker`, a
 separate process), so a heavy upload or a high-order fit cannot take the live scanner's
-CPU time. One fit runs at a time and one may wait; beyond that the answer is 503 (busy,
-``Retry-After``). A fit over the time bound (30 s) is cancelled: 504. The measurement of
+CPU time. One fit runs at a time and two may wait; beyond that the answer is 503 (busy,
+``Retry-After``). A fit over the time bound (60 s) is cancelled: 504. The measurement of
 ``/identify`` runs in the server (it needs the scanner).
 
 A model only becomes active through the safety gate: if the active controller would be
@@ -49,7 +49,7 @@ router = APIRouter(
 _409 = {409: {"model": RefusalOut, "description": "The active controller would be unsafe"}}
 _FIT = {
     **_409,
-    503: {"description": "The fit worker is busy (one fit runs, one waits); retry later"},
+    503: {"description": "The fit worker is busy (one fit runs, two wait); retry later"},
     504: {"description": "The fit exceeded its time bound and was cancelled"},
 }
 
