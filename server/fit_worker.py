@@ -136,10 +136,9 @@ class FitWorker:
         self._ctx = mp.get_context("spawn")
         self._slots = threading.BoundedSemaphore(1 + max_queued)  # running + waiting
         self._run = threading.Lock()  # held by the job that runs
-        self._state = threading.Lock()  # guards _proc/_conn/_closed
+        self._state = threading.Lock()  # guards _proc/_conn
         self._proc = None
         self._conn = None
-        self._closed = False
         self.jobs_done = 0
         self.timeouts = 0
         self.busy_refusals = 0
@@ -153,8 +152,6 @@ class FitWorker:
 
     def _ensure(self):
         with self._state:
-            if self._closed:
-                raise FitWorkerError("the server is shutting down")
             if self._proc is not None and self._proc.is_alive():
                 return self._conn
             self._discard_locked()
@@ -193,9 +190,9 @@ class FitWorker:
             self._discard_locked()
 
     def close(self) -> None:
-        """Stop the worker (it is asked to exit, then killed if it does not)."""
+        """Stop the worker (asked to exit, killed if it does not). A later job starts a new
+        one (an app's lifespan may run more than once, e.g. under test clients)."""
         with self._state:
-            self._closed = True
             proc, conn = self._proc, self._conn
             if proc is not None and proc.is_alive() and conn is not None:
                 try:
