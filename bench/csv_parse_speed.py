@@ -4,7 +4,9 @@ Default: parse a CSV whose header has 1k, 10k and 40k columns (``freq_hz,re,im``
 extra columns, two data rows), ``--repeat`` times each, with a duplicate column at the end
 and without. Prints the median time per size, the ratio to the previous size (linear
 growth: time ratio ≈ size ratio; quadratic: ≈ its square) and the outcome (a cap refusal
-names line and column). Also reports the parser's caps.
+names line and column). Also: 16/64/256 columns (under the column cap, parsed) and
+1k/10k/100k data rows, and the parser's caps. Before the caps (quadratic duplicate check)
+40k columns took ~9 s.
 
 ``--live``: starts ``afmtune serve --no-ui`` (the digital twin at real-time pace), runs a
 continuous scan, then posts two 40k-column uploads and one heavy fit (1000 points,
@@ -102,6 +104,22 @@ def parse_scaling(repeat: int, max_cols: int | None) -> dict:
             )
             prev = med
         out["sizes"]["below_cap"] = rows
+    prev = None
+    rows = []
+    for n in (1000, 10000, 100000):  # rows: the dimension that may legitimately be large
+        text = "freq_hz,re,im\n" + "".join(f"{i + 1},1.0,-0.5\n" for i in range(n))
+        med, outcome = _time_parse(text, repeat)
+        rows.append(
+            {
+                "rows": n,
+                "bytes": len(text),
+                "median_s": med,
+                "ratio_to_previous": None if prev is None else med / prev,
+                "outcome": outcome[:80],
+            }
+        )
+        prev = med
+    out["sizes"]["rows"] = rows
     return out
 
 
@@ -230,7 +248,8 @@ def main() -> None:
         print(f"{kind}:")
         for r in rows:
             ratio = "" if r["ratio_to_previous"] is None else f" x{r['ratio_to_previous']:.1f}"
-            print(f"  {r['columns']:>6} cols  {1e3 * r['median_s']:9.2f} ms{ratio}  {r['outcome']}")
+            size = f"{r['columns']:>6} cols" if "columns" in r else f"{r['rows']:>6} rows"
+            print(f"  {size}  {1e3 * r['median_s']:9.3f} ms{ratio}  {r['outcome']}")
     if args.live:
         print(json.dumps(report["live"], indent=2))
 
