@@ -28,6 +28,7 @@ __all__ = [
     "InversionWeights",
     "InverseResult",
     "optimal_inverse",
+    "tracking_fraction",
     "dc_gain_input",
     "mode_feedforward",
 ]
@@ -67,18 +68,37 @@ class InversionWeights:
         """R = 0, Q = 1 everywhere: u_opt = G⁻¹ x_d (Eq. 7, Remark 2)."""
         return cls(cutoff_hz=float("inf"))
 
-    def evaluate(self, freq_hz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """R(f) and Q(f) on the grid ``freq_hz`` (Hz, ≥ 0)."""
+    def _blend(self, freq_hz) -> tuple[np.ndarray, np.ndarray]:
+        """(w_low, w_high) = (1 − b, b), the weights of the low and high band at ``freq_hz``,
+        each computed directly (no 1 − b cancellation), exactly 1/0 outside the transition."""
         f = np.abs(np.asarray(freq_hz, dtype=float))
         if self.transition_hz > 0 and np.isfinite(self.cutoff_hz):
             lo = self.cutoff_hz - self.transition_hz / 2
-            x = np.clip((f - lo) / self.transition_hz, 0.0, 1.0)
-            blend = 0.5 - 0.5 * np.cos(np.pi * x)  # 0 below, 1 above
-        else:
-            blend = (f > self.cutoff_hz).astype(float)
-        r = self.r_low + (self.r_high - self.r_low) * blend
-        q = self.q_low + (self.q_high - self.q_low) * blend
+            c = np.cos(np.pi * np.clip((f - lo) / self.transition_hz, 0.0, 1.0))
+            return 0.5 + 0.5 * c, 0.5 - 0.5 * c
+        high = (f > self.cutoff_hz).astype(float)
+        return 1.0 - high, high
+
+    def evaluate(self, freq_hz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """R(f) and Q(f) on the grid ``freq_hz`` (Hz, ≥ 0): (1 − b)·low + b·high, so each
+        band's values are reproduced exactly. Eq. 9 depends only on R/Q: for extreme
+        magnitudes use :meth:`log_ratio`, which neither underflows nor overflows."""
+        w_lo, w_hi = self._blend(freq_hz)
+        r = w_lo * self.r_low + w_hi * self.r_high
+        q = w_lo * self.q_low + w_hi * self.q_high
         return r, q
+
+    def log_ratio(self, freq_hz: np.ndarray) -> np.ndarray:
+        """ln(R(f)/Q(f)) on ``freq_hz``, computed in log space: −inf where R = 0 (exact
+        inversion), +inf where Q = 0 (no tracking). Subnormal or huge weights keep their
+        ratio (R, Q = 5e-324, 1e-323 gives ln 0.5), because Eq. 9 is invariant under a
+        common scaling of R and Q."""
+        w_lo, w_hi = self._blend(freq_hz)
+        with np.errstate(divide="ignore"):
+            l_lo, l_hi = np.log(w_lo), np.log(w_hi)
+            log_r = np.logaddexp(l_lo + np.log(self.r_low), l_hi + np.log(self.r_high))
+            log_q = np.logaddexp(l_lo + np.log(self.q_low), l_hi + np.log(self.q_high))
+        return log_r - log_q  # R = Q = 0 cannot occur: each band has R + Q > 0
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -105,6 +125,25 @@ class InverseResult:
         return np.arange(len(self.x_d_um)) / self.sample_rate_hz
 
 
+# |G| below this gets G_opt = 0 (1/G would exceed ~1e149)
+_MIN_GAIN = float(np.sqrt(np.finfo(float).tiny * 1e10))
+
+
+def tracking_fraction(g: np.ndarray, log_ratio: np.ndarray) -> np.ndarray:
+    """h = G·G_opt = |G|²Q/(R + |G|²Q) = 1/(1 + (R/Q)/|G|²) (Eqs. 9–10), the fraction of
+    x_d that x_opt keeps in each bin, from ``log_ratio`` = ln(R/Q).
+
+    Computed as the logistic function of z = ln|G|² − ln(R/Q), accurate for every z
+    (h = e^z for z ≪ 0, no cancellation) and exact at z = ±inf (R = 0 → 1, Q = 0 → 0).
+    Bins with G = 0 and R = 0 give 0.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = 2.0 * np.log(np.abs(g)) - np.asarray(log_ratio, dtype=float)
+        e = np.exp(-np.abs(z))
+        h = np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+    return np.where(np.isnan(z), 0.0, h)
+
+
 def optimal_inverse(
     x_d_um,
     sample_rate_hz: float,
@@ -117,6 +156,10 @@ def optimal_inverse(
     ``x_d_um`` is one period of the desired position, uniformly sampled at
     ``sample_rate_hz``; ``g_position`` is G_x (drive V → µm, Eq. 4). Returns u_opt
     (Eq. 9), x_opt (Eq. 10) and x̂_ref = ``reference_scale``·x_opt (Fig. 3).
+
+    Eq. 9 is evaluated as G_opt = h/G with h = |G|²/(R/Q + |G|²) from
+    :func:`tracking_fraction` (R/Q in log space), so any weights the validation accepts,
+    subnormal or huge, give a finite result; bins where |G| ≤ 1e-149 get G_opt = 0.
     """
     x_d = check_finite_array(x_d_um, "x_d_um", ndim=1, min_len=4).astype(float)
     fs = check_positive(sample_rate_hz, "sample_rate_hz")
@@ -127,16 +170,16 @@ def optimal_inverse(
     n = len(x_d)
     f = np.fft.rfftfreq(n, 1.0 / fs)
     g = g_position.freqresp(f)
-    r, q = weights.evaluate(f)
-    den = r + q * np.abs(g) ** 2
-    tiny = np.finfo(float).tiny * 1e10
-    with np.errstate(divide="ignore", invalid="ignore"):
-        g_opt = np.where(den > tiny, np.conj(g) * q / den, 0.0)
-    if not np.all(np.isfinite(g_opt)):
+    if not np.all(np.isfinite(g)):
         raise ValueError("g_position: model response is not finite on the FFT grid")
+    h = tracking_fraction(g, weights.log_ratio(f))
+    ok = np.abs(g) > _MIN_GAIN
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g_opt = np.where(ok, h / np.where(ok, g, 1.0), 0.0)
+    h = np.where(ok, h, 0.0)
     xd_f = np.fft.rfft(x_d)
     u_opt = np.fft.irfft(g_opt * xd_f, n=n)
-    x_opt = np.fft.irfft(g * g_opt * xd_f, n=n)
+    x_opt = np.fft.irfft(h * xd_f, n=n)  # G·G_opt = h, real (Eq. 10)
     return InverseResult(
         sample_rate_hz=fs,
         x_d_um=x_d,
