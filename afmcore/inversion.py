@@ -68,13 +68,15 @@ class InversionWeights:
         """R = 0, Q = 1 everywhere: u_opt = G⁻¹ x_d (Eq. 7, Remark 2)."""
         return cls(cutoff_hz=float("inf"))
 
-    def _blend(self, freq_hz) -> tuple[np.ndarray, np.ndarray]:
+    def band_weights(self, freq_hz) -> tuple[np.ndarray, np.ndarray]:
         """(w_low, w_high) = (1 − b, b), the weights of the low and high band at ``freq_hz``,
         each computed directly (no 1 − b cancellation), exactly 1/0 outside the transition."""
         f = np.abs(np.asarray(freq_hz, dtype=float))
         if self.transition_hz > 0 and np.isfinite(self.cutoff_hz):
             lo = self.cutoff_hz - self.transition_hz / 2
-            c = np.cos(np.pi * np.clip((f - lo) / self.transition_hz, 0.0, 1.0))
+            with np.errstate(over="ignore"):  # a subnormal width: x = ±inf, clipped
+                x = np.clip((f - lo) / self.transition_hz, 0.0, 1.0)
+            c = np.cos(np.pi * x)
             return 0.5 + 0.5 * c, 0.5 - 0.5 * c
         high = (f > self.cutoff_hz).astype(float)
         return 1.0 - high, high
@@ -83,7 +85,7 @@ class InversionWeights:
         """R(f) and Q(f) on the grid ``freq_hz`` (Hz, ≥ 0): (1 − b)·low + b·high, so each
         band's values are reproduced exactly. Eq. 9 depends only on R/Q: for extreme
         magnitudes use :meth:`log_ratio`, which neither underflows nor overflows."""
-        w_lo, w_hi = self._blend(freq_hz)
+        w_lo, w_hi = self.band_weights(freq_hz)
         r = w_lo * self.r_low + w_hi * self.r_high
         q = w_lo * self.q_low + w_hi * self.q_high
         return r, q
@@ -93,7 +95,7 @@ class InversionWeights:
         inversion), +inf where Q = 0 (no tracking). Subnormal or huge weights keep their
         ratio (R, Q = 5e-324, 1e-323 gives ln 0.5), because Eq. 9 is invariant under a
         common scaling of R and Q."""
-        w_lo, w_hi = self._blend(freq_hz)
+        w_lo, w_hi = self.band_weights(freq_hz)
         with np.errstate(divide="ignore"):
             l_lo, l_hi = np.log(w_lo), np.log(w_hi)
             log_r = np.logaddexp(l_lo + np.log(self.r_low), l_hi + np.log(self.r_high))

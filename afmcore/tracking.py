@@ -70,13 +70,22 @@ def predict_tracking(
         x = np.fft.irfft(gx.freqresp(f) * np.fft.rfft(u), n=n)
     else:
         g = gs.freqresp(f)
-        k = design.model().freqresp(f) if design.kc > 0 else np.zeros_like(g)
+        with np.errstate(all="ignore"):
+            k = design.model().freqresp(f) if design.kc > 0 else np.zeros_like(g)
+        # a pole of K on the grid (an integrator, p_i = 0, at DC): the limit |K| → ∞ of
+        # the loop is x̂ = x̂_ref, u = x̂_ref/G there
+        pole = ~np.isfinite(k)
+        k = np.where(pole, 0.0, k)
         u_ff = mode_feedforward(mode, inv, gx.dc_gain())
         r = np.fft.rfft(inv.x_ref_v)
         uf = np.fft.rfft(u_ff)
         xh = g * (uf + k * r) / (1 + g * k)
+        uk = uf + k * (r - xh)
+        if np.any(pole):
+            xh = np.where(pole, r, xh)
+            uk = np.where(pole, r / np.where(pole, g, 1.0), uk)
         x = profile.sensor_um_per_v * np.fft.irfft(xh, n=n)
-        u = np.fft.irfft(uf + k * (r - xh), n=n)
+        u = np.fft.irfft(uk, n=n)
     err = inv.x_opt_um - x
     fr = resonance_hz if resonance_hz is not None else gs.resonance_hz()
     m = tracking_metrics(err, inv.x_opt_um, rate, fs, fr)

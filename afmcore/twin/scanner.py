@@ -28,9 +28,13 @@ from afmcore.twin.profile import TwinProfile, default_twin_profile
 from afmcore.twin.sample import CollagenSample, generate_collagen
 from afmcore.validation import check_int, check_positive
 
-__all__ = ["MODES", "LineResult", "FrameResult", "TwinScanner"]
+__all__ = ["MODES", "MIN_REFERENCE_FRACTION", "LineResult", "FrameResult", "TwinScanner"]
 
 MODES = ("dc", "fb", "inv")
+# A line whose reference x_opt spans less than this fraction of the scan size is refused:
+# the weights suppress the trajectory (the error metrics, relative to its span, would
+# be meaningless). The server's safety gate refuses far earlier (1 %).
+MIN_REFERENCE_FRACTION = 1e-6
 _LINE_KEYS = ("mode", "design", "cutoff_hz", "weights", "inverse_model", "scan_rate_hz")
 _FRAME_KEYS = ("scan_size_um", "pixels")
 
@@ -448,13 +452,22 @@ class TwinScanner:
                 reference_scale=self.profile.scanner.reference_scale,
             )
             x_opt = np.ascontiguousarray(inv.x_opt_um)
+            a_pp = float(np.ptp(x_opt))
+            if not (a_pp >= MIN_REFERENCE_FRACTION * self._size):
+                raise ValueError(
+                    f"weights: the reference x_opt (Eq. 10) spans {a_pp:.3g} µm, less than "
+                    f"{MIN_REFERENCE_FRACTION:g} of the {self._size:g} µm scan: R/Q "
+                    "suppresses every harmonic of the line (Eq. 9), there is nothing to track"
+                )
             u_ff = mode_feedforward(self._mode, inv, k_dc)
+            if not np.all(np.isfinite(u_ff)):
+                raise ValueError("weights: the feedforward is not finite")
             cfg = _LineConfig(
                 x_opt,
                 u_ff,
                 self._mode != "dc",
                 scan.forward_slice.stop,
-                float(np.ptp(x_opt)),
+                a_pp,
                 scan.line_rate_hz,
                 k_dc,
             )
@@ -571,7 +584,7 @@ class TwinScanner:
                 e_max = 100 * seg.e_max_um / cfg.a_pp
                 e_rms = 100 * math.sqrt(seg.e_sumsq_um2 / n) / cfg.a_pp
                 e_max_all = max(e_max_all, e_max)
-                ss_all += seg.e_sumsq_um2 / (cfg.a_pp * cfg.a_pp)
+                ss_all += seg.e_sumsq_um2 / cfg.a_pp / cfg.a_pp  # a_pp² alone may underflow
                 n_all += n
                 done = i + 1
                 if not modes or modes[-1] != self._mode:
