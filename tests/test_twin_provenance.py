@@ -55,6 +55,7 @@ def test_report_sentence_and_table_say_which_parameters_came_from_tables():
         "model_resonance_hz": 486.0,
         "metrics_on": "true",
         "kc_max_true": 1.8,
+        "kc_limit_twin": 1.70,
         "kc_max_model": 3.0,
         "gain_margin_true_db": 5.0,
     }

@@ -417,7 +417,7 @@ def compare_twin_with_paper(r: dict) -> list[str]:
     )
     out.append(
         "The twin's loop with the paper's controller holds up to "
-        f"K_C ≈ {_f(sc['kc_limit_twin'])} "
+        f"K_C ≈ {_f(sc.get('kc_limit_twin'))} "
         f"(bisected by running it; the continuous true model with a Padé delay says "
         f"{sc['kc_max_true']:.2f}), below the model's {sc['kc_max_model']:.2f}: the unmodelled "
         f"amplifier roll-off, delay and extra mode cost gain margin (at K_C = 1: "
@@ -451,7 +451,7 @@ def format_twin_report(d: dict) -> str:
         "",
         f"true resonance {sc['true_resonance_hz']:.1f} Hz (model {sc['model_resonance_hz']:.1f}); "
         f"model error ≤ {sc['model_error_max_pct_below_1khz']:.0f} % below 1 kHz; K_C limit "
-        f"{_f(sc['kc_limit_twin'])} (bisected on the twin; model {sc['kc_max_model']:.2f}); "
+        f"{_f(sc.get('kc_limit_twin'))} (bisected on the twin; model {sc['kc_max_model']:.2f}); "
         "calibrated DC gain "
         + ", ".join(f"{v:.3f} µm/V at {k} µm" for k, v in sc["dc_gain_calibrated_um_per_v"].items())
         + f" (model {sc['dc_gain_nominal_um_per_v']:.3f})",
