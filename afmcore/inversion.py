@@ -73,9 +73,8 @@ class InversionWeights:
         each computed directly (no 1 − b cancellation), exactly 1/0 outside the transition."""
         f = np.abs(np.asarray(freq_hz, dtype=float))
         if self.transition_hz > 0 and np.isfinite(self.cutoff_hz):
-            lo = self.cutoff_hz - self.transition_hz / 2
             with np.errstate(over="ignore"):  # a subnormal width: x = ±inf, clipped
-                x = np.clip((f - lo) / self.transition_hz, 0.0, 1.0)
+                x = np.clip(0.5 + (f - self.cutoff_hz) / self.transition_hz, 0.0, 1.0)
             c = np.cos(np.pi * x)
             return 0.5 + 0.5 * c, 0.5 - 0.5 * c
         high = (f > self.cutoff_hz).astype(float)

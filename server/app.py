@@ -83,6 +83,7 @@ def create_app(
         amp_limit_v=settings.amp_limit_v,
         min_gain_margin_db=settings.min_gain_margin_db,
         min_phase_margin_deg=settings.min_phase_margin_deg,
+        sample_rate_hz=settings.sample_rate_hz,
     )
     live = Live(limits, store=store, publish=hub.publish, sample_rate_hz=settings.sample_rate_hz)
     scanner = ScannerService(

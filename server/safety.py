@@ -8,11 +8,16 @@ A configuration is refused when
 * ``feedforward_range`` — the feedforward u_ff (u_opt of Eq. 9 in "inv", u_DC of Eq. 11 in
   "dc") would exceed the amplifier range ±``amp_limit_v``;
 * ``drive_range`` — the total steady-state drive u = u_ff + u_fb would exceed that range;
-* ``reference_zero`` — the reference x_opt (Eq. 10) vanishes, e.g. the inversion cutoff is
-  below the scan rate, so there is nothing to track.
+* ``reference_zero`` — the reference x_opt (Eq. 10) spans less than 1 % of the scan size
+  (:data:`MIN_REFERENCE_FRACTION`): the weights suppress the trajectory, e.g. the inversion
+  cutoff is below the line rate with Q = 0 above it, or R/Q ≫ |G_x|² below it; the
+  message gives the span and the weights at the line's fundamental.
 
-Drives are predicted with the linear model over one scan period
-(:func:`afmcore.tracking.predict_tracking`).
+Drives and the reference are predicted with the linear model over one scan period
+(:func:`afmcore.tracking.predict_tracking`), on the grid the scanner runs: round(f_s/rate)
+samples at the loop rate f_s (``SafetyLimits.sample_rate_hz``). A coarser grid would miss
+the harmonics a slow line carries up to f_s/2 (at 1 Hz with the cutoff at 100 kHz, a
+4096-sample grid predicts 0.23 V where the 100 kHz loop drives 46 V).
 """
 
 from __future__ import annotations
@@ -22,13 +27,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from afmcore.inversion import optimal_inverse, tracking_fraction
 from afmcore.loop_analysis import LoopAnalysis, analyze_loop
 from afmcore.models import ScannerProfile
 from afmcore.tracking import predict_tracking
+from afmcore.trajectory import triangle_wave
 from server.schemas.controller import ControllerConfig
 from server.schemas.scan import ScanSettings
 
-__all__ = ["SafetyLimits", "Verdict", "evaluate", "clean_json", "Unanalysable"]
+__all__ = [
+    "SafetyLimits",
+    "Verdict",
+    "evaluate",
+    "reference_reason",
+    "clean_json",
+    "Unanalysable",
+    "MIN_REFERENCE_FRACTION",
+    "MIN_SAMPLES_PER_PERIOD",
+]
 
 
 class Unanalysable(ValueError):
@@ -36,7 +52,10 @@ class Unanalysable(ValueError):
     (e.g. gains so small that the polynomials underflow): reported as 422."""
 
 
-SAMPLES_PER_PERIOD = 4096
+MIN_SAMPLES_PER_PERIOD = 16
+# x_opt must span at least this fraction of the scan size (x_d's peak-to-peak); below it
+# the scan is not the one asked for, and metrics relative to its span are meaningless.
+MIN_REFERENCE_FRACTION = 0.01
 
 
 @dataclass(frozen=True)
@@ -44,6 +63,11 @@ class SafetyLimits:
     amp_limit_v: float = 10.0
     min_gain_margin_db: float = 0.0
     min_phase_margin_deg: float = 0.0
+    sample_rate_hz: float = 100_000.0  # the loop rate: predictions use its sample grid
+
+    def samples_per_period(self, scan_rate_hz: float) -> int:
+        """Samples in one line at the loop rate, as the scanner runs it (RasterScan)."""
+        return max(MIN_SAMPLES_PER_PERIOD, round(self.sample_rate_hz / scan_rate_hz))
 
 
 @dataclass
@@ -99,6 +123,65 @@ def analyze(profile: ScannerProfile, controller: ControllerConfig, n_points: int
         ) from exc
 
 
+def _fmt_log(log_x: float) -> str:
+    """exp(log_x) as text, also beyond the float range (e.g. "3.2e+400")."""
+    if not math.isfinite(log_x):
+        return "inf" if log_x > 0 else "0"
+    m = log_x / math.log(10)
+    e = math.floor(m)
+    return f"{10 ** (m - e):.3g}e{e:+d}"
+
+
+def reference_reason(
+    profile: ScannerProfile, controller: ControllerConfig, scan: ScanSettings, n: int
+) -> dict | None:
+    """The ``reference_zero`` reason when x_opt (Eq. 10) of this scan spans less than
+    :data:`MIN_REFERENCE_FRACTION` of the scan size, else None.
+
+    The message states the span and why: the weights R/Q at the line's fundamental (the
+    harmonic that carries 81 % of a triangle) and the fraction h = |G|²/(R/Q + |G|²) of it
+    that Eq. 9 keeps; ``field`` is ``inversion.cutoff_hz`` when the fundamental lies above
+    the cutoff (no harmonic of the line is in the low band), else ``inversion.q_low``.
+    ``n`` is the number of samples per line.
+    """
+    w = controller.weights()
+    size, rate = scan.scan_size_um, scan.scan_rate_hz
+    g = profile.g_position
+    inv = optimal_inverse(triangle_wave(n, size), n * rate, g, w, profile.reference_scale)
+    span = float(np.ptp(inv.x_opt_um))
+    if span >= MIN_REFERENCE_FRACTION * size:
+        return None
+    g1 = g.freqresp(np.array([rate]))
+    h1 = float(tracking_fraction(g1, w.log_ratio(np.array([rate])))[0])
+    g2 = float(abs(g1[0]) ** 2)
+    c, tr = w.cutoff_hz, w.transition_hz
+    w_lo, w_hi = (float(v[0]) for v in w.band_weights(np.array([rate])))
+    if w_hi == 0:
+        band = f"below the {c:g} Hz cutoff R/Q = r_low/q_low = {w.r_low:.3g}/{w.q_low:.3g}"
+        fld = "inversion.q_low"
+    elif w_lo == 0:
+        band = (
+            f"the {c:g} Hz inversion cutoff is below the {rate:g} Hz line rate, and above it "
+            f"R/Q = r_high/q_high = {w.r_high:.3g}/{w.q_high:.3g}"
+        )
+        fld = "inversion.cutoff_hz"
+    else:
+        rho = _fmt_log(float(w.log_ratio(np.array([rate]))[0]))
+        band = (
+            f"the {rate:g} Hz line rate lies in the {tr:g} Hz transition around the {c:g} Hz "
+            f"cutoff, where R/Q = {rho}"
+        )
+        fld = "inversion.cutoff_hz"
+    return {
+        "code": "reference_zero",
+        "field": fld,
+        "message": f"the reference x_opt (Eq. 10) spans {span:.3g} µm, {100 * span / size:.3g} % "
+        f"of the {size:g} µm scan (at least {100 * MIN_REFERENCE_FRACTION:g} % is needed): "
+        f"{band}, so Eq. 9 keeps {100 * h1:.3g} % of the {rate:g} Hz fundamental "
+        f"(|G_x|² = {g2:.3g} (µm/V)² there)",
+    }
+
+
 def evaluate(
     profile: ScannerProfile,
     controller: ControllerConfig,
@@ -147,10 +230,16 @@ def evaluate(
         "mode": controller.mode,
         "scan_rate_hz": scan.scan_rate_hz,
         "scan_size_um": scan.scan_size_um,
+        "samples_per_period": limits.samples_per_period(scan.scan_rate_hz),
         "peak_u_ff_v": None,
         "peak_u_v": None,
         "predicted_metrics": None,
     }
+    n = limits.samples_per_period(scan.scan_rate_hz)
+    if not reasons:
+        ref = reference_reason(profile, controller, scan, n)
+        if ref is not None:
+            reasons.append(ref)
     if not reasons:  # a steady state exists only for a stable loop (or open loop)
         try:
             with np.errstate(all="ignore"):
@@ -161,24 +250,18 @@ def evaluate(
                     scan.scan_size_um,
                     scan.scan_rate_hz,
                     controller.weights(),
-                    samples_per_period=SAMPLES_PER_PERIOD,
+                    samples_per_period=n,
                 )
             if not (np.all(np.isfinite(pt.u_v)) and np.all(np.isfinite(pt.error_um))):
                 raise ValueError("predicted drive is not finite")
         except (ValueError, ArithmeticError) as exc:
-            msg = str(exc)
-            if "x_opt" in msg:
-                reasons.append(
-                    {
-                        "code": "reference_zero",
-                        "field": "inversion.cutoff_hz",
-                        "message": "the reference x_opt is zero: the inversion cutoff "
-                        f"({controller.inversion.cutoff_hz:g} Hz) is below the scan rate "
-                        f"({scan.scan_rate_hz:g} Hz)",
-                    }
-                )
-            else:
-                reasons.append({"code": "prediction_failed", "field": None, "message": msg})
+            reasons.append(
+                {
+                    "code": "prediction_failed",
+                    "field": None,
+                    "message": f"the linear-model drive prediction failed: {exc}",
+                }
+            )
         else:
             peak_ff = float(np.max(np.abs(pt.u_ff_v)))
             peak_u = float(np.max(np.abs(pt.u_v)))
@@ -188,13 +271,19 @@ def evaluate(
                 predicted_metrics=clean_json(pt.metrics.to_dict()),
             )
             lim = limits.amp_limit_v
+            ff_name = (
+                f"u_opt of Eq. 9, inversion cutoff {controller.inversion.cutoff_hz:g} Hz"
+                if controller.mode == "inv"
+                else "u_DC = x_opt/k of Eq. 11"
+            )
             if not (peak_ff <= lim):
                 reasons.append(
                     {
                         "code": "feedforward_range",
                         "field": "inversion" if controller.mode == "inv" else "mode",
-                        "message": f"feedforward peak {peak_ff:.3g} V exceeds the amplifier "
-                        f"range ±{lim:g} V",
+                        "message": f"feedforward peak {peak_ff:.3g} V ({ff_name}) exceeds "
+                        f"the amplifier range ±{lim:g} V for a {scan.scan_size_um:g} µm scan "
+                        f"at {scan.scan_rate_hz:g} Hz",
                     }
                 )
             elif not (peak_u <= lim):

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from afmcore.feedback import ControllerDesign, NotchParams, PidParams
 from afmcore.inversion import InversionWeights
@@ -37,11 +37,18 @@ _NOTCH = {
     "pole1_hz": (1.0, 1e5, "−p₁: first notch pole (Hz)"),
     "pole2_hz": (1.0, 1e5, "−p₂: second notch pole (Hz)"),
 }
+# a non-zero PID gain must be at least this: smaller ones are numerically zero next to
+# the other terms, and put a zero of C₀ so far out (|z| ≳ 1e150 rad/s at 1e-300) that the
+# loop polynomials overflow; 0 switches the term off
+MIN_NONZERO_GAIN = 1e-12
+# likewise a non-zero integral pole p_i: below 1e-6 Hz (a leak time constant of ~2 days)
+# it is an integrator over any scan, and a subnormal one overflows the twin's realization
+MIN_NONZERO_PI_HZ = 1e-6
 _PID = {
-    "kp": (0.0, 1e4, "K_P, proportional gain"),
-    "ki": (0.0, 1e7, "K_I, integral gain (1/s)"),
-    "kd": (0.0, 10.0, "K_D, derivative gain (s)"),
-    "pi_hz": (0.0, 1e4, "p_i, integral filter pole (Hz)"),
+    "kp": (0.0, 1e4, "K_P, proportional gain: 0 or ≥ 1e-12"),
+    "ki": (0.0, 1e7, "K_I, integral gain (1/s): 0 or ≥ 1e-12"),
+    "kd": (0.0, 10.0, "K_D, derivative gain (s): 0 or ≥ 1e-12"),
+    "pi_hz": (0.0, 1e4, "p_i, integral filter pole (Hz): 0 (integrator) or ≥ 1e-6"),
     "sigma_hz": (1.0, 1e5, "σ, derivative filter pole (Hz)"),
 }
 _INV = {
@@ -58,6 +65,25 @@ KC_BOUNDS = (1e-6, 1e3)
 def _f(spec, required: bool = True):
     lo, hi, desc = spec
     return Field(... if required else None, ge=lo, le=hi, description=desc)
+
+
+def _gain_floor(v, info):
+    if v is not None and 0 < v < MIN_NONZERO_GAIN:
+        raise ValueError(
+            f"pid.{info.field_name}: {v:.3g} is below the smallest non-zero gain "
+            f"{MIN_NONZERO_GAIN:g} (0 switches the term off)"
+        )
+    return v
+
+
+def _pole_floor(v, info):
+    if v is not None and 0 < v < MIN_NONZERO_PI_HZ:
+        raise ValueError(
+            f"pid.{info.field_name}: {v:.3g} Hz is below the smallest non-zero integral pole "
+            f"{MIN_NONZERO_PI_HZ:g} Hz (0 makes a pure integrator, which a smaller leak "
+            "cannot be told from over any scan)"
+        )
+    return v
 
 
 class NotchIn(StrictModel):
@@ -81,6 +107,9 @@ class PidIn(StrictModel):
     kd: float = _f(_PID["kd"])
     pi_hz: float = _f(_PID["pi_hz"])
     sigma_hz: float = _f(_PID["sigma_hz"])
+
+    _floor = field_validator("kp", "ki", "kd")(_gain_floor)
+    _pi_floor = field_validator("pi_hz")(_pole_floor)
 
     @model_validator(mode="after")
     def _check(self) -> PidIn:
@@ -148,6 +177,9 @@ class PidPatch(StrictModel):
     kd: float | None = _f(_PID["kd"], False)
     pi_hz: float | None = _f(_PID["pi_hz"], False)
     sigma_hz: float | None = _f(_PID["sigma_hz"], False)
+
+    _floor = field_validator("kp", "ki", "kd")(_gain_floor)
+    _pi_floor = field_validator("pi_hz")(_pole_floor)
 
 
 class InversionPatch(StrictModel):
