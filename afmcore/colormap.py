@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from afmcore.errors import ParameterError
+
 __all__ = ["COLORMAPS", "NAN_RGB", "lut", "to_rgb", "colorbar", "value_range"]
 
 COLORMAPS = ("afmhot", "viridis", "gray", "coolwarm")
@@ -22,7 +24,7 @@ _LUTS: dict[str, np.ndarray] = {}
 def lut(name: str = "afmhot") -> np.ndarray:
     """(256, 3) uint8 lookup table of the colour map ``name``."""
     if name not in COLORMAPS:
-        raise ValueError(f"colormap: expected one of {COLORMAPS}, got {name!r}")
+        raise ParameterError("colormap", f"expected one of {COLORMAPS}, got {name!r}")
     if name not in _LUTS:
         from matplotlib import colormaps
 

@@ -17,8 +17,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from afmcore.errors import ParameterError
 from afmcore.feedback import ControllerDesign
-from afmcore.units import TWO_PI
+from afmcore.units import TWO_PI, db
 from afmcore.validation import check_finite_scalar
 
 __all__ = ["DiscreteController", "discretize_controller", "tustin_fs"]
@@ -80,18 +81,19 @@ def discretize_controller(
 
     fs = check_finite_scalar(sample_rate_hz, "sample_rate_hz")
     if not fs > 0:
-        raise ValueError(f"sample_rate_hz: must be > 0, got {fs:g}")
+        raise ParameterError("sample_rate_hz", f"must be > 0, got {fs:g}")
     if prewarp_hz is not None:
         pw = check_finite_scalar(prewarp_hz, "prewarp_hz")
         if pw < 0:
-            raise ValueError(f"prewarp_hz: must be ≥ 0, got {pw:g}")
+            raise ParameterError("prewarp_hz", f"must be ≥ 0, got {pw:g}")
         prewarp_hz = pw or None
     elif prewarp_at_notch and design.notch_enabled:
         prewarp_hz = float(design.notch.zero_freq_hz)
     if prewarp_hz is not None and prewarp_hz >= fs / 2:
-        raise ValueError(
-            f"prewarp_hz: {prewarp_hz:g} Hz is not below the Nyquist frequency {fs / 2:g} Hz "
-            "(raise sample_rate_hz)"
+        raise ParameterError(
+            "prewarp_hz",
+            f"{prewarp_hz:g} Hz is not below the Nyquist frequency {fs / 2:g} Hz "
+            "(raise sample_rate_hz)",
         )
     m = design.model()  # K_C·C₀·D, zeros/poles in Hz (afmcore.feedback, Eqs. 5–6)
     z, p, k = m.zeros_rad, m.poles_rad, float(m.gain)
@@ -110,7 +112,7 @@ def discretize_controller(
     _, hd = signal.sosfreqz(sos, worN=f_chk, fs=fs)
     hc = m.freqresp(f_chk)
     with np.errstate(divide="ignore", invalid="ignore"):
-        c_db, d_db = 20 * np.log10(np.abs(hc)), 20 * np.log10(np.abs(hd))
+        c_db, d_db = db(hc), db(hd)
     check = [
         {"freq_hz": float(f), "continuous_db": float(c), "discrete_db": float(d)}
         for f, c, d in zip(f_chk, c_db, d_db, strict=True)

@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from afmcore.errors import ParameterError
 from afmcore.models import ZpkModel
 from afmcore.units import TWO_PI
 from afmcore.validation import check_finite_scalar, check_range
@@ -74,7 +75,7 @@ class PidParams:
         check_range(self.pi_hz, "pid.pi_hz", 0.0, MAX_FREQ_HZ)
         check_range(self.sigma_hz, "pid.sigma_hz", 1e-3, MAX_FREQ_HZ)
         if self.kp == 0 and self.ki == 0 and self.kd == 0:
-            raise ValueError("pid: kp, ki and kd are all zero")
+            raise ParameterError("pid", "kp, ki and kd are all zero")
 
     def tf_coefficients(self) -> tuple[np.ndarray, np.ndarray]:
         """Numerator and denominator of C₀(s) in rad/s (highest power first)."""
@@ -121,7 +122,7 @@ class ControllerDesign:
     def __post_init__(self) -> None:
         check_range(self.kc, "kc", 0.0, 1e6)
         if not isinstance(self.notch_enabled, bool):
-            raise ValueError("notch_enabled: expected true or false")
+            raise ParameterError("notch_enabled", "expected true or false")
 
     def shape_model(self) -> ZpkModel:
         """C₀(s)·D(s) (or C₀ alone without the notch): the loop shape with K_C = 1."""
@@ -132,7 +133,7 @@ class ControllerDesign:
         """K_C·C₀(s)·D(s) as a :class:`ZpkModel`; raises if K_C = 0."""
         check_finite_scalar(self.kc, "kc")
         if self.kc == 0:
-            raise ValueError("kc: zero gain has no zpk form")
+            raise ParameterError("kc", "zero gain has no zpk form")
         return self.shape_model().scaled(self.kc)
 
     def to_control(self):

@@ -44,6 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
+from afmcore.errors import ParameterError
+from afmcore.units import db
 from afmcore.validation import check_finite_array, check_int
 
 __all__ = [
@@ -108,25 +110,27 @@ class Frf:
         f = check_finite_array(self.freq_hz, "freq_hz", ndim=1, min_len=1).astype(float)
         r = check_finite_array(self.response, "response", ndim=1).astype(complex)
         if r.shape != f.shape:
-            raise ValueError(f"response: length {r.size} does not match freq_hz length {f.size}")
+            raise ParameterError(
+                "response", f"length {r.size} does not match freq_hz length {f.size}"
+            )
         if not (f[0] > 0):
-            raise ValueError(f"freq_hz: must be > 0, got {f[0]} at index 0")
+            raise ParameterError("freq_hz", f"must be > 0, got {f[0]} at index 0")
         steps = np.diff(f)
         if np.any(~(steps > 0)):
             i = int(np.flatnonzero(~(steps > 0))[0]) + 1
-            raise ValueError(
-                f"freq_hz: must be strictly increasing, got {f[i]} after {f[i - 1]} at index {i}"
+            raise ParameterError(
+                "freq_hz", f"must be strictly increasing, got {f[i]} after {f[i - 1]} at index {i}"
             )
         c = None
         if self.coherence is not None:
             c = check_finite_array(self.coherence, "coherence", ndim=1).astype(float)
             if c.shape != f.shape:
-                raise ValueError(
-                    f"coherence: length {c.size} does not match freq_hz length {f.size}"
+                raise ParameterError(
+                    "coherence", f"length {c.size} does not match freq_hz length {f.size}"
                 )
             if np.any(~((c >= -1e-12) & (c <= 1 + 1e-12))):
                 i = int(np.flatnonzero(~((c >= -1e-12) & (c <= 1 + 1e-12)))[0])
-                raise ValueError(f"coherence: must be in [0, 1], got {c[i]} at index {i}")
+                raise ParameterError("coherence", f"must be in [0, 1], got {c[i]} at index {i}")
             c = np.clip(c, 0.0, 1.0)
         object.__setattr__(self, "freq_hz", f)
         object.__setattr__(self, "response", r)
@@ -139,7 +143,7 @@ class Frf:
     def mag_db(self) -> np.ndarray:
         """20·log10|G| in dB (−inf where the response is exactly zero)."""
         with np.errstate(divide="ignore"):
-            return 20.0 * np.log10(np.abs(self.response))
+            return db(self.response)
 
     @property
     def phase_deg(self) -> np.ndarray:
@@ -157,7 +161,7 @@ class Frf:
         hi = np.inf if fmax_hz is None else float(fmax_hz)
         m = (self.freq_hz >= lo) & (self.freq_hz <= hi)
         if not np.any(m):
-            raise ValueError(f"fmin_hz/fmax_hz: no points in [{lo}, {hi}] Hz")
+            raise ParameterError("fmin_hz", f"no points in [{lo}, {hi}] Hz (fmin_hz … fmax_hz)")
         return Frf(
             self.freq_hz[m],
             self.response[m],
@@ -244,7 +248,7 @@ def parse_frf_csv(text: str, source: str = "<string>", *, min_points: int = 1) -
     accepted. Raises :class:`FrfFormatError` with the offending line and column.
     """
     if not isinstance(text, str):
-        raise ValueError(f"text: expected str, got {type(text).__name__}")
+        raise ParameterError("text", f"expected str, got {type(text).__name__}")
     min_points = check_int(min_points, "min_points", 1, 10**9)
     lines = text.splitlines()
     header = None
@@ -396,8 +400,9 @@ def load_frf_csv(path_or_text, *, min_points: int = 1) -> Frf:
         p = Path(path_or_text)
         text = p.read_text(encoding="utf-8-sig")
         return parse_frf_csv(text, source=str(p), min_points=min_points)
-    raise ValueError(
-        f"path_or_text: expected a path, CSV text or a text file, got {type(path_or_text).__name__}"
+    raise ParameterError(
+        "path_or_text",
+        f"expected a path, CSV text or a text file, got {type(path_or_text).__name__}",
     )
 
 
@@ -415,9 +420,9 @@ def write_frf_csv(
     significant digits, so a round trip through :func:`load_frf_csv` is lossless to ~1e-12.
     """
     if not isinstance(frf, Frf):
-        raise ValueError(f"frf: expected Frf, got {type(frf).__name__}")
+        raise ParameterError("frf", f"expected Frf, got {type(frf).__name__}")
     if fmt not in ("re_im", "mag_phase"):
-        raise ValueError(f"fmt: must be 're_im' or 'mag_phase', got {fmt!r}")
+        raise ParameterError("fmt", f"must be 're_im' or 'mag_phase', got {fmt!r}")
     out = []
     if comments:
         for c in [comments] if isinstance(comments, str) else comments:
@@ -429,7 +434,9 @@ def write_frf_csv(
     out.append(",".join(cols))
     if fmt == "mag_phase" and np.any(frf.response == 0):
         i = int(np.flatnonzero(frf.response == 0)[0])
-        raise ValueError(f"frf: response is zero at index {i}; mag_db would be -inf (use 're_im')")
+        raise ParameterError(
+            "frf", f"response is zero at index {i}; mag_db would be -inf (use 're_im')"
+        )
     a = frf.response.real if fmt == "re_im" else frf.mag_db
     b = frf.response.imag if fmt == "re_im" else frf.phase_deg
     for i in range(len(frf)):

@@ -27,9 +27,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import optimize, signal
 
+from afmcore.errors import ParameterError
 from afmcore.frf_io import Frf
 from afmcore.models import ZpkModel
-from afmcore.units import TWO_PI
+from afmcore.units import TWO_PI, db
 from afmcore.validation import (
     check_finite_array,
     check_int,
@@ -59,7 +60,9 @@ def _rng(rng) -> np.random.Generator:
         return rng
     if isinstance(rng, int | np.integer) and not isinstance(rng, bool):
         return np.random.default_rng(int(rng))
-    raise ValueError(f"rng: expected a numpy Generator or an int seed, got {type(rng).__name__}")
+    raise ParameterError(
+        "rng", f"expected a numpy Generator or an int seed, got {type(rng).__name__}"
+    )
 
 
 # --- excitation -------------------------------------------------------------------------
@@ -109,15 +112,15 @@ def multisine(
     n_periods = check_int(n_periods, "n_periods", 1, 10**6)
     amp = check_positive(amplitude, "amplitude")
     if not (fmin < fmax):
-        raise ValueError(f"fmax_hz: must be > fmin_hz ({fmin}), got {fmax}")
+        raise ParameterError("fmax_hz", f"must be > fmin_hz ({fmin}), got {fmax}")
     if not (fmax < fs / 2):
-        raise ValueError(f"fmax_hz: must be below the Nyquist frequency {fs / 2}, got {fmax}")
+        raise ParameterError("fmax_hz", f"must be below the Nyquist frequency {fs / 2}, got {fmax}")
     df = fs / P
     kmin = max(1, math.ceil(fmin / df - 1e-9))
     kmax = min(P // 2 - 1, math.floor(fmax / df + 1e-9))
     if kmax < kmin:
-        raise ValueError(
-            f"period_samples: resolution {df:g} Hz leaves no FFT line in [{fmin}, {fmax}] Hz"
+        raise ParameterError(
+            "period_samples", f"resolution {df:g} Hz leaves no FFT line in [{fmin}, {fmax}] Hz"
         )
     k = np.arange(kmin, kmax + 1)
     if n_lines is not None:
@@ -164,14 +167,14 @@ def swept_sine(
     f1 = check_positive(f1_hz, "f1_hz")
     amp = check_positive(amplitude, "amplitude")
     if method not in ("logarithmic", "linear"):
-        raise ValueError(f"method: must be 'logarithmic' or 'linear', got {method!r}")
+        raise ParameterError("method", f"must be 'logarithmic' or 'linear', got {method!r}")
     if not (max(f0, f1) < fs / 2):
-        raise ValueError(f"f1_hz: must be below the Nyquist frequency {fs / 2}")
+        raise ParameterError("f1_hz", f"must be below the Nyquist frequency {fs / 2}")
     if f0 == f1:
-        raise ValueError("f1_hz: must differ from f0_hz")
+        raise ParameterError("f1_hz", "must differ from f0_hz")
     n = int(round(T * fs))
     if n < 4:
-        raise ValueError(f"duration_s: gives only {n} samples at {fs} Hz")
+        raise ParameterError("duration_s", f"gives only {n} samples at {fs} Hz")
     t = np.arange(n) / fs
     phi = float(_rng(rng).uniform(0, 360.0))
     u = amp * signal.chirp(t, f0=f0, t1=t[-1], f1=f1, method=method, phi=phi)
@@ -192,7 +195,7 @@ def _check_signals(u, y) -> tuple[np.ndarray, np.ndarray]:
     u = check_finite_array(u, "u", ndim=1, min_len=8).astype(float)
     y = check_finite_array(y, "y", ndim=1, min_len=8).astype(float)
     if u.size != y.size:
-        raise ValueError(f"y: length {y.size} does not match u length {u.size}")
+        raise ParameterError("y", f"length {y.size} does not match u length {u.size}")
     return u, y
 
 
@@ -218,7 +221,7 @@ def estimate_frf_h1(
         nperseg = int(min(u.size, max(256, u.size // 8)))
     nperseg = check_int(nperseg, "nperseg", 8, u.size)
     if not isinstance(window, str):
-        raise ValueError(f"window: expected a window name, got {type(window).__name__}")
+        raise ParameterError("window", f"expected a window name, got {type(window).__name__}")
     kw = dict(fs=fs, window=window, nperseg=nperseg, noverlap=nperseg // 2)
     with np.errstate(divide="ignore", invalid="ignore"):  # bins without power -> dropped
         f, s_uu = signal.welch(u, **kw)
@@ -226,7 +229,7 @@ def estimate_frf_h1(
         _, coh = signal.coherence(u, y, **kw)
     keep = (f > 0) & (s_uu > 1e-300) & np.isfinite(s_uy) & np.isfinite(coh)
     if not np.any(keep):
-        raise ValueError("u: has no power at any non-zero frequency")
+        raise ParameterError("u", "has no power at any non-zero frequency")
     return Frf(f[keep], s_uy[keep] / s_uu[keep], np.clip(coh[keep], 0.0, 1.0))
 
 
@@ -258,18 +261,18 @@ def frf_at_lines(
     bad = (np.abs(k_float - k) > 1e-6 * np.maximum(1, k)) | (k < 1) | (k >= P // 2 + 1)
     if np.any(bad):
         i = int(np.flatnonzero(bad)[0])
-        raise ValueError(
-            f"freqs: {freqs[i]} Hz at index {i} is not an FFT line k·{fs / P:g} Hz "
-            f"(0 < k ≤ {P // 2})"
+        raise ParameterError(
+            "freqs",
+            f"{freqs[i]} Hz at index {i} is not an FFT line k·{fs / P:g} Hz (0 < k ≤ {P // 2})",
         )
     if np.any(np.diff(freqs) <= 0):
-        raise ValueError("freqs: must be strictly increasing")
+        raise ParameterError("freqs", "must be strictly increasing")
     U = np.fft.rfft(u[skip * P : n_per * P].reshape(-1, P), axis=1)[:, k]
     Y = np.fft.rfft(y[skip * P : n_per * P].reshape(-1, P), axis=1)[:, k]
     su = U.sum(axis=0)
     if np.any(np.abs(su) == 0):
         i = int(np.flatnonzero(np.abs(su) == 0)[0])
-        raise ValueError(f"freqs: no input power at {freqs[i]} Hz (index {i})")
+        raise ParameterError("freqs", f"no input power at {freqs[i]} Hz (index {i})")
     resp = Y.sum(axis=0) / su
     coh = None
     if U.shape[0] >= 2:
@@ -337,13 +340,13 @@ class FitResult:
     def e_mag_db(self) -> np.ndarray:
         """L(E_mag) = 20·log10(E_mag), as plotted in Fig. 2 (upper right)."""
         with np.errstate(divide="ignore"):
-            return 20.0 * np.log10(self.e_mag)
+            return db(self.e_mag)
 
     def e_mag_max_below(self, f_hz: float) -> float:
         """max E_mag over the fitted points with f ≤ ``f_hz`` (e.g. "< 27 % up to 1 kHz")."""
         m = self.freq_hz <= f_hz
         if not np.any(m):
-            raise ValueError(f"f_hz: no fitted points at or below {f_hz} Hz")
+            raise ParameterError("f_hz", f"no fitted points at or below {f_hz} Hz")
         return float(np.nanmax(self.e_mag[m]))
 
     def to_dict(self) -> dict:
@@ -640,7 +643,7 @@ def _refine(sn, g, w, zeros_n, poles_n, sign, n_zeros, n_poles, refine):
 
 def _check_frf(frf) -> Frf:
     if not isinstance(frf, Frf):
-        raise ValueError(f"frf: expected an afmcore.frf_io.Frf, got {type(frf).__name__}")
+        raise ParameterError("frf", f"expected an afmcore.frf_io.Frf, got {type(frf).__name__}")
     return frf
 
 
@@ -697,45 +700,48 @@ def _fit_model_impl(
     n_zeros = check_int(n_zeros, "n_zeros", 0, n_poles)
     n_sk_iter = check_int(n_sk_iter, "n_sk_iter", 1, 1000)
     if not isinstance(refine, bool | np.bool_):
-        raise ValueError(f"refine: expected a bool, got {type(refine).__name__}")
+        raise ParameterError("refine", f"expected a bool, got {type(refine).__name__}")
     f_all = frf.freq_hz
     lo_data, hi_data = float(f_all[0]), float(f_all[-1])
     tol = 1e-9 * hi_data
     fmin = lo_data if fmin_hz is None else check_positive(fmin_hz, "fmin_hz")
     fmax = hi_data if fmax_hz is None else check_positive(fmax_hz, "fmax_hz")
     if not (lo_data - tol <= fmin <= hi_data + tol):
-        raise ValueError(f"fmin_hz: {fmin} Hz is outside the data [{lo_data}, {hi_data}] Hz")
+        raise ParameterError("fmin_hz", f"{fmin} Hz is outside the data [{lo_data}, {hi_data}] Hz")
     if not (lo_data - tol <= fmax <= hi_data + tol):
-        raise ValueError(f"fmax_hz: {fmax} Hz is outside the data [{lo_data}, {hi_data}] Hz")
+        raise ParameterError("fmax_hz", f"{fmax} Hz is outside the data [{lo_data}, {hi_data}] Hz")
     if not (fmin < fmax):
-        raise ValueError(f"fmax_hz: must be > fmin_hz ({fmin}), got {fmax}")
+        raise ParameterError("fmax_hz", f"must be > fmin_hz ({fmin}), got {fmax}")
     mask = (f_all >= fmin - tol) & (f_all <= fmax + tol)
 
     if weight is None:
         w_all = np.ones(f_all.size)
     elif isinstance(weight, str):
         if weight != "coherence":
-            raise ValueError(f"weight: must be None, 'coherence' or an array, got {weight!r}")
+            raise ParameterError("weight", f"must be None, 'coherence' or an array, got {weight!r}")
         if frf.coherence is None:
-            raise ValueError("weight: 'coherence' requested but frf has no coherence")
+            raise ParameterError("weight", "'coherence' requested but frf has no coherence")
         c = np.clip(frf.coherence, 0.0, 0.9999)
         w_all = np.sqrt(c / (1.0 - c))
     else:
         w_all = check_finite_array(weight, "weight", ndim=1).astype(float)
         if w_all.size != f_all.size:
-            raise ValueError(f"weight: length {w_all.size} does not match frf length {f_all.size}")
+            raise ParameterError(
+                "weight", f"length {w_all.size} does not match frf length {f_all.size}"
+            )
         if np.any(w_all < 0):
-            raise ValueError("weight: must be >= 0")
+            raise ParameterError("weight", "must be >= 0")
     mask &= w_all > 0
     if np.any(frf.response[mask] == 0):
         mask &= frf.response != 0
     n_par = n_poles + n_zeros + 1
     m = int(np.count_nonzero(mask))
     if m < n_par:
-        raise ValueError(
-            f"frf: only {m} usable points in [{fmin:g}, {fmax:g}] Hz, fewer than the "
+        raise ParameterError(
+            "frf",
+            f"only {m} usable points in [{fmin:g}, {fmax:g}] Hz, fewer than the "
             f"{n_par} parameters of a {n_poles}-pole/{n_zeros}-zero model "
-            "(widen fmin_hz/fmax_hz or lower n_poles)"
+            "(widen fmin_hz/fmax_hz or lower n_poles)",
         )
     f = f_all[mask]
     g = frf.response[mask]
@@ -801,8 +807,8 @@ def _fit_model_impl(
     poles_hz = _factors_to_roots(cp, n_poles) * f_ref
     log_gain = logk + (n_poles - n_zeros) * math.log(TWO_PI * f_ref)
     if not (log_gain < 700):
-        raise ValueError(
-            "n_poles: the fitted gain overflows a float; lower the model order or the band"
+        raise ParameterError(
+            "n_poles", "the fitted gain overflows a float; lower the model order or the band"
         )
     model = ZpkModel(sign * math.exp(log_gain), zeros_hz, poles_hz)
     edge = model.poles_hz[
@@ -849,12 +855,14 @@ def fit_model(*args, **kwargs) -> FitResult:
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
             return _fit_model_impl(*args, **kwargs)
     except (np.linalg.LinAlgError, FloatingPointError, ZeroDivisionError, OverflowError) as exc:
-        raise ValueError(
-            f"n_poles: the fit broke down numerically ({exc}); lower the model order or "
-            "narrow the band"
+        raise ParameterError(
+            "n_poles",
+            f"the fit broke down numerically ({exc}); lower the model order or narrow the band",
         ) from None
     except RuntimeError as exc:
-        raise ValueError(f"n_poles: {exc}; lower the model order or narrow the band") from None
+        raise ParameterError(
+            "n_poles", f"{exc}; lower the model order or narrow the band"
+        ) from None
 
 
 _wrapper_doc = fit_model.__doc__

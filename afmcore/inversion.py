@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from afmcore.errors import ParameterError
 from afmcore.models import PAPER_REFERENCE_SCALE, ZpkModel
 from afmcore.validation import (
     check_finite_array,
@@ -54,14 +55,14 @@ class InversionWeights:
     def __post_init__(self) -> None:
         c = self.cutoff_hz
         if not (isinstance(c, int | float) and (c > 0)) or c != c:
-            raise ValueError(f"cutoff_hz: must be > 0 (inf allowed), got {c}")
+            raise ParameterError("cutoff_hz", f"must be > 0 (inf allowed), got {c}")
         check_nonnegative(self.transition_hz, "transition_hz")
         for name in ("r_low", "q_low", "r_high", "q_high"):
             check_nonnegative(getattr(self, name), name)
         if self.q_low == 0 and self.r_low == 0:
-            raise ValueError("r_low, q_low: both zero makes R + G*QG = 0")
+            raise ParameterError("r_low", "r_low and q_low both zero make R + G*QG = 0")
         if self.q_high == 0 and self.r_high == 0:
-            raise ValueError("r_high, q_high: both zero makes R + G*QG = 0")
+            raise ParameterError("r_high", "r_high and q_high both zero make R + G*QG = 0")
 
     @classmethod
     def exact(cls) -> InversionWeights:
@@ -167,13 +168,13 @@ def optimal_inverse(
     fs = check_positive(sample_rate_hz, "sample_rate_hz")
     check_positive(reference_scale, "reference_scale")
     if not isinstance(g_position, ZpkModel):
-        raise ValueError("g_position: expected a ZpkModel")
+        raise ParameterError("g_position", "expected a ZpkModel")
     weights = weights or InversionWeights()
     n = len(x_d)
     f = np.fft.rfftfreq(n, 1.0 / fs)
     g = g_position.freqresp(f)
     if not np.all(np.isfinite(g)):
-        raise ValueError("g_position: model response is not finite on the FFT grid")
+        raise ParameterError("g_position", "model response is not finite on the FFT grid")
     h = tracking_fraction(g, weights.log_ratio(f))
     ok = np.abs(g) > _MIN_GAIN
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -198,10 +199,10 @@ def dc_gain_input(x_opt_um, g_position: ZpkModel) -> np.ndarray:
     """The DC-gain baseline u_DC = x_opt / k (Eq. 11), k = G_x(0) in µm/V."""
     x = check_finite_array(x_opt_um, "x_opt_um", min_len=1).astype(float)
     if not isinstance(g_position, ZpkModel):
-        raise ValueError("g_position: expected a ZpkModel")
+        raise ParameterError("g_position", "expected a ZpkModel")
     k = g_position.dc_gain()
     if not (abs(k) > 0):
-        raise ValueError("g_position: DC gain is zero")
+        raise ParameterError("g_position", "DC gain is zero")
     return x / k
 
 
@@ -215,10 +216,12 @@ def mode_feedforward(mode: str, inverse: InverseResult, k_dc_um_per_v: float) ->
     if mode == "dc":
         k = float(k_dc_um_per_v)
         if not (abs(k) > 0) or k != k or abs(k) == float("inf"):
-            raise ValueError(f"k_dc_um_per_v: must be finite and non-zero, got {k_dc_um_per_v}")
+            raise ParameterError(
+                "k_dc_um_per_v", f"must be finite and non-zero, got {k_dc_um_per_v}"
+            )
         return inverse.x_opt_um / k
     if mode == "fb":
         return np.zeros_like(inverse.x_opt_um)
     if mode == "inv":
         return np.ascontiguousarray(inverse.u_opt_v)
-    raise ValueError(f"mode: must be 'dc', 'fb' or 'inv', got {mode!r}")
+    raise ParameterError("mode", f"must be 'dc', 'fb' or 'inv', got {mode!r}")

@@ -37,9 +37,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import brentq
 
+from afmcore.errors import ParameterError
 from afmcore.feedback import ControllerDesign
 from afmcore.models import ZpkModel
-from afmcore.units import TWO_PI
+from afmcore.units import TWO_PI, db
 from afmcore.validation import check_finite_array, check_int, check_positive
 
 __all__ = [
@@ -112,24 +113,27 @@ class LoopAnalysis:
         return self.kc_range[1] if self.kc_range else 0.0
 
     def to_dict(self, include_arrays: bool = True) -> dict:
-        def fin(x):
-            return None if x is None or not np.isfinite(x) else float(x)
+        """Plain Python values. A non-finite number stays a float (∞: no bound); the JSON
+        encoder (:func:`afmcore.jsonout.dumps`) writes it as null."""
+
+        def num(x):
+            return None if x is None else float(x)
 
         d = {
             "kc": self.kc,
             "stable": self.stable,
-            "gain_margin_db": fin(self.gain_margin_db),
-            "gain_margin_freq_hz": fin(self.gain_margin_freq_hz),
-            "lower_gain_margin_db": fin(self.lower_gain_margin_db),
-            "phase_margin_deg": fin(self.phase_margin_deg),
-            "phase_margin_freq_hz": fin(self.phase_margin_freq_hz),
-            "kc_range": [fin(self.kc_range[0]), fin(self.kc_range[1])] if self.kc_range else None,
-            "kc_max": fin(self.kc_max),
-            "kc_intervals": [[fin(a), fin(b)] for a, b in self.kc_intervals],
+            "gain_margin_db": num(self.gain_margin_db),
+            "gain_margin_freq_hz": num(self.gain_margin_freq_hz),
+            "lower_gain_margin_db": num(self.lower_gain_margin_db),
+            "phase_margin_deg": num(self.phase_margin_deg),
+            "phase_margin_freq_hz": num(self.phase_margin_freq_hz),
+            "kc_range": [num(self.kc_range[0]), num(self.kc_range[1])] if self.kc_range else None,
+            "kc_max": num(self.kc_max),
+            "kc_intervals": [[num(a), num(b)] for a, b in self.kc_intervals],
             "phase_crossovers": [c.to_dict() for c in self.phase_crossovers],
             "gain_crossovers": [c.to_dict() for c in self.gain_crossovers],
-            "closed_loop_dc_gain": fin(self.closed_loop_dc_gain),
-            "bandwidth_hz": fin(self.bandwidth_hz),
+            "closed_loop_dc_gain": num(self.closed_loop_dc_gain),
+            "bandwidth_hz": num(self.bandwidth_hz),
             "closed_loop_poles_hz": [
                 [float(p.real), float(p.imag)] for p in self.closed_loop_poles_hz
             ],
@@ -138,9 +142,9 @@ class LoopAnalysis:
         if include_arrays:
             d["bode"] = {
                 "freq_hz": self.freq_hz.tolist(),
-                "open_loop_mag_db": (20 * np.log10(np.abs(self.open_loop))).tolist(),
+                "open_loop_mag_db": db(self.open_loop).tolist(),
                 "open_loop_phase_deg": np.degrees(np.unwrap(np.angle(self.open_loop))).tolist(),
-                "closed_loop_mag_db": (20 * np.log10(np.abs(self.closed_loop))).tolist(),
+                "closed_loop_mag_db": db(self.closed_loop).tolist(),
                 "closed_loop_phase_deg": np.degrees(np.unwrap(np.angle(self.closed_loop))).tolist(),
             }
         return d
@@ -159,8 +163,8 @@ def _scaled_polys(shape: ZpkModel) -> tuple[np.ndarray, np.ndarray]:
         return cached
     polys = _scaled_polys_uncached(shape)
     if not (np.all(np.isfinite(polys[0])) and np.all(np.isfinite(polys[1]))):
-        raise ValueError(
-            "plant_sensor: the loop's polynomial form is not finite (gain or roots out of range)"
+        raise ParameterError(
+            "plant_sensor", "the loop's polynomial form is not finite (gain or roots out of range)"
         )
     _POLY_CACHE[:] = [shape, polys]
     return polys
@@ -354,12 +358,12 @@ def _bandwidth_hz(shape: ZpkModel, k: float, t0: complex, fmax_hz: float) -> flo
     """First frequency where |T| differs from |T(0)| by 3 dB (Fig. 4's ω_b)."""
     if not np.isfinite(t0) or t0 == 0:
         return None
-    ref = 20 * np.log10(abs(t0))
+    ref = db(t0)
 
     def dev(f):
         l_ = k * _shape_response_rad(shape, TWO_PI * np.asarray(f))
         t = l_ / (1 + l_)
-        return np.abs(20 * np.log10(np.abs(t)) - ref) - 3.0
+        return np.abs(db(t) - ref) - 3.0
 
     grid = np.logspace(-4, np.log10(fmax_hz), 600)
     d = dev(grid)
@@ -383,7 +387,7 @@ def analyze_open_loop(
         freq_hz = default_freq_hz()
     freq_hz = check_finite_array(freq_hz, "freq_hz", ndim=1, min_len=2)
     if not np.all(freq_hz > 0) or not np.all(np.diff(freq_hz) > 0):
-        raise ValueError("freq_hz: must be positive and strictly increasing")
+        raise ParameterError("freq_hz", "must be positive and strictly increasing")
     notes: list[str] = []
     grid_w = TWO_PI * freq_hz
     lshape = _shape_response_rad(shape, grid_w)
@@ -408,13 +412,13 @@ def analyze_open_loop(
     if kc_range:
         lo, hi = kc_range
         if stable:
-            gm_db = 20 * np.log10(hi / kc) if np.isfinite(hi) else np.inf
-            lgm_db = 20 * np.log10(lo / kc) if lo > 0 else None
+            gm_db = db(hi / kc) if np.isfinite(hi) else np.inf
+            lgm_db = db(lo / kc) if lo > 0 else None
             edge = hi
         else:
             # the factor K_C must change by to reach the nearest stable interval
             edge = hi if hi < kc else lo
-            gm_db = 20 * np.log10(edge / kc)
+            gm_db = db(edge / kc)
         j = np.flatnonzero(np.isclose(pc_k, edge, rtol=1e-9))
         gm_f = float(pc_f[j[0]]) if len(j) else None
         if gm_f is not None and not np.isfinite(gm_f):
@@ -484,16 +488,18 @@ def analyze_loop(
     ``freq_hz`` defaults to ``n_points`` log-spaced points from 0.1 Hz to 10 kHz.
     """
     if not isinstance(plant_sensor, ZpkModel):
-        raise ValueError("plant_sensor: expected a ZpkModel")
+        raise ParameterError("plant_sensor", "expected a ZpkModel")
     if not isinstance(design, ControllerDesign):
-        raise ValueError("design: expected a ControllerDesign")
+        raise ParameterError("design", "expected a ControllerDesign")
     if freq_hz is None:
         freq_hz = default_freq_hz(check_int(n_points, "n_points", 2, 200_000))
     shape = design.shape_model() * plant_sensor
     if design.kc == 0:
-        raise ValueError("kc: must be > 0 for loop analysis")
+        raise ParameterError("kc", "must be > 0 for loop analysis")
     try:
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
             return analyze_open_loop(shape, design.kc, freq_hz)
     except np.linalg.LinAlgError as exc:
-        raise ValueError(f"plant_sensor: loop analysis is numerically singular ({exc})") from None
+        raise ParameterError(
+            "plant_sensor", f"loop analysis is numerically singular ({exc})"
+        ) from None

@@ -16,6 +16,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from afmcore.errors import ParameterError
+from afmcore.units import db
 from afmcore.validation import check_finite_array, check_positive
 
 __all__ = ["TrackingMetrics", "tracking_metrics", "nearest_odd_harmonic", "harmonic_amplitudes"]
@@ -78,26 +80,26 @@ def tracking_metrics(
     e = check_finite_array(error_um, "error_um", ndim=1, min_len=4).astype(float)
     x = check_finite_array(x_opt_um, "x_opt_um", ndim=1, min_len=4).astype(float)
     if len(e) != len(x):
-        raise ValueError(f"error_um: length {len(e)} differs from x_opt_um length {len(x)}")
+        raise ParameterError("error_um", f"length {len(e)} differs from x_opt_um length {len(x)}")
     fsr = check_positive(scan_rate_hz, "scan_rate_hz")
     fs = check_positive(sample_rate_hz, "sample_rate_hz")
     check_positive(resonance_hz, "resonance_hz")
     f_line = fs / len(e)
     if not (abs(f_line - fsr) <= 0.01 * fsr):
-        raise ValueError(
-            f"scan_rate_hz: {fsr} Hz but {len(e)} samples at {fs} Hz span one period of "
-            f"{f_line:.4g} Hz"
+        raise ParameterError(
+            "scan_rate_hz",
+            f"{fsr} Hz but {len(e)} samples at {fs} Hz span one period of {f_line:.4g} Hz",
         )
     a = float(np.ptp(x))
     if not (a > 0):
-        raise ValueError("x_opt_um: peak-to-peak amplitude is zero")
+        raise ParameterError("x_opt_um", "peak-to-peak amplitude is zero")
     amp = harmonic_amplitudes(e)
     n = nearest_odd_harmonic(f_line, resonance_hz, len(amp) - 1)
     e_max = float(np.max(np.abs(e)))
     e_rms = float(np.sqrt(np.mean(e**2)))
     with np.errstate(divide="ignore"):
-        e_s_db = float(20 * np.log10(amp[1]))
-        e_n_db = float(20 * np.log10(amp[n]))
+        e_s_db = float(db(amp[1]))
+        e_n_db = float(db(amp[n]))
     return TrackingMetrics(
         e_max_pct=100 * e_max / a,
         e_rms_pct=100 * e_rms / a,

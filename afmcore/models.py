@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from afmcore.errors import ParameterError
 from afmcore.units import TWO_PI
 from afmcore.validation import check_finite_array, check_finite_scalar, check_positive
 
@@ -39,7 +40,7 @@ def _as_roots(values: Sequence | np.ndarray | None, name: str) -> np.ndarray:
         return np.zeros(0, dtype=complex)
     arr = np.asarray(values)
     if arr.dtype == object:
-        raise ValueError(f"{name}: expected numbers or [re, im] pairs")
+        raise ParameterError(name, "expected numbers or [re, im] pairs")
     if arr.ndim == 2 and arr.shape[1] == 2 and not np.iscomplexobj(arr):
         arr = arr[:, 0] + 1j * arr[:, 1]
     arr = np.asarray(arr, dtype=complex).ravel()
@@ -54,7 +55,7 @@ def _conjugate_closed(roots: np.ndarray, name: str, rtol: float = 1e-6) -> None:
         r = remaining.pop()
         dist = [abs(c - np.conj(r)) for c in remaining]
         if not dist or min(dist) > rtol * max(1.0, abs(r)) * 10:
-            raise ValueError(f"{name}: root {r:.6g} Hz has no complex-conjugate partner")
+            raise ParameterError(name, f"root {r:.6g} Hz has no complex-conjugate partner")
         remaining.pop(int(np.argmin(dist)))
 
 
@@ -73,14 +74,14 @@ class ZpkModel:
     def __post_init__(self) -> None:
         check_finite_scalar(self.gain, "gain")
         if self.gain == 0:
-            raise ValueError("gain: must be non-zero")
+            raise ParameterError("gain", "must be non-zero")
         z = _as_roots(self.zeros_hz, "zeros_hz")
         p = _as_roots(self.poles_hz, "poles_hz")
         _conjugate_closed(z, "zeros_hz")
         _conjugate_closed(p, "poles_hz")
         if len(z) > len(p):
-            raise ValueError(
-                f"zeros_hz: {len(z)} zeros but only {len(p)} poles; the model must be proper"
+            raise ParameterError(
+                "zeros_hz", f"{len(z)} zeros but only {len(p)} poles; the model must be proper"
             )
         object.__setattr__(self, "gain", float(self.gain))
         object.__setattr__(self, "zeros_hz", z)
@@ -98,7 +99,7 @@ class ZpkModel:
         num = np.trim_zeros(num, "f")
         den = np.trim_zeros(den, "f")
         if len(num) == 0:
-            raise ValueError("sys: zero transfer function")
+            raise ParameterError("sys", "zero transfer function")
         k = num[0] / den[0]
         z = np.roots(num) / TWO_PI if len(num) > 1 else np.zeros(0, complex)
         p = np.roots(den) / TWO_PI if len(den) > 1 else np.zeros(0, complex)

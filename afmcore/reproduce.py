@@ -15,6 +15,7 @@ from afmcore.inversion import InversionWeights
 from afmcore.loop_analysis import analyze_loop, analyze_open_loop
 from afmcore.models import ScannerProfile, paper_scanner_profile
 from afmcore.tracking import predict_tracking
+from afmcore.units import db
 
 __all__ = ["model_reproduction", "format_report", "compare_with_paper"]
 
@@ -55,7 +56,7 @@ def _single_crossover_margin_db(loop) -> float | None:
     import control
 
     gm = control.margin(loop.to_control())[0]
-    return float(20 * np.log10(gm)) if np.isfinite(gm) and gm > 0 else None
+    return float(db(gm)) if np.isfinite(gm) and gm > 0 else None
 
 
 def model_reproduction(
@@ -91,7 +92,7 @@ def model_reproduction(
             "gain_margin_db": scanner.gain_margin_db,
             "gain_margin_freq_hz": scanner.gain_margin_freq_hz,
             "resonance_hz": resonance,
-            "peak_db": float(20 * np.log10(np.abs(g.freqresp(resonance)) / abs(g.dc_gain()))),
+            "peak_db": float(db(g.freqresp(resonance) / g.dc_gain())),
             "dc_gain": g.dc_gain(),
             "dc_gain_um_per_v": profile.g_position.dc_gain(),
             "margin_py_control_db": _single_crossover_margin_db(g),

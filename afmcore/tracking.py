@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from afmcore.errors import ParameterError
 from afmcore.feedback import ControllerDesign
 from afmcore.inversion import InverseResult, InversionWeights, mode_feedforward, optimal_inverse
 from afmcore.metrics import TrackingMetrics, tracking_metrics
@@ -51,12 +52,12 @@ def predict_tracking(
 ) -> PredictedTracking:
     """Linear-model steady state over one period of a ``scan_size_um`` triangle."""
     if mode not in MODES:
-        raise ValueError(f"mode: must be one of {MODES}, got {mode!r}")
+        raise ParameterError("mode", f"must be one of {MODES}, got {mode!r}")
     check_positive(scan_size_um, "scan_size_um")
     rate = check_positive(scan_rate_hz, "scan_rate_hz")
     n = check_int(samples_per_period, "samples_per_period", 16, 10_000_000)
     if mode != "dc" and not isinstance(design, ControllerDesign):
-        raise ValueError("design: a ControllerDesign is required for modes 'fb' and 'inv'")
+        raise ParameterError("design", "a ControllerDesign is required for modes 'fb' and 'inv'")
     fs = n * rate
     gx = profile.g_position
     gs = profile.g_sensor

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from afmcore.errors import ParameterError
 from afmcore.validation import check_int, check_positive
 
 __all__ = ["RasterScan", "triangle_wave"]
@@ -42,9 +43,10 @@ class RasterScan:
         check_positive(self.sample_rate_hz, "sample_rate_hz")
         n = self.samples_per_line
         if n < 2 * self.pixels:
-            raise ValueError(
-                f"sample_rate_hz: {self.sample_rate_hz} Hz gives {n} samples per line at "
-                f"{self.scan_rate_hz} Hz; need at least 2·pixels = {2 * self.pixels}"
+            raise ParameterError(
+                "sample_rate_hz",
+                f"{self.sample_rate_hz} Hz gives {n} samples per line at "
+                f"{self.scan_rate_hz} Hz; need at least 2·pixels = {2 * self.pixels}",
             )
 
     @property
