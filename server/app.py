@@ -18,7 +18,7 @@ import afmcore
 from server.allowheader import AllowHeaderMiddleware
 from server.bodylimit import BodyLimitMiddleware
 from server.broadcast import Hub
-from server.errors import SafeJSONResponse, install_handlers
+from server.errors import JsonOut, install_handlers
 from server.fit_worker import FitWorker
 from server.live import Live
 from server.routers import (
@@ -64,12 +64,8 @@ def make_backend(settings: Settings) -> ScannerBackend:
 
         log.warning("afmcore.twin is not available: the live scanner runs the linear model")
         return LinearBackend(sample_rate_hz=settings.sample_rate_hz)
-    try:
-        from server.scanner.bridge import BridgeBackend  # issue 6
-    except ImportError as exc:
-        raise RuntimeError(
-            f"scanner {settings.scanner}: the bridge backend is not available yet ({exc})"
-        ) from exc
+    from server.scanner.bridge import BridgeBackend  # the hardware bridge's TCP client
+
     return BridgeBackend(host=host, port=port, sample_rate_hz=settings.sample_rate_hz)
 
 
@@ -106,7 +102,7 @@ def create_app(
             await asyncio.to_thread(scanner.open)
         except Exception as exc:  # noqa: BLE001 - the API stays up; the scanner reports it
             log.error("scanner backend failed to open: %s", exc)
-            scanner._state, scanner._fault = "fault", f"backend failed to open: {exc}"
+            scanner.mark_fault(f"backend failed to open: {exc}")
         try:
             yield
         finally:
@@ -126,7 +122,7 @@ def create_app(
             "`bearer.<token>`)."
         ),
         lifespan=lifespan,
-        default_response_class=SafeJSONResponse,
+        default_response_class=JsonOut,  # the one encoder: NaN → null, NumPy natively
     )
     app.state.settings = settings
     app.state.store = store

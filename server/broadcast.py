@@ -1,8 +1,9 @@
 """Fan-out of stream messages to WebSocket clients with per-client bounded queues.
 
 Producers (the scanner worker thread, REST handlers in the thread pool) call
-:meth:`Hub.publish` from any thread: the message gets a sequence number, is encoded to JSON
-once, and is handed to the event loop, which puts it on every client's queue without
+:meth:`Hub.publish` from any thread with a message of :mod:`server.schemas.stream` (a model,
+or its dict): it gets a sequence number, is encoded to JSON once (the one encoder,
+:func:`afmcore.jsonout.dumps`: NaN → null, NumPy arrays as lists), and is handed to the event loop, which puts it on every client's queue without
 waiting. A full queue drops its *oldest* message and counts the drop, so a slow client
 never blocks the scanner or the other clients; a client that dropped anything is sent a
 fresh snapshot before its next message so that it is back in sync.
@@ -12,9 +13,12 @@ from __future__ import annotations
 
 import asyncio
 import itertools
-import json
 import threading
 from dataclasses import dataclass, field
+
+from pydantic import BaseModel
+
+from afmcore.jsonout import dumps
 
 __all__ = ["Hub", "StreamClient"]
 
@@ -55,15 +59,17 @@ class Hub:
         with self._lock:
             return next(self._line_seq)
 
-    def publish(self, message: dict) -> int:
+    def publish(self, message: dict | BaseModel) -> int:
         """Queue ``message`` for every client; returns its ``seq`` (thread-safe)."""
         with self._lock:
             seq = next(self._seq)
             self.published += 1
+        if isinstance(message, BaseModel):
+            message = message.model_dump()
         message = {**message, "seq": seq}
         if not self._clients:
             return seq
-        text = json.dumps(message, allow_nan=False, separators=(",", ":"))
+        text = dumps(message).decode("utf-8")
         is_line = message.get("type") == "line"
         loop = self._loop
         if loop is None or loop.is_closed():

@@ -1,12 +1,17 @@
-"""Error responses: 422 that always name the field (even for raw NaN/Infinity JSON
-literals, whose echo would otherwise break JSON encoding and turn into a 500), 409 with
-the analysis that shows why, and a JSON response class that never emits NaN."""
+"""Error responses and the response encoder, in one place.
+
+* Every JSON response is encoded by :class:`JsonOut` (orjson through
+  :func:`afmcore.jsonout.dumps`): a non-finite float becomes null, NumPy arrays and scalars
+  encode natively. It is the app's ``default_response_class``.
+* Failures are mapped by **type**, never by reading messages:
+  :class:`afmcore.errors.ParameterError` → 422 whose ``loc`` is its ``field``;
+  :class:`afmcore.frf_io.FrfFormatError` → 422 at the uploaded file, with line and column;
+  :class:`Refused` → 409 with the analysis that shows why; a request validation error →
+  422 (a validator that raised a ``ParameterError`` gets its field appended to ``loc``).
+"""
 
 from __future__ import annotations
 
-import json
-import math
-import re
 from typing import Any
 
 from fastapi import HTTPException, Request
@@ -14,69 +19,59 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
+from afmcore.errors import ParameterError
+from afmcore.frf_io import FrfFormatError
+from afmcore.jsonout import dumps
+
 __all__ = [
-    "SafeJSONResponse",
+    "JsonOut",
     "Refused",
     "unprocessable",
     "install_handlers",
     "validation_detail",
 ]
 
-_NAMED = re.compile(r"^(?:Value error, )?([A-Za-z_][\w]*(?:\.[A-Za-z_]\w*)*)(?:\[\d+\])?: ")
+
+class JsonOut(JSONResponse):
+    """The app's JSON response: :func:`afmcore.jsonout.dumps` (NaN/±∞ → null, NumPy)."""
+
+    def render(self, content: Any) -> bytes:
+        return dumps(content)
 
 
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, float):
-        return o if math.isfinite(o) else repr(o)  # 'nan', 'inf' as text
+def _echo(o: Any) -> Any:
+    """A request value or error context as JSON data (exceptions, bytes and uploads as
+    text), so that echoing what the client sent can never fail to encode."""
     if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
+        return {str(k): _echo(v) for k, v in o.items()}
     if isinstance(o, list | tuple):
-        return [_jsonable(v) for v in o]
-    if o is None or isinstance(o, str | int | bool):
+        return [_echo(v) for v in o]
+    if o is None or isinstance(o, str | int | float | bool):
         return o
     return str(o)
 
 
-def _finite(o: Any) -> Any:
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_finite(v) for v in o]
-    return o
-
-
-class SafeJSONResponse(JSONResponse):
-    """JSON without NaN/Infinity: a non-finite float becomes null."""
-
-    def render(self, content: Any) -> bytes:
-        try:
-            return json.dumps(
-                content, ensure_ascii=False, allow_nan=False, separators=(",", ":")
-            ).encode("utf-8")
-        except ValueError:
-            return json.dumps(
-                _finite(content), ensure_ascii=False, allow_nan=False, separators=(",", ":")
-            ).encode("utf-8")
+def _located(location: str, exc: ParameterError) -> list:
+    return [location, *exc.path] if location else exc.path
 
 
 def _name_field(err: dict) -> dict:
-    """Extend ``loc`` with the field an afmcore/validator message names ("pid.kp: …")."""
-    msg = str(err.get("msg", ""))
+    """One pydantic error in FastAPI's shape; when a validator raised a
+    :class:`ParameterError`, its field is appended to ``loc`` (without repeating the
+    part pydantic already put there: ``pid`` + ``pid.kp`` → ``pid.kp``)."""
     loc = list(err.get("loc", []))
-    m = _NAMED.match(msg)
-    if m and err.get("type") == "value_error":
-        parts = m.group(1).split(".")
-        if loc and loc[-1] == parts[0]:
+    cause = (err.get("ctx") or {}).get("error")
+    if isinstance(cause, ParameterError):
+        parts = cause.path
+        if loc and parts and loc[-1] == parts[0]:
             parts = parts[1:]
         if parts and loc[-len(parts) :] != parts:
             loc.extend(parts)
-    out = {"type": err.get("type"), "loc": loc, "msg": msg}
+    out = {"type": err.get("type"), "loc": loc, "msg": str(err.get("msg", ""))}
     if "input" in err:
-        out["input"] = _jsonable(err["input"])
+        out["input"] = _echo(err["input"])
     if err.get("ctx"):
-        out["ctx"] = _jsonable(err["ctx"])
+        out["ctx"] = _echo(err["ctx"])
     return out
 
 
@@ -107,31 +102,52 @@ class Refused(Exception):
         self.body = body
 
 
+def _location(request: Request) -> str:
+    # a GET/DELETE carries its parameters in the query, the others in the body (JSON/form)
+    return "query" if request.method in ("GET", "HEAD", "DELETE") else "body"
+
+
 async def _validation_handler(request: Request, exc: RequestValidationError):
-    return SafeJSONResponse(status_code=422, content={"detail": validation_detail(exc.errors())})
+    return JsonOut(status_code=422, content={"detail": validation_detail(exc.errors())})
 
 
 async def _pydantic_handler(request: Request, exc: ValidationError):
-    return SafeJSONResponse(
-        status_code=422, content={"detail": validation_detail(exc.errors(), ("body",))}
+    return JsonOut(status_code=422, content={"detail": validation_detail(exc.errors(), ("body",))})
+
+
+async def _parameter_handler(request: Request, exc: ParameterError):
+    loc = _located(_location(request), exc)
+    return JsonOut(
+        status_code=422,
+        content={"detail": [{"type": "value_error", "loc": loc, "msg": exc.reason}]},
+    )
+
+
+async def _frf_format_handler(request: Request, exc: FrfFormatError):
+    detail = {"type": "frf_format", "loc": ["body", "file"], "msg": str(exc)}
+    return JsonOut(
+        status_code=422, content={"detail": [{**detail, "line": exc.line, "column": exc.column}]}
     )
 
 
 async def _unanalysable_handler(request: Request, exc: Exception):
-    return SafeJSONResponse(
+    return JsonOut(
         status_code=422,
         content={"detail": [{"type": "value_error", "loc": ["body"], "msg": str(exc)}]},
     )
 
 
 async def _refused_handler(request: Request, exc: Refused):
-    return SafeJSONResponse(status_code=409, content={"detail": exc.message, **exc.body})
+    return JsonOut(status_code=409, content={"detail": exc.message, **exc.body})
 
 
 def install_handlers(app) -> None:
-    app.add_exception_handler(RequestValidationError, _validation_handler)
-    app.add_exception_handler(ValidationError, _pydantic_handler)
-    app.add_exception_handler(Refused, _refused_handler)
+    """The app's exception → response map (most specific type wins)."""
     from server.safety import Unanalysable
 
+    app.add_exception_handler(RequestValidationError, _validation_handler)
+    app.add_exception_handler(ValidationError, _pydantic_handler)
+    app.add_exception_handler(ParameterError, _parameter_handler)
+    app.add_exception_handler(FrfFormatError, _frf_format_handler)
+    app.add_exception_handler(Refused, _refused_handler)
     app.add_exception_handler(Unanalysable, _unanalysable_handler)

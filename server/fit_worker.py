@@ -15,8 +15,8 @@ only waits on a pipe while the job runs.
   :data:`MAX_QUEUED`) wait; a request beyond that gets :class:`FitBusy` at once (the
   route answers 503 with ``Retry-After``).
 * **Errors**: a job's exception is sent back and re-raised in the server process:
-  :class:`afmcore.frf_io.FrfFormatError` (line and column kept) and :class:`FieldError`
-  (the request field to name in the 422).
+  :class:`afmcore.frf_io.FrfFormatError` (line and column kept) and :class:`afmcore.errors.ParameterError`
+  (the request field to name in the 422; picklable, it keeps its field).
 
 The jobs themselves (:func:`fit_csv_job`, :func:`identify_fit_job`) are the whole
 CPU-heavy part of ``POST /model/fit`` and ``POST /model/identify`` (the measurement on the
@@ -32,12 +32,13 @@ from typing import Any
 
 import numpy as np
 
+from afmcore.errors import ParameterError
+
 __all__ = [
     "FitWorker",
     "FitBusy",
     "FitTimeout",
     "FitWorkerError",
-    "FieldError",
     "fit_csv_job",
     "identify_fit_job",
     "FIT_TIMEOUT_S",
@@ -75,18 +76,6 @@ class FitTimeout(FitWorkerError):
             f"the fit did not finish within {self.timeout_s:g} s and was cancelled (the fit "
             "worker was stopped); lower n_poles/n_zeros or narrow the band"
         )
-
-
-class FieldError(ValueError):
-    """Bad input found by a job: ``field`` is the request field to name in the 422."""
-
-    def __init__(self, field: str | list, message: str):
-        super().__init__(field, message)
-        self.field = field
-        self.message = message
-
-    def __str__(self) -> str:
-        return f"{self.field}: {self.message}"
 
 
 # --- the worker process ------------------------------------------------------------------------
@@ -271,38 +260,44 @@ def _thin(frf, fmin_hz, fmax_hz):
     return thinned, f"fitted on {len(idx)} of {n} points in the band (log-spaced)"
 
 
+#: the form fields of ``POST /model/fit`` a fit's ParameterError may name; any other field
+#: (one of afmcore's own arguments, e.g. ``frf``) is a property of the uploaded file
+_FORM_FIELDS = ("fmin_hz", "fmax_hz", "n_poles", "n_zeros")
+
+
 def _fit(frf, n_poles, n_zeros, fmin_hz, fmax_hz):
-    """Fit ``frf`` in [fmin_hz, fmax_hz]; bad input raises :class:`FieldError`."""
+    """Fit ``frf`` in [fmin_hz, fmax_hz]; bad input raises :class:`ParameterError`."""
     from afmcore.identify import fit_model
 
     if fmin_hz is not None and fmax_hz is not None and not (fmin_hz < fmax_hz):
-        raise FieldError("fmax_hz", f"must be > fmin_hz ({fmin_hz})")
+        raise ParameterError("fmax_hz", f"must be > fmin_hz ({fmin_hz})")
     if n_zeros > n_poles:
-        raise FieldError("n_zeros", f"must be ≤ n_poles ({n_poles})")
+        raise ParameterError("n_zeros", f"must be ≤ n_poles ({n_poles})")
+    lo, hi = float(frf.freq_hz[0]), float(frf.freq_hz[-1])
+    if fmin_hz is not None and not (lo <= fmin_hz <= hi):
+        raise ParameterError("fmin_hz", f"{fmin_hz} Hz is outside the data [{lo}, {hi}] Hz")
+    if fmax_hz is not None and not (lo <= fmax_hz <= hi):
+        raise ParameterError("fmax_hz", f"{fmax_hz} Hz is outside the data [{lo}, {hi}] Hz")
     try:
-        lo, hi = float(frf.freq_hz[0]), float(frf.freq_hz[-1])
-        if fmin_hz is not None and not (lo <= fmin_hz <= hi):
-            raise ValueError(f"fmin_hz: {fmin_hz} Hz is outside the data [{lo}, {hi}] Hz")
-        if fmax_hz is not None and not (lo <= fmax_hz <= hi):
-            raise ValueError(f"fmax_hz: {fmax_hz} Hz is outside the data [{lo}, {hi}] Hz")
         data, note = _thin(frf, fmin_hz, fmax_hz)
         with np.errstate(all="ignore"):
             result = fit_model(data, n_poles, n_zeros)
-        if note:
-            result.notes.append(note)
-        return result
+    except ParameterError as exc:
+        if exc.field in _FORM_FIELDS:
+            raise
+        raise ParameterError("file", str(exc)) from None  # e.g. too few points in the band
     except (ValueError, ArithmeticError) as exc:
-        field, _, msg = str(exc).partition(": ")
-        if field in ("fmin_hz", "fmax_hz", "n_poles", "n_zeros"):
-            raise FieldError(field, msg) from None
-        raise FieldError("file", str(exc)) from None
+        raise ParameterError("file", str(exc)) from None
+    if note:
+        result.notes.append(note)
+    return result
 
 
 def _fit_payload(frf, fit, base, name: str):
     """The response body (JSON-ready) and the fitted :class:`ScannerProfile`; ``base`` is
     the active profile (its sensor gain and reference scale are kept)."""
     from afmcore.models import ScannerProfile
-    from server.safety import clean_json
+    from afmcore.units import db
 
     profile = ScannerProfile(
         name=name,
@@ -310,23 +305,22 @@ def _fit_payload(frf, fit, base, name: str):
         sensor_um_per_v=base.sensor_um_per_v,
         reference_scale=base.reference_scale,
     )
-    with np.errstate(divide="ignore"):
-        e_mag_db = 20 * np.log10(fit.e_mag)
-    body = clean_json(
-        {
-            "fit": fit.to_dict(),
-            "model": profile.to_dict(),
-            "frf": frf.to_dict(),
-            "errors": {
-                "freq_hz": fit.freq_hz,
-                "e_mag": fit.e_mag,
-                "e_mag_db": e_mag_db,
-                "e_pha": fit.e_pha,
-                "model_mag_db": 20 * np.log10(np.abs(fit.model_response)),
-                "model_phase_deg": np.degrees(np.unwrap(np.angle(fit.model_response))),
-            },
-        }
-    )
+    with np.errstate(divide="ignore"):  # −∞ dB where an error is exactly 0: null in JSON
+        e_mag_db = db(fit.e_mag)
+        model_mag_db = db(fit.model_response)
+    body = {
+        "fit": fit.to_dict(),
+        "model": profile.to_dict(),
+        "frf": frf.to_dict(),
+        "errors": {
+            "freq_hz": fit.freq_hz.tolist(),
+            "e_mag": fit.e_mag.tolist(),
+            "e_mag_db": e_mag_db.tolist(),
+            "e_pha": fit.e_pha.tolist(),
+            "model_mag_db": model_mag_db.tolist(),
+            "model_phase_deg": np.degrees(np.unwrap(np.angle(fit.model_response))).tolist(),
+        },
+    }
     return body, profile
 
 
@@ -340,7 +334,7 @@ def fit_csv_job(text, name, n_poles, n_zeros, fmin_hz, fmax_hz, base, profile_na
     except FrfFormatError:
         raise
     except ValueError as exc:
-        raise FieldError("file", str(exc)) from None
+        raise ParameterError("file", str(exc)) from None
     result = _fit(frf, n_poles, n_zeros, fmin_hz, fmax_hz)
     return _fit_payload(frf, result, base, profile_name)
 
@@ -349,7 +343,8 @@ def identify_fit_job(method, u, y, fs, freq_hz, period_samples, fmin_hz, fmax_hz
                      n_zeros, base, profile_name):  # fmt: skip
     """``POST /model/identify`` after the measurement: estimate the FRF from drive ``u`` and
     response ``y`` (periodic lines for a multisine, Welch H1 for a sweep), fit it, build
-    the payload. An estimate that fails raises ``FieldError([], ...)``."""
+    the payload. An estimate that fails raises ``ParameterError("", ...)`` (the input as a
+    whole)."""
     from afmcore.identify import estimate_frf_h1, frf_at_lines
 
     try:
@@ -362,6 +357,6 @@ def identify_fit_job(method, u, y, fs, freq_hz, period_samples, fmin_hz, fmax_hz
             frf = estimate_frf_h1(u, y, fs, nperseg=nperseg)
             frf = frf.band(fmin_hz, fmax_hz)
     except ValueError as exc:  # e.g. a response drowned in noise or non-finite
-        raise FieldError([], f"identification failed: {exc}") from None
+        raise ParameterError("", f"identification failed: {exc}") from None
     result = _fit(frf, n_poles, n_zeros, None, None)  # frf spans the excited band
     return _fit_payload(frf, result, base, profile_name)

@@ -5,28 +5,33 @@ Every change goes through :meth:`Live.apply`, which evaluates the *resulting* co
 either commits it (persisted, broadcast) or raises :class:`~server.errors.Refused` (409)
 leaving everything unchanged. The scanner worker reads a consistent snapshot per line.
 
-A committed change is written to the store (a committed SQLite transaction) before
-:meth:`Live.apply` returns, so a change acknowledged with 200 survives a SIGKILL right
-after; the write happens outside the lock the scanner worker takes every line.
+A committed change is written to the store (:mod:`server.persist`, a committed SQLite
+transaction) before :meth:`Live.apply` returns, so a change acknowledged with 200 survives a
+SIGKILL right after; the write happens outside the lock the scanner worker takes every line.
+Verdicts are cached by configuration (:class:`VerdictCache`); the broadcast messages are
+the typed models of :mod:`server.schemas.stream`.
 """
 
 from __future__ import annotations
 
-import json
 import threading
 import time
-from collections import OrderedDict
-from concurrent.futures import Future
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
+import cachetools
+
+from afmcore.errors import ParameterError
 from afmcore.loop_analysis import default_freq_hz
 from afmcore.models import ScannerProfile, paper_scanner_profile
+from afmcore.units import db
 from server.errors import Refused
-from server.safety import SafetyLimits, Verdict, clean_json, evaluate
+from server.persist import Settings, SettingsWriter, read_settings
+from server.safety import SafetyLimits, Verdict, evaluate
 from server.schemas.controller import ControllerConfig, paper_controller
 from server.schemas.scan import ScanSettings
+from server.schemas.stream import ControllerMessage, ModelMessage, ScanSettingsMessage
 
-__all__ = ["Live", "Snapshot", "default_scan", "model_bode"]
+__all__ = ["Live", "Snapshot", "VerdictCache", "default_scan", "model_bode", "analysis_body"]
 
 ANALYSIS_POINTS = 400
 
@@ -43,7 +48,7 @@ def model_bode(profile: ScannerProfile, n_points: int = ANALYSIS_POINTS) -> dict
     g = profile.g_sensor.freqresp(f)
     return {
         "freq_hz": f.tolist(),
-        "mag_db": (20 * np.log10(np.abs(g))).tolist(),
+        "mag_db": db(g).tolist(),
         "phase_deg": np.degrees(np.unwrap(np.angle(g))).tolist(),
     }
 
@@ -58,68 +63,42 @@ class Snapshot:
     version: int
 
 
-@dataclass
-class _Entry:
-    verdict: Verdict
-    analysis_json: dict[bool, bytes] = field(default_factory=dict)
-    lock: threading.Lock = field(default_factory=threading.Lock)
+class VerdictCache:
+    """Verdicts by configuration key, least recently used out (a slider that goes back
+    and forth, or many clients asking about the same controller, cost one analysis).
 
-
-class _Lru:
-    """Verdicts (and their encoded /analysis bodies) by configuration: a slider that goes
-    back and forth, or many clients asking about the same controller, cost one analysis.
-    Concurrent requests for the same configuration wait for the one computation."""
+    Each key is computed once: concurrent requests for a key that is being computed wait
+    for that computation (cachetools' ``cachedmethod`` with a condition) instead of
+    starting their own; if it fails, the next caller computes again."""
 
     def __init__(self, size: int = 128):
-        self.size = size
-        self._d: OrderedDict[tuple, _Entry] = OrderedDict()
-        self._inflight: dict[tuple, Future] = {}
-        self._lock = threading.Lock()
+        self._lru: cachetools.LRUCache = cachetools.LRUCache(maxsize=size)
+        self._cond = threading.Condition(threading.Lock())
 
-    def get(self, key: tuple) -> _Entry | None:
-        with self._lock:
-            e = self._d.get(key)
-            if e is not None:
-                self._d.move_to_end(key)
-            return e
+    @cachetools.cachedmethod(
+        cache=lambda self: self._lru,
+        key=lambda self, key, compute: key,
+        lock=lambda self: self._cond,
+        condition=lambda self: self._cond,
+    )
+    def get_or_compute(self, key: tuple, compute) -> Verdict:
+        return compute()
 
-    def put(self, key: tuple, verdict: Verdict) -> _Entry:
-        with self._lock:
-            e = self._d.get(key)
-            if e is None or e.verdict is not verdict:
-                e = _Entry(verdict)
-                self._d[key] = e
-            self._d.move_to_end(key)
-            while len(self._d) > self.size:
-                self._d.popitem(last=False)
-            return e
+    def get(self, key: tuple) -> Verdict | None:
+        with self._cond:
+            return self._lru.get(key)
 
-    def get_or_compute(self, key: tuple, compute) -> _Entry:
-        with self._lock:
-            e = self._d.get(key)
-            if e is not None:
-                self._d.move_to_end(key)
-                return e
-            fut = self._inflight.get(key)
-            owner = fut is None
-            if owner:
-                fut = self._inflight[key] = Future()
-        if not owner:
-            return fut.result()
-        try:
-            e = self.put(key, compute())
-        except BaseException as exc:
-            fut.set_exception(exc)
-            raise
-        finally:
-            with self._lock:
-                self._inflight.pop(key, None)
-        fut.set_result(e)
-        return e
+    def put(self, key: tuple, verdict: Verdict) -> None:
+        with self._cond:
+            self._lru[key] = verdict
 
     def clear(self) -> None:
-        with self._lock:
-            self._d.clear()
+        with self._cond:
+            self._lru.clear()
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._lru)
 
 
 class Live:
@@ -134,8 +113,6 @@ class Live:
         self._publish = publish or (lambda msg: None)
         self.sample_rate_hz = float(sample_rate_hz)
         self._lock = threading.RLock()
-        self._save_lock = threading.Lock()  # persistence only; never held with _lock waiting
-        self._saved_version = 0  # the newest ``_version`` known to be in the store
         self._compute = threading.Semaphore(1)
         self._profile = paper_scanner_profile()
         self._profile_source = "paper"
@@ -144,62 +121,42 @@ class Live:
         self._controller = paper_controller()
         self._scan = default_scan()
         self._version = 0
-        self._cache = _Lru()
+        self._cache = VerdictCache()
+        self._writer = SettingsWriter(store, self._settings)
         self._model_info: tuple[int, dict] | None = None
         self._restore()
 
     # --- persistence ----------------------------------------------------------------------
     def _restore(self) -> None:
         """Reload the last committed settings; anything invalid or unsafe is dropped."""
-        if self.store is None:
+        saved = read_settings(self.store)
+        if saved is None:
             return
         try:
-            saved = self.store.get_kv("live")
+            self.check_scan_geometry(saved.scan)
+            verdict = evaluate(
+                saved.profile, saved.controller, saved.scan, self.limits, n_points=ANALYSIS_POINTS
+            )
         except Exception:  # noqa: BLE001 - a broken entry must not stop the server
-            saved = None
-        if not saved:
-            return
-        try:
-            profile = ScannerProfile.from_dict(saved["profile"])
-            controller = ControllerConfig.model_validate(saved["controller"])
-            scan = ScanSettings.model_validate(saved["scan"])
-            self.check_scan_geometry(scan)
-            verdict = evaluate(profile, controller, scan, self.limits, n_points=ANALYSIS_POINTS)
-        except Exception:  # noqa: BLE001
             return
         if not verdict.ok:
             return
-        self._profile, self._controller, self._scan = profile, controller, scan
-        self._profile_source = str(saved.get("profile_source", "restored"))
-        self._fit = saved.get("fit")
+        self._profile, self._controller, self._scan = saved.profile, saved.controller, saved.scan
+        self._profile_source = saved.profile_source
+        self._fit = saved.fit
         self._cache.put(self._key(), verdict)
 
-    def flush(self) -> None:
-        """Write the current settings to the store unless a write of this (or a newer)
-        version already committed. Returns after the commit.
+    def _settings(self) -> tuple[int, Settings]:
+        """The version and the state to persist (references copied under ``_lock``)."""
+        with self._lock:
+            return self._version, Settings(
+                self._profile, self._profile_source, self._fit, self._controller, self._scan
+            )
 
-        Writers take ``_save_lock`` and read the current state under ``_lock`` only long
-        enough to copy references (the models are immutable), then serialize and commit
-        outside it: the scanner worker never waits for a disk write. Each writer writes the
-        *newest* state, so concurrent changes can never leave an older one on disk."""
-        if self.store is None:
-            return
-        with self._save_lock:
-            with self._lock:
-                version = self._version
-                if version <= self._saved_version:
-                    return  # a concurrent writer already stored this state (or a newer one)
-                profile, source, fit = self._profile, self._profile_source, self._fit
-                controller, scan = self._controller, self._scan
-            data = {
-                "profile": clean_json(profile.to_dict()),
-                "profile_source": source,
-                "fit": fit,
-                "controller": controller.model_dump(),
-                "scan": scan.model_dump(),
-            }
-            self.store.put_kv("live", data)
-            self._saved_version = version
+    def flush(self) -> None:
+        """Write the current settings to the store unless this (or a newer) version is
+        already there (:class:`server.persist.SettingsWriter`). Returns after the commit."""
+        self._writer.flush()
 
     def close(self) -> None:
         """Write anything not yet stored (normally nothing: every change is written)."""
@@ -224,7 +181,7 @@ class Live:
             with self._compute:
                 return evaluate(profile, controller, scan, self.limits, n_points=ANALYSIS_POINTS)
 
-        return self._cache.get_or_compute(key, compute).verdict
+        return self._cache.get_or_compute(key, compute)
 
     def snapshot(self) -> Snapshot:
         with self._lock:
@@ -258,20 +215,10 @@ class Live:
         key, profile, controller, scan = self._active()
         return self._evaluate(key, profile, controller, scan)
 
-    def analysis_json(self, bode: bool = True) -> bytes:
-        """GET /analysis for the active controller, encoded once per configuration."""
+    def analysis(self, bode: bool = True) -> dict:
+        """GET /analysis for the active controller (the verdict is cached)."""
         key, profile, controller, scan = self._active()
-        self._evaluate(key, profile, controller, scan)
-        entry = self._cache.get(key)
-        if entry is None:  # evicted meanwhile (very unlikely): encode without caching
-            entry = _Entry(self._evaluate(key, profile, controller, scan))
-        with entry.lock:  # one encode per entry, the other requests wait for it
-            cached = entry.analysis_json.get(bode)
-            if cached is None:
-                body = analysis_body(entry.verdict, controller, bode)
-                cached = json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
-                entry.analysis_json[bode] = cached
-        return cached
+        return analysis_body(self._evaluate(key, profile, controller, scan), controller, bode)
 
     def propose(self, controller: ControllerConfig) -> Verdict:
         """The verdict for ``controller`` with the active scan and model (cached)."""
@@ -302,17 +249,15 @@ class Live:
             dc = p.g_sensor.dc_gain()
         except ValueError:
             dc = None
-        info = clean_json(
-            {
-                "profile": p.to_dict(),
-                "source": source,
-                "version": version,
-                "resonance_hz": res,
-                "dc_gain": dc,
-                "bode": model_bode(p),
-                "fit": fit,
-            }
-        )
+        info = {
+            "profile": p.to_dict(),
+            "source": source,
+            "version": version,
+            "resonance_hz": res,
+            "dc_gain": dc,
+            "bode": model_bode(p),
+            "fit": fit,
+        }
         with self._lock:
             if version == self._profile_version:
                 self._model_info = (version, info)
@@ -320,14 +265,15 @@ class Live:
 
     # --- validation helpers ---------------------------------------------------------------
     def check_scan_geometry(self, scan: ScanSettings) -> None:
-        """Rules between scan fields and the sample rate (ValueError naming the field)."""
+        """Rules between scan fields and the sample rate (ParameterError naming the field)."""
         n = round(self.sample_rate_hz / scan.scan_rate_hz)
         if n < 2 * scan.pixels:
-            raise ValueError(
-                f"scan_rate_hz: at {scan.scan_rate_hz:g} Hz a line has {n} samples at "
+            raise ParameterError(
+                "scan_rate_hz",
+                f"at {scan.scan_rate_hz:g} Hz a line has {n} samples at "
                 f"{self.sample_rate_hz:g} Hz; {scan.pixels} pixels need at least "
                 f"{2 * scan.pixels} (scan_rate_hz ≤ "
-                f"{self.sample_rate_hz / (2 * scan.pixels):.4g} Hz)"
+                f"{self.sample_rate_hz / (2 * scan.pixels):.4g} Hz)",
             )
 
     # --- changing -------------------------------------------------------------------------
@@ -399,46 +345,43 @@ class Live:
         now = time.time()
         if "controller" in changed:
             self._publish(
-                {
-                    "type": "controller",
-                    "controller": self._controller.model_dump(),
-                    "safety": _safety_summary(verdict),
-                    "time": now,
-                }
+                ControllerMessage(
+                    controller=self._controller.model_dump(),
+                    safety=_safety_summary(verdict),
+                    time=now,
+                )
             )
         if "model" in changed:
             self._publish(
-                {
-                    "type": "model",
-                    "source": self._profile_source,
-                    "version": self._profile_version,
-                    "profile": clean_json(self._profile.to_dict()),
-                    "time": now,
-                }
+                ModelMessage(
+                    source=self._profile_source,
+                    version=self._profile_version,
+                    profile=self._profile.to_dict(),
+                    time=now,
+                )
             )
         if "scan" in changed:
-            self._publish({"type": "scan_settings", "scan": self._scan.model_dump()})
+            self._publish(ScanSettingsMessage(scan=self._scan.model_dump()))
         return changed
 
 
 def _safety_summary(v: Verdict) -> dict:
+    """The verdict without the Bode arrays (:class:`server.schemas.stream.SafetySummary`)."""
     a = v.analysis
-    return clean_json(
-        {
-            "safe": v.ok,
-            "reasons": v.reasons,
-            "stable": a.stable,
-            "gain_margin_db": a.gain_margin_db,
-            "phase_margin_deg": a.phase_margin_deg,
-            "kc_range": list(a.kc_range) if a.kc_range else None,
-            "drive": v.drive,
-        }
-    )
+    return {
+        "safe": v.ok,
+        "reasons": v.reasons,
+        "stable": a.stable,
+        "gain_margin_db": a.gain_margin_db,
+        "phase_margin_deg": a.phase_margin_deg,
+        "kc_range": list(a.kc_range) if a.kc_range else None,
+        "drive": v.drive,
+    }
 
 
 def analysis_body(v: Verdict, controller: ControllerConfig, bode: bool = True) -> dict:
     """The JSON of GET/POST /analysis and of a 409: the loop analysis plus the verdict."""
-    body = clean_json(v.analysis.to_dict(include_arrays=bode))
+    body = v.analysis.to_dict(include_arrays=bode)
     body["mode"] = controller.mode
     body["notch_enabled"] = controller.notch_enabled
     body["safety"] = {"safe": v.ok, "reasons": v.reasons, "drive": v.drive}

@@ -17,11 +17,12 @@ Drives are predicted with the linear model over one scan period
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from afmcore.errors import ParameterError
+from afmcore.jsonout import jsonable
 from afmcore.loop_analysis import LoopAnalysis, analyze_loop
 from afmcore.models import ScannerProfile
 from afmcore.tracking import predict_tracking
@@ -67,26 +68,13 @@ class Verdict:
             "reasons": self.reasons,
             "message": self.message(),
             "drive": self.drive,
-            "analysis": clean_json(self.analysis.to_dict(include_arrays=bode)),
+            "analysis": self.analysis.to_dict(include_arrays=bode),
         }
 
 
-def clean_json(o):
-    """Replace non-finite floats by None, numpy scalars by Python numbers (JSON-safe)."""
-    if isinstance(o, float | np.floating):
-        v = float(o)
-        return v if math.isfinite(v) else None
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.bool_):
-        return bool(o)
-    if isinstance(o, dict):
-        return {str(k): clean_json(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [clean_json(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return clean_json(o.tolist())
-    return o
+#: the one encoder's plain-JSON form (kept for callers that still convert before publishing;
+#: responses and stream messages are encoded by afmcore.jsonout and need no cleaning)
+clean_json = jsonable
 
 
 def analyze(profile: ScannerProfile, controller: ControllerConfig, n_points: int = 400):
@@ -167,7 +155,7 @@ def evaluate(
                 raise ValueError("predicted drive is not finite")
         except (ValueError, ArithmeticError) as exc:
             msg = str(exc)
-            if "x_opt" in msg:
+            if isinstance(exc, ParameterError) and exc.field == "x_opt_um":  # Eq. 16's A_x,opt
                 reasons.append(
                     {
                         "code": "reference_zero",
@@ -185,7 +173,7 @@ def evaluate(
             drive.update(
                 peak_u_ff_v=peak_ff,
                 peak_u_v=peak_u,
-                predicted_metrics=clean_json(pt.metrics.to_dict()),
+                predicted_metrics=pt.metrics.to_dict(),
             )
             lim = limits.amp_limit_v
             if not (peak_ff <= lim):
@@ -206,4 +194,4 @@ def evaluate(
                         f"±{lim:g} V",
                     }
                 )
-    return Verdict(analysis=analysis, drive=clean_json(drive), reasons=reasons)
+    return Verdict(analysis=analysis, drive=drive, reasons=reasons)

@@ -21,6 +21,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from afmcore import frf_io
+from afmcore.errors import ParameterError
 from afmcore.frf_io import (
     MAX_COLUMNS,
     MAX_LINE_CHARS,
@@ -33,7 +34,7 @@ from afmcore.frf_io import (
 )
 from afmcore.models import paper_scanner_model
 from server import fit_worker
-from server.fit_worker import FieldError, FitBusy, FitTimeout, FitWorker
+from server.fit_worker import FitBusy, FitTimeout, FitWorker
 from server.scanner.sim import twin_available
 from server.testing import make_app
 
@@ -174,9 +175,9 @@ def small_worker():
 
 def test_worker_runs_in_another_process_and_returns_errors(small_worker):
     assert small_worker.call(os.getpid) != os.getpid()
-    with pytest.raises(FieldError) as ei:  # the job's order check, raised in the worker
+    with pytest.raises(ParameterError) as ei:  # the job's order check, raised in the worker
         small_worker.call(fit_worker._fit, None, 2, 4, None, None)
-    assert (ei.value.field, ei.value.message) == ("n_zeros", "must be ≤ n_poles (2)")
+    assert (ei.value.field, ei.value.reason) == ("n_zeros", "must be ≤ n_poles (2)")
     with pytest.raises(FrfFormatError) as ei:
         small_worker.call(parse_frf_csv, "freq_hz,re,im\n10,1,0\n20,abc,0\n", "x.csv")
     assert (ei.value.line, ei.value.column) == (3, "re")

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -41,6 +40,7 @@ import numpy as np
 from afmcore import paper
 from afmcore.colormap import to_rgb
 from afmcore.feedback import paper_design
+from afmcore.jsonout import dumps_text, jsonable
 from afmcore.loop_analysis import analyze_loop
 from afmcore.twin.check import discretization_check
 from afmcore.twin.dynamics import model_error, true_scanner_position, true_scanner_sensor_pade
@@ -281,19 +281,7 @@ def _write_outputs(out: Path, report: dict, frames, normalized, truth_norm, writ
                     im["file"],
                 ]
             )
-    (out / "twin_reproduction.json").write_text(json.dumps(_clean(report), indent=2))
-
-
-def _clean(o):
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_clean(v) for v in o]
-    if isinstance(o, np.floating | np.integer):
-        return _clean(o.item())
-    return o
+    (out / "twin_reproduction.json").write_text(dumps_text(report, indent=True))
 
 
 def run_twin_reproduction(
@@ -354,7 +342,7 @@ def run_twin_reproduction(
     report["differences"] = compare_twin_with_paper(report)
     if out_dir is not None:
         _write_outputs(Path(out_dir), report, frames, normalized, truth_norm, write_image)
-    return _clean(report)
+    return jsonable(report)  # plain JSON values: NaN → None, NumPy → Python
 
 
 def _rel_off(a: float, b: float, rel: float = 0.3, abs_: float = 0.3) -> bool:

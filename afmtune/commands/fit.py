@@ -10,8 +10,9 @@ and prints them in Hz with the relative magnitude error of Eq. 2 over the band.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
+
+from afmcore.jsonout import dumps_text
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -85,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"afmtune fit: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(res.to_dict(), indent=2))
+        print(dumps_text(res.to_dict(), indent=True))
     else:
         print(format_result(res, source=str(args.file)))
     return 0

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import json
-import math
+from afmcore.jsonout import dumps_text
 
 
 def add_arguments(p) -> None:
@@ -25,16 +24,6 @@ def add_arguments(p) -> None:
     )
 
 
-def _clean(o):
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_clean(v) for v in o]
-    return o
-
-
 def run(args) -> int:
     if args.twin:
         from afmcore.twin.reproduce_twin import format_twin_report, run_twin_reproduction
@@ -43,7 +32,7 @@ def run(args) -> int:
         report = run_twin_reproduction(
             out_dir=args.out, fast=args.fast, sensitivity=args.sensitivity, write_image=write_png
         )
-        print(json.dumps(_clean(report), indent=2) if args.json else format_twin_report(report))
+        print(dumps_text(report, indent=True) if args.json else format_twin_report(report))
         return 0
     if args.out or args.sensitivity:
         print(f"afmtune reproduce: {'--out' if args.out else '--sensitivity'} needs --twin")
@@ -51,5 +40,5 @@ def run(args) -> int:
     from afmcore.reproduce import format_report, model_reproduction
 
     report = model_reproduction()
-    print(json.dumps(_clean(report), indent=2) if args.json else format_report(report))
+    print(dumps_text(report, indent=True) if args.json else format_report(report))
     return 0

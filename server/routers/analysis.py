@@ -6,7 +6,6 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Query
-from fastapi.responses import Response
 
 from server.deps import LiveDep
 from server.live import ANALYSIS_POINTS, analysis_body
@@ -24,9 +23,9 @@ NPoints = Annotated[int, Query(ge=20, le=5000, description="Bode points, 0.1 Hz 
 
 
 @router.get("", response_model=AnalysisOut, summary="Analysis of the active controller")
-def get_analysis(live: LiveDep, bode: Bode = True, n_points: NPoints = ANALYSIS_POINTS):
+def get_analysis(live: LiveDep, bode: Bode = True, n_points: NPoints = ANALYSIS_POINTS) -> dict:
     if n_points == ANALYSIS_POINTS:
-        return Response(live.analysis_json(bode), media_type="application/json")
+        return live.analysis(bode)  # the verdict is cached per configuration
     snap = live.snapshot()
     v = evaluate(snap.profile, snap.controller, snap.scan, live.limits, n_points=n_points)
     return analysis_body(v, snap.controller, bode)
@@ -39,7 +38,7 @@ def get_analysis(live: LiveDep, bode: Bode = True, n_points: NPoints = ANALYSIS_
 )
 def post_analysis(
     body: ControllerConfig, live: LiveDep, bode: Bode = True, n_points: NPoints = ANALYSIS_POINTS
-):
+) -> dict:
     if n_points == ANALYSIS_POINTS:
         v = live.propose(body)
     else:

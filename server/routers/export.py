@@ -12,9 +12,7 @@ from fastapi import APIRouter, Query
 
 from afmcore.discretize import discretize_controller
 from server.deps import LiveDep
-from server.errors import unprocessable
 from server.routers import COMMON_RESPONSES, PROTECTED
-from server.safety import clean_json
 from server.schemas.export import PREWARP_BOUNDS_HZ, SAMPLE_RATE_BOUNDS_HZ, SosOut
 
 router = APIRouter(
@@ -57,29 +55,22 @@ def export_sos(
     ] = None,
 ) -> dict:
     ctrl = live.controller
-    try:
-        d = discretize_controller(ctrl.design(), sample_rate_hz, prewarp_hz)
-    except ValueError as exc:
-        field, _, msg = str(exc).partition(": ")
-        if field not in ("sample_rate_hz", "prewarp_hz"):
-            field, msg = "sample_rate_hz", str(exc)
-        raise unprocessable(field, msg, "query") from None
-    return clean_json(
-        {
-            "format": "afmtune-sos/1",
-            "description": "K_C·C₀(s)·D(s) (Eqs. 5–6), bilinear (Tustin)"
-            + (f" pre-warped at {d.prewarp_hz:g} Hz" if d.prewarp_hz else ""),
-            "sample_rate_hz": d.sample_rate_hz,
-            "prewarp_hz": d.prewarp_hz,
-            "sos": d.sos.tolist(),
-            "sos_columns": ["b0", "b1", "b2", "a0", "a1", "a2"],
-            "continuous": {
-                "gain": d.gain,
-                "zeros_rad_s": _pairs(d.zeros_rad_s),
-                "poles_rad_s": _pairs(d.poles_rad_s),
-            },
-            "check": d.check,
-            "warnings": d.warnings,
-            "controller": ctrl.model_dump(),
-        }
-    )
+    # e.g. a pre-warp at or above Nyquist: ParameterError("prewarp_hz") → 422 at the query
+    d = discretize_controller(ctrl.design(), sample_rate_hz, prewarp_hz)
+    return {
+        "format": "afmtune-sos/1",
+        "description": "K_C·C₀(s)·D(s) (Eqs. 5–6), bilinear (Tustin)"
+        + (f" pre-warped at {d.prewarp_hz:g} Hz" if d.prewarp_hz else ""),
+        "sample_rate_hz": d.sample_rate_hz,
+        "prewarp_hz": d.prewarp_hz,
+        "sos": d.sos.tolist(),
+        "sos_columns": ["b0", "b1", "b2", "a0", "a1", "a2"],
+        "continuous": {
+            "gain": d.gain,
+            "zeros_rad_s": _pairs(d.zeros_rad_s),
+            "poles_rad_s": _pairs(d.poles_rad_s),
+        },
+        "check": d.check,
+        "warnings": d.warnings,
+        "controller": ctrl.model_dump(),
+    }

@@ -15,9 +15,7 @@ from fastapi import APIRouter, Query
 from afmcore.inversion import InversionWeights, dc_gain_input, optimal_inverse
 from afmcore.trajectory import triangle_wave
 from server.deps import LiveDep
-from server.errors import unprocessable
 from server.routers import COMMON_RESPONSES, PROTECTED
-from server.safety import clean_json
 from server.schemas.common import ResponseModel
 from server.schemas.controller import _INV
 from server.schemas.scan import _BOUNDS as _SCAN
@@ -76,11 +74,7 @@ def get_feedforward(
         **snap.controller.inversion.model_dump(),
         **{k: v for k, v in given.items() if v is not None},
     }
-    try:
-        weights = InversionWeights(**inv)
-    except ValueError as exc:
-        field, _, msg = str(exc).partition(": ")
-        raise unprocessable(field.split(",")[0].strip(), msg or str(exc), "query") from None
+    weights = InversionWeights(**inv)  # ParameterError (e.g. r_low = q_low = 0): 422
     rate = snap.scan.scan_rate_hz if scan_rate_hz is None else scan_rate_hz
     size = snap.scan.scan_size_um if scan_size_um is None else scan_size_um
     profile = snap.profile
@@ -97,20 +91,18 @@ def get_feedforward(
     peak_ff = float(np.max(np.abs(res.u_opt_v)))
     peak_dc = float(np.max(np.abs(u_dc)))
     lim = live.limits.amp_limit_v
-    return clean_json(
-        {
-            "t_s": np.arange(n_points) / fs,
-            "x_d_um": res.x_d_um,
-            "x_opt_um": res.x_opt_um,
-            "u_ff_v": res.u_opt_v,
-            "u_dc_v": u_dc,
-            "peak_u_ff_v": peak_ff,
-            "peak_u_dc_v": peak_dc,
-            "limit_v": lim,
-            "within_range": bool(peak_ff <= lim and peak_dc <= lim),
-            "scan_rate_hz": rate,
-            "scan_size_um": size,
-            "inversion": inv,
-            "source": f"server: Eqs. 9-11 on the active model ({snap.profile_source})",
-        }
-    )
+    return {
+        "t_s": np.arange(n_points) / fs,
+        "x_d_um": res.x_d_um,
+        "x_opt_um": res.x_opt_um,
+        "u_ff_v": res.u_opt_v,
+        "u_dc_v": u_dc,
+        "peak_u_ff_v": peak_ff,
+        "peak_u_dc_v": peak_dc,
+        "limit_v": lim,
+        "within_range": bool(peak_ff <= lim and peak_dc <= lim),
+        "scan_rate_hz": rate,
+        "scan_size_um": size,
+        "inversion": inv,
+        "source": f"server: Eqs. 9-11 on the active model ({snap.profile_source})",
+    }

@@ -24,12 +24,12 @@ from typing import Annotated
 import numpy as np
 from fastapi import APIRouter, File, Form, HTTPException, Request, UploadFile
 
+from afmcore.errors import ParameterError
 from afmcore.models import ScannerProfile, ZpkModel, paper_scanner_profile
 from server.deps import LiveDep, ScannerDep
 from server.errors import Refused, unprocessable
 from server.fit_worker import (
     MAX_FIT_POINTS,  # noqa: F401 - re-exported (fits use at most this many points)
-    FieldError,
     FitBusy,
     FitTimeout,
     FitWorker,
@@ -66,22 +66,17 @@ def _profile_from(body: ProfileIn) -> ScannerProfile:
     g = body.g_sensor
     try:
         model = ZpkModel(gain=g.gain, zeros_hz=g.zeros_hz or [], poles_hz=g.poles_hz)
-    except ValueError as exc:
-        field, _, msg = str(exc).partition(": ")
-        raise unprocessable(f"g_sensor.{field}", msg or str(exc)) from None
+    except ParameterError as exc:  # its field is inside g_sensor
+        raise exc.prefixed("g_sensor") from None
     if not np.all(model.poles_hz.real < 0):
         i = int(np.flatnonzero(~(model.poles_hz.real < 0))[0])
         raise unprocessable(["g_sensor", "poles_hz", i], "poles must be stable (real part < 0 Hz)")
-    try:
-        return ScannerProfile(
-            name=body.name,
-            g_sensor=model,
-            sensor_um_per_v=body.sensor_um_per_v,
-            reference_scale=body.reference_scale,
-        )
-    except ValueError as exc:
-        field, _, msg = str(exc).partition(": ")
-        raise unprocessable(field, msg or str(exc)) from None
+    return ScannerProfile(  # a ParameterError names the body field: 422 (server.errors)
+        name=body.name,
+        g_sensor=model,
+        sensor_um_per_v=body.sensor_um_per_v,
+        reference_scale=body.reference_scale,
+    )
 
 
 @router.get("", response_model=ModelOut, summary="The active model and its Bode data")
@@ -101,33 +96,14 @@ def reset_model(live: LiveDep) -> dict:
     return live.model_info()
 
 
-def _frf_format_422(exc) -> HTTPException:
-    return HTTPException(
-        422,
-        [
-            {
-                "type": "frf_format",
-                "loc": ["body", "file"],
-                "msg": str(exc),
-                "line": exc.line,
-                "column": exc.column,
-            }
-        ],
-    )
-
-
 def _in_worker(request: Request, job, *args):
     """Run ``job(*args)`` in the app's fit worker (its own process, so the live scanner and
-    the other requests keep the server's CPU); map its errors to responses."""
-    from afmcore.frf_io import FrfFormatError
-
+    the other requests keep the server's CPU); map its errors to responses. Bad input
+    comes back as :class:`ParameterError` or :class:`FrfFormatError`, which the app's
+    handlers turn into a 422 naming the field (or the file's line and column)."""
     worker: FitWorker = request.app.state.fit_worker
     try:
         return worker.call(job, *args)
-    except FrfFormatError as exc:
-        raise _frf_format_422(exc) from None
-    except FieldError as exc:
-        raise unprocessable(exc.field, exc.message) from None
     except FitBusy as exc:
         raise HTTPException(503, str(exc), headers={"Retry-After": "2"}) from None
     except FitTimeout as exc:
@@ -207,9 +183,9 @@ def identify(body: IdentifyRequest, request: Request, live: LiveDep, scanner: Sc
     if body.n_zeros > body.n_poles:
         raise unprocessable("n_zeros", f"must be ≤ n_poles ({body.n_poles})")
     n_total = int(round(body.duration_s * fs))
+    n_periods = 4  # of a multisine
     try:
         if body.method == "multisine":
-            n_periods = 4
             period = n_total // n_periods
             exc_ = multisine(
                 fs,
@@ -230,12 +206,12 @@ def identify(body: IdentifyRequest, request: Request, live: LiveDep, scanner: Sc
                 amplitude=body.amplitude_v,
                 rng=body.seed,
             )
-    except ValueError as exc:
-        field, _, msg = str(exc).partition(": ")
-        field = {"period_samples": "duration_s", "f1_hz": "fmax_hz", "f0_hz": "fmin_hz"}.get(
-            field, field
-        )
-        raise unprocessable(field, msg or str(exc)) from None
+    except ParameterError as exc:
+        if exc.field == "period_samples":  # not a request field: duration_s/4 per period
+            raise ParameterError(
+                "duration_s", f"{exc.reason} (a multisine period is duration_s / {n_periods})"
+            ) from None
+        raise  # the other fields are the request's own (fmin_hz, fmax_hz, ...): 422
     y = scanner.measure(exc_.u, fs, seed=body.seed)
     out, profile = _in_worker(
         request,

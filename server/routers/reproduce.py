@@ -10,12 +10,10 @@ import time
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query
-from fastapi.responses import JSONResponse
 
 from server.deps import JobsDep
-from server.errors import SafeJSONResponse
+from server.errors import JsonOut
 from server.routers import COMMON_RESPONSES, PROTECTED
-from server.safety import clean_json
 
 router = APIRouter(tags=["reproduce"], dependencies=PROTECTED, responses=COMMON_RESPONSES)
 
@@ -43,7 +41,7 @@ class ReproduceJobs:
 
     def _worker(self, source: str) -> None:
         try:
-            result = clean_json(self._compute(source))
+            result = self._compute(source)  # encoded as it is (NaN → null) by JsonOut
             with self._lock:
                 self._results[source] = result
         except Exception as exc:  # noqa: BLE001 - reported to the client
@@ -98,7 +96,7 @@ async def reproduce(
         await asyncio.to_thread(jobs.wait, source, wait if source == "twin" else 120.0)
         state, payload = jobs.status(source)
     if state == "done":
-        return SafeJSONResponse(payload)
+        return JsonOut(payload)
     if state == "error":
         raise HTTPException(503, f"reproduction failed: {payload}")
-    return JSONResponse({"status": "running", "source": source, **payload}, status_code=202)
+    return JsonOut({"status": "running", "source": source, **payload}, status_code=202)

@@ -6,7 +6,6 @@ from fastapi import APIRouter
 from pydantic import Field
 
 from server.deps import LiveDep, ScannerDep
-from server.errors import unprocessable
 from server.routers import COMMON_RESPONSES, PROTECTED
 from server.schemas.analysis import RefusalOut
 from server.schemas.common import StrictModel, bounded_int
@@ -26,11 +25,7 @@ class StartRequest(StrictModel):
 
 
 def _apply(live, scanner, scan: ScanSettings) -> dict:
-    try:
-        live.check_scan_geometry(scan)
-    except ValueError as exc:
-        field, _, msg = str(exc).partition(": ")
-        raise unprocessable(field, msg) from None
+    live.check_scan_geometry(scan)  # ParameterError naming the field: 422
     live.apply(scan=scan)
     return scanner.status()
 

@@ -2,21 +2,22 @@
 
 Authentication and the Origin are checked before anything is sent (close code 1008).
 On connect the client gets a ``snapshot`` (controller, scan status, model summary); then
-``line``, ``frame``, ``controller``, ``scan``, ``scan_settings`` and ``model`` messages,
-each with a global ``seq``; lines also carry a ``line_seq`` so gaps are visible. A client
+``line``, ``frame``, ``controller``, ``scan``, ``scan_settings``, ``model`` and ``link``
+messages (the typed union :data:`server.schemas.stream.StreamMessage`), each with a global
+``seq``; lines also carry a ``line_seq`` so gaps are visible. A client
 that falls behind loses its oldest messages (counted) and receives a fresh snapshot.
 """
 
 from __future__ import annotations
 
 import asyncio
-import json
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
+from afmcore.jsonout import dumps
 from server.deps import HubDep
 from server.routers import COMMON_RESPONSES, PROTECTED
-from server.safety import clean_json
+from server.schemas.stream import SnapshotMessage
 from server.security import websocket_denial
 
 router = APIRouter(tags=["stream"])
@@ -24,18 +25,17 @@ stats_router = APIRouter(tags=["stream"], dependencies=PROTECTED, responses=COMM
 
 
 def snapshot_message(app) -> str:
+    """The ``snapshot`` (:class:`~server.schemas.stream.SnapshotMessage`) as JSON text."""
     live = app.state.live
     scanner = app.state.scanner
     info = live.model_info()
-    msg = {
-        "type": "snapshot",
-        "controller": live.controller.model_dump(),
-        "scan": scanner.status(),
-        "model": {k: info[k] for k in ("profile", "source", "version", "resonance_hz")},
-        "safety": live.analysis_summary(),
-        "seq": None,
-    }
-    return json.dumps(clean_json(msg), allow_nan=False, separators=(",", ":"))
+    msg = SnapshotMessage(
+        controller=live.controller.model_dump(),
+        scan=scanner.status(),
+        model={k: info[k] for k in ("profile", "source", "version", "resonance_hz")},
+        safety=live.analysis_summary(),
+    )
+    return dumps(msg.model_dump()).decode("utf-8")
 
 
 @router.websocket("/stream")

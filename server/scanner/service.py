@@ -190,6 +190,13 @@ class ScannerService:
                 }
             )
 
+    def mark_fault(self, reason: str) -> None:
+        """Enter the fault state with ``reason`` (e.g. the backend failed to open at start);
+        clients are told, and ``POST /scan/stop`` acknowledges it."""
+        with self._lock:
+            self._state, self._fault = "fault", str(reason)
+        self._publish_state()
+
     def _connected(self) -> bool:
         try:
             return bool(self.backend.connected())

@@ -1,0 +1,90 @@
+"""Persistence of the live settings (model, controller, scan) in the store's key-value table.
+
+:class:`SettingsWriter` writes the record synchronously, one writer at a time, and never
+writes an older version over a newer one; :func:`read_settings` parses the stored record
+back. The record is made JSON-ready by the one encoder (:func:`afmcore.jsonout.jsonable`).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from afmcore.jsonout import jsonable
+from afmcore.models import ScannerProfile
+from server.schemas.controller import ControllerConfig
+from server.schemas.scan import ScanSettings
+
+__all__ = ["Settings", "SettingsWriter", "read_settings", "KEY"]
+
+#: the store key of the record
+KEY = "live"
+
+
+@dataclass(frozen=True)
+class Settings:
+    """One committed state, as written and read back."""
+
+    profile: ScannerProfile
+    profile_source: str
+    fit: dict | None
+    controller: ControllerConfig
+    scan: ScanSettings
+
+    def record(self) -> dict:
+        return jsonable(
+            {
+                "profile": self.profile.to_dict(),
+                "profile_source": self.profile_source,
+                "fit": self.fit,
+                "controller": self.controller.model_dump(),
+                "scan": self.scan.model_dump(),
+            }
+        )
+
+
+def read_settings(store) -> Settings | None:
+    """The stored settings, or None when there are none or they do not parse (a broken
+    record must not stop the server; the caller checks them against the safety gate)."""
+    if store is None:
+        return None
+    try:
+        saved = store.get_kv(KEY)
+        if not saved:
+            return None
+        return Settings(
+            profile=ScannerProfile.from_dict(saved["profile"]),
+            profile_source=str(saved.get("profile_source", "restored")),
+            fit=saved.get("fit"),
+            controller=ControllerConfig.model_validate(saved["controller"]),
+            scan=ScanSettings.model_validate(saved["scan"]),
+        )
+    except Exception:  # noqa: BLE001 - anything invalid is dropped
+        return None
+
+
+class SettingsWriter:
+    """Writes the newest state; returns after the commit.
+
+    ``current()`` returns ``(version, Settings)`` — the caller reads its fields under its
+    own lock only long enough to copy references (the models are immutable); the record
+    is built and committed outside it, so the scanner worker never waits for a disk
+    write. Writers take one lock, and each writes the *newest* state, so concurrent
+    changes can never leave an older one on disk."""
+
+    def __init__(self, store, current: Callable[[], tuple[int, Settings]]):
+        self.store = store
+        self._current = current
+        self._lock = threading.Lock()
+        self.saved_version = 0  # the newest version known to be in the store
+
+    def flush(self) -> None:
+        if self.store is None:
+            return
+        with self._lock:
+            version, settings = self._current()
+            if version <= self.saved_version:
+                return  # a concurrent writer already stored this state (or a newer one)
+            self.store.put_kv(KEY, settings.record())
+            self.saved_version = version

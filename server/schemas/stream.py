@@ -1,0 +1,179 @@
+"""The messages of the ``/api/v1/stream`` WebSocket: one union, discriminated by ``type``.
+
+Every message the server sends is one of these models (JSON text, one message per frame,
+encoded by :func:`afmcore.jsonout.dumps`: a non-finite number is null). Each carries the
+hub's global ``seq`` (``null`` on a snapshot, which is not part of the sequence); lines
+also carry ``line_seq`` so that gaps are visible.
+
+This module is part of the public API's schema (pure pydantic, no server state): the
+dashboard (:mod:`frontend.client`) validates what it receives against
+:data:`StreamMessage`. Messages may carry more fields than listed (``extra="allow"``) so
+that a newer server does not break an older client.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+
+from server.schemas.scan import ScanStatus
+
+__all__ = [
+    "SafetySummary",
+    "SnapshotMessage",
+    "LineMessage",
+    "FrameMessage",
+    "ScanMessage",
+    "ScanSettingsMessage",
+    "LinkMessage",
+    "ControllerMessage",
+    "ModelMessage",
+    "StreamMessage",
+    "STREAM_MESSAGE",
+    "parse_message",
+]
+
+
+class _Message(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    seq: int | None = Field(None, description="global sequence number (null on a snapshot)")
+
+
+class SafetySummary(BaseModel):
+    """The safety verdict of the active configuration, without the Bode arrays."""
+
+    model_config = ConfigDict(extra="allow")
+
+    safe: bool
+    reasons: list[dict] = Field(default_factory=list)
+    stable: bool
+    gain_margin_db: float | None = None
+    phase_margin_deg: float | None = None
+    kc_range: list[float | None] | None = None
+    drive: dict = Field(default_factory=dict)
+
+
+class ScanSettingsOut(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    scan_rate_hz: float
+    scan_size_um: float
+    pixels: int
+    seed: int
+
+
+class ModelSummary(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    profile: dict
+    source: str
+    version: int
+    resonance_hz: float | None = None
+
+
+class SnapshotMessage(_Message):
+    """First message of every connection (and after the client lost messages): the state."""
+
+    type: Literal["snapshot"] = "snapshot"
+    controller: dict
+    scan: ScanStatus
+    model: ModelSummary
+    safety: SafetySummary
+
+
+class LineMessage(_Message):
+    """One scan line: the trajectories (decimated), the image row and running metrics."""
+
+    type: Literal["line"] = "line"
+    line_seq: int
+    frame_id: int
+    line: int
+    lines_total: int
+    t0_s: float
+    line_period_s: float
+    mode: str
+    scan_rate_hz: float
+    scan_size_um: float
+    x_um: list[float | None]
+    x_opt_um: list[float | None]
+    error_um: list[float | None]
+    deflection: list[float | None]
+    metrics: dict | None = None
+    saturation: dict | None = None
+
+
+class FrameMessage(_Message):
+    """A frame completed and was stored as run ``run_id``."""
+
+    type: Literal["frame"] = "frame"
+    frame_id: int
+    run_id: int | None = None
+    metrics: dict = Field(default_factory=dict)
+    info: dict = Field(default_factory=dict)
+
+
+class ScanMessage(_Message):
+    """The scan state changed (start, stop, fault, busy, link)."""
+
+    type: Literal["scan"] = "scan"
+    scan: ScanStatus
+
+
+class ScanSettingsMessage(_Message):
+    """New scan settings were committed (they apply from the next line)."""
+
+    type: Literal["scan_settings"] = "scan_settings"
+    scan: ScanSettingsOut
+
+
+class LinkMessage(_Message):
+    """The scanner link (the hardware bridge) went up or down."""
+
+    type: Literal["link"] = "link"
+    up: bool
+    reason: str = ""
+
+
+class ControllerMessage(_Message):
+    """A new controller was committed through the safety gate."""
+
+    type: Literal["controller"] = "controller"
+    controller: dict
+    safety: SafetySummary
+    time: float
+
+
+class ModelMessage(_Message):
+    """A new scanner model became active."""
+
+    type: Literal["model"] = "model"
+    source: str
+    version: int
+    profile: dict
+    time: float
+
+
+StreamMessage = Annotated[
+    SnapshotMessage
+    | LineMessage
+    | FrameMessage
+    | ScanMessage
+    | ScanSettingsMessage
+    | LinkMessage
+    | ControllerMessage
+    | ModelMessage,
+    Field(discriminator="type"),
+]
+
+#: validates a decoded message (``validate_python``) or JSON text (``validate_json``)
+STREAM_MESSAGE: TypeAdapter[Any] = TypeAdapter(StreamMessage)
+
+
+def parse_message(data: dict | str | bytes):
+    """The typed message for ``data`` (a decoded dict or JSON text); raises
+    :class:`pydantic.ValidationError` for an unknown ``type`` or a malformed message."""
+    if isinstance(data, dict):
+        return STREAM_MESSAGE.validate_python(data)
+    return STREAM_MESSAGE.validate_json(data)
