@@ -1,6 +1,6 @@
 """Digital-twin speed: scanner seconds per wall second for a full streaming frame.
 
-Workload (issue 3): one 256-line frame at a 150 Hz line rate (256 × 667 samples = 1.71 s
+Workload (the twin's real-time budget): one 256-line frame at a 150 Hz line rate (256 × 667 samples = 1.71 s
 of scanner time) sampled at 100 kHz, in the inversion-based mode (notch + PID feedback
 and optimal-inverse feedforward) with hysteresis, creep, noise, converters and
 constant-height imaging of the collagen sample — consumed line by line through

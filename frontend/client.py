@@ -2,8 +2,10 @@
 
 :class:`ApiClient` wraps the REST resources under ``/api/v1`` (blocking httpx calls, meant
 to run on worker threads, never on viser's event loop). :class:`StreamClient` follows the
-``/api/v1/stream`` WebSocket on its own thread, reconnecting with back-off, and hands each
-decoded message to a callback. Nothing here imports ``server`` or runs a simulation.
+``/api/v1/stream`` WebSocket on its own thread, reconnecting with back-off, validates each
+message against the API's stream schema (:data:`server.schemas.stream.StreamMessage`, the
+public schema's pure pydantic models — no server code runs here) and hands it to a
+callback. Nothing here runs a simulation.
 """
 
 from __future__ import annotations
@@ -16,6 +18,9 @@ from typing import Any
 from urllib.parse import urlencode, urlsplit, urlunsplit
 
 import httpx
+from pydantic import ValidationError
+
+from server.schemas.stream import parse_message
 
 __all__ = ["API_PREFIX", "ApiClient", "ApiError", "StreamClient", "error_message"]
 
@@ -261,19 +266,13 @@ class ApiClient:
 
     def list_runs(self, limit: int | None = None) -> list[dict]:
         params = {"limit": int(limit)} if limit else None
-        out = self._json("GET", "/runs", params=params)
-        if isinstance(out, dict):  # paginated {"items": [...]} or {"runs": [...]}
-            out = out.get("items", out.get("runs", []))
-        return list(out or [])
+        return list(self._json("GET", "/runs", params=params)["runs"])  # RunList (newest first)
 
     def get_run(self, run_id: int) -> dict:
         return self._json("GET", f"/runs/{int(run_id)}")
 
     def list_designs(self) -> list[dict]:
-        out = self._json("GET", "/designs")
-        if isinstance(out, dict):
-            out = out.get("items", out.get("designs", []))
-        return list(out or [])
+        return list(self._json("GET", "/designs"))  # list[DesignOut]
 
     def save_design(self, name: str, notes: str = "", controller: dict | None = None) -> dict:
         body: dict[str, Any] = {"name": name, "notes": notes}
@@ -299,16 +298,10 @@ class ApiClient:
 
 
 def _decode(raw: str | bytes) -> list[dict]:
+    """The message(s) of one WebSocket frame (JSON text; the server sends one per frame)."""
     if isinstance(raw, bytes | bytearray | memoryview):
-        raw = bytes(raw)
-        try:
-            import msgpack  # optional: the server may send binary frames
-
-            obj = msgpack.unpackb(raw, raw=False)
-        except Exception:
-            obj = json.loads(raw.decode("utf-8"))
-    else:
-        obj = json.loads(raw)
+        raw = bytes(raw).decode("utf-8")
+    obj = json.loads(raw)
     if isinstance(obj, list):  # a batch of messages
         return [m for m in obj if isinstance(m, dict)]
     return [obj] if isinstance(obj, dict) else []
@@ -317,8 +310,10 @@ def _decode(raw: str | bytes) -> list[dict]:
 class StreamClient:
     """Follow the ``/stream`` WebSocket on a daemon thread; reconnect with back-off.
 
-    ``on_message(msg)`` runs on the stream thread for each decoded message (keep it
-    short: store and return). ``on_status(connected: bool, info: str)`` reports
+    ``on_message(msg)`` runs on the stream thread for each message (keep it short: store
+    and return); ``msg`` is the decoded dict, already validated against the stream union
+    (a message that does not validate — unknown ``type``, missing field — is logged,
+    counted in ``invalid`` and not delivered). ``on_status(connected: bool, info: str)`` reports
     (re)connections. ``stop()`` ends the thread.
     """
 
@@ -346,6 +341,7 @@ class StreamClient:
         self._ws = None
         self.connected = threading.Event()
         self.messages = 0
+        self.invalid = 0
         self.reconnects = 0
         self.last_error: str | None = None
         self._thread = threading.Thread(target=self._loop, name="afmtune-stream", daemon=True)
@@ -400,6 +396,12 @@ class StreamClient:
                             continue
                         for msg in _decode(raw):
                             self.messages += 1
+                            try:
+                                parse_message(msg)
+                            except ValidationError as exc:
+                                self.invalid += 1
+                                log.warning("stream: invalid %r message: %s", msg.get("type"), exc)
+                                continue
                             try:
                                 self._on_message(msg)
                             except Exception:

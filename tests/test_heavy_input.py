@@ -1,4 +1,4 @@
-"""Heavy input cannot starve real time (issue 9, item 7).
+"""Heavy input cannot starve real time: the scanner keeps its line rate under uploads and fits.
 
 * the FRF CSV parser is linear and capped (columns, line length, rows, lines): refusals
   are FrfFormatError naming line, column and the cap;

@@ -1,4 +1,4 @@
-"""What the twin must show with its default profile (issue 3): the paper's trends in
+"""What the twin must show with its default profile: the paper's trends in
 Tables 1–2 and Figs. 5–6, and the reproduction's outputs."""
 
 from __future__ import annotations

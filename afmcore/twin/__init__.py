@@ -1,4 +1,4 @@
-"""afmcore.twin — a digital twin of the high-speed AFM's x scanner (issue 3).
+"""afmcore.twin — a digital twin of the high-speed AFM's x scanner.
 
 Until hardware is bridged, this is the live scanner: the paper's piezo (Eq. 1) with the
 imperfections a real one has, in the loop of Fig. 3, imaging a collagen-like sample in

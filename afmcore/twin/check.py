@@ -20,6 +20,7 @@ from afmcore.feedback import ControllerDesign, paper_design
 from afmcore.loop_analysis import analyze_loop
 from afmcore.twin.engine import TwinEngine
 from afmcore.twin.profile import TwinProfile, default_twin_profile
+from afmcore.units import db
 
 __all__ = ["discretization_check", "simulated_closed_loop"]
 
@@ -68,13 +69,13 @@ def discretization_check(
     f, t_sim = simulated_closed_loop(prof, design, fmax_hz=fmax_hz)
     t_ct = analyze_loop(prof.scanner.g_sensor, design, freq_hz=f).closed_loop
     ratio = t_sim / t_ct
-    db = 20 * np.log10(np.abs(ratio))
+    diff_db = db(ratio)
     deg = np.degrees(np.angle(ratio))
     return {
         "freq_hz": f,
         "t_sim": t_sim,
         "t_analysis": t_ct,
-        "max_abs_db": float(np.max(np.abs(db))),
+        "max_abs_db": float(np.max(np.abs(diff_db))),
         "max_abs_deg": float(np.max(np.abs(deg))),
         "sample_rate_hz": prof.sample_rate_hz,
     }
