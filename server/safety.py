@@ -155,7 +155,7 @@ def evaluate(
                 raise ValueError("predicted drive is not finite")
         except (ValueError, ArithmeticError) as exc:
             msg = str(exc)
-            if isinstance(exc, ParameterError) and exc.field == "x_opt_um":  # Eq. 16's A_x,opt
+            if isinstance(exc, ParameterError) and exc.field == "x_opt_um":  # A_x,opt = 0
                 reasons.append(
                     {
                         "code": "reference_zero",
