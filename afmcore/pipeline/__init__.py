@@ -10,13 +10,23 @@
         ▼
     measure_line(drive, block, …)                         → LineMeasurement (Eqs. 14–16)
 
+Lines of one drive (only y moves between them) may be played as one batch where the device
+can (the twin: :meth:`afmcore.twin.device.TwinDevice.run_lines`, one kernel call) and
+measured together (:func:`measure_lines`, the same quantities per line).
+
 The planner is the only place where the optimal inverse (Eqs. 8–10), the DC-gain input
 (Eq. 11) and the feedforward of each mode (Eq. 12) are applied; a device only plays a block
 and reads its inputs; the metrics are formed once, after the device.
 """
 
 from afmcore.pipeline.device import BlockResult, ScanDevice
-from afmcore.pipeline.measure import LineMeasurement, bin_row, measure_line
+from afmcore.pipeline.measure import (
+    LineMeasurement,
+    bin_row,
+    bin_rows,
+    measure_line,
+    measure_lines,
+)
 from afmcore.pipeline.plan import MODES, LineDrive, LinePlanner, model_fingerprint
 
 __all__ = [
@@ -27,6 +37,8 @@ __all__ = [
     "LinePlanner",
     "ScanDevice",
     "bin_row",
+    "bin_rows",
     "measure_line",
+    "measure_lines",
     "model_fingerprint",
 ]

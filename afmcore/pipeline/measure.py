@@ -1,17 +1,22 @@
-"""Measure a line once, after the device: errors, the image row and Eqs. 14–16."""
+"""Measure a line once, after the device: errors, the image row and Eqs. 14–16.
+
+:func:`measure_line` measures one block; :func:`measure_lines` the lines of a batch (k
+lines of one drive, as 2-D arrays) in a few vectorized operations, with the same results
+per line (the same formulas, applied row-wise).
+"""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from afmcore.errors import ParameterError
 from afmcore.metrics import TrackingMetrics, tracking_metrics
 from afmcore.pipeline.device import BlockResult
 from afmcore.pipeline.plan import LineDrive
 
-__all__ = ["LineMeasurement", "bin_row", "measure_line"]
+__all__ = ["LineMeasurement", "bin_row", "bin_rows", "measure_line", "measure_lines"]
 
 
 def bin_row(v_z_v: np.ndarray, n_forward: int, pixels: int) -> np.ndarray:
@@ -21,6 +26,18 @@ def bin_row(v_z_v: np.ndarray, n_forward: int, pixels: int) -> np.ndarray:
     bins = (np.arange(vz.shape[0]) * pixels) // max(vz.shape[0], 1)
     counts = np.bincount(bins, minlength=pixels)
     return np.bincount(bins, weights=vz, minlength=pixels) / np.maximum(counts, 1)
+
+
+def bin_rows(v_z_v: np.ndarray, n_forward: int, pixels: int) -> np.ndarray:
+    """:func:`bin_row` of every row of a (k, n) deflection array: bin j of a row averages
+    its samples i < ``n_forward`` with (i·pixels) // n_forward == j."""
+    vz = np.asarray(v_z_v, dtype=float)[:, :n_forward]
+    m = vz.shape[1]
+    if m < pixels:
+        return np.stack([bin_row(r, n_forward, pixels) for r in vz]) if len(vz) else vz
+    starts = (np.arange(pixels) * m + pixels - 1) // pixels
+    counts = np.diff(np.append(starts, m))
+    return np.add.reduceat(vz, starts, axis=1) / counts
 
 
 @dataclass
@@ -51,6 +68,83 @@ class LineMeasurement:
         return self._metrics
 
 
+def _check_lines(name: str, a, k: int | None, n: int) -> np.ndarray:
+    arr = np.asarray(a, dtype=float)
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != n or (k is not None and arr.shape[0] != k):
+        want = f"({k}, {n})" if k is not None else f"(lines, {n})"
+        raise ParameterError(name, f"shape {np.shape(a)} does not fit a line of {n} samples {want}")
+    return arr
+
+
+def measure_lines(
+    drive: LineDrive,
+    x_hat_v: np.ndarray,
+    *,
+    sensor_um_per_v: float,
+    resonance_hz: float,
+    pixels: int | None = None,
+    v_z_v: np.ndarray | None = None,
+    row_v: np.ndarray | None = None,
+    x_true_um: np.ndarray | None = None,
+    use_true_position: bool = False,
+) -> list[LineMeasurement]:
+    """Measure ``k`` lines of ``drive`` at once: ``x_hat_v`` (k, n) the sensor readings,
+    ``x_true_um`` (k, n) the true positions where known; the image rows either given
+    (``row_v``, (k, pixels), binned by the device) or binned here from ``v_z_v`` (k, n)
+    when ``pixels`` is given. Per line, exactly :func:`measure_line`'s quantities:
+    error e = x_opt − x (x = sensor_um_per_v · x̂, or the true position when
+    ``use_true_position`` and it is known), e_max = 100·max|e|/A_x,opt (Eq. 14),
+    e_rms = 100·√(Σe²/n)/A_x,opt (Eq. 15)."""
+    n = drive.samples_per_line
+    xh = _check_lines("x_hat_v", x_hat_v, None, n)
+    k = xh.shape[0]
+    if use_true_position and x_true_um is not None:
+        x = _check_lines("x_true_um", x_true_um, k, n)
+        on_true = True
+    else:
+        x = xh * float(sensor_um_per_v)
+        on_true = False
+    err = drive.x_opt_um - x
+    a = drive.a_pp_um
+    if n:
+        e_abs_max = np.abs(err).max(axis=1)
+        ss = np.einsum("ij,ij->i", err, err)
+    else:
+        e_abs_max = ss = np.zeros(k)
+    if row_v is not None:
+        rows = np.asarray(row_v, dtype=float)
+        if rows.ndim == 1:
+            rows = rows[None, :]
+        if rows.shape[0] != k or (pixels is not None and rows.shape[1] != pixels):
+            raise ParameterError("row_v", f"shape {np.shape(row_v)}: need ({k}, {pixels})")
+    elif pixels:
+        if v_z_v is None:
+            raise ParameterError("v_z_v", "needed to form the image rows")
+        rows = bin_rows(_check_lines("v_z_v", v_z_v, k, n), drive.n_forward, pixels)
+    else:
+        rows = None
+    e_max = (100.0 * e_abs_max / a).tolist()
+    e_rms = (100.0 * np.sqrt(ss / n) / a).tolist() if n else [0.0] * k
+    ss_norm = (ss / a / a).tolist()  # a² alone may underflow for a tiny A_x,opt
+    res = float(resonance_hz)
+    return [
+        LineMeasurement(
+            drive=drive,
+            x_um=x[j],
+            error_um=err[j],
+            row_v=None if rows is None else rows[j],
+            e_max_pct=e_max[j],
+            e_rms_pct=e_rms[j],
+            e_sumsq_norm=ss_norm[j],
+            resonance_hz=res,
+            on_true_position=on_true,
+        )
+        for j in range(k)
+    ]
+
+
 def measure_line(
     drive: LineDrive,
     block: BlockResult,
@@ -64,27 +158,17 @@ def measure_line(
     ``pixels`` is given. ``use_true_position`` measures against the block's true position
     (the twin's ``metrics_on="true"``) instead of the sensor."""
     n = drive.samples_per_line
-    if block.x_hat_v.shape[0] != n:
-        raise ValueError(f"block: {block.x_hat_v.shape[0]} samples for a line of {n}")
-    if use_true_position and block.x_true_um is not None:
-        x = np.asarray(block.x_true_um, dtype=float)
-        on_true = True
-    else:
-        x = np.asarray(block.x_hat_v, dtype=float) * sensor_um_per_v
-        on_true = False
-    err = drive.x_opt_um - x
-    a = drive.a_pp_um
-    e_abs_max = float(np.max(np.abs(err))) if n else 0.0
-    ss = float(np.dot(err, err))
-    row = bin_row(block.v_z_v, drive.n_forward, pixels) if pixels else None
-    return LineMeasurement(
-        drive=drive,
-        x_um=x,
-        error_um=err,
-        row_v=row,
-        e_max_pct=100.0 * e_abs_max / a,
-        e_rms_pct=100.0 * math.sqrt(ss / n) / a,
-        e_sumsq_norm=ss / (a * a),
-        resonance_hz=float(resonance_hz),
-        on_true_position=on_true,
-    )
+    for name in ("x_hat_v", "v_z_v", "x_true_um"):
+        a = getattr(block, name)
+        if a is not None and np.shape(a) != (n,):
+            raise ParameterError(f"block.{name}", f"shape {np.shape(a)}, the line has {n} samples")
+    return measure_lines(
+        drive,
+        np.asarray(block.x_hat_v, dtype=float)[None, :],
+        sensor_um_per_v=sensor_um_per_v,
+        resonance_hz=resonance_hz,
+        pixels=pixels,
+        v_z_v=None if not pixels else np.asarray(block.v_z_v, dtype=float)[None, :],
+        x_true_um=None if block.x_true_um is None else np.asarray(block.x_true_um)[None, :],
+        use_true_position=use_true_position,
+    )[0]

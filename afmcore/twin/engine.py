@@ -23,7 +23,7 @@ from afmcore.twin.amplifier import SATURATION_KEYS
 from afmcore.twin.creep import creep_coefficients
 from afmcore.twin.dynamics import true_scanner_position
 from afmcore.twin.hysteresis import pi_operators
-from afmcore.twin.loop import _loop_core, run_loop
+from afmcore.twin.loop import _loop_core, _views, run_lines, run_loop
 from afmcore.twin.profile import TwinProfile
 from afmcore.twin.realize import SectionBank, cascade_bank, parallel_bank
 from afmcore.twin.sample import CollagenSample
@@ -31,6 +31,7 @@ from afmcore.twin.sample import CollagenSample
 __all__ = [
     "TwinEngine",
     "Segment",
+    "Lines",
     "controller_discrete",
     "plant_discrete",
     "calibrate_dc_gain",
@@ -60,6 +61,32 @@ class Segment:
     def saturation(self) -> dict:
         """Clipped samples in this segment, by kind (:data:`SATURATION_KEYS`)."""
         return dict(zip(SATURATION_KEYS, self.sat, strict=True))
+
+
+@dataclass(slots=True)
+class Lines:
+    """Output of one :meth:`TwinEngine.run_lines`: ``k`` lines of ``n`` samples.
+
+    ``x_um``, ``error_um``, ``u_v``, ``sensor_v`` are (k, n) (rows: lines); ``rows_v``
+    (k, pixels) the imaged rows or None; ``acc`` (k, 2) the kernel's per-line [max |e|,
+    Σ e²]; ``sat`` (k, 4) the clipped samples of each line (:data:`SATURATION_KEYS`
+    order); ``t0_s`` (k,) each line's start (s); ``noise_offsets`` (k, 2) the noise-table
+    offsets each line read (so that :meth:`TwinEngine.rewind` can replay a prefix)."""
+
+    x_um: np.ndarray
+    error_um: np.ndarray
+    u_v: np.ndarray
+    sensor_v: np.ndarray
+    rows_v: np.ndarray | None
+    acc: np.ndarray
+    sat: np.ndarray
+    t0_s: np.ndarray
+    noise_offsets: np.ndarray
+    replay: tuple  # (x_ref, u_ff, fb, y_um, n_img, pixels) of the call
+
+    @property
+    def lines(self) -> int:
+        return int(self.x_um.shape[0])
 
 
 def _spread_repeated(model: ZpkModel, rel: float = 1e-3) -> ZpkModel:
@@ -133,6 +160,7 @@ class TwinEngine:
         self.noise = self.rng.standard_normal(NOISE_TABLE_SIZE)
         self._offsets = np.zeros(0, np.int64)
         self._off_i = 0
+        self._pushback = np.zeros((0, 2), np.int64)  # offsets handed back by rewind()
         self.counts = np.zeros(len(SATURATION_KEYS), np.int64)
         self.samples = 0
         self.acc = np.zeros(2)
@@ -316,34 +344,84 @@ class TwinEngine:
         self, x_opt: np.ndarray, u_ff: np.ndarray, fb: bool, y_um: float, n_img: int, pixels: int
     ) -> Segment:
         """:meth:`run` without argument checks (contiguous float64 arrays of equal length,
-        0 ≤ n_img ≤ n, 0 < pixels ≤ n_img when imaging): the per-line fast path."""
+        0 ≤ n_img ≤ n, 0 < pixels ≤ n_img when imaging)."""
+        x_ref = self.float_params[L.F_REF_SCALE] * x_opt
+        return self.run_ref(x_ref, u_ff, fb, y_um, n_img, pixels)
+
+    def _take_offsets(self, k: int) -> np.ndarray:
+        """The next ``k`` (sensor, deflection) noise-table offsets, one pair per line:
+        the ones :meth:`rewind` handed back first, then fresh draws (batches of 256 pairs
+        from the Generator, as one line at a time would take them)."""
+        out = np.empty((k, 2), np.int64)
+        j = 0
+        pb = self._pushback
+        if pb.shape[0]:
+            m = min(k, pb.shape[0])
+            out[:m] = pb[:m]
+            self._pushback = pb[m:]
+            j = m
+        while j < k:
+            offs = self._offsets
+            if self._off_i + 2 > len(offs):
+                self._offsets = offs = self.rng.integers(0, NOISE_TABLE_SIZE, size=512)
+                self._off_i = 0
+            m = min(k - j, (len(offs) - self._off_i) // 2)
+            out[j : j + m] = offs[self._off_i : self._off_i + 2 * m].reshape(m, 2)
+            self._off_i += 2 * m
+            j += m
+        return out
+
+    def _call(self, args) -> int:
+        fn = args[0]
+        r = fn(*args[1:])
+        if r < 0:
+            _recompile_stale_loop()
+            r = fn(*args[1:])
+            if r < 0:
+                raise RuntimeError("twin loop: compiled layout differs from loop_layout")
+        return r
+
+    def _start(self, fb: bool, n_img: int, pixels: int) -> None:
         if fb and not self._fb_was_on:
             self.reset_controller()
         self._fb_was_on = fb
-        n = x_opt.shape[0]
-        fp, ip = self.float_params, self.int_params
-        fp[L.F_Y_UM] = y_um
+        ip = self.int_params
         ip[L.I_FB] = 1 if fb else 0
         ip[L.I_N_IMG] = n_img
         ip[L.I_PIXELS] = pixels if n_img > 0 else 0
-        offs = self._offsets
-        if self._off_i + 2 > len(offs):
-            self._offsets = offs = self.rng.integers(0, NOISE_TABLE_SIZE, size=512)
-            self._off_i = 0
-        j = self._off_i
-        ip[L.I_NOISE_OFF_S] = offs[j]
-        ip[L.I_NOISE_OFF_D] = offs[j + 1]
-        self._off_i = j + 2
+
+    def run_ref(
+        self, x_ref: np.ndarray, u_ff: np.ndarray, fb: bool, y_um: float, n_img: int, pixels: int
+    ) -> Segment:
+        """One segment driven by the loop's reference x̂_ref (V) directly (unchecked, as
+        :meth:`run_unchecked`): the device path."""
+        self._start(fb, n_img, pixels)
+        n = x_ref.shape[0]
+        fp, ip = self.float_params, self.int_params
+        fp[L.F_Y_UM] = y_um
+        off = self._take_offsets(1)
+        ip[L.I_NOISE_OFF_S] = off[0, 0]
+        ip[L.I_NOISE_OFF_D] = off[0, 1]
         out = np.empty((4, n))
         row = np.empty(pixels if n_img > 0 else 1)
         counts = self.counts
         before = counts.tolist()
         t0 = self.samples / self.sample_rate_hz
-        args = (x_opt, u_ff, fp, ip, self.coefs, self.states, self.noise, self._topo, out, row)
-        if run_loop(*args) < 0:
-            _recompile_stale_loop()
-            if run_loop(*args) < 0:
-                raise RuntimeError("twin loop: compiled layout differs from loop_layout")
+        self._call(
+            (
+                run_loop,
+                x_ref,
+                u_ff,
+                fp,
+                ip,
+                self.coefs,
+                self.states,
+                self.noise,
+                self._topo,
+                out,
+                row,
+            )
+        )
         self.samples += n
         after = counts.tolist()
         acc = self.acc
@@ -359,6 +437,93 @@ class TwinEngine:
             t0,
         )
 
+    def run_lines(
+        self,
+        x_ref: np.ndarray,
+        u_ff: np.ndarray,
+        fb: bool,
+        y_um: np.ndarray,
+        n_img: int,
+        pixels: int,
+        noise_offsets: np.ndarray | None = None,
+    ) -> Lines:
+        """``len(y_um)`` lines of the same drive (x̂_ref in V, u_ff; one line each) in one
+        kernel call, line j at slow-axis position ``y_um[j]`` (unchecked, as
+        :meth:`run_ref`). Identical, bit for bit, to that many :meth:`run_ref` calls."""
+        y = np.ascontiguousarray(y_um, dtype=float)
+        k = y.shape[0]
+        n = x_ref.shape[0]
+        self._start(fb, n_img, pixels)
+        offs = self._take_offsets(k) if noise_offsets is None else noise_offsets
+        out = np.empty((4, k, n))
+        rows = np.empty((k, pixels if n_img > 0 else 1))
+        acc = np.empty((k, L.N_ACC))
+        sat = np.empty((k, L.N_COUNTS), np.int64)
+        t0 = (self.samples + n * np.arange(k)) / self.sample_rate_hz
+        self._call(
+            (
+                run_lines,
+                x_ref,
+                u_ff,
+                self.float_params,
+                self.int_params,
+                self.coefs,
+                self.states,
+                self.noise,
+                self._topo,
+                y,
+                offs,
+                out,
+                rows,
+                acc,
+                sat,
+            )
+        )
+        self.samples += k * n
+        return Lines(
+            out[0],
+            out[1],
+            out[2],
+            out[3],
+            rows if n_img > 0 else None,
+            acc,
+            sat,
+            t0,
+            offs,
+            (x_ref, u_ff, fb, y, n_img, pixels),
+        )
+
+    # --- checkpoints ----------------------------------------------------------------
+    def checkpoint(self) -> tuple:
+        """Everything a run changes (states, counters, delay index, time, controller
+        switch), to :meth:`rewind` to (the noise offsets are handled by rewind)."""
+        return (
+            self.states.copy(),
+            self.int_params.copy(),
+            self.float_params.copy(),
+            self.samples,
+            self._fb_was_on,
+        )
+
+    def rewind(self, checkpoint: tuple, lines: Lines, keep: int) -> None:
+        """Undo ``lines`` (run right after ``checkpoint``) but its first ``keep`` lines:
+        back to the checkpoint, replay those lines with the same noise offsets, and hand
+        the later lines' offsets back so the next lines read what they would have read.
+        The result is bit for bit the state after running only ``keep`` lines."""
+        states, ip, fp, samples, fb_was_on = checkpoint
+        self.states[:] = states
+        self.int_params[:] = ip
+        self.float_params[:] = fp
+        self.samples = samples
+        self._fb_was_on = fb_was_on
+        offs = lines.noise_offsets
+        if keep > 0:
+            x_ref, u_ff, fb, y, n_img, pixels = lines.replay
+            self.run_lines(x_ref, u_ff, fb, y[:keep], n_img, pixels, noise_offsets=offs[:keep])
+        rest = offs[keep:]
+        if rest.shape[0]:
+            self._pushback = np.concatenate([rest, self._pushback])
+
     def saturation_total(self) -> dict:
         c = self.counts.tolist()
         return {k: c[i] for i, k in enumerate(SATURATION_KEYS)}
@@ -368,7 +533,9 @@ def _recompile_stale_loop() -> None:
     """Recompile the loop when numba's cache held a build against an older
     :mod:`afmcore.twin.loop_layout` (numba does not track globals from other files)."""
     _loop_core.recompile()
+    _views.recompile()
     run_loop.recompile()
+    run_lines.recompile()
 
 
 _CAL_CACHE: dict = {}
@@ -388,15 +555,19 @@ def calibrate_dc_gain(
     )
     if key in _CAL_CACHE:
         return _CAL_CACHE[key]
+    from afmcore.twin.device import TwinDevice  # the device wraps this module
+
     k0 = model.dc_gain()
     fs = profile.sample_rate_hz
     n = max(8, int(round(fs / profile.calibration_rate_hz)))
     x_d = np.roll(triangle_wave(n, scan_size_um), -(n // 4))  # starts at 0, rising
-    u = x_d / k0
-    eng = TwinEngine(profile, None, np.random.default_rng(0))
-    eng.run(x_d, u, fb=False)
-    seg = eng.run(x_d, u, fb=False)
-    k = float(np.ptp(seg.x_um) / np.ptp(seg.u_v))
+    u = np.ascontiguousarray(x_d / k0)
+    dev = TwinDevice(profile, np.random.default_rng(0))
+    dev.configure(None, False)  # open loop: the reference is not used
+    no_ref = np.zeros(n)
+    dev.run_lines(no_ref, u, np.zeros(1), image_samples=0)
+    ln = dev.run_lines(no_ref, u, np.zeros(1), image_samples=0)
+    k = float(np.ptp(ln.x_true_um[0]) / np.ptp(ln.u_v[0]))
     if len(_CAL_CACHE) > 256:
         _CAL_CACHE.clear()
     _CAL_CACHE[key] = k

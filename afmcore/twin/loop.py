@@ -1,8 +1,10 @@
 """The per-sample closed loop of Fig. 3, compiled with numba (the state it runs on is
 owned by :class:`afmcore.twin.engine.TwinEngine`).
 
-One call of :func:`run_loop` simulates a segment (usually one raster line) sample by
-sample; all state (plant, controller, play operators, creep, delay line, last drive) lives
+One call of :func:`run_loop` simulates a segment (one raster line, or any run of samples)
+sample by sample, one call of :func:`run_lines` several raster lines of the same drive back
+to back (each line at its own slow-axis position y and noise offsets, exactly as that many
+:func:`run_loop` calls would, without a Python round trip per line); all state (plant, controller, play operators, creep, delay line, last drive) lives
 in arrays that persist across calls, so consecutive segments are one continuous run.
 Per sample k, at t_k = k/f_s:
 
@@ -12,8 +14,9 @@ Per sample k, at t_k = k/f_s:
 3. cantilever deflection on the imaged part of the line: the tip-dilated topography at
    the *actual* (x[k], y[k]), V_z = g_z·(h + setpoint) + σ_z·n[k], quantized/clipped and
    averaged into the row's pixel bins (equal time bins of the forward half);
-4. feedback (modes "fb", "inv"): e = 0.053·x_opt[k] − x̂[k] through the cascade of
-   Tustin-discretized sections of C₀·D, times K_C;
+4. feedback (modes "fb", "inv"): e = x̂_ref[k] − x̂[k] (x̂_ref = 0.053·x_opt, the loop's
+   reference in V, as the planner forms it) through the cascade of Tustin-discretized
+   sections of C₀·D, times K_C;
 5. drive u = u_ff[k] + u_fb → DAC quantization → slew limit → rails (each counted);
 6. delay line (integer + linear-interpolated fractional samples);
 7. Prandtl–Ishlinskii hysteresis, creep elements, then the plant sections advance.
@@ -29,25 +32,13 @@ from numba import njit
 
 from afmcore.twin import loop_layout as L
 
-__all__ = ["run_loop"]
+__all__ = ["run_lines", "run_loop"]
 
 
 @njit(cache=True, nogil=True)
-def run_loop(
-    x_opt, u_ff, float_params, int_params, coefs, states, noise, topo, out, row
-):  # pragma: no cover
-    """Simulate ``len(x_opt)`` samples (see the module docstring); returns that count, or
-    −1 without touching anything when ``int_params[I_LAYOUT_SIG]`` is not the layout
-    this code was compiled against (a stale numba cache).
-
-    Packed arguments keep the call cheap (slots: :mod:`afmcore.twin.loop_layout`):
-    ``float_params`` float parameters, ``int_params`` integer parameters, block sizes and
-    offsets, delay index and counters, ``coefs`` all coefficients, ``states`` all states,
-    ``out`` a (4, n) block receiving x (µm), x_opt − x (µm), the drive (V) and the sensor
-    reading (V); ``row`` the pixel row."""
+def _views(int_params, coefs, states):  # pragma: no cover - compiled
+    """The named blocks of the packed ``coefs``/``states`` (views, no copies)."""
     ip = int_params
-    if ip[L.I_LAYOUT_SIG] != L.LAYOUT_SIG:
-        return -1
     nps = ip[L.I_NPS]
     ncs = ip[L.I_NCS]
     nh = ip[L.I_NH]
@@ -68,8 +59,30 @@ def run_loop(
     dbuf = states[ip[L.I_O_DBUF] : ip[L.I_O_DBUF] + nbuf]
     fstate = states[ip[L.I_O_FSTATE] : ip[L.I_O_FSTATE] + L.N_FSTATE]
     acc = states[ip[L.I_O_ACC] : ip[L.I_O_ACC] + L.N_ACC]
+    return psec, pst, csec, cst, h_r, h_w, h_y, c_a, c_b, c_z, dbuf, fstate, acc
+
+
+@njit(cache=True, nogil=True)
+def run_loop(
+    x_ref, u_ff, float_params, int_params, coefs, states, noise, topo, out, row
+):  # pragma: no cover
+    """Simulate ``len(x_ref)`` samples (see the module docstring); returns that count, or
+    −1 without touching anything when ``int_params[I_LAYOUT_SIG]`` is not the layout
+    this code was compiled against (a stale numba cache).
+
+    Packed arguments keep the call cheap (slots: :mod:`afmcore.twin.loop_layout`):
+    ``x_ref`` the loop's reference x̂_ref (V), ``u_ff`` the feedforward (V),
+    ``float_params`` float parameters, ``int_params`` integer parameters, block sizes and
+    offsets, delay index and counters, ``coefs`` all coefficients, ``states`` all states,
+    ``out`` a (4, n) block receiving x (µm), x_opt − x (µm, x_opt = x̂_ref/ref_scale), the
+    drive (V) and the sensor reading (V); ``row`` the pixel row."""
+    if int_params[L.I_LAYOUT_SIG] != L.LAYOUT_SIG:
+        return -1
+    psec, pst, csec, cst, h_r, h_w, h_y, c_a, c_b, c_z, dbuf, fstate, acc = _views(
+        int_params, coefs, states
+    )
     return _loop_core(
-        x_opt,
+        x_ref,
         u_ff,
         float_params,
         int_params,
@@ -96,9 +109,82 @@ def run_loop(
     )
 
 
+@njit(cache=True, nogil=True)
+def run_lines(
+    x_ref,
+    u_ff,
+    float_params,
+    int_params,
+    coefs,
+    states,
+    noise,
+    topo,
+    y_um,
+    noise_offsets,
+    out,
+    rows,
+    line_acc,
+    line_counts,
+):  # pragma: no cover
+    """Simulate ``len(y_um)`` lines of the drive (``x_ref``, ``u_ff``, one line each) back
+    to back; line j is read at slow-axis position ``y_um[j]`` with the noise offsets
+    ``noise_offsets[j]`` (sensor, deflection) — bit for bit what that many
+    :func:`run_loop` calls with ``F_Y_UM``/``I_NOISE_OFF_*`` set per line would give.
+
+    ``out`` is (4, lines, n) (the rows of :func:`run_loop`'s ``out``, per line), ``rows``
+    (lines, pixels) the pixel rows, ``line_acc`` (lines, N_ACC) the per-line accumulators
+    and ``line_counts`` (lines, N_COUNTS) the clipped samples of each line. Returns the
+    samples simulated, or −1 (touching nothing) for a stale layout."""
+    if int_params[L.I_LAYOUT_SIG] != L.LAYOUT_SIG:
+        return -1
+    psec, pst, csec, cst, h_r, h_w, h_y, c_a, c_b, c_z, dbuf, fstate, acc = _views(
+        int_params, coefs, states
+    )
+    n_lines = y_um.shape[0]
+    before = np.empty(L.N_COUNTS, np.int64)
+    total = 0
+    for j in range(n_lines):
+        float_params[L.F_Y_UM] = y_um[j]
+        int_params[L.I_NOISE_OFF_S] = noise_offsets[j, 0]
+        int_params[L.I_NOISE_OFF_D] = noise_offsets[j, 1]
+        for m in range(L.N_COUNTS):
+            before[m] = int_params[L.I_CNT_DRIVE + m]
+        total += _loop_core(
+            x_ref,
+            u_ff,
+            float_params,
+            int_params,
+            noise,
+            psec,
+            pst,
+            csec,
+            cst,
+            h_r,
+            h_w,
+            h_y,
+            c_a,
+            c_b,
+            c_z,
+            dbuf,
+            fstate,
+            topo,
+            out[0, j],
+            out[1, j],
+            out[2, j],
+            out[3, j],
+            rows[j],
+            acc,
+        )
+        for m in range(L.N_ACC):
+            line_acc[j, m] = acc[m]
+        for m in range(L.N_COUNTS):
+            line_counts[j, m] = int_params[L.I_CNT_DRIVE + m] - before[m]
+    return total
+
+
 @njit(cache=True, nogil=True, fastmath=True)
 def _loop_core(  # pragma: no cover - compiled
-    x_opt,
+    x_ref,
     u_ff,
     float_params,
     int_params,
@@ -123,7 +209,7 @@ def _loop_core(  # pragma: no cover - compiled
     row,
     acc,
 ):
-    """Simulate ``len(x_opt)`` samples; see the module docstring for the per-sample order.
+    """Simulate ``len(x_ref)`` samples; see the module docstring for the per-sample order.
 
     ``psec`` is the plant's parallel bank, rows (a11, a12, a21, a22, b1, b2, c1, c2, d,
     ca1, ca2, cb) with (ca1, ca2) = C·A and cb = C·B of the section (so the next output
@@ -132,11 +218,12 @@ def _loop_core(  # pragma: no cover - compiled
     states. Mutated in place: ``pst``, ``cst``, ``h_y`` (play operators), ``c_z`` (creep),
     ``dbuf`` and ``int_params[I_WIDX]`` (delay line, write index), ``fstate`` = [last
     drive, last plant input, current true position], ``int_params[I_CNT_*]`` (+=
-    saturations). Outputs: ``out_x`` (µm), ``out_e`` = x_opt − x (µm), ``out_u`` (V),
+    saturations). Outputs: ``out_x`` (µm), ``out_e`` = x_opt − x (µm, x_opt = x_ref /
+    ref_scale), ``out_u`` (V),
     ``out_s`` (sensor reading, V), ``row`` (pixel means, V), ``acc`` = [max |e|, Σ e²] of
     the true or (``err_sensor``) the sensor-measured error.
     """
-    n = x_opt.shape[0]
+    n = x_ref.shape[0]
     nps = psec.shape[0]
     ncs = csec.shape[0]
     nh = h_r.shape[0]
@@ -168,6 +255,7 @@ def _loop_core(  # pragma: no cover - compiled
     w0 = float_params[L.F_HYST_W0]
     p_direct = float_params[L.F_PLANT_DIRECT]
     c_gain = float_params[L.F_CTRL_GAIN]
+    inv_ref = 1.0 / ref_scale if ref_scale != 0.0 else 0.0
     dac_inv = 1.0 / dac_lsb if dac_lsb > 0.0 else 0.0
     adc_inv = 1.0 / adc_lsb if adc_lsb > 0.0 else 0.0
     defl_inv = 1.0 / defl_lsb if defl_lsb > 0.0 else 0.0
@@ -264,13 +352,16 @@ def _loop_core(  # pragma: no cover - compiled
                 next_edge = ((pix + 1) * n_img + pixels - 1) // pixels
             row[pix] += vz
         # error against the optimal trajectory (true position; the accumulators use the
-        # sensor reading instead when err_sensor is set)
-        e = x_opt[k] - x
+        # sensor reading instead when err_sensor is set). The scanner's metrics are formed
+        # after the loop (afmcore.pipeline.measure_line); these serve the raw engine.
+        xr = x_ref[k]
+        x_opt_k = xr * inv_ref
+        e = x_opt_k - x
         out_x[k] = x
         out_e[k] = e
         out_s[k] = xs
         if err_sensor != 0:
-            e = x_opt[k] - xs * um_per_v
+            e = x_opt_k - xs * um_per_v
         ae = abs(e)
         if ae > e_max:
             e_max = ae
@@ -280,7 +371,7 @@ def _loop_core(  # pragma: no cover - compiled
         if fb != 0:
             for i in range(ncs):
                 pre_c[i] = csec[i, L.SEC_C1] * cst[i, 0] + csec[i, L.SEC_C2] * cst[i, 1]
-            sig = ref_scale * x_opt[k] - xs
+            sig = xr - xs
             for i in range(ncs):
                 s1 = cst[i, 0]
                 s2 = cst[i, 1]

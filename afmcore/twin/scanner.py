@@ -4,6 +4,19 @@ See the package docstring (:mod:`afmcore.twin`) for the API summary. One raster 
 one period of the x triangle (forward half imaged, return half not); lines follow one
 another without a break, and the loop state (plant, controller, hysteresis, creep, delay)
 is continuous across lines and frames.
+
+The scanner is the one scan-line pipeline (:mod:`afmcore.pipeline`) on the twin: the
+:class:`~afmcore.pipeline.LinePlanner` forms each line's drive (Eqs. 9–12, the only place
+they are applied), the :class:`~afmcore.twin.device.TwinDevice` plays it, and
+:func:`~afmcore.pipeline.measure_lines` forms the errors and Eqs. 14–15 after the device.
+
+Batches: while nothing changes, ``scan_frame`` plays up to ``batch_lines`` lines of the
+same drive in one kernel call and yields them one by one. It runs ahead speculatively:
+when a line-level change is requested (``update``), ``stop`` is set or the generator is
+closed while a batch is being yielded, the twin is rewound exactly to the end of the last
+line yielded (:meth:`TwinDevice.rewind`) and the change applies to the very next line, so
+the output is bit for bit that of a line-by-line scan. With ``before_line`` the scan goes
+line by line (the callback may look at the scanner before each line).
 """
 
 from __future__ import annotations
@@ -17,24 +30,35 @@ from functools import cached_property
 import numpy as np
 
 from afmcore.feedback import ControllerDesign, paper_design
-from afmcore.inversion import InversionWeights, mode_feedforward, optimal_inverse
+from afmcore.inversion import InversionWeights
 from afmcore.metrics import TrackingMetrics, tracking_metrics
 from afmcore.models import ZpkModel
-from afmcore.trajectory import RasterScan, triangle_wave
+from afmcore.pipeline import LineDrive, LinePlanner, measure_lines
+from afmcore.trajectory import RasterScan
 from afmcore.twin.amplifier import SATURATION_KEYS
-from afmcore.twin.engine import TwinEngine, calibrate_dc_gain
+from afmcore.twin.device import TwinDevice
+from afmcore.twin.engine import calibrate_dc_gain
 from afmcore.twin.imaging import distortion, ground_truth_image, normalize_eq13
 from afmcore.twin.profile import TwinProfile, default_twin_profile
 from afmcore.twin.sample import CollagenSample, generate_collagen
 from afmcore.validation import check_int, check_positive
 
-__all__ = ["MODES", "MIN_REFERENCE_FRACTION", "LineResult", "FrameResult", "TwinScanner"]
+__all__ = [
+    "MODES",
+    "MIN_REFERENCE_FRACTION",
+    "BATCH_LINES",
+    "LineResult",
+    "FrameResult",
+    "TwinScanner",
+]
 
 MODES = ("dc", "fb", "inv")
 # A line whose reference x_opt spans less than this fraction of the scan size is refused:
 # the weights suppress the trajectory (the error metrics, relative to its span, would
 # be meaningless). The server's safety gate refuses far earlier (1 %).
 MIN_REFERENCE_FRACTION = 1e-6
+#: Lines played per kernel call while nothing changes (see the module docstring).
+BATCH_LINES = 16
 _LINE_KEYS = ("mode", "design", "cutoff_hz", "weights", "inverse_model", "scan_rate_hz")
 _FRAME_KEYS = ("scan_size_um", "pixels")
 
@@ -199,17 +223,6 @@ class FrameResult:
         return distortion(self.image_v, self.truth_v, pixel_nm)
 
 
-@dataclass(frozen=True)
-class _LineConfig:
-    x_opt: np.ndarray
-    u_ff: np.ndarray
-    fb: bool
-    n_img: int
-    a_pp: float
-    line_rate_hz: float
-    k_dc: float
-
-
 class TwinScanner:
     """The digital-twin scanner, scanning line by line.
 
@@ -223,7 +236,11 @@ class TwinScanner:
     the sample), ``sample`` (a :class:`CollagenSample` to image; default a generated one
     for the scan size), ``imaging`` (False skips the deflection channel), ``settle_s``
     (time the loop runs before the first imaged line), ``preroll_s`` (duration of the
-    smooth move from the current position to the raster start).
+    smooth move from the current position to the raster start), ``batch_lines`` (lines
+    per kernel call while nothing changes, 1–256; the output does not depend on it).
+
+    ``planner`` (:class:`LinePlanner`) forms the drives, ``device``
+    (:class:`TwinDevice`) plays them; ``engine`` is the device's :class:`TwinEngine`.
     """
 
     def __init__(
@@ -242,6 +259,7 @@ class TwinScanner:
         imaging: bool = True,
         settle_s: float = 0.2,
         preroll_s: float = 0.02,
+        batch_lines: int = BATCH_LINES,
     ) -> None:
         self.profile = profile or default_twin_profile()
         design = design or paper_design()
@@ -251,8 +269,14 @@ class TwinScanner:
         else:
             rng_engine, rng_sample = rng.spawn(2)
         self._rng_sample = rng_sample
-        self.engine = TwinEngine(self.profile, design, rng_engine)
+        # y in µm (y_um_per_v = 1): the slow axis of the in-process twin has no V stage
+        self.device = TwinDevice(self.profile, rng_engine, y_um_per_v=1.0)
+        self.device.configure(design, False)
+        self.engine = self.device.engine
         self.fs = self.profile.sample_rate_hz
+        self.planner = LinePlanner(self.fs)
+        self.batch_lines = check_int(batch_lines, "batch_lines", 1, 256)
+        self._t_yield: float | None = None  # scanner time at the yielded line's end
         self.imaging = bool(imaging)
         self.settle_s = check_positive(settle_s, "settle_s")
         self.preroll_s = check_positive(preroll_s, "preroll_s")
@@ -262,10 +286,9 @@ class TwinScanner:
         self._pending: dict = {}
         self._mode = "inv"
         self._design = design
-        self._cfg: _LineConfig | None = None
+        self._drive: LineDrive | None = None
         self._weights = InversionWeights(cutoff_hz=650.0)
         self._inv_model: ZpkModel | None = None
-        self._inv_version = 0
         self._rate = 30.0
         self._size = 2.4
         self._pixels = 256
@@ -285,7 +308,6 @@ class TwinScanner:
         self._sample_given = sample
         self._samples: dict[float, CollagenSample] = {}
         self._k_dc: dict[float, float] = {}
-        self._cfg_cache: dict = {}
         self._positioned = False
         self.frame_index = 0
         self.last_frame: FrameResult | None = None
@@ -345,20 +367,19 @@ class TwinScanner:
             self._pending.update(valid)
 
     def _apply(self, changes: dict, frame_start: bool) -> None:
-        self._cfg = None  # the line configuration is rebuilt on the next line
+        self._drive = None  # the line's drive is planned again on the next line
         for k, v in changes.items():
             if k == "mode":
                 self._mode = v
             elif k == "design":
                 self._design = v
-                self.engine.set_design(v)
+                self.device.configure(v, self.device.closed_loop)
             elif k == "cutoff_hz":
                 self._weights = replace(self._weights, cutoff_hz=v)
             elif k == "weights":
                 self._weights = v
             elif k == "inverse_model":
                 self._inv_model = v
-                self._inv_version += 1
             elif k == "scan_rate_hz":
                 self._rate = v
             elif k == "scan_size_um":
@@ -380,6 +401,11 @@ class TwinScanner:
         if now:
             self._apply(now, frame_start)
 
+    def _line_change_pending(self) -> bool:
+        """A change that applies at the next line is waiting (racy read, see above)."""
+        p = self._pending
+        return bool(p) and any(k in p for k in _LINE_KEYS)
+
     mode = property(lambda self: self._mode, lambda self, v: self.update(mode=v))
     design = property(lambda self: self._design, lambda self, v: self.update(design=v))
     cutoff_hz = property(
@@ -400,8 +426,10 @@ class TwinScanner:
 
     @property
     def t_s(self) -> float:
-        """Scanner time (s) since creation."""
-        return self.engine.t_s
+        """Scanner time (s) since creation (while a line of a batch is being yielded: at
+        the end of that line)."""
+        t = self._t_yield
+        return self.engine.t_s if t is None else t
 
     # --- derived quantities -------------------------------------------------------
     def dc_gain_um_per_v(self, scan_size_um: float | None = None) -> float:
@@ -428,69 +456,48 @@ class TwinScanner:
         """The model the feedforward inverts (V → µm): ``inverse_model`` or the nominal."""
         return self._inv_model if self._inv_model is not None else self.profile.scanner.g_position
 
-    def _line_config(self) -> _LineConfig:
-        cfg = self._cfg
-        if cfg is not None:
-            return cfg
-        self._cfg = cfg = self._build_line_config()
-        return cfg
+    def _line_drive(self) -> LineDrive:
+        d = self._drive
+        if d is None:
+            self._drive = d = self._plan()
+        return d
 
-    def _build_line_config(self) -> _LineConfig:
-        scan = self.scan
-        n = scan.samples_per_line
-        k_dc = self.dc_gain_um_per_v()
-        key = (self._mode, n, self._size, self._weights, self._inv_version, k_dc)
-        cfg = self._cfg_cache.get(key)
-        if cfg is None:
-            g = self._model()
-            g_cal = g.scaled(k_dc / g.dc_gain())
-            inv = optimal_inverse(
-                triangle_wave(n, self._size),
-                self.fs,
-                g_cal,
-                self._weights,
-                reference_scale=self.profile.scanner.reference_scale,
+    def _plan(self) -> LineDrive:
+        """The current line's drive from the planner (Eqs. 9–12; cached by value)."""
+        d = self.planner.plan(
+            model=self._model(),
+            reference_scale=self.profile.scanner.reference_scale,
+            mode=self._mode,
+            weights=self._weights,
+            scan=self.scan,
+            k_dc_um_per_v=self.dc_gain_um_per_v(),
+        )
+        if not (d.a_pp_um >= MIN_REFERENCE_FRACTION * self._size):
+            raise ValueError(
+                f"weights: the reference x_opt (Eq. 10) spans {d.a_pp_um:.3g} µm, less than "
+                f"{MIN_REFERENCE_FRACTION:g} of the {self._size:g} µm scan: R/Q "
+                "suppresses every harmonic of the line (Eq. 9), there is nothing to track"
             )
-            x_opt = np.ascontiguousarray(inv.x_opt_um)
-            a_pp = float(np.ptp(x_opt))
-            if not (a_pp >= MIN_REFERENCE_FRACTION * self._size):
-                raise ValueError(
-                    f"weights: the reference x_opt (Eq. 10) spans {a_pp:.3g} µm, less than "
-                    f"{MIN_REFERENCE_FRACTION:g} of the {self._size:g} µm scan: R/Q "
-                    "suppresses every harmonic of the line (Eq. 9), there is nothing to track"
-                )
-            u_ff = mode_feedforward(self._mode, inv, k_dc)
-            if not np.all(np.isfinite(u_ff)):
-                raise ValueError("weights: the feedforward is not finite")
-            cfg = _LineConfig(
-                x_opt,
-                u_ff,
-                self._mode != "dc",
-                scan.forward_slice.stop,
-                a_pp,
-                scan.line_rate_hz,
-                k_dc,
-            )
-            if len(self._cfg_cache) > 64:
-                self._cfg_cache.clear()
-            self._cfg_cache[key] = cfg
-        return cfg
+        if not np.all(np.isfinite(d.u_ff_v)):
+            raise ValueError("weights: the feedforward is not finite")
+        return d
 
     # --- running ------------------------------------------------------------------
     def _position(self) -> None:
         """Move smoothly from the current position to the raster start, then let the
         loop settle for ``settle_s`` (at least two lines); nothing is imaged."""
-        cfg = self._line_config()
-        eng = self.engine
-        x_now = eng.position_um()
+        d = self._line_drive()
+        dev = self.device
+        dev.configure(None, d.closed_loop)
+        x_now = dev.position_um()
         n_ramp = max(2, int(round(self.preroll_s * self.fs)))
         t = np.arange(1, n_ramp + 1) / n_ramp
-        ramp = x_now + (cfg.x_opt[0] - x_now) * 0.5 * (1 - np.cos(np.pi * t))
-        u_ramp = np.zeros(n_ramp) if self._mode == "fb" else ramp / cfg.k_dc
-        eng.run(ramp, u_ramp, cfg.fb)
-        n_settle = max(2, math.ceil(self.settle_s * cfg.line_rate_hz))
-        for _ in range(n_settle):
-            eng.run(cfg.x_opt, cfg.u_ff, cfg.fb)
+        ramp = x_now + (d.x_opt_um[0] - x_now) * 0.5 * (1 - np.cos(np.pi * t))
+        u_ramp = np.zeros(n_ramp) if d.mode == "fb" else ramp / d.k_dc_um_per_v
+        x_ref = np.ascontiguousarray(dev.reference_scale * ramp)
+        dev.run_lines(x_ref, u_ramp, np.zeros(1), image_samples=0)
+        n_settle = max(2, math.ceil(self.settle_s * d.line_rate_hz))
+        dev.run_lines(d.x_ref_v, d.u_ff_v, np.zeros(n_settle), image_samples=0, checked=False)
         self._positioned = True
 
     def steady_state_line(self) -> LineResult:
@@ -499,30 +506,39 @@ class TwinScanner:
         self._apply_pending(frame_start=True)
         if not self._positioned:
             self._position()
-        cfg = self._line_config()
-        seg = self.engine.run(cfg.x_opt, cfg.u_ff, cfg.fb)
-        e_max = 100 * seg.e_max_um / cfg.a_pp
-        e_rms = 100 * math.sqrt(seg.e_sumsq_um2 / len(cfg.x_opt)) / cfg.a_pp
+        d = self._line_drive()
+        dev = self.device
+        dev.configure(None, d.closed_loop)
+        ln = dev.run_lines(d.x_ref_v, d.u_ff_v, np.zeros(1), image_samples=0, checked=False)
+        m = measure_lines(
+            d,
+            ln.x_hat_v,
+            sensor_um_per_v=self._um_per_v,
+            resonance_hz=self.resonance_hz,
+            x_true_um=ln.x_true_um,
+            use_true_position=self.profile.metrics_on == "true",
+        )[0]
+        x = ln.x_true_um[0]
         return LineResult(
             frame=self.frame_index,
             index=-1,
-            t0_s=seg.t0_s,
+            t0_s=float(ln.t0_s[0]),
             sample_rate_hz=self.fs,
-            mode=self._mode,
-            scan_rate_hz=cfg.line_rate_hz,
+            mode=d.mode,
+            scan_rate_hz=d.line_rate_hz,
             scan_size_um=self._size,
             y_um=0.0,
-            x_um=seg.x_um,
-            x_opt_um=cfg.x_opt,
-            error_um=seg.error_um,
-            u_v=seg.u_v,
-            sensor_v=seg.sensor_v,
+            x_um=x,
+            x_opt_um=d.x_opt_um,
+            error_um=d.x_opt_um - x,
+            u_v=ln.u_v[0],
+            sensor_v=ln.x_hat_v[0],
             sensor_um_per_v=self._um_per_v,
             deflection_row_v=None,
-            e_max_pct=e_max,
-            e_rms_pct=e_rms,
-            so_far=(1, e_max, e_rms),
-            sat=seg.sat,
+            e_max_pct=m.e_max_pct,
+            e_rms_pct=m.e_rms_pct,
+            so_far=(1, m.e_max_pct, m.e_rms_pct),
+            sat=tuple(ln.sat[0].tolist()),
             sat_total=tuple(self.engine.counts.tolist()),
             resonance_hz=self.resonance_hz,
             metrics_on=self.profile.metrics_on,
@@ -538,33 +554,49 @@ class TwinScanner:
 
         Stops early when ``stop`` is set (checked before each line, and again after
         ``before_line``) or when the generator is closed; ``before_line(index, scanner)``
-        may return a dict of changes (as for :meth:`update`) applied to that line. When the generator finishes or is closed,
-        :attr:`last_frame` holds the :class:`FrameResult`.
+        may return a dict of changes (as for :meth:`update`) applied to that line. When the
+        generator finishes or is closed, :attr:`last_frame` holds the :class:`FrameResult`.
+
+        Without ``before_line``, lines are played in batches of up to ``batch_lines`` and
+        yielded one by one; a change, a stop or a close while a batch is being yielded
+        rewinds the twin exactly to the last line yielded (module docstring), so the
+        lines, the state afterwards and :attr:`t_s` are those of a line-by-line scan.
         """
         self._apply_pending(frame_start=True)
         scan0 = self.scan
         pixels = self._pixels
         traced = self.sample() if self.imaging else None
         imaging = traced is not None
-        self.engine.set_topography(traced)
+        dev = self.device
+        dev.set_topography(traced)
         if not self._positioned:
             self._position()
         image = np.full((pixels, pixels), np.nan)
-        ys = scan0.pixel_y_um().tolist()
+        ys = np.ascontiguousarray(scan0.pixel_y_um(), dtype=float)
+        ys_list = ys.tolist()
         frame = self.frame_index
         n_lines = (
             pixels if max_lines is None else min(pixels, check_int(max_lines, "max_lines", 0, 8192))
         )
+        batch = 1 if before_line is not None else self.batch_lines
         e_max_all = 0.0
         ss_all = 0.0
         n_all = 0
         done = 0
         modes: list[str] = []
-        sat0 = self.engine.counts.copy()
-        eng = self.engine
-        counts = eng.counts
+        sat_frame = [0] * len(SATURATION_KEYS)
+        counts = self.engine.counts
+        fs = self.fs
+        um_per_v = self._um_per_v
+        res_hz = self.resonance_hz
+        metrics_on = self.profile.metrics_on
+        on_true = metrics_on == "true"
+        size = self._size
+        # the batch being yielded: [checkpoint, lines, lines yielded]
+        open_batch: list | None = None
         try:
-            for i in range(n_lines):
+            i = 0
+            while i < n_lines:
                 if stop is not None and stop.is_set():
                     break
                 if before_line is not None:
@@ -574,47 +606,87 @@ class TwinScanner:
                     if stop is not None and stop.is_set():
                         break
                 self._apply_pending(frame_start=False)
-                cfg = self._line_config()
-                seg = eng.run_unchecked(
-                    cfg.x_opt, cfg.u_ff, cfg.fb, ys[i], cfg.n_img if imaging else 0, pixels
+                d = self._line_drive()
+                dev.configure(None, d.closed_loop)
+                k = min(batch, n_lines - i)
+                cp = dev.checkpoint() if k > 1 else None
+                s0 = self.engine.samples
+                tot0 = counts.tolist()
+                ln = dev.run_lines(
+                    d.x_ref_v,
+                    d.u_ff_v,
+                    ys[i : i + k],
+                    image_samples=d.n_forward if imaging else 0,
+                    pixels=pixels,
+                    checked=False,
                 )
-                if seg.row_v is not None:
-                    image[i] = seg.row_v
-                n = len(cfg.x_opt)
-                e_max = 100 * seg.e_max_um / cfg.a_pp
-                e_rms = 100 * math.sqrt(seg.e_sumsq_um2 / n) / cfg.a_pp
-                e_max_all = max(e_max_all, e_max)
-                ss_all += seg.e_sumsq_um2 / cfg.a_pp / cfg.a_pp  # a_pp² alone may underflow
-                n_all += n
-                done = i + 1
-                if not modes or modes[-1] != self._mode:
-                    modes.append(self._mode)
-                yield LineResult(
-                    frame=frame,
-                    index=i,
-                    t0_s=seg.t0_s,
-                    sample_rate_hz=self.fs,
-                    mode=self._mode,
-                    scan_rate_hz=cfg.line_rate_hz,
-                    scan_size_um=self._size,
-                    y_um=ys[i],
-                    x_um=seg.x_um,
-                    x_opt_um=cfg.x_opt,
-                    error_um=seg.error_um,
-                    u_v=seg.u_v,
-                    sensor_v=seg.sensor_v,
-                    sensor_um_per_v=self._um_per_v,
-                    deflection_row_v=seg.row_v,
-                    e_max_pct=e_max,
-                    e_rms_pct=e_rms,
-                    so_far=(done, e_max_all, 100 * math.sqrt(ss_all / n_all)),
-                    sat=seg.sat,
-                    sat_total=tuple(counts.tolist()),
-                    resonance_hz=self.resonance_hz,
-                    metrics_on=self.profile.metrics_on,
+                open_batch = [cp, ln, 0]
+                meas = measure_lines(
+                    d,
+                    ln.x_hat_v,
+                    sensor_um_per_v=um_per_v,
+                    resonance_hz=res_hz,
+                    row_v=ln.row_v,
+                    x_true_um=ln.x_true_um,
+                    use_true_position=on_true,
                 )
+                x_true = ln.x_true_um
+                err_true = d.x_opt_um - x_true
+                sat = ln.sat.tolist()
+                t0 = ln.t0_s.tolist()
+                n = d.samples_per_line
+                if not modes or modes[-1] != d.mode:
+                    modes.append(d.mode)
+                for j in range(k):
+                    if j > 0 and (
+                        (stop is not None and stop.is_set()) or self._line_change_pending()
+                    ):
+                        break
+                    m = meas[j]
+                    row = m.row_v
+                    if row is not None:
+                        image[i + j] = row
+                    e_max = m.e_max_pct
+                    e_max_all = max(e_max_all, e_max)
+                    ss_all += m.e_sumsq_norm
+                    n_all += n
+                    done = i + j + 1
+                    sj = sat[j]
+                    for q in range(len(sj)):
+                        tot0[q] += sj[q]
+                        sat_frame[q] += sj[q]
+                    open_batch[2] = j + 1
+                    self._t_yield = (s0 + (j + 1) * n) / fs if k > 1 else None
+                    yield LineResult(
+                        frame=frame,
+                        index=i + j,
+                        t0_s=t0[j],
+                        sample_rate_hz=fs,
+                        mode=d.mode,
+                        scan_rate_hz=d.line_rate_hz,
+                        scan_size_um=size,
+                        y_um=ys_list[i + j],
+                        x_um=x_true[j],
+                        x_opt_um=d.x_opt_um,
+                        error_um=err_true[j],
+                        u_v=ln.u_v[j],
+                        sensor_v=ln.x_hat_v[j],
+                        sensor_um_per_v=um_per_v,
+                        deflection_row_v=row,
+                        e_max_pct=e_max,
+                        e_rms_pct=m.e_rms_pct,
+                        so_far=(done, e_max_all, 100 * math.sqrt(ss_all / n_all)),
+                        sat=tuple(sj),
+                        sat_total=tuple(tot0),
+                        resonance_hz=res_hz,
+                        metrics_on=metrics_on,
+                    )
+                self._end_batch(open_batch)
+                open_batch = None
+                i = done
         finally:
-            sat = eng.counts - sat0
+            if open_batch is not None:
+                self._end_batch(open_batch)
             self.last_frame = FrameResult(
                 index=frame,
                 scan=scan0,
@@ -627,11 +699,18 @@ class TwinScanner:
                     "e_max_pct": e_max_all,
                     "e_rms_pct": 100 * math.sqrt(ss_all / n_all) if n_all else 0.0,
                 },
-                saturation={k: int(sat[j]) for j, k in enumerate(SATURATION_KEYS)},
+                saturation=dict(zip(SATURATION_KEYS, sat_frame, strict=True)),
                 _traced=traced,
                 _imaging=self.profile.imaging,
             )
             self.frame_index += 1
+
+    def _end_batch(self, open_batch: list) -> None:
+        """Rewind the twin to the last line yielded of a batch when it was cut short."""
+        cp, ln, yielded = open_batch
+        self._t_yield = None
+        if cp is not None and yielded < ln.lines:
+            self.device.rewind(cp, ln, yielded)
 
     def acquire_frame(
         self,
