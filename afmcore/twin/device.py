@@ -117,6 +117,8 @@ class TwinDevice:
         self.y_um_per_v = y_cal
         self.reference_scale = float(profile.scanner.reference_scale)
         self.closed_loop = False
+        #: the drive actually applied during the last :meth:`ramp_to_zero` (V)
+        self.last_ramp_u_v = np.zeros(0)
 
     # --- ScanDevice -----------------------------------------------------------------------
     def configure(self, design: ControllerDesign | None, closed_loop: bool) -> None:
@@ -153,7 +155,7 @@ class TwinDevice:
             raise ParameterError("duration_s", f"must be finite and >= 0, got {duration_s}")
         n = max(2, int(round(d * self.sample_rate_hz)))
         u = self.engine.last_drive_v * np.linspace(1.0, 0.0, n)
-        self.engine.run_ref(np.zeros(n), u, False, 0.0, 0, 0)
+        self.last_ramp_u_v = self.engine.run_ref(np.zeros(n), u, False, 0.0, 0, 0).u_v
         self.closed_loop = False
 
     # --- batched lines --------------------------------------------------------------------

@@ -8,7 +8,10 @@ drive waveforms sampled at ``sample_rate_hz``:
 * ``y_v``     — the slow-axis drive,
 
 and gets back the sampled sensor x̂ (``x_hat_v``), the cantilever deflection V_z
-(``v_z_v``) and, where the hardware can read it, the total x drive (``u_v``).
+(``v_z_v``) and, where the hardware can read it, the total x drive (``u_v``): a
+:class:`BlockResult`, the one of the scan-line pipeline (:mod:`afmcore.pipeline.device`,
+re-exported here): clipped samples by kind in ``saturation`` (``saturated_samples`` is
+their sum), driver facts for the reply in ``info``.
 
 Fail-safe contract: :meth:`ramp_to_zero` must bring every output to 0 V within
 ``duration_s`` (plus the driver's own output latency) and hold it there until the next
@@ -18,18 +21,12 @@ block; :meth:`outputs_v` reports the last values written.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
 
 import numpy as np
 
+from afmcore.pipeline.device import BlockResult
 
-@dataclass
-class BlockResult:
-    x_hat_v: np.ndarray
-    v_z_v: np.ndarray
-    u_v: np.ndarray | None = None
-    saturated_samples: int = 0
-    info: dict = field(default_factory=dict)
+__all__ = ["BlockResult", "DaqDriver"]
 
 
 class DaqDriver(ABC):

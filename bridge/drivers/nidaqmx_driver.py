@@ -91,7 +91,7 @@ class NidaqmxDriver(DaqDriver):
             "u_ff": float(clipped[1, -1]),
             "y": float(clipped[2, -1]),
         }
-        return BlockResult(x_hat_v=raw[0], v_z_v=raw[1], saturated_samples=saturated)
+        return BlockResult(x_hat_v=raw[0], v_z_v=raw[1], saturation={"output_clip": saturated})
 
     def ramp_to_zero(self, duration_s: float) -> None:
         if self._nidaqmx is None:

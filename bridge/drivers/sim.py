@@ -1,10 +1,14 @@
-"""The ``sim`` device: the digital twin (afmcore.twin) behind the bridge's driver interface.
+"""The ``sim`` device: the digital twin behind the bridge's driver interface.
 
-It plays the role of the real rig of Fig. 3: an analog notch + PID controller (its
-parameters come with ``configure``), the piezo with its mismatch, hysteresis and creep,
-the x sensor and the cantilever reading a collagen-like sample.
+A thin adapter over :class:`afmcore.twin.device.TwinDevice` (the twin behind the device
+contract of :mod:`afmcore.pipeline`): it builds the device for the bridge's sample rate and
+output limit, maps the server's controller JSON onto ``TwinDevice.configure``, sets the
+sample for the scan, and records every output written. The twin plays the real rig of
+Fig. 3: an analog notch + PID controller (its parameters come with ``configure``), the
+piezo with its mismatch, hysteresis and creep, the x sensor and the cantilever reading a
+collagen-like sample.
 
-* ``x_ref_v`` is x̂_ref (V): the twin's loop is driven with x_opt = x_ref_v / 0.053;
+* ``x_ref_v`` is x̂_ref (V), the reference of the twin's feedback loop;
 * ``u_ff_v`` is added at the plant input (Eq. 12); in mode "dc" the loop is open and
   u = u_ff (Eq. 11);
 * ``y_v`` moves the slow axis (``y_um_per_v``); the y axis is not dynamic in the twin, so
@@ -42,7 +46,7 @@ class SimTwinDriver(DaqDriver):
         self.record_path = record_path
         self.sample_rate_hz = float(sample_rate_hz)
         self.amp_limit_v = float(amp_limit_v)
-        self.engine = None
+        self.device = None
         self.profile = None
         self.mode = "dc"
         self._last = {"x_ref": 0.0, "u_ff": 0.0, "y": 0.0, "u": 0.0}
@@ -50,18 +54,26 @@ class SimTwinDriver(DaqDriver):
         self._lock = threading.Lock()
         self._rec = None
 
+    @property
+    def engine(self):
+        """The device's :class:`~afmcore.twin.engine.TwinEngine` (None before ``open``)."""
+        return None if self.device is None else self.device.engine
+
     # -- helpers -------------------------------------------------------------------------
     def _build(self, sample_rate_hz: float) -> None:
         import dataclasses
 
-        from afmcore.twin.engine import TwinEngine
+        from afmcore.twin.device import TwinDevice
         from afmcore.twin.profile import default_twin_profile
 
         base = default_twin_profile()
         amp = dataclasses.replace(base.amplifier, v_min=-self.amp_limit_v, v_max=self.amp_limit_v)
         self.profile = dataclasses.replace(base, amplifier=amp).with_sample_rate(sample_rate_hz)
         self.sample_rate_hz = float(self.profile.sample_rate_hz)
-        self.engine = TwinEngine(self.profile, None, np.random.default_rng(self.seed))
+        self.device = TwinDevice(
+            self.profile, np.random.default_rng(self.seed), y_um_per_v=Y_UM_PER_V
+        )
+        self.mode = "dc"
         self._sample_key = None
 
     def _record(self, t_s: float, x_ref: float, u_ff: float, y: float, u: float) -> None:
@@ -76,7 +88,7 @@ class SimTwinDriver(DaqDriver):
         if self.record_path:
             self._rec = open(self.record_path, "a", encoding="utf-8")  # noqa: SIM115
         # compile the loop now, not on the first block
-        self.engine.run(np.zeros(8), np.zeros(8), fb=False)
+        self.device.run_block(np.zeros(8), np.zeros(8), np.zeros(8))
         return {
             "driver": self.name,
             "sample_rate_hz": self.sample_rate_hz,
@@ -106,9 +118,8 @@ class SimTwinDriver(DaqDriver):
                 k: controller[k] for k in ("kc", "pid", "notch", "notch_enabled") if k in controller
             }
             design = ControllerDesign.from_dict(fields)
-            if design.kc > 0:
-                self.engine.set_design(design)
             self.mode = mode if design.kc > 0 else "dc"
+            self.device.configure(design if design.kc > 0 else None, self.mode != "dc")
             applied.update({"mode": self.mode, "kc": design.kc})
         scan = (controller or {}).get("scan") or {}
         if scan:
@@ -123,54 +134,43 @@ class SimTwinDriver(DaqDriver):
         if key == self._sample_key:
             return
         raw = generate_collagen(scan_size_um, np.random.default_rng(seed), self.profile.sample)
-        self.engine.set_topography(raw.dilated(self.profile.imaging.tip_radius_nm))
+        self.device.set_topography(raw.dilated(self.profile.imaging.tip_radius_nm))
         self._sample_key = key
 
     def run_block(self, x_ref_v, u_ff_v, y_v) -> BlockResult:
         with self._lock:
-            x_ref = np.asarray(x_ref_v, dtype=float)
-            u_ff = np.asarray(u_ff_v, dtype=float)
-            y = np.asarray(y_v, dtype=float)
-            n = len(x_ref)
-            x_opt = x_ref / self.profile.scanner.reference_scale
-            fb = self.mode != "dc" and self.engine.design is not None
-            seg = self.engine.run(x_opt, u_ff, fb, y_um=float(y[0]) * Y_UM_PER_V, n_img=n, pixels=n)
+            res = self.device.run_block(x_ref_v, u_ff_v, y_v)
             self._last = {
-                "x_ref": float(x_ref[-1]),
-                "u_ff": float(u_ff[-1]),
-                "y": float(y[-1]),
-                "u": float(seg.u_v[-1]),
+                "x_ref": float(np.asarray(x_ref_v)[-1]),
+                "u_ff": float(np.asarray(u_ff_v)[-1]),
+                "y": float(np.asarray(y_v)[-1]),
+                "u": float(res.u_v[-1]),
             }
-            self._record(self.engine.t_s, *self._last.values())
-            return BlockResult(
-                x_hat_v=np.asarray(seg.sensor_v, dtype=float),
-                v_z_v=np.asarray(seg.row_v, dtype=float),
-                u_v=np.asarray(seg.u_v, dtype=float),
-                saturated_samples=int(sum(seg.saturation.values())),
-                info={"saturation": seg.saturation, "t0_s": seg.t0_s},
-            )
+            self._record(self.device.t_s, *self._last.values())
+            res.info = {"saturation": dict(res.saturation), "t0_s": res.t0_s}
+            return res
 
     def ramp_to_zero(self, duration_s: float) -> None:
         """Open the loop and ramp the drive (and the other outputs) linearly to 0 V."""
         with self._lock:
-            if self.engine is None:
+            if self.device is None:
                 return
+            dev = self.device
             n = max(2, int(round(duration_s * self.sample_rate_hz)))
             frac = np.linspace(1.0, 0.0, n)
-            u0 = self.engine.last_drive_v
-            u_ramp = u0 * frac
-            seg = self.engine.run(np.zeros(n), u_ramp, fb=False)
+            t0 = dev.t_s
+            dev.ramp_to_zero(duration_s)
+            u_applied = dev.last_ramp_u_v
             last = dict(self._last)
-            t0 = seg.t0_s
             for i in np.unique(np.linspace(0, n - 1, 11).astype(int)):
                 self._record(
                     t0 + (i + 1) / self.sample_rate_hz,
                     last["x_ref"] * frac[i],
                     last["u_ff"] * frac[i],
                     last["y"] * frac[i],
-                    float(seg.u_v[i]),
+                    float(u_applied[i]),
                 )
-            self._last = {"x_ref": 0.0, "u_ff": 0.0, "y": 0.0, "u": float(seg.u_v[-1])}
+            self._last = {"x_ref": 0.0, "u_ff": 0.0, "y": 0.0, "u": dev.last_drive_v}
 
     def outputs_v(self) -> dict[str, float]:
         return dict(self._last)
