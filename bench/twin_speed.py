@@ -11,6 +11,12 @@ constant-height imaging of the collagen sample — consumed line by line through
 loop over the same samples in one call (what per-line Python costs is the difference);
 ``load_average_1min`` tells whether other work shared the machine.
 
+The scanner plays lines in batches (``TwinScanner(batch_lines=16)``, one kernel call per
+batch); ``per_line`` repeats the twin's timing with ``batch_lines=1`` (one kernel call
+and one measurement per line, the scanner before batching), the runs of both interleaved
+so that both see the same load. ``--no-batch`` times only the per-line scanner (it is
+then the twin the ratios use).
+
 Peers, all on the *linear* closed loop alone (model G_sensor with the paper's controller;
 x̂_ref and u_ff in, x̂ out; no hysteresis, creep, noise, converters or imaging), over the
 same samples:
@@ -31,7 +37,7 @@ same samples:
 
 Every time is the median over ``--runs`` repeats (``*_runs`` hold them all).
 
-Usage: ``python bench/twin_speed.py [--json] [--runs N]``.
+Usage: ``python bench/twin_speed.py [--json] [--runs N] [--no-batch]``.
 """
 
 from __future__ import annotations
@@ -47,50 +53,76 @@ import time
 import numpy as np
 
 
-def _twin_runs(runs: int) -> dict:
+def _twin_runs(runs: int, batch_modes: tuple[int, ...] = (16, 1)) -> dict:
+    """Time full frames of one scanner per batch size (runs interleaved); the first batch
+    size's figures are the twin's, the others are reported beside them."""
     from afmcore.twin import TwinScanner
 
-    sc = TwinScanner(mode="inv", scan_size_um=2.4, scan_rate_hz=150.0, pixels=256, seed=0)
-    t0 = time.perf_counter()
-    for _ in sc.scan_frame():  # warm-up: compile/load, sample, calibration, inverse
-        pass
-    warm = time.perf_counter() - t0
+    scanners = {
+        b: TwinScanner(
+            mode="inv", scan_size_um=2.4, scan_rate_hz=150.0, pixels=256, seed=0, batch_lines=b
+        )
+        for b in batch_modes
+    }
+    warm = {}
+    for b, sc in scanners.items():
+        t0 = time.perf_counter()
+        for _ in sc.scan_frame():  # warm-up: compile/load, sample, calibration, inverse
+            pass
+        warm[b] = time.perf_counter() - t0
+    sc = scanners[batch_modes[0]]
     n_lines = 256
     n_per_line = sc.scan.samples_per_line
-    walls = []
+    walls: dict[int, list[float]] = {b: [] for b in batch_modes}
     for _ in range(runs):
-        t0 = time.perf_counter()
-        for line in sc.scan_frame():
-            _ = line.deflection_row_v
-        walls.append(time.perf_counter() - t0)
+        for b, s in scanners.items():
+            t0 = time.perf_counter()
+            for line in s.scan_frame():
+                _ = line.deflection_row_v
+            walls[b].append(time.perf_counter() - t0)
     fs = sc.fs
     scanner_s = n_lines * n_per_line / fs
     fr = sc.last_frame
     # the compiled loop alone over the same samples in one call (no per-line Python)
-    cfg = sc._line_config()
+    d = sc._line_drive()
     eng = sc.engine
-    xo = np.tile(cfg.x_opt, n_lines)
-    uf = np.tile(cfg.u_ff, n_lines)
+    xr = np.tile(d.x_ref_v, n_lines)
+    uf = np.tile(d.u_ff_v, n_lines)
     kernel = []
     for _ in range(runs):
         t0 = time.perf_counter()
-        eng.run_unchecked(xo, uf, True, 0.0, len(xo) // 2, n_lines)
+        eng.run_ref(xr, uf, True, 0.0, len(xr) // 2, n_lines)
         kernel.append(time.perf_counter() - t0)
-    return {
+
+    def figures(b):
+        med = statistics.median(walls[b])
+        return {
+            "batch_lines": b,
+            "warmup_s": warm[b],
+            "wall_s_runs": walls[b],
+            "wall_s_median": med,
+            "realtime_factor": scanner_s / med,
+            "ns_per_sample": 1e9 * med / (n_lines * n_per_line),
+        }
+
+    main = figures(batch_modes[0])
+    out = {
         "samples": n_lines * n_per_line,
         "samples_per_line": n_per_line,
         "line_rate_hz": sc.scan.line_rate_hz,
         "scanner_time_s": scanner_s,
-        "warmup_s": warm,
-        "wall_s_runs": walls,
-        "wall_s_median": statistics.median(walls),
-        "realtime_factor": scanner_s / statistics.median(walls),
-        "ns_per_sample": 1e9 * statistics.median(walls) / (n_lines * n_per_line),
+        **main,
         "kernel_only_realtime_factor": scanner_s / statistics.median(kernel),
         "frame_e_max_pct": fr.metrics["e_max_pct"],
         "frame_distortion_nrmse": fr.distortion["nrmse"],
         "_scanner": sc,
     }
+    if len(batch_modes) > 1:
+        out["per_line"] = figures(batch_modes[1])
+        # the same frame either way (a batched scan is bit for bit a line-by-line one)
+        other = scanners[batch_modes[1]].last_frame
+        out["per_line"]["same_image"] = bool(np.array_equal(fr.image_v, other.image_v))
+    return out
 
 
 def _cascade_ss(model):
@@ -267,8 +299,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true", help="print JSON")
     ap.add_argument("--runs", type=int, default=5, help="timed twin frames (median)")
     ap.add_argument("--control-runs", type=int, default=1, help="timed forced_response runs")
+    ap.add_argument("--no-batch", action="store_true", help="time only the line-by-line scanner")
     args = ap.parse_args(argv)
-    tw = _twin_runs(max(1, args.runs))
+    tw = _twin_runs(max(1, args.runs), (1,) if args.no_batch else (16, 1))
     sc = tw.pop("_scanner")
     sp = _scipy_peer(sc, max(1, args.runs))
     pc = _python_control(sc, max(1, args.control_runs))
@@ -293,6 +326,9 @@ def main(argv=None) -> int:
         },
         "scipy_sosfilt_cascade": sp["cascade"],
         "twin_over_scipy": tw["wall_s_median"] / peer_s,
+        "per_line_twin_over_scipy": (
+            tw["per_line"]["wall_s_median"] / peer_s if "per_line" in tw else None
+        ),
         "twin_over_scipy_cascade": tw["wall_s_median"] / sp["cascade"]["wall_s_median"],
         "twin_over_scipy_goal": 2.0,
         "twin_over_scipy_bar": 2.5,
@@ -316,6 +352,14 @@ def main(argv=None) -> int:
             f"realtime_factor {tw['realtime_factor']:.0f}× "
             f"({tw['ns_per_sample']:.1f} ns/sample)"
         )
+        if "per_line" in tw:
+            pl = tw["per_line"]
+            print(
+                f"  (batches of {tw['batch_lines']} lines; line by line: "
+                f"{pl['wall_s_median'] * 1e3:.1f} ms → {pl['realtime_factor']:.0f}×, "
+                f"twin/scipy {out['per_line_twin_over_scipy']:.2f}; same image: "
+                f"{pl['same_image']})"
+            )
         print(
             f"compiled loop alone: {tw['kernel_only_realtime_factor']:.0f}×; "
             f"1-min load average {out['load_average_1min']}"

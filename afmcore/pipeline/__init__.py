@@ -12,7 +12,8 @@
 
 Lines of one drive (only y moves between them) may be played as one batch where the device
 can (the twin: :meth:`afmcore.twin.device.TwinDevice.run_lines`, one kernel call) and
-measured together (:func:`measure_lines`, the same quantities per line).
+measured together (:func:`measure_batch` / :func:`measure_lines`, the same quantities per
+line).
 
 The planner is the only place where the optimal inverse (Eqs. 8–10), the DC-gain input
 (Eq. 11) and the feedforward of each mode (Eq. 12) are applied; a device only plays a block
@@ -22,8 +23,10 @@ and reads its inputs; the metrics are formed once, after the device.
 from afmcore.pipeline.device import BlockResult, ScanDevice
 from afmcore.pipeline.measure import (
     LineMeasurement,
+    LinesMeasurement,
     bin_row,
     bin_rows,
+    measure_batch,
     measure_line,
     measure_lines,
 )
@@ -35,9 +38,11 @@ __all__ = [
     "LineDrive",
     "LineMeasurement",
     "LinePlanner",
+    "LinesMeasurement",
     "ScanDevice",
     "bin_row",
     "bin_rows",
+    "measure_batch",
     "measure_line",
     "measure_lines",
     "model_fingerprint",

@@ -16,7 +16,15 @@ from afmcore.metrics import TrackingMetrics, tracking_metrics
 from afmcore.pipeline.device import BlockResult
 from afmcore.pipeline.plan import LineDrive
 
-__all__ = ["LineMeasurement", "bin_row", "bin_rows", "measure_line", "measure_lines"]
+__all__ = [
+    "LineMeasurement",
+    "LinesMeasurement",
+    "bin_row",
+    "bin_rows",
+    "measure_batch",
+    "measure_line",
+    "measure_lines",
+]
 
 
 def bin_row(v_z_v: np.ndarray, n_forward: int, pixels: int) -> np.ndarray:
@@ -78,7 +86,42 @@ def _check_lines(name: str, a, k: int | None, n: int) -> np.ndarray:
     return arr
 
 
-def measure_lines(
+@dataclass
+class LinesMeasurement:
+    """``k`` measured lines of one drive as arrays (row j is line j): ``x_um`` and
+    ``error_um`` (k, n), ``row_v`` (k, pixels) or None, ``e_max_pct``, ``e_rms_pct``,
+    ``e_sumsq_norm`` (k,) — per line exactly :class:`LineMeasurement`'s quantities;
+    :meth:`line` gives line j as one."""
+
+    drive: LineDrive
+    x_um: np.ndarray
+    error_um: np.ndarray
+    row_v: np.ndarray | None
+    e_max_pct: np.ndarray
+    e_rms_pct: np.ndarray
+    e_sumsq_norm: np.ndarray
+    resonance_hz: float
+    on_true_position: bool
+
+    @property
+    def lines(self) -> int:
+        return int(self.x_um.shape[0])
+
+    def line(self, j: int) -> LineMeasurement:
+        return LineMeasurement(
+            drive=self.drive,
+            x_um=self.x_um[j],
+            error_um=self.error_um[j],
+            row_v=None if self.row_v is None else self.row_v[j],
+            e_max_pct=float(self.e_max_pct[j]),
+            e_rms_pct=float(self.e_rms_pct[j]),
+            e_sumsq_norm=float(self.e_sumsq_norm[j]),
+            resonance_hz=self.resonance_hz,
+            on_true_position=self.on_true_position,
+        )
+
+
+def measure_batch(
     drive: LineDrive,
     x_hat_v: np.ndarray,
     *,
@@ -89,14 +132,14 @@ def measure_lines(
     row_v: np.ndarray | None = None,
     x_true_um: np.ndarray | None = None,
     use_true_position: bool = False,
-) -> list[LineMeasurement]:
+) -> LinesMeasurement:
     """Measure ``k`` lines of ``drive`` at once: ``x_hat_v`` (k, n) the sensor readings,
     ``x_true_um`` (k, n) the true positions where known; the image rows either given
     (``row_v``, (k, pixels), binned by the device) or binned here from ``v_z_v`` (k, n)
-    when ``pixels`` is given. Per line, exactly :func:`measure_line`'s quantities:
-    error e = x_opt − x (x = sensor_um_per_v · x̂, or the true position when
-    ``use_true_position`` and it is known), e_max = 100·max|e|/A_x,opt (Eq. 14),
-    e_rms = 100·√(Σe²/n)/A_x,opt (Eq. 15)."""
+    when ``pixels`` is given. Per line: error e = x_opt − x (x = sensor_um_per_v · x̂,
+    or the true position when ``use_true_position`` and it is known), e_max =
+    100·max|e|/A_x,opt (Eq. 14), e_rms = 100·√(Σe²/n)/A_x,opt (Eq. 15), A_x,opt the
+    peak-to-peak of x_opt."""
     n = drive.samples_per_line
     xh = _check_lines("x_hat_v", x_hat_v, None, n)
     k = xh.shape[0]
@@ -125,24 +168,23 @@ def measure_lines(
         rows = bin_rows(_check_lines("v_z_v", v_z_v, k, n), drive.n_forward, pixels)
     else:
         rows = None
-    e_max = (100.0 * e_abs_max / a).tolist()
-    e_rms = (100.0 * np.sqrt(ss / n) / a).tolist() if n else [0.0] * k
-    ss_norm = (ss / a / a).tolist()  # a² alone may underflow for a tiny A_x,opt
-    res = float(resonance_hz)
-    return [
-        LineMeasurement(
-            drive=drive,
-            x_um=x[j],
-            error_um=err[j],
-            row_v=None if rows is None else rows[j],
-            e_max_pct=e_max[j],
-            e_rms_pct=e_rms[j],
-            e_sumsq_norm=ss_norm[j],
-            resonance_hz=res,
-            on_true_position=on_true,
-        )
-        for j in range(k)
-    ]
+    return LinesMeasurement(
+        drive=drive,
+        x_um=x,
+        error_um=err,
+        row_v=rows,
+        e_max_pct=100.0 * e_abs_max / a,
+        e_rms_pct=100.0 * np.sqrt(ss / n) / a if n else np.zeros(k),
+        e_sumsq_norm=ss / a / a,  # a² alone may underflow for a tiny A_x,opt
+        resonance_hz=float(resonance_hz),
+        on_true_position=on_true,
+    )
+
+
+def measure_lines(drive: LineDrive, x_hat_v: np.ndarray, **kw) -> list[LineMeasurement]:
+    """:func:`measure_batch` as one :class:`LineMeasurement` per line (same arguments)."""
+    b = measure_batch(drive, x_hat_v, **kw)
+    return [b.line(j) for j in range(b.lines)]
 
 
 def measure_line(

@@ -8,7 +8,7 @@ is continuous across lines and frames.
 The scanner is the one scan-line pipeline (:mod:`afmcore.pipeline`) on the twin: the
 :class:`~afmcore.pipeline.LinePlanner` forms each line's drive (Eqs. 9–12, the only place
 they are applied), the :class:`~afmcore.twin.device.TwinDevice` plays it, and
-:func:`~afmcore.pipeline.measure_lines` forms the errors and Eqs. 14–15 after the device.
+:func:`~afmcore.pipeline.measure_batch` forms the errors and Eqs. 14–15 after the device.
 
 Batches: while nothing changes, ``scan_frame`` plays up to ``batch_lines`` lines of the
 same drive in one kernel call and yields them one by one. It runs ahead speculatively:
@@ -33,7 +33,7 @@ from afmcore.feedback import ControllerDesign, paper_design
 from afmcore.inversion import InversionWeights
 from afmcore.metrics import TrackingMetrics, tracking_metrics
 from afmcore.models import ZpkModel
-from afmcore.pipeline import LineDrive, LinePlanner, measure_lines
+from afmcore.pipeline import LineDrive, LinePlanner, measure_batch
 from afmcore.trajectory import RasterScan
 from afmcore.twin.amplifier import SATURATION_KEYS
 from afmcore.twin.device import TwinDevice
@@ -510,14 +510,14 @@ class TwinScanner:
         dev = self.device
         dev.configure(None, d.closed_loop)
         ln = dev.run_lines(d.x_ref_v, d.u_ff_v, np.zeros(1), image_samples=0, checked=False)
-        m = measure_lines(
+        m = measure_batch(
             d,
             ln.x_hat_v,
             sensor_um_per_v=self._um_per_v,
             resonance_hz=self.resonance_hz,
             x_true_um=ln.x_true_um,
             use_true_position=self.profile.metrics_on == "true",
-        )[0]
+        ).line(0)
         x = ln.x_true_um[0]
         return LineResult(
             frame=self.frame_index,
@@ -611,7 +611,7 @@ class TwinScanner:
                 k = min(batch, n_lines - i)
                 cp = dev.checkpoint() if k > 1 else None
                 s0 = self.engine.samples
-                tot0 = counts.tolist()
+                c0 = counts.copy()  # clipped samples so far, before the batch
                 ln = dev.run_lines(
                     d.x_ref_v,
                     d.u_ff_v,
@@ -620,8 +620,7 @@ class TwinScanner:
                     pixels=pixels,
                     checked=False,
                 )
-                open_batch = [cp, ln, 0]
-                meas = measure_lines(
+                meas = measure_batch(
                     d,
                     ln.x_hat_v,
                     sensor_um_per_v=um_per_v,
@@ -630,31 +629,35 @@ class TwinScanner:
                     x_true_um=ln.x_true_um,
                     use_true_position=on_true,
                 )
+                rows = meas.row_v
+                if rows is not None:
+                    image[i : i + k] = rows  # rows not yielded are reset by _end_batch
+                open_batch = [cp, ln, 0, image, i]
                 x_true = ln.x_true_um
                 err_true = d.x_opt_um - x_true
-                sat = ln.sat.tolist()
+                sat = ln.sat
+                sat_l = sat.tolist()
+                tot_l = (np.cumsum(sat, axis=0) + c0).tolist()
+                e_max_l = meas.e_max_pct.tolist()
+                e_rms_l = meas.e_rms_pct.tolist()
+                ss_l = meas.e_sumsq_norm.tolist()
                 t0 = ln.t0_s.tolist()
+                u_v, x_hat = ln.u_v, ln.x_hat_v
                 n = d.samples_per_line
-                if not modes or modes[-1] != d.mode:
-                    modes.append(d.mode)
+                mode = d.mode
+                if not modes or modes[-1] != mode:
+                    modes.append(mode)
                 for j in range(k):
                     if j > 0 and (
                         (stop is not None and stop.is_set()) or self._line_change_pending()
                     ):
                         break
-                    m = meas[j]
-                    row = m.row_v
-                    if row is not None:
-                        image[i + j] = row
-                    e_max = m.e_max_pct
-                    e_max_all = max(e_max_all, e_max)
-                    ss_all += m.e_sumsq_norm
+                    e_max = e_max_l[j]
+                    if e_max > e_max_all:
+                        e_max_all = e_max
+                    ss_all += ss_l[j]
                     n_all += n
                     done = i + j + 1
-                    sj = sat[j]
-                    for q in range(len(sj)):
-                        tot0[q] += sj[q]
-                        sat_frame[q] += sj[q]
                     open_batch[2] = j + 1
                     self._t_yield = (s0 + (j + 1) * n) / fs if k > 1 else None
                     yield LineResult(
@@ -662,31 +665,31 @@ class TwinScanner:
                         index=i + j,
                         t0_s=t0[j],
                         sample_rate_hz=fs,
-                        mode=d.mode,
+                        mode=mode,
                         scan_rate_hz=d.line_rate_hz,
                         scan_size_um=size,
                         y_um=ys_list[i + j],
                         x_um=x_true[j],
                         x_opt_um=d.x_opt_um,
                         error_um=err_true[j],
-                        u_v=ln.u_v[j],
-                        sensor_v=ln.x_hat_v[j],
+                        u_v=u_v[j],
+                        sensor_v=x_hat[j],
                         sensor_um_per_v=um_per_v,
-                        deflection_row_v=row,
+                        deflection_row_v=None if rows is None else rows[j],
                         e_max_pct=e_max,
-                        e_rms_pct=m.e_rms_pct,
+                        e_rms_pct=e_rms_l[j],
                         so_far=(done, e_max_all, 100 * math.sqrt(ss_all / n_all)),
-                        sat=tuple(sj),
-                        sat_total=tuple(tot0),
+                        sat=tuple(sat_l[j]),
+                        sat_total=tuple(tot_l[j]),
                         resonance_hz=res_hz,
                         metrics_on=metrics_on,
                     )
-                self._end_batch(open_batch)
+                self._end_batch(open_batch, sat_frame)
                 open_batch = None
                 i = done
         finally:
             if open_batch is not None:
-                self._end_batch(open_batch)
+                self._end_batch(open_batch, sat_frame)
             self.last_frame = FrameResult(
                 index=frame,
                 scan=scan0,
@@ -705,12 +708,18 @@ class TwinScanner:
             )
             self.frame_index += 1
 
-    def _end_batch(self, open_batch: list) -> None:
-        """Rewind the twin to the last line yielded of a batch when it was cut short."""
-        cp, ln, yielded = open_batch
+    def _end_batch(self, open_batch: list, sat_frame: list) -> None:
+        """Close a batch: count its yielded lines' clipped samples into ``sat_frame``;
+        when it was cut short, blank the rows not yielded and rewind the twin to the end
+        of the last line yielded."""
+        cp, ln, yielded, image, i0 = open_batch
         self._t_yield = None
-        if cp is not None and yielded < ln.lines:
-            self.device.rewind(cp, ln, yielded)
+        for q, c in enumerate(ln.sat[:yielded].sum(axis=0).tolist()):
+            sat_frame[q] += c
+        if yielded < ln.lines:
+            image[i0 + yielded : i0 + ln.lines] = np.nan
+            if cp is not None:
+                self.device.rewind(cp, ln, yielded)
 
     def acquire_frame(
         self,
