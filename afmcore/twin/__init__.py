@@ -17,7 +17,7 @@ Streaming API (for a server thread)
 -----------------------------------
 ``TwinScanner(profile=None, design=None, *, mode="inv", scan_size_um=2.4,
 scan_rate_hz=30.0, pixels=256, cutoff_hz=650.0, seed=0, rng=None, sample=None,
-imaging=True, settle_s=0.2, preroll_s=0.02)``
+imaging=True, settle_s=0.2, preroll_s=0.02, batch_lines=16)``
 
 * ``scan_frame(stop=None, before_line=None, max_lines=None)`` → generator of
   :class:`LineResult`, one per raster line (= one period of the x triangle, forward half
@@ -33,6 +33,14 @@ imaging=True, settle_s=0.2, preroll_s=0.02)``
 * The loop state (plant, controller, hysteresis, creep, delay line) is continuous across
   lines and frames; a change of K_C keeps the controller state, a switch from "dc" to
   feedback starts the controller from zero.
+* One scan-line pipeline (:mod:`afmcore.pipeline`): ``sc.planner`` (LinePlanner, Eqs.
+  9–12, cached by value) forms each line's drive, ``sc.device``
+  (:class:`~afmcore.twin.device.TwinDevice`) plays it, ``measure_batch`` forms the errors
+  and Eqs. 14–15 after the device.
+* Batches: while nothing changes, up to ``batch_lines`` lines run in one kernel call and
+  are yielded one by one; a change (``update``), a ``stop`` or a close while a batch is
+  being yielded rewinds the twin exactly to the last line yielded, so the output does not
+  depend on ``batch_lines`` (with ``before_line`` the scan goes line by line).
 * The compiled per-sample loop releases the GIL (``nogil``); the scanner object itself is
   meant to be driven by one thread (``update`` may be called from any).
 * ``acquire_frame(...)`` runs a frame to the end; ``steady_state_line()`` settles and
@@ -72,6 +80,8 @@ Pieces (one module each)
 * :mod:`~afmcore.twin.realize` — well-conditioned section realizations, ZOH/Tustin.
 * :mod:`~afmcore.twin.loop` — the numba-compiled per-sample loop.
 * :mod:`~afmcore.twin.engine` — :class:`TwinEngine`, state owner; DC-gain calibration.
+* :mod:`~afmcore.twin.device` — :class:`~afmcore.twin.device.TwinDevice`, the twin behind
+  the device contract (``run_block``; ``run_lines`` for batches; ``checkpoint``/``rewind``).
 * :mod:`~afmcore.twin.check` — sampled loop vs. continuous analysis (≤ 0.5 dB, 5°).
 * :mod:`~afmcore.twin.reproduce_twin` — Tables 1–2 and Figs. 5–6 on the twin.
 
