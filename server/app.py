@@ -54,23 +54,17 @@ def make_backend(settings: Settings) -> ScannerBackend:
     """The backend named by ``settings.scanner`` ("sim" or "bridge://HOST:PORT")."""
     kind, host, port = parse_scanner_url(settings.scanner)
     if kind == "sim":
-        from server.scanner.sim import TwinBackend, twin_available
+        from server.scanner.sim import twin_backend, twin_import_error
 
-        if twin_available():
-            return TwinBackend(
-                sample_rate_hz=settings.sample_rate_hz, amp_limit_v=settings.amp_limit_v
-            )
-        from server.scanner.linear import LinearBackend
+        why = twin_import_error()
+        if why is not None:  # never fall back silently: the twin *is* the sim scanner
+            raise RuntimeError(f"scanner sim: the digital twin cannot be loaded ({why})")
+        return twin_backend(
+            sample_rate_hz=settings.sample_rate_hz, amp_limit_v=settings.amp_limit_v
+        )
+    from server.scanner.bridge import bridge_backend
 
-        log.warning("afmcore.twin is not available: the live scanner runs the linear model")
-        return LinearBackend(sample_rate_hz=settings.sample_rate_hz)
-    try:
-        from server.scanner.bridge import BridgeBackend  # issue 6
-    except ImportError as exc:
-        raise RuntimeError(
-            f"scanner {settings.scanner}: the bridge backend is not available yet ({exc})"
-        ) from exc
-    return BridgeBackend(host=host, port=port, sample_rate_hz=settings.sample_rate_hz)
+    return bridge_backend(host=host, port=port, sample_rate_hz=settings.sample_rate_hz)
 
 
 def create_app(

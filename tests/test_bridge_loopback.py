@@ -165,16 +165,16 @@ def test_scan_kill_restart_and_failsafe(rig):
     assert _wait(lambda: len(c.get("/api/v1/runs").json()["runs"]) > n_before, 60)
     assert rig["app"].state.scanner.resumes >= 1
     backend = rig["app"].state.scanner.backend
-    status = backend._client.status()
+    status = backend.device._client.status()
     # the new link was configured from the current settings, not replayed old ones
     assert status["last_configure"]["controller"]["kc"] == 0.5
-    assert backend.reconnects >= 2
+    assert backend.device.reconnects >= 2
 
     # 4. link loss with a live bridge: its outputs ramp to 0 V and hold. (The server then
     # reconnects and resumes, so look for the ramp in the record, not at its end.)
     n_rec = len(_records(rec))
     t_cut = time.monotonic()
-    backend._client._sock.shutdown(socket.SHUT_RDWR)  # the wire is cut, no 'safe' sent
+    backend.device._client._sock.shutdown(socket.SHUT_RDWR)  # the wire is cut, no 'safe' sent
 
     def ramp_seen():
         new = _records(rec)[n_rec:]

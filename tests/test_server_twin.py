@@ -102,10 +102,9 @@ def test_active_model_and_weights_reach_the_twin_feedforward(client):
     )
     client.post(API + "/scan/start", json={"frames": 1})
     assert _wait(lambda: client.get(API + "/scan").json()["state"] == "idle")
-    twin = client.app.state.scanner.backend._scanner
-    assert twin.inverse_model is not None
-    assert twin.inverse_model.gain == pytest.approx(0.9 * 6.4056e13 * 18.9)
-    assert twin.weights.transition_hz == 100.0
+    backend = client.app.state.scanner.backend  # what the last line was planned from
+    assert backend.last_model.gain == pytest.approx(0.9 * 6.4056e13 * 18.9)
+    assert backend.last_weights.transition_hz == 100.0
     client.post(API + "/model/reset")
     client.patch(API + "/controller", json={"inversion": {"transition_hz": 0.0}})
 

@@ -1,14 +1,21 @@
-"""The hardware-bridge backend: ``--scanner bridge://HOST:PORT`` (docs/bridge-protocol.md).
+"""The hardware bridge (``--scanner bridge://HOST:PORT``, docs/bridge-protocol.md): the bridge
+client behind the device contract, used by the same :class:`DeviceBackend` as the twin.
 
-The server computes every drive waveform itself — x_opt and the feedforward from the
-active model (Eqs. 9–11), x̂_ref = 0.053·x_opt, the y raster — and the bridge plays them on
-the DAQ and returns the sampled sensor x̂ and deflection V_z. Errors, metrics and the
-image row are formed here exactly as for the twin, so the UI, API and runs do not change.
+:class:`BridgeDevice` only ships blocks: the server plans every drive waveform (x̂_ref,
+the feedforward, the y raster) and measures every line itself, exactly as for the twin;
+the bridge plays them on the DAQ and returns the sampled sensor x̂ and deflection V_z.
+``configure(design, closed_loop)`` maps onto the protocol's ``configure`` message
+(controller ``{"mode": "fb" | "dc", "kc", "pid", "notch", "notch_enabled"}`` — the loop
+closed or open; the feedforward of mode "inv" travels in the block — plus the frame's
+``scan`` {scan_size_um, seed}, which the sim device draws its sample from).
 
-Link loss: a line in flight fails with :class:`BackendError` (the service stops the scan,
-reports the fault to every client; completed runs are already committed). A background
-connector reconnects; after a reconnect nothing is replayed — the next line configures the
-bridge afresh from the *current* settings and starts a new frame.
+Link loss: a block in flight fails with :class:`~server.scanner.base.LinkLost` (the service
+stops the scan, reports the fault to every client and resumes when the link returns;
+completed runs are already committed). A background connector reconnects; every reconnect
+bumps ``link_epoch`` and nothing is replayed — the backend configures the bridge afresh
+from the *current* settings, recalibrates and starts a new frame. When the bridge has
+failed safe since the last configure (a heartbeat gap: it answers ``order``), the current
+configuration is sent again and the block retried once.
 
 Authentication: the shared token comes from ``AFM_BRIDGE_TOKEN`` (or ``token=``); the
 client answers the bridge's challenge with HMAC-SHA256(token, nonce). A refused token is
@@ -17,22 +24,20 @@ logged once per distinct reason and retried only every ``AUTH_RETRY_S``.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import threading
-import time
 from collections.abc import Callable
 
 import numpy as np
 
-from afmcore.inversion import mode_feedforward, optimal_inverse
-from afmcore.metrics import tracking_metrics
-from afmcore.trajectory import RasterScan, triangle_wave
+from afmcore.models import PAPER_SENSOR_UM_PER_V
+from afmcore.pipeline import BlockResult
 from bridge.client import BridgeClient, BridgeError, BridgeUnavailable
-from server.scanner.base import BackendError, FrameSpec, LineCommand, LineData
+from server.scanner.base import BackendError, LinkLost
+from server.scanner.device_backend import DeviceBackend
 
-__all__ = ["BridgeBackend"]
+__all__ = ["BridgeBackend", "BridgeDevice", "bridge_backend"]
 
 log = logging.getLogger("afmtune.scanner.bridge")
 
@@ -42,7 +47,9 @@ CALIBRATION_RATE_HZ = 5.0  # slow triangle for the DC-gain calibration (§4.2)
 SETTLE_LINES = 2
 
 
-class BridgeBackend:
+class BridgeDevice:
+    """The bridge client as a :class:`afmcore.pipeline.ScanDevice`, with its link."""
+
     def __init__(
         self,
         host: str,
@@ -74,18 +81,22 @@ class BridgeBackend:
         self._connector: threading.Thread | None = None
         self._lock = threading.RLock()
         self._device: dict = {}
-        self._configured_key: str | None = None
-        self._last_config: tuple | None = None
-        self._spec: FrameSpec | None = None
-        self._positioned = False
-        self._k_dc: dict = {}
-        self._cache: dict = {}
-        self._resonance: dict = {}
-        self._link_epoch = 0
-        self._frame_epoch = -1
+        self._config: dict | None = None  # the controller message of the last configure
+        self._sent: tuple | None = None  # (link epoch, controller, scan) the bridge runs now
+        self._scan: dict | None = None
+        self.link_epoch = 0
         self.reconnects = 0
 
-    # --- link -------------------------------------------------------------------------------
+    # --- calibrations the bridge reports (hello_ack's device) --------------------------------
+    @property
+    def sensor_um_per_v(self) -> float:
+        return float(self._device.get("sensor_um_per_v", PAPER_SENSOR_UM_PER_V))
+
+    @property
+    def y_um_per_v(self) -> float:
+        return float(self._device.get("y_um_per_v", 1.0))
+
+    # --- link --------------------------------------------------------------------------------
     def _on_link(self, up: bool, reason: str) -> None:
         log.warning("bridge link %s: %s", "up" if up else "down", reason)
         if self.notify is not None:
@@ -120,10 +131,9 @@ class BridgeBackend:
         with self._lock:
             self._client = client
             self._device = info.get("device", {})
-            self._configured_key = None  # configure afresh: never replay old settings
-            self._positioned = False
-            self._link_epoch += 1
-            self._k_dc.clear()
+            self._sent = None  # configure afresh: never replay old settings
+            self._config = None
+            self.link_epoch += 1
         self.reconnects += 1
         self._on_link(True, "connected")
         return True
@@ -166,172 +176,108 @@ class BridgeBackend:
     def _live_client(self) -> BridgeClient:
         c = self._client
         if c is None or not c.connected:
-            raise BackendError(f"bridge link lost: scanner disconnected ({self.name})")
+            raise LinkLost(f"bridge link lost: scanner disconnected ({self.name})")
         return c
 
-    def _request(self, fn, *args, **kwargs):
+    @staticmethod
+    def _request(fn, *args):
         try:
-            return fn(*args, **kwargs)
+            return fn(*args)
         except BridgeUnavailable as exc:
-            raise BackendError(str(exc)) from exc
+            raise LinkLost(str(exc)) from exc
         except BridgeError as exc:
             raise BackendError(f"bridge refused: {exc}") from exc
 
-    # --- configuration ------------------------------------------------------------------------
-    def _configure(self, client: BridgeClient, controller: dict, scan: dict | None) -> None:
-        key = json.dumps([self.sample_rate_hz, controller, scan], sort_keys=True)
-        if key == self._configured_key:
-            return
-        self._request(client.configure, self.sample_rate_hz, {**controller, "scan": scan})
-        self._configured_key = key
-        self._last_config = (controller, scan)
+    # --- the device contract -------------------------------------------------------------------
+    def begin_frame(self, frame) -> None:
+        """The frame's scan (size, seed) goes with the next configure message."""
+        self._scan = {"scan_size_um": float(frame.scan_size_um), "seed": int(frame.seed)}
 
-    def _block(self, client, x_ref, u_ff, y):
-        try:
-            return client.run_block(x_ref, u_ff, y)
-        except BridgeUnavailable as exc:
-            raise BackendError(str(exc)) from exc
-        except BridgeError as exc:
-            if exc.code != "order" or self._last_config is None:
-                raise BackendError(f"bridge refused: {exc}") from exc
-        # the bridge failed safe since our last configure (e.g. a heartbeat gap): it has
-        # dropped its configuration, so send the *current* one again — nothing older
-        self._configured_key = None
-        self._configure(client, *self._last_config)
-        return self._request(client.run_block, x_ref, u_ff, y)
+    def configure(self, design, closed_loop: bool) -> None:
+        ctrl = {"kc": 0.0} if design is None else design.to_dict()
+        ctrl["mode"] = "fb" if closed_loop else "dc"
+        with self._lock:
+            self._send_config(self._live_client(), ctrl)
 
-    def _dc_gain(self, client, profile, size_um: float, scan: dict) -> float:
-        """k of Eq. 11, calibrated on a slow open-loop triangle of the scan size (§4.2)."""
-        key = (size_um, json.dumps(profile.to_dict(), sort_keys=True))
-        if key in self._k_dc:
-            return self._k_dc[key]
-        k0 = profile.g_position.dc_gain()
-        n = int(round(self.sample_rate_hz / CALIBRATION_RATE_HZ))
-        x_d = np.roll(triangle_wave(n, size_um), -(n // 4))
-        u = x_d / k0
-        self._configure(client, {"mode": "dc", "kc": 0.0}, scan)
-        zeros = np.zeros(n)
-        self._block(client, zeros, u, zeros)
-        _, arrs = self._block(client, zeros, u, zeros)
-        x = arrs["x_hat_v"] * profile.sensor_um_per_v
-        k = float(np.ptp(x) / np.ptp(u)) if np.ptp(x) > 0 else k0
-        self._k_dc[key] = k
-        return k
+    def _send_config(self, client: BridgeClient, ctrl: dict) -> None:
+        scan = self._scan
+        self._request(client.configure, self.sample_rate_hz, {**ctrl, "scan": scan})
+        self._config = ctrl
+        self._sent = (self.link_epoch, ctrl, scan)
 
-    def _line_drive(self, cmd: LineCommand, k_dc: float):
-        c, s = cmd.controller, cmd.scan
-        raster = RasterScan(s.scan_size_um, s.scan_rate_hz, cmd.frame.pixels, self.sample_rate_hz)
-        key = (
-            c.mode,
-            c.inversion.model_dump_json(),
-            s.scan_size_um,
-            raster.samples_per_line,
-            cmd.profile_version,
-            k_dc,
-        )
-        hit = self._cache.get(key)
-        if hit is None:
-            g = cmd.profile.g_position
-            g_cal = g.scaled(k_dc / g.dc_gain())
-            inv = optimal_inverse(
-                raster.x_line_um(),
-                self.sample_rate_hz,
-                g_cal,
-                c.weights(),
-                reference_scale=cmd.profile.reference_scale,
-            )
-            u_ff = mode_feedforward(c.mode, inv, k_dc)
-            hit = (inv.x_opt_um, inv.x_ref_v, u_ff)
-            if len(self._cache) > 32:
-                self._cache.clear()
-            self._cache[key] = hit
-        return raster, hit
-
-    # --- ScannerBackend -------------------------------------------------------------------------
-    def begin_frame(self, frame: FrameSpec) -> None:
-        self._spec = frame
-        self._positioned = False
-
-    def run_line(self, cmd: LineCommand) -> LineData:
+    def run_block(self, x_ref_v, u_ff_v, y_v) -> BlockResult:
         with self._lock:
             client = self._live_client()
-            if self._spec is None or cmd.frame.frame_id != self._spec.frame_id:
-                self.begin_frame(cmd.frame)
-            if self._frame_epoch != self._link_epoch:
-                self._positioned = False
-            scan = {"scan_size_um": cmd.frame.scan_size_um, "seed": cmd.frame.seed}
-            k_dc = self._dc_gain(client, cmd.profile, cmd.frame.scan_size_um, scan)
-            ctrl = cmd.controller.model_dump(
-                include={"kc", "mode", "notch_enabled", "notch", "pid"}
-            )
-            self._configure(client, ctrl, scan)
-            raster, (x_opt, x_ref, u_ff) = self._line_drive(cmd, k_dc)
-            y_um_per_v = float(self._device.get("y_um_per_v", 1.0))
-            y = raster.y_line_um(cmd.line) / y_um_per_v
-            if not self._positioned:
-                # settle on the raster start before imaging (nothing is recorded)
-                for _ in range(SETTLE_LINES):
-                    self._block(client, x_ref, u_ff, y)
-                self._positioned = True
-                self._frame_epoch = self._link_epoch
-            t_start = time.perf_counter()
-            reply, arrs = self._block(client, x_ref, u_ff, y)
-            elapsed = time.perf_counter() - t_start
-        x = arrs["x_hat_v"] * cmd.profile.sensor_um_per_v
-        err = x_opt - x
-        n = raster.samples_per_line
-        n_img = raster.forward_slice.stop
-        vz = arrs["v_z_v"][:n_img]
-        bins = (np.arange(n_img) * cmd.frame.pixels) // n_img
-        row = np.bincount(bins, weights=vz, minlength=cmd.frame.pixels) / np.maximum(
-            np.bincount(bins, minlength=cmd.frame.pixels), 1
-        )
-        pv = cmd.profile_version
-        if pv not in self._resonance:
-            self._resonance = {pv: cmd.profile.g_sensor.resonance_hz()}
-        try:
-            m = tracking_metrics(
-                err, x_opt, raster.line_rate_hz, self.sample_rate_hz, self._resonance[pv]
-            ).to_dict()
-        except ValueError:
-            m = {}
-        sat = int(reply.get("saturated_samples", 0))
-        return LineData(
-            x_um=x,
-            x_opt_um=x_opt,
-            error_um=err,
-            deflection=row,
-            line_period_s=n / self.sample_rate_hz,
-            metrics={
-                k: m.get(k)
-                for k in ("e_max_pct", "e_rms_pct", "e_s_db", "e_n_db", "f_n_hz", "harmonic")
-            },
-            saturation={"samples": sat, **(reply.get("info", {}).get("saturation") or {})},
-            extra={"scan_rate_hz": raster.line_rate_hz, "bridge_block_s": elapsed},
+            if self._config is None:
+                raise BackendError("bridge: configure before run_block")
+            if self._sent != (self.link_epoch, self._config, self._scan):
+                self._send_config(client, self._config)  # e.g. a new frame's sample
+            try:
+                reply, arrs = client.run_block(x_ref_v, u_ff_v, y_v)
+            except BridgeUnavailable as exc:
+                raise LinkLost(str(exc)) from exc
+            except BridgeError as exc:
+                if exc.code != "order":
+                    raise BackendError(f"bridge refused: {exc}") from exc
+                # the bridge failed safe since our last configure (e.g. a heartbeat gap) and
+                # dropped its configuration: send the *current* one again — nothing older
+                self._send_config(client, self._config)
+                reply, arrs = self._request(client.run_block, x_ref_v, u_ff_v, y_v)
+        info = dict(reply.get("info") or {})
+        n_sat = int(reply.get("saturated_samples", 0))
+        sat = {str(k): int(v) for k, v in (info.get("saturation") or {}).items()}
+        if n_sat and not sat:
+            sat = {"clipped": n_sat}
+        info["entry_ramp_samples"] = int(reply.get("entry_ramp_samples", 0))
+        return BlockResult(
+            x_hat_v=np.asarray(arrs["x_hat_v"], dtype=float),
+            v_z_v=np.asarray(arrs["v_z_v"], dtype=float),
+            u_v=None if "u_v" not in arrs else np.asarray(arrs["u_v"], dtype=float),
+            saturation=sat,
+            info=info,
         )
 
-    def abort(self) -> None:
-        self._spec = None
-        self._positioned = False
+    def ramp_to_zero(self, duration_s: float) -> None:
+        """The bridge's fail-safe (``safe``: it ramps over its own ``--ramp`` duration); the
+        bridge needs configure again afterwards."""
         c = self._client
         if c is not None and c.connected:
             try:
                 c.make_safe()
             except (BridgeError, BridgeUnavailable):
                 pass
-            self._configured_key = None  # the bridge needs configure again after a safe
-
-    def measure(self, u_v: np.ndarray, sample_rate_hz: float, seed: int = 0) -> np.ndarray:
-        """Open-loop response x̂ (V) of the real (or sim) scanner to ``u_v``."""
-        if abs(sample_rate_hz - self.sample_rate_hz) > 1e-6 * self.sample_rate_hz:
-            raise BackendError(
-                f"measure: the bridge runs at {self.sample_rate_hz:g} Hz, not {sample_rate_hz:g}"
-            )
         with self._lock:
-            client = self._live_client()
-            self._configure(client, {"mode": "dc", "kc": 0.0}, None)
-            u = np.asarray(u_v, dtype=float)
-            z = np.zeros_like(u)
-            _, arrs = self._block(client, z, u, z)
-            self.abort()
-            return np.asarray(arrs["x_hat_v"], dtype=float)
+            self._config = None
+            self._sent = None
+
+
+def bridge_backend(
+    host: str,
+    port: int,
+    sample_rate_hz: float = 100_000.0,
+    reconnect_period_s: float = 0.25,
+    heartbeat_period_s: float = 0.1,
+    link_timeout_s: float = 2.0,
+    token: str | None = None,
+) -> DeviceBackend:
+    """The bridge scanner: DeviceBackend over a :class:`BridgeDevice`."""
+    device = BridgeDevice(
+        host,
+        port,
+        sample_rate_hz,
+        reconnect_period_s=reconnect_period_s,
+        heartbeat_period_s=heartbeat_period_s,
+        link_timeout_s=link_timeout_s,
+        token=token,
+    )
+    return DeviceBackend(
+        device,
+        name=device.name,
+        settle_s=0.0,
+        settle_lines=SETTLE_LINES,
+        calibration_rate_hz=CALIBRATION_RATE_HZ,
+    )
+
+
+#: The bridge backend by the name the server and the tests have always used.
+BridgeBackend = bridge_backend

@@ -27,7 +27,14 @@ import numpy as np
 
 from server.errors import Refused
 from server.safety import clean_json
-from server.scanner.base import BackendError, FrameSpec, LineCommand, LineData, ScannerBackend
+from server.scanner.base import (
+    BackendError,
+    FrameSpec,
+    LineCommand,
+    LineData,
+    LinkLost,
+    ScannerBackend,
+)
 
 __all__ = ["ScannerService", "FrameBuffer"]
 
@@ -350,7 +357,7 @@ class ScannerService:
             with self._lock:
                 self._state = "fault"
                 self._fault = msg or type(exc).__name__
-                self._lost_link = (not self._connected()) or "link lost" in (msg or "")
+                self._lost_link = isinstance(exc, LinkLost) or not self._connected()
                 self._frame = None
             self._publish_state()
             if self._lost_link and self.resume_after_reconnect and self._connected():

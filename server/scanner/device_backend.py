@@ -1,0 +1,415 @@
+"""DeviceBackend: the one scanner backend, over any scan device (plan → device → measure).
+
+For every raster line the service asks for, the backend
+
+1. plans the line with :class:`afmcore.pipeline.LinePlanner` from the command's model,
+   mode, inversion weights and raster (Eqs. 9–12; the only place they are applied), with the
+   DC gain k of Eq. 11 calibrated on the device (§4.2, below);
+2. configures the device's controller only when the controller or the loop state changed;
+3. positions and settles before the first imaged line of a frame (nothing recorded), then
+   plays the line's x̂_ref, u_ff and y raster as one block (``device.run_block``);
+4. measures the line once, after the device (:func:`afmcore.pipeline.measure_line`,
+   Eqs. 14–16) and bins the image row.
+
+The device is a :class:`afmcore.pipeline.ScanDevice` (the twin in-process, or the bridge
+client). A device may also offer these server-side extras, used when present:
+
+* ``open()``, ``close()``, ``connected() -> bool`` and a ``notify`` attribute (a link: the
+  bridge), ``link_epoch`` (an int that changes on every reconnect: the backend then forgets
+  what it configured, calibrated and positioned);
+* ``begin_frame(frame: FrameSpec)`` (e.g. the twin's sample for the frame's size and seed);
+* ``frame_extras(frame, image, raster) -> dict`` (e.g. the twin's image distortion);
+* ``identify(u_v, sample_rate_hz, seed) -> x̂`` (the twin measures on a fresh copy of itself,
+  never disturbing the scan); without it identification is one open-loop block.
+
+DC-gain calibration (§4.2): the outputs ramp to 0 V, the loop opens and the device plays two
+periods of a slow triangle of the scan size (``calibration_rate_hz``, starting at 0, rising)
+with u = x_d / k₀ (k₀ the model's DC gain); k = ptp(x) / ptp(u) over the second period, x the
+sensor reading after a 0.2 ms moving average (the average keeps the sensor's white noise out
+of the peak-to-peak). Cached per (scan size, model values).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+
+import numpy as np
+
+from afmcore.errors import ParameterError
+from afmcore.pipeline import BlockResult, LineDrive, LinePlanner, measure_line, model_fingerprint
+from afmcore.trajectory import RasterScan, triangle_wave
+from server.scanner.base import BackendError, FrameSpec, LineCommand, LineData, LinkLost
+
+__all__ = ["DeviceBackend", "MIN_REFERENCE_FRACTION", "METRIC_KEYS"]
+
+#: A line whose x_opt spans less than this fraction of the scan size is refused (the
+#: weights suppress the trajectory; Eqs. 14–15, relative to its span, would be meaningless).
+MIN_REFERENCE_FRACTION = 1e-6
+#: The Eq. 16 entries of a line's metrics dict (besides e_max_pct / e_rms_pct).
+METRIC_KEYS = ("e_s_db", "e_n_db", "f_n_hz", "harmonic")
+_SMOOTH_S = 2e-4  # moving average of the calibration's sensor reading
+
+
+class DeviceBackend:
+    """The :class:`~server.scanner.base.ScannerBackend` over ``device``.
+
+    ``settle_s``/``settle_lines``: the loop runs at least ``max(settle_lines,
+    ceil(settle_s · line rate))`` lines on the raster start before a frame's first imaged
+    line, after a ``preroll_s`` smooth move from the last commanded position;
+    ``calibrate_dc_gain`` False uses the model's DC gain as k; ``use_true_position`` measures
+    against the device's true position where it knows it (the twin's ``metrics_on="true"``);
+    ``ramp_s``: duration of the ramp to 0 V on abort and before a calibration.
+    """
+
+    def __init__(
+        self,
+        device,
+        *,
+        name: str,
+        settle_s: float = 0.05,
+        settle_lines: int = 2,
+        preroll_s: float = 0.02,
+        calibrate_dc_gain: bool = True,
+        calibration_rate_hz: float = 5.0,
+        use_true_position: bool = False,
+        ramp_s: float = 0.05,
+        planner_cache: int = 64,
+    ) -> None:
+        self.device = device
+        self.name = name
+        self.sample_rate_hz = float(device.sample_rate_hz)
+        self.planner = LinePlanner(self.sample_rate_hz, cache_size=planner_cache)
+        self.settle_s = float(settle_s)
+        self.settle_lines = int(settle_lines)
+        self.preroll_s = float(preroll_s)
+        self.calibrate = bool(calibrate_dc_gain)
+        self.calibration_rate_hz = float(calibration_rate_hz)
+        self.use_true_position = bool(use_true_position)
+        self.ramp_s = float(ramp_s)
+        self._lock = threading.RLock()
+        self._open = False
+        self._spec: FrameSpec | None = None
+        self._positioned = False
+        self._configured: str | None = None  # key of the controller the device runs now
+        self._epoch = getattr(device, "link_epoch", 0)
+        self._k_dc: dict = {}
+        self._resonance: tuple | None = None  # (profile_version, f_r)
+        self._last = (0.0, 0.0, 0.0)  # last commanded x̂_ref, u_ff, y (V)
+        self._clock_samples = 0
+        self._sat_total: dict[str, int] = {}
+        self._frame: dict | None = None
+        self._frame_info: dict = {}
+        # what the last line was planned from (for tests and diagnostics)
+        self.last_drive: LineDrive | None = None
+        self.last_model = None
+        self.last_weights = None
+        self.configures = 0
+        self.calibrations = 0
+
+    # --- link (delegated to the device when it has one) ----------------------------------
+    @property
+    def notify(self):
+        if not hasattr(self.device, "notify"):
+            raise AttributeError("notify")  # no link: the service leaves it alone
+        return self.device.notify
+
+    @notify.setter
+    def notify(self, fn) -> None:
+        if not hasattr(self.device, "notify"):
+            raise AttributeError("notify: the device has no link")
+        self.device.notify = fn
+
+    def open(self) -> None:
+        fn = getattr(self.device, "open", None)
+        if fn is not None:
+            try:
+                fn()
+            except BackendError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - numba, the twin, the network...
+                raise BackendError(f"{self.name} failed to start: {exc}") from exc
+        self._open = True
+
+    def close(self) -> None:
+        with self._lock:
+            self._open = False
+            fn = getattr(self.device, "close", None)
+            if fn is not None:
+                fn()
+            else:
+                self._safe()
+
+    def connected(self) -> bool:
+        fn = getattr(self.device, "connected", None)
+        return bool(fn()) if fn is not None else self._open
+
+    def _check_link(self) -> None:
+        if not self.connected():
+            if hasattr(self.device, "connected"):
+                raise LinkLost(f"{self.name} link lost: scanner disconnected")
+            raise BackendError(f"{self.name} is not running")
+        epoch = getattr(self.device, "link_epoch", 0)
+        if epoch != self._epoch:  # reconnected: maybe another device, never replay
+            self._epoch = epoch
+            self._configured = None
+            self._positioned = False
+            self._k_dc.clear()
+
+    # --- frames ------------------------------------------------------------------------------
+    def begin_frame(self, frame: FrameSpec) -> None:
+        with self._lock:
+            self._spec = frame
+            self._positioned = False
+            self._frame = {
+                "image": np.full((frame.pixels, frame.pixels), np.nan),
+                "e_max": 0.0,
+                "ss": 0.0,
+                "n": 0,
+                "modes": [],
+                "saturation": {},
+                "raster": None,
+            }
+            self._frame_info = {}
+            fn = getattr(self.device, "begin_frame", None)
+            if fn is not None:
+                fn(frame)
+
+    def abort(self) -> None:
+        with self._lock:
+            self._spec = None
+            self._frame = None
+            self._safe()
+
+    def frame_info(self) -> dict:
+        return dict(self._frame_info)
+
+    # --- the device ----------------------------------------------------------------------------
+    def _play(self, x_ref_v, u_ff_v, y_v) -> BlockResult:
+        try:
+            block = self.device.run_block(x_ref_v, u_ff_v, y_v)
+        except BackendError:
+            raise
+        except (ParameterError, ValueError) as exc:
+            raise BackendError(f"{self.name} refused the block: {exc}") from exc
+        n = len(x_ref_v)
+        if np.shape(block.x_hat_v) != (n,) or np.shape(block.v_z_v) != (n,):
+            raise BackendError(
+                f"{self.name} returned {np.shape(block.x_hat_v)} samples for a block of {n}"
+            )
+        self._last = (float(x_ref_v[-1]), float(u_ff_v[-1]), float(y_v[-1]))
+        self._clock_samples += n
+        for k, v in block.saturation.items():
+            self._sat_total[k] = self._sat_total.get(k, 0) + int(v)
+        return block
+
+    def _configure(self, design, closed_loop: bool) -> None:
+        key = json.dumps([None if design is None else design.to_dict(), bool(closed_loop)])
+        if key == self._configured:
+            return
+        try:
+            self.device.configure(design, bool(closed_loop))
+        except BackendError:
+            raise
+        except (ParameterError, ValueError) as exc:
+            raise BackendError(f"{self.name} refused the controller: {exc}") from exc
+        self._configured = key
+        self.configures += 1
+
+    def _safe(self) -> None:
+        """Outputs to 0 V (the device ramps); the controller must be configured again."""
+        self._positioned = False
+        self._configured = None
+        try:
+            if self.connected():
+                self.device.ramp_to_zero(self.ramp_s)
+        except BackendError:
+            pass
+        self._last = (0.0, 0.0, 0.0)
+
+    def _dc_gain(self, model, size_um: float) -> float:
+        """k of Eq. 11 (§4.2): see the module docstring."""
+        k0 = float(model.dc_gain())
+        if not self.calibrate:
+            return k0
+        key = (float(size_um), model_fingerprint(model))
+        k = self._k_dc.get(key)
+        if k is not None:
+            return k
+        n = max(8, int(round(self.sample_rate_hz / self.calibration_rate_hz)))
+        x_d = np.roll(triangle_wave(n, size_um), -(n // 4))  # starts at 0, rising
+        u = np.ascontiguousarray(x_d / k0)
+        zeros = np.zeros(n)
+        self._safe()
+        self._configure(None, False)
+        self._play(zeros, u, zeros)
+        block = self._play(zeros, u, zeros)
+        x = np.asarray(block.x_hat_v, dtype=float) * self.device.sensor_um_per_v
+        w = max(1, int(round(_SMOOTH_S * self.sample_rate_hz)))
+        xs = np.convolve(x, np.ones(w) / w, mode="valid") if w > 1 else x
+        k = float(np.ptp(xs) / np.ptp(u)) if np.ptp(xs) > 0 else k0
+        if not (math.isfinite(k) and k != 0):
+            raise BackendError(f"{self.name}: the DC-gain calibration gave k = {k}")
+        self._k_dc[key] = k
+        self._positioned = False
+        self.calibrations += 1
+        return k
+
+    def _position(self, drive: LineDrive, y0_v: float) -> None:
+        """Move smoothly (raised cosine) from the last commanded outputs to the raster start,
+        then run the settle lines at the first row's y; nothing is recorded."""
+        n = max(2, int(round(self.preroll_s * self.sample_rate_hz)))
+        s = 0.5 * (1 - np.cos(np.pi * np.arange(1, n + 1) / n))
+        xr0, uf0, y_last = self._last
+        x_ref = xr0 + (drive.x_ref_v[0] - xr0) * s
+        if drive.mode == "fb":
+            u_ff = uf0 * (1 - s)
+        else:  # the DC-gain input of the position (Eq. 11) carries the move
+            x_um = x_ref / drive.reference_scale
+            u_ff = x_um / drive.k_dc_um_per_v
+        y = y_last + (y0_v - y_last) * s
+        self._play(np.ascontiguousarray(x_ref), np.ascontiguousarray(u_ff), y)
+        y_hold = np.full(drive.samples_per_line, y0_v)
+        lines = max(self.settle_lines, math.ceil(self.settle_s * drive.line_rate_hz))
+        for _ in range(lines):
+            self._play(drive.x_ref_v, drive.u_ff_v, y_hold)
+        self._positioned = True
+
+    # --- lines ---------------------------------------------------------------------------------
+    def _plan(self, cmd: LineCommand, raster: RasterScan, k: float) -> LineDrive:
+        c = cmd.controller
+        try:
+            drive = self.planner.plan(
+                model=cmd.profile.g_position,
+                reference_scale=cmd.profile.reference_scale,
+                mode=c.mode,
+                weights=c.weights(),
+                scan=raster,
+                k_dc_um_per_v=k,
+            )
+        except (ParameterError, ValueError) as exc:
+            raise BackendError(f"{self.name} refused the settings: {exc}") from exc
+        size = raster.scan_size_um
+        if not (drive.a_pp_um >= MIN_REFERENCE_FRACTION * size):
+            raise BackendError(
+                f"{self.name} refused the settings: weights: the reference x_opt (Eq. 10) "
+                f"spans {drive.a_pp_um:.3g} µm of the {size:g} µm scan: R/Q suppresses every "
+                "harmonic of the line (Eq. 9), there is nothing to track"
+            )
+        if not np.all(np.isfinite(drive.u_ff_v)):
+            raise BackendError(f"{self.name} refused the settings: the feedforward is not finite")
+        return drive
+
+    def _resonance_hz(self, cmd: LineCommand) -> float:
+        r = self._resonance
+        if r is None or r[0] != cmd.profile_version:
+            r = self._resonance = (cmd.profile_version, cmd.profile.g_sensor.resonance_hz())
+        return r[1]
+
+    def run_line(self, cmd: LineCommand) -> LineData:
+        with self._lock:
+            if not self._open:
+                raise BackendError(f"{self.name} is not open")
+            self._check_link()
+            if self._spec is None or cmd.frame.frame_id != self._spec.frame_id:
+                self.begin_frame(cmd.frame)
+            c, fr = cmd.controller, self._frame
+            try:
+                raster = self.planner.raster(
+                    cmd.frame.scan_size_um, cmd.scan.scan_rate_hz, cmd.frame.pixels
+                )
+            except (ParameterError, ValueError) as exc:
+                raise BackendError(f"{self.name} refused the settings: {exc}") from exc
+            model = cmd.profile.g_position
+            k = self._dc_gain(model, cmd.frame.scan_size_um)
+            drive = self._plan(cmd, raster, k)
+            self._configure(c.design(), drive.closed_loop)
+            y_v = raster.y_line_um(cmd.line) / self.device.y_um_per_v
+            if not self._positioned:
+                self._position(drive, float(y_v[0]))
+            t0 = self._clock_samples / self.sample_rate_hz
+            t_call = time.perf_counter()
+            block = self._play(drive.x_ref_v, drive.u_ff_v, y_v)
+            elapsed = time.perf_counter() - t_call
+            self.last_drive, self.last_model, self.last_weights = drive, model, c.weights()
+            meas = measure_line(
+                drive,
+                block,
+                sensor_um_per_v=self.device.sensor_um_per_v,
+                pixels=cmd.frame.pixels,
+                resonance_hz=self._resonance_hz(cmd),
+                use_true_position=self.use_true_position,
+            )
+            # the frame so far (max of e_max, RMS over all samples, as TwinScanner)
+            fr["image"][cmd.line] = meas.row_v
+            fr["e_max"] = max(fr["e_max"], meas.e_max_pct)
+            fr["ss"] += meas.e_sumsq_norm
+            fr["n"] += drive.samples_per_line
+            fr["raster"] = raster
+            if not fr["modes"] or fr["modes"][-1] != c.mode:
+                fr["modes"].append(c.mode)
+            for kind, v in block.saturation.items():
+                fr["saturation"][kind] = fr["saturation"].get(kind, 0) + int(v)
+            if cmd.line == cmd.frame.pixels - 1:
+                self._finish_frame(cmd.frame)
+            frame_rms = 100.0 * math.sqrt(fr["ss"] / fr["n"])
+        try:
+            m = meas.metrics.to_dict()
+        except ValueError:  # e.g. a line too short for Eq. 16
+            m = {}
+        t_dev = block.t0_s
+        return LineData(
+            x_um=meas.x_um,
+            x_opt_um=drive.x_opt_um,
+            error_um=meas.error_um,
+            deflection=meas.row_v,
+            line_period_s=drive.samples_per_line / self.sample_rate_hz,
+            t0_s=float(t_dev) if math.isfinite(t_dev) else t0,
+            metrics={
+                "e_max_pct": meas.e_max_pct,
+                "e_rms_pct": meas.e_rms_pct,
+                **{k: m.get(k) for k in METRIC_KEYS},
+                "frame_e_max_pct": fr["e_max"],
+                "frame_e_rms_pct": frame_rms,
+                "metrics_on": "true" if meas.on_true_position else "sensor",
+            },
+            saturation={
+                "samples": block.saturated_samples,
+                **block.saturation,
+                "total": dict(self._sat_total),
+            },
+            extra={"scan_rate_hz": drive.line_rate_hz, "device_block_s": elapsed},
+        )
+
+    def _finish_frame(self, frame: FrameSpec) -> None:
+        fr = self._frame
+        info: dict = {"saturation": dict(fr["saturation"]), "modes": list(fr["modes"])}
+        fn = getattr(self.device, "frame_extras", None)
+        if fn is not None:
+            try:
+                info.update(fn(frame, fr["image"], fr["raster"]) or {})
+            except Exception:  # noqa: BLE001 - extras must not fail a frame
+                pass
+        self._frame_info = info
+
+    # --- identification ------------------------------------------------------------------------
+    def measure(self, u_v: np.ndarray, sample_rate_hz: float, seed: int = 0) -> np.ndarray:
+        """Open-loop response x̂ (V) of the scanner to ``u_v`` (V), for identification."""
+        if abs(sample_rate_hz - self.sample_rate_hz) > 1e-6 * self.sample_rate_hz:
+            raise BackendError(
+                f"measure: {self.name} runs at {self.sample_rate_hz:g} Hz, not {sample_rate_hz:g}"
+            )
+        fn = getattr(self.device, "identify", None)
+        if fn is not None:
+            return np.asarray(fn(u_v, sample_rate_hz, seed), dtype=float)
+        with self._lock:
+            self._check_link()
+            u = np.ascontiguousarray(u_v, dtype=float)
+            z = np.zeros_like(u)
+            self._configure(None, False)
+            block = self._play(z, u, z)
+            self._spec = None
+            self._safe()
+            return np.asarray(block.x_hat_v, dtype=float)

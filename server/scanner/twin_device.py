@@ -1,0 +1,68 @@
+"""SimTwinDevice: :class:`afmcore.twin.TwinDevice` plus the server's twin extras.
+
+The extras :class:`~server.scanner.device_backend.DeviceBackend` uses when present:
+
+* ``open``: a short imaged block, so that numba compiles before the first scan;
+* ``begin_frame``: the frame's sample, the collagen-like topography of (scan size, seed),
+  ``generate_collagen(size, default_rng(seed)).dilated(tip radius)``, cached per key;
+* ``frame_extras``: the frame's image distortion against the ideal scanner's image;
+* ``identify``: the open-loop response of a *fresh* twin of the same profile, so that a
+  measure never disturbs the scan state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from cachetools import LRUCache
+
+from afmcore.trajectory import RasterScan
+from afmcore.twin.device import TwinDevice
+from afmcore.twin.engine import TwinEngine
+from afmcore.twin.imaging import distortion, ground_truth_image
+from afmcore.twin.profile import TwinProfile
+from afmcore.twin.sample import CollagenSample, generate_collagen
+
+__all__ = ["SimTwinDevice"]
+
+
+class SimTwinDevice(TwinDevice):
+    def __init__(self, profile: TwinProfile, seed: int = 0) -> None:
+        super().__init__(profile, np.random.default_rng(seed))
+        self._samples: LRUCache = LRUCache(maxsize=8)
+        self._traced: CollagenSample | None = None
+
+    def open(self) -> None:
+        self.set_sample(2.4, 0)
+        z = np.zeros(64)
+        self.run_block(z, z, z)
+
+    def sample(self, scan_size_um: float, seed: int) -> CollagenSample:
+        """The tip-dilated sample of (scan size, seed)."""
+        key = (float(scan_size_um), int(seed))
+        traced = self._samples.get(key)
+        if traced is None:
+            raw = generate_collagen(key[0], np.random.default_rng(key[1]), self.profile.sample)
+            traced = self._samples[key] = raw.dilated(self.profile.imaging.tip_radius_nm)
+        return traced
+
+    def set_sample(self, scan_size_um: float, seed: int) -> None:
+        traced = self.sample(scan_size_um, seed)
+        if traced is not self._traced:
+            self.set_topography(traced)
+            self._traced = traced
+
+    def begin_frame(self, frame) -> None:
+        self.set_sample(frame.scan_size_um, frame.seed)
+
+    def frame_extras(self, frame, image: np.ndarray, raster: RasterScan | None) -> dict:
+        if self._traced is None or raster is None:
+            return {}
+        truth = ground_truth_image(self._traced, raster, self.profile.imaging)
+        pixel_nm = raster.scan_size_um * 1e3 / raster.pixels
+        return {"distortion": distortion(image, truth, pixel_nm)}
+
+    def identify(self, u_v, sample_rate_hz: float, seed: int = 0) -> np.ndarray:
+        u = np.ascontiguousarray(u_v, dtype=float)
+        eng = TwinEngine(self.profile, None, np.random.default_rng(seed))
+        seg = eng.run(np.zeros_like(u), u, fb=False)
+        return np.asarray(seg.sensor_v, dtype=float)
