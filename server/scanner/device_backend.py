@@ -25,8 +25,9 @@ client). A device may also offer these server-side extras, used when present:
 DC-gain calibration (§4.2): the outputs ramp to 0 V, the loop opens and the device plays two
 periods of a slow triangle of the scan size (``calibration_rate_hz``, starting at 0, rising)
 with u = x_d / k₀ (k₀ the model's DC gain); k = ptp(x) / ptp(u) over the second period, x the
-sensor reading after a 0.2 ms moving average (the average keeps the sensor's white noise out
-of the peak-to-peak). Cached per (scan size, model values).
+sensor reading. Both x and u pass the same 0.2 ms moving average first: it keeps the
+sensor's white noise out of the peak-to-peak, and for a linear scanner it shaves both peaks
+alike, so the ratio stays exact. Cached per (scan size, model values).
 """
 
 from __future__ import annotations
@@ -247,9 +248,9 @@ class DeviceBackend:
         self._play(zeros, u, zeros)
         block = self._play(zeros, u, zeros)
         x = np.asarray(block.x_hat_v, dtype=float) * self.device.sensor_um_per_v
-        w = max(1, int(round(_SMOOTH_S * self.sample_rate_hz)))
-        xs = np.convolve(x, np.ones(w) / w, mode="valid") if w > 1 else x
-        k = float(np.ptp(xs) / np.ptp(u)) if np.ptp(xs) > 0 else k0
+        w = np.ones(max(1, int(round(_SMOOTH_S * self.sample_rate_hz))))
+        xs, us = np.convolve(x, w / w.size, "valid"), np.convolve(u, w / w.size, "valid")
+        k = float(np.ptp(xs) / np.ptp(us)) if np.ptp(xs) > 0 else k0
         if not (math.isfinite(k) and k != 0):
             raise BackendError(f"{self.name}: the DC-gain calibration gave k = {k}")
         self._k_dc[key] = k
