@@ -247,7 +247,7 @@ def _run_twin(c: ControllerConfig, scan: ScanSettings, profile) -> int:
 def twin_profile():
     from server.scanner.sim import TwinBackend
 
-    return TwinBackend(sample_rate_hz=FS, amp_limit_v=LIMITS.amp_limit_v).profile
+    return TwinBackend(sample_rate_hz=FS, amp_limit_v=LIMITS.amp_limit_v).device.profile
 
 
 STATS = {"examples": 0, "schema_422": 0, "geometry_422": 0, "refused": {}, "ran": {}}
