@@ -215,9 +215,10 @@ def test_image_formats_and_404(client):
 
 
 def test_live_image_and_latest_after_restart(tmp_path):
-    with TestClient(make_app(tmp_path, speed_factor=5.0)) as c:
+    # real time at 30 Hz: the 32-line frame takes about 1 s, so the live image is partial
+    with TestClient(make_app(tmp_path, speed_factor=1.0)) as c:
         assert c.get(API + "/image", params={"source": "live"}).status_code == 404
-        c.put(API + "/scan", json=dict(SMALL, pixels=32))
+        c.put(API + "/scan", json=dict(SMALL, pixels=32, scan_rate_hz=30.0))
         c.post(API + "/scan/start", json={"frames": 1})
         assert _wait(lambda: c.get(API + "/scan").json()["line"] >= 2)
         live = c.get(API + "/image", params={"source": "live", "format": "npy"})
