@@ -30,10 +30,31 @@ def _default(o: Any) -> Any:
     raise TypeError(f"cannot encode {type(o).__name__} as JSON")
 
 
+_INT64 = (-(2**63), 2**64 - 1)  # what orjson encodes as an integer
+
+
+def _big_ints_as_text(o: Any) -> Any:
+    """``o`` with integers beyond 64 bits as their decimal text (orjson refuses them; they
+    only occur where input is echoed, e.g. a 422 naming a client's out-of-range value)."""
+    if isinstance(o, int) and not isinstance(o, bool) and not (_INT64[0] <= o <= _INT64[1]):
+        return str(o)
+    if isinstance(o, dict):
+        return {k: _big_ints_as_text(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_big_ints_as_text(v) for v in o]
+    return o
+
+
 def dumps(obj: Any, *, indent: bool = False) -> bytes:
-    """``obj`` as UTF-8 JSON bytes; NaN/±∞ → null, NumPy encoded natively."""
+    """``obj`` as UTF-8 JSON bytes; NaN/±∞ → null, NumPy encoded natively, integers beyond
+    64 bits as text."""
     option = OPTIONS | (orjson.OPT_INDENT_2 if indent else 0)
-    return orjson.dumps(obj, default=_default, option=option)
+    try:
+        return orjson.dumps(obj, default=_default, option=option)
+    except orjson.JSONEncodeError as exc:
+        if "64-bit" not in str(exc):
+            raise
+        return orjson.dumps(_big_ints_as_text(obj), default=_default, option=option)
 
 
 def dumps_text(obj: Any, *, indent: bool = False) -> str:

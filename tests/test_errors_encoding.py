@@ -18,6 +18,7 @@ import pickle
 
 import jsonschema_rs  # schemathesis' JSON Schema validator
 import numpy as np
+import orjson
 import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
@@ -230,3 +231,13 @@ def test_the_union_refuses_unknown_and_malformed_messages():
     with pytest.raises(ValidationError):
         parse_message({"type": "line", "frame_id": 1})  # the trajectories are missing
     assert STREAM_MESSAGE.validate_python({"type": "link", "up": True}).reason == ""
+
+
+def test_integers_beyond_64_bits_encode_as_text():
+    """orjson refuses ints beyond 64 bits; an echoed client value must not turn into a 500
+    (schemathesis sent -9223372036854775809 as an extra field)."""
+    from afmcore.jsonout import dumps
+
+    big = -(2**63) - 1
+    out = orjson.loads(dumps({"detail": [{"input": big, "ok": 2**63 - 1, "f": float("nan")}]}))
+    assert out == {"detail": [{"input": str(big), "ok": 2**63 - 1, "f": None}]}
