@@ -12,7 +12,8 @@ This module provides
 * FRF estimators — :func:`estimate_frf_h1` (Welch H1 = S_uy/S_uu with coherence) and
   :func:`frf_at_lines` (periodic multisine, FFT bins, averaged over periods);
 * :func:`fit_model` — a rational fit with a chosen number of poles and zeros:
-  Sanathanan–Koerner (SK) iterations on a frequency-scaled polynomial basis, then a
+  Sanathanan–Koerner (SK) iterations on a frequency-scaled polynomial basis and relaxed
+  vector fitting on a partial-fraction basis as starting models, then a
   nonlinear least-squares refinement of the log-complex error with the poles and zeros
   parameterized as real quadratic (and one linear) factors, so that they stay in
   complex-conjugate pairs and the poles stay stable. The result carries Eq. 2 and Eq. 3.
@@ -25,7 +26,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import optimize, signal
+from scipy import linalg, signal
 
 from afmcore.frf_io import Frf
 from afmcore.models import ZpkModel
@@ -422,11 +423,13 @@ def _log_factors(coeffs: np.ndarray, n: int, sn: np.ndarray, need_jac: bool = Tr
     nq = n // 2
     cq = coeffs[: 2 * nq]
     q = (sn * sn)[:, None] + sn[:, None] * cq[0::2] + cq[1::2]
-    total = np.log(q).sum(axis=1)
-    lin = None
     if n % 2:
-        lin = sn + coeffs[-1]
-        total = total + np.log(lin)
+        q = np.hstack([q, (sn + coeffs[-1])[:, None]])
+    # Σ log q = Σ ln|q| + j·Σ Arg q (principal logs), without the slower complex log
+    qr, qi = q.real, q.imag
+    total = 0.5 * np.log(qr * qr + qi * qi).sum(axis=1) + 1j * np.arctan2(qi, qr).sum(axis=1)
+    lin = q[:, -1] if n % 2 else None
+    q = q[:, :nq]
     if not need_jac:
         return total, None
     jac = np.empty((sn.size, coeffs.size), dtype=complex)
@@ -442,11 +445,57 @@ def _wrap(x: np.ndarray) -> np.ndarray:
     return (x + np.pi) % TWO_PI - np.pi
 
 
+#: relative pole change below which the SK and vector-fitting iterations count as converged
+_POLE_TOL = 1e-6
+#: cond(column-scaled matrix) up to which the Gram (semi-normal equations) solver is used
+_GRAM_COND_MAX = 1e7
+
+
+def _lstsq(ar: np.ndarray, br: np.ndarray) -> np.ndarray:
+    """min ||ar·x − br||₂ for a tall real ``ar``, columns scaled to unit norm.
+
+    Well-conditioned problems (cond ≤ :data:`_GRAM_COND_MAX` after scaling) are solved by
+    Cholesky of the small Gram matrix with one step of iterative refinement (corrected
+    semi-normal equations, Björck), which needs only matrix products of the tall matrix;
+    the rest goes to LAPACK's SVD solver. The Gram route avoids LAPACK's blocked QR/SVD of
+    a tall-skinny matrix, which is slow when BLAS threads compete for busy cores.
+    """
+    scale = np.sqrt(np.einsum("ij,ij->j", ar, ar))
+    scale[~(scale > 0)] = 1.0
+    a = ar / scale
+    gram = a.T @ a
+    ok = False
+    if np.all(np.isfinite(gram)):
+        ev = np.linalg.eigvalsh(gram)
+        ok = ev[0] > ev[-1] / _GRAM_COND_MAX**2
+    if ok:
+        try:
+            c = np.linalg.cholesky(gram)
+        except np.linalg.LinAlgError:
+            ok = False
+    if not ok:
+        return np.linalg.lstsq(a, br, rcond=None)[0] / scale
+
+    def solve(rhs):
+        y = linalg.solve_triangular(c, rhs, lower=True, check_finite=False)
+        return linalg.solve_triangular(c.T, y, lower=False, check_finite=False)
+
+    x = solve(a.T @ br)
+    x += solve(a.T @ (br - a @ x))
+    return x / scale
+
+
+def _stack(a: np.ndarray) -> np.ndarray:
+    """Complex rows → real rows [Re; Im] (the real-valued formulation of a complex LS)."""
+    return np.concatenate([a.real, a.imag])
+
+
 def _sk_iterations(sn, g, w, n_zeros, n_poles, n_iter, den0=None):
     """Sanathanan–Koerner: min Σ |w (N − G·D) / (G·D_prev)|², D monic of degree n_poles.
 
     Returns (num, den) ascending coefficients in sn, the number of iterations run and
-    whether the poles converged. The best iterate by the log-complex error is returned.
+    whether the poles converged (relative change < :data:`_POLE_TOL`). The best iterate by
+    the log-complex error is returned.
     """
     vz = sn[:, None] ** np.arange(n_zeros + 1)
     vp = sn[:, None] ** np.arange(n_poles)
@@ -460,12 +509,7 @@ def _sk_iterations(sn, g, w, n_zeros, n_poles, n_iter, den0=None):
         n_run += 1
         wt = w / np.abs(g * d_prev)
         a = np.hstack([vz, -g[:, None] * vp]) * wt[:, None]
-        b = g * spn * wt
-        ar = np.vstack([a.real, a.imag])
-        br = np.concatenate([b.real, b.imag])
-        scale = np.linalg.norm(ar, axis=0)
-        scale[scale == 0] = 1.0
-        x = np.linalg.lstsq(ar / scale, br, rcond=None)[0] / scale
+        x = _lstsq(_stack(a), _stack(g * spn * wt))
         num = x[: n_zeros + 1]
         den = np.concatenate([x[n_zeros + 1 :], [1.0]])
         d_prev = np.polyval(den[::-1], sn)
@@ -478,7 +522,7 @@ def _sk_iterations(sn, g, w, n_zeros, n_poles, n_iter, den0=None):
         poles = np.sort_complex(np.roots(den[::-1]))
         if prev_poles is not None and poles.size == prev_poles.size:
             change = np.max(np.abs(poles - prev_poles) / np.maximum(np.abs(poles), 1e-3))
-            if change < 1e-9:
+            if change < _POLE_TOL:
                 converged = True
                 break
         prev_poles = poles
@@ -492,150 +536,228 @@ def _fit_numerator(sn, g, w, n_zeros, den):
     d = np.polyval(den[::-1], sn)
     wt = w / np.abs(g * d)
     a = (sn[:, None] ** np.arange(n_zeros + 1)) * wt[:, None]
-    b = g * d * wt
-    ar = np.vstack([a.real, a.imag])
-    br = np.concatenate([b.real, b.imag])
-    scale = np.linalg.norm(ar, axis=0)
-    scale[scale == 0] = 1.0
-    return np.linalg.lstsq(ar / scale, br, rcond=None)[0] / scale
+    return _lstsq(_stack(a), _stack(g * d * wt))
 
 
-def _vf_poles(sn, g, w, n_poles, with_d, n_iter):
-    """Vector fitting pole relocation (Gustavsen & Semlyen 1999), relative-error weights.
+def _pf_basis(sn, real, upper):
+    """Partial-fraction basis of the poles ``real`` (real) and ``upper`` (Im > 0): columns
+    1/(s − p) for a real pole; 1/(s − p) + 1/(s − p̄) and j/(s − p) − j/(s − p̄) for a pair
+    (real coefficients then give a real-rational σ)."""
+    d_r = 1.0 / (sn[:, None] - real[None, :])
+    d1 = 1.0 / (sn[:, None] - upper[None, :])
+    d2 = 1.0 / (sn[:, None] - upper.conj()[None, :])
+    pair = np.empty((sn.size, 2 * upper.size), dtype=complex)
+    pair[:, 0::2] = d1 + d2
+    pair[:, 1::2] = 1j * (d1 - d2)
+    return np.hstack([d_r, pair])
 
-    Solves Σ c_i φ_i (+ d) − G·Σ c̃_i φ_i = G on a partial-fraction basis φ_i of the
-    current poles (real basis for conjugate pairs), then moves the poles to the zeros of
-    σ = 1 + Σ c̃_i φ_i, i.e. eig(A − b c̃ᵀ). Unstable poles are reflected every step.
-    """
+
+def _vf_state_matrices(real, upper):
+    """(A, b) of the real state-space form of the basis: σ's zeros are eig(A − b·c̃ᵀ)."""
+    nr, nu = real.size, upper.size
+    n = nr + 2 * nu
+    amat = np.zeros((n, n))
+    bvec = np.zeros(n)
+    ir = np.arange(nr)
+    amat[ir, ir] = real
+    bvec[:nr] = 1.0
+    i0 = nr + 2 * np.arange(nu)
+    amat[i0, i0] = amat[i0 + 1, i0 + 1] = upper.real
+    amat[i0, i0 + 1] = upper.imag
+    amat[i0 + 1, i0] = -upper.imag
+    bvec[i0] = 2.0
+    return amat, bvec
+
+
+def _vf_start_poles(sn, n_poles):
+    """Starting poles (Gustavsen & Semlyen 1999): complex pairs with imaginary parts
+    linearly spaced over the band and real parts 1/100 of them, plus one real pole at the
+    band's geometric centre for an odd order."""
     wlo, whi = abs(sn[0].imag), abs(sn[-1].imag)
     n_pairs, n_real = n_poles // 2, n_poles % 2
-    beta = np.geomspace(wlo, whi, n_pairs + 2)[1:-1] if n_pairs else np.zeros(0)
-    upper = list(-beta / 100.0 + 1j * beta)
-    real = [-math.sqrt(wlo * whi)] * n_real
+    beta = np.linspace(wlo, whi, n_pairs + 2)[1:-1]
+    upper = -beta / 100.0 + 1j * beta
+    real = -math.sqrt(wlo * whi) * np.ones(n_real)
+    return real, upper
+
+
+def _vf_poles(sn, g, w, n_poles, with_d, n_iter, tol=_POLE_TOL):
+    """Relaxed vector fitting (Gustavsen & Semlyen 1999; Gustavsen 2006), relative-error
+    weights w/|G|.
+
+    With a partial-fraction basis φ_i of the current poles (real basis for conjugate
+    pairs) solves, as one real-valued least-squares problem,
+
+        Σ c_i φ_i (+ d) − G·(Σ c̃_i φ_i + d̃) = 0,   Re Σ_k (Σ c̃_i φ_i(s_k) + d̃) = M,
+
+    (the second row fixes the scale of σ = Σ c̃_i φ_i + d̃ without forcing d̃ = 1), then
+    moves the poles to the zeros of σ, i.e. eig(A − b c̃ᵀ/d̃). Unstable poles are reflected
+    every step. Stops when the poles move by less than ``tol`` (relative) or after
+    ``n_iter`` relocations.
+    """
+    real, upper = _vf_start_poles(sn, n_poles)
     notes: list[str] = []
     rw = w / np.abs(g)
+    m = sn.size
     prev = None
     n_unstable = 0
+    ones = np.ones((m, 1))
+    relax_w = float(np.linalg.norm(rw * g)) / m
     for _ in range(n_iter):
-        cols = []
-        for p in real:
-            cols.append(1.0 / (sn - p))
-        for p in upper:
-            d1, d2 = 1.0 / (sn - p), 1.0 / (sn - np.conj(p))
-            cols += [d1 + d2, 1j * d1 - 1j * d2]
-        phi = np.column_stack(cols)
+        phi = _pf_basis(sn, real, upper)
         n = phi.shape[1]
-        parts = [phi] + ([np.ones((sn.size, 1))] if with_d else []) + [-g[:, None] * phi]
-        a = np.hstack(parts) * rw[:, None]
-        b = g * rw
-        ar = np.vstack([a.real, a.imag])
-        br = np.concatenate([b.real, b.imag])
-        scale = np.linalg.norm(ar, axis=0)
-        scale[scale == 0] = 1.0
-        x = np.linalg.lstsq(ar / scale, br, rcond=None)[0] / scale
-        ct = x[-n:]
-        amat = np.zeros((n, n))
-        bvec = np.zeros(n)
-        i = 0
-        for p in real:
-            amat[i, i], bvec[i] = p, 1.0
-            i += 1
-        for p in upper:
-            amat[i : i + 2, i : i + 2] = [[p.real, p.imag], [-p.imag, p.real]]
-            bvec[i] = 2.0
-            i += 2
-        new = np.linalg.eigvals(amat - np.outer(bvec, ct))
+        cols = [phi, ones] if with_d else [phi]
+        a = np.hstack([*cols, -g[:, None] * phi, -g[:, None]]) * rw[:, None]
+        relax = np.zeros((1, a.shape[1]))
+        relax[0, -(n + 1) :] = relax_w * np.concatenate([phi.real.sum(axis=0), [m]])
+        x = _lstsq(np.vstack([_stack(a), relax]), np.concatenate([np.zeros(2 * m), [relax_w * m]]))
+        ct, dt = x[-(n + 1) : -1], x[-1]
+        if abs(dt) < 1e-8:  # σ nearly strictly proper: keep the pole step finite
+            dt = math.copysign(1e-8, dt)
+        amat, bvec = _vf_state_matrices(real, upper)
+        new = np.linalg.eigvals(amat - np.outer(bvec, ct / dt))
         n_unstable = int(np.count_nonzero(new.real > 0))
         new = np.where(new.real > 0, -new.conj(), new)
-        tol = 1e-9 * np.maximum(1.0, np.abs(new))
-        real_new = np.sort(new[np.abs(new.imag) <= tol].real)
-        upper_new = new[new.imag > tol]
-        if 2 * upper_new.size + real_new.size != n_poles:
+        ctol = 1e-9 * np.maximum(1.0, np.abs(new))
+        real = np.sort(new[np.abs(new.imag) <= ctol].real)
+        upper = new[new.imag > ctol]
+        if 2 * upper.size + real.size != n_poles:
             raise RuntimeError("vector fitting produced a non-conjugate pole set")
-        real, upper = list(real_new), list(upper_new)
-        poles = np.sort_complex(np.concatenate([real_new, upper_new, upper_new.conj()]))
+        poles = np.sort_complex(np.concatenate([real, upper, upper.conj()]))
         if prev is not None:
             change = np.max(np.abs(poles - prev) / np.maximum(np.abs(poles), 1e-3))
-            if change < 1e-9:
+            if change < tol:
                 break
         prev = poles
     if n_unstable:
         notes.append(
             f"vector fitting reflected {n_unstable} unstable pole(s) into the left half-plane"
         )
-    return np.concatenate([np.asarray(real, complex), upper, np.conj(upper)]), notes
+    return np.concatenate([real.astype(complex), upper, np.conj(upper)]), notes
 
 
-def _refine(sn, g, w, zeros_n, poles_n, sign, n_zeros, n_poles, refine):
-    """Nonlinear LS of the log-complex error; returns (logk, cz, cp, cost, notes).
+class _LogFit:
+    """The refinement problem: w·log(G_mod/G_mea) over x = [log|k|, numerator factor
+    coefficients (free), logs of the denominator factor coefficients (a = e^α, b = e^β,
+    c = e^γ > 0: stable poles)], solved by Levenberg–Marquardt (:meth:`run`)."""
 
-    Parameters: log|k|, numerator factor coefficients (free) and the logarithms of the
-    denominator factor coefficients (a = e^α, b = e^β, c = e^γ > 0: stable poles).
-    """
-    notes: list[str] = []
-    pz = _roots_to_factors(zeros_n)
-    pp = _roots_to_factors(poles_n)
-    pp = np.log(np.maximum(pp, 1e-12 * max(1.0, float(np.max(np.abs(pp), initial=1.0)))))
-    nzp = pz.size
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lg = np.log(sign * g)
-    lz, _ = _log_factors(pz, n_zeros, sn)
-    lp, _ = _log_factors(np.exp(pp), n_poles, sn)
-    logk0 = float(np.sum(w**2 * (lg - lz + lp).real) / np.sum(w**2))
+    def __init__(self, sn, g, w, n_zeros, n_poles, sign):
+        self.sn, self.w, self.nz, self.np_ = sn, w, n_zeros, n_poles
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self.lg = np.log(sign * g)
+        self.nzp = 2 * (n_zeros // 2) + n_zeros % 2
 
-    cache: dict = {}
+    def start(self, zeros_n, poles_n) -> np.ndarray:
+        pz = _roots_to_factors(zeros_n)
+        pp = _roots_to_factors(poles_n)
+        pp = np.log(np.maximum(pp, 1e-12 * max(1.0, float(np.max(np.abs(pp), initial=1.0)))))
+        lz, _ = _log_factors(pz, self.nz, self.sn, need_jac=False)
+        lp, _ = _log_factors(np.exp(pp), self.np_, self.sn, need_jac=False)
+        w2 = self.w**2
+        logk0 = float(np.sum(w2 * (self.lg - lz + lp).real) / np.sum(w2))
+        return np.concatenate([[logk0], pz, pp])
 
-    def parts(x):
-        key = x.tobytes()
-        if cache.get("key") != key:
-            cz = x[1 : 1 + nzp]
-            cp = np.exp(x[1 + nzp :])
-            tz, jz = _log_factors(cz, n_zeros, sn)
-            tp, jp = _log_factors(cp, n_poles, sn)
-            r = x[0] + tz - tp - lg
-            cache.update(key=key, out=(r.real + 1j * _wrap(r.imag), jz, jp * cp[None, :]))
-        return cache["out"]
+    def residual(self, x, need_jac=False):
+        """Weighted residual w·log(G_mod/G_mea) (phase wrapped to (−π, π]) and its
+        Jacobian, in the real-valued form [Re; Im] (length 2·M, shape 2·M × len(x))."""
+        nzp, m = self.nzp, self.sn.size
+        cp = np.exp(x[1 + nzp :])
+        tz, jz = _log_factors(x[1 : 1 + nzp], self.nz, self.sn, need_jac)
+        tp, jp = _log_factors(cp, self.np_, self.sn, need_jac)
+        r = x[0] + tz - tp - self.lg
+        out = np.concatenate([self.w * r.real, self.w * _wrap(r.imag)])
+        if not need_jac:
+            return out, None
+        j = np.empty((2 * m, x.size))
+        j[:m, 0], j[m:, 0] = 1.0, 0.0
+        jp = jp * -cp[None, :]
+        j[:m, 1 : 1 + nzp], j[m:, 1 : 1 + nzp] = jz.real, jz.imag
+        j[:m, 1 + nzp :], j[m:, 1 + nzp :] = jp.real, jp.imag
+        j *= np.concatenate([self.w, self.w])[:, None]
+        return out, j
 
-    def fun(x):
-        r = w * parts(x)[0]
-        return np.concatenate([r.real, r.imag])
+    @staticmethod
+    def cost(r) -> float:
+        return float(r @ r)
 
-    def jac(x):
-        _, jz, jp = parts(x)
-        j = np.empty((sn.size, x.size), dtype=complex)
-        j[:, 0] = w
-        j[:, 1 : 1 + nzp] = jz * w[:, None]
-        j[:, 1 + nzp :] = -jp * w[:, None]
-        return np.vstack([j.real, j.imag])
-
-    x0 = np.concatenate([[logk0], pz, pp])
-    cost0 = float(np.sum(fun(x0) ** 2))
-    x, cost = x0, cost0
-    if refine:
-        try:
-            sol = optimize.least_squares(
-                fun,
-                x0,
-                jac=jac,
-                method="lm",
-                x_scale="jac",
-                ftol=1e-9,
-                xtol=1e-9,
-                gtol=1e-9,
-                max_nfev=50 * (x0.size + 1),
-            )
-            c1 = float(np.sum(sol.fun**2))
-            if np.isfinite(c1) and c1 <= cost0:
-                x, cost = sol.x, c1
-                if not sol.success:
-                    notes.append(f"refinement stopped early: {sol.message}")
+    def run(self, x, max_iter, state=None, ftol=1e-10, xtol=1e-10):
+        """Levenberg–Marquardt on the normal equations (JᵀJ + λ·diag JᵀJ)·δ = −Jᵀr of the
+        real-valued problem (Marquardt's diagonal scaling), λ updated from
+        the gain ratio (Nielsen). Stops when an accepted step lowers the cost by less than
+        ``ftol`` (relative) or moves x by less than ``xtol`` (relative), or after
+        ``max_iter`` iterations. Returns (x, cost, converged, state); pass ``state`` back
+        to continue a run."""
+        if state is None:
+            r, j = self.residual(x, need_jac=True)
+            state = {"r": r, "j": j, "cost": self.cost(r), "lam": 1e-3, "nu": 2.0}
+            state["done"] = not np.isfinite(state["cost"])
+        r, j, cost, lam, nu = state["r"], state["j"], state["cost"], state["lam"], state["nu"]
+        done = state["done"]
+        it = 0
+        while it < max_iter and not done:
+            it += 1
+            jtj = j.T @ j
+            grad = j.T @ r
+            if not np.all(np.isfinite(jtj)) or not np.all(np.isfinite(grad)):
+                done = True
+                break
+            d = np.diag(jtj).copy()
+            d[~(d > 0)] = 1.0
+            try:
+                step = -np.linalg.solve(jtj + lam * np.diag(d), grad)
+            except np.linalg.LinAlgError:
+                step = np.full(x.size, np.nan)
+            c_new = np.inf
+            if np.all(np.isfinite(step)):
+                x_new = x + step
+                r_new, j_new = self.residual(x_new, need_jac=True)
+                c_new = self.cost(r_new)
+            # predicted decrease of the quadratic model (positive for an LM step)
+            pred = -(step @ grad) + 0.5 * lam * (step * d) @ step if np.isfinite(c_new) else 0.0
+            if np.isfinite(c_new) and c_new < cost and pred > 0:
+                rho = (cost - c_new) / pred
+                small_f = cost - c_new <= ftol * cost
+                small_x = np.linalg.norm(step) <= xtol * (np.linalg.norm(x) + xtol)
+                x, cost, r, j = x_new, c_new, r_new, j_new
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+                done = bool(small_f or small_x)
             else:
-                notes.append("refinement did not lower the cost; linear model kept")
-        except (ValueError, np.linalg.LinAlgError) as exc:  # pragma: no cover - defensive
-            notes.append(f"refinement failed ({exc}); linear model kept")
+                lam *= nu
+                nu *= 2.0
+                done = lam > 1e16
+        state.update(r=r, j=j, cost=cost, lam=lam, nu=nu, done=done)
+        return x, cost, done, state
+
+
+#: LM iterations every start gets before the best one is refined to convergence
+_RACE_ITER = 8
+#: LM iteration cap for the winning start
+_MAX_LM_ITER = 200
+
+
+def _refine_race(problems, refine):
+    """Refine several starts: each gets :data:`_RACE_ITER` LM iterations, then the one with
+    the lowest cost continues to convergence (at most :data:`_MAX_LM_ITER` iterations in
+    all). ``problems`` holds (name, _LogFit, x0); returns (index, x, cost, notes)."""
+    runs = []
+    for _, prob, x0 in problems:
+        r, _ = prob.residual(x0)
+        runs.append([x0, prob.cost(r), True, None])
+    if refine:
+        for i, (_, prob, _x0) in enumerate(problems):
+            runs[i][:4] = prob.run(runs[i][0], _RACE_ITER)
+    costs = [c if np.isfinite(c) else np.inf for _, c, _, _ in runs]
+    k = int(np.argmin(costs))
+    notes: list[str] = []
+    x, cost, done, state = runs[k]
+    if refine and not done:
+        x, cost, done, state = problems[k][1].run(x, _MAX_LM_ITER - _RACE_ITER, state)
+        if not done:
+            notes.append(f"refinement stopped after {_MAX_LM_ITER} iterations (not converged)")
     if not np.isfinite(cost):
         raise RuntimeError("fit failed: non-finite cost")
-    return x[0], x[1 : 1 + nzp], np.exp(x[1 + nzp :]), cost, notes
+    return k, x, cost, notes
 
 
 def _check_frf(frf) -> Frf:
@@ -666,22 +788,28 @@ def _fit_model_impl(
 
        * ``n_sk_iter`` Sanathanan–Koerner iterations: min Σ |w (N − G·D)/(G·D_prev)|²
          with monic D of degree ``n_poles`` and N of degree ``n_zeros``, D_prev from the
-         previous step (the best iterate is kept);
-       * vector fitting (Gustavsen & Semlyen 1999): ``n_sk_iter`` pole relocations on a
-         partial-fraction basis, then N of degree ``n_zeros`` fitted to the VF poles;
+         previous step (the best iterate is kept; stops early once the poles move by
+         less than 1e-6, relative);
+       * relaxed vector fitting (Gustavsen & Semlyen 1999, Gustavsen 2006): at most
+         ``n_sk_iter`` pole relocations on a partial-fraction basis (same stopping test),
+         then N of degree ``n_zeros`` fitted to the VF poles;
        * if ``n_zeros < n_poles − 1``: SK iterations started from the VF poles.
 
     3. Unstable starting poles are reflected into the left half-plane (Re p → −Re p;
        the result's ``notes`` say so) and N is re-fitted to the reflected D.
-    4. ``refine``: nonlinear least squares (:func:`scipy.optimize.least_squares`,
-       Levenberg–Marquardt, analytic Jacobian) of the log-complex error
+    4. ``refine``: nonlinear least squares (Levenberg–Marquardt on the normal
+       equations, analytic Jacobian, see :class:`_LogFit`) of the log-complex error
        w·log(G_mod/G_mea) — real part the log-magnitude ratio, imaginary part the phase
        difference — over log|k| and the coefficients of real quadratic factors
        (sn² + a·sn + b), plus one linear factor (sn + c) for an odd order. Roots
        therefore stay in conjugate pairs. The denominator's a, b, c are parameterized
        as exponentials (> 0), so every pole stays in the left half-plane; zeros are
-       free (right-half-plane zeros are allowed and noted). Each start is refined and
-       the lowest cost wins; ``notes`` names the start that was used.
+       free (right-half-plane zeros are allowed and noted). Every start gets a few LM
+       iterations, then the one with the lowest cost is refined to convergence;
+       ``notes`` names the start that was used.
+
+    All least-squares problems are solved in real-valued form ([Re; Im] rows) by
+    :func:`_lstsq` (Gram/Cholesky with refinement when well conditioned, else SVD).
 
     ``weight`` multiplies each point's error: ``None`` (uniform), ``"coherence"``
     (sqrt(γ²/(1−γ²)), the inverse standard deviation of an H1 estimate) or an array of
@@ -767,7 +895,7 @@ def _fit_model_impl(
     except (np.linalg.LinAlgError, ValueError, RuntimeError) as exc:  # pragma: no cover
         notes.append(f"vector-fitting start failed ({exc})")
 
-    best = None
+    problems = []
     for name, poles_n, num, c_notes in candidates:
         c_notes = list(c_notes)
         # 3. stability
@@ -788,14 +916,14 @@ def _fit_model_impl(
             far = 1e3 * max(1.0, float(np.max(np.abs(sn))))
             zeros_n = np.concatenate([zeros_n, -far * np.ones(n_zeros - zeros_n.size)])
         sign = 1.0 if num[-1] > 0 else -1.0
-        # 4. nonlinear refinement
-        out = _refine(sn, g, w, zeros_n, poles_n, sign, n_zeros, n_poles, refine)
-        c_notes += out[4]
-        if best is None or out[3] < best[0][3]:
-            best = (out, sign, name, c_notes)
-    (logk, cz, cp, cost, _), sign, chosen, c_notes = best
-    notes += c_notes
+        prob = _LogFit(sn, g, w, n_zeros, n_poles, sign)
+        problems.append((name, prob, prob.start(zeros_n, poles_n), sign, c_notes))
+    # 4. nonlinear refinement: a short race of all starts, the best one to convergence
+    k, x, cost, r_notes = _refine_race([p[:3] for p in problems], refine)
+    chosen, prob, _, sign, c_notes = problems[k]
+    notes += c_notes + r_notes
     notes.append(f"initial model from {chosen}")
+    logk, cz, cp = x[0], x[1 : 1 + prob.nzp], np.exp(x[1 + prob.nzp :])
 
     zeros_hz = _factors_to_roots(cz, n_zeros) * f_ref
     poles_hz = _factors_to_roots(cp, n_poles) * f_ref
