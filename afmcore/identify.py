@@ -446,7 +446,9 @@ def _wrap(x: np.ndarray) -> np.ndarray:
 
 
 #: relative pole change below which the SK and vector-fitting iterations count as converged
-_POLE_TOL = 1e-6
+_POLE_TOL = 1e-5
+#: SK stops after this many iterations without a new best iterate (1e-6 relative)
+_SK_PATIENCE = 5
 #: cond(column-scaled matrix) up to which the Gram (semi-normal equations) solver is used
 _GRAM_COND_MAX = 1e7
 
@@ -495,7 +497,8 @@ def _sk_iterations(sn, g, w, n_zeros, n_poles, n_iter, den0=None):
 
     Returns (num, den) ascending coefficients in sn, the number of iterations run and
     whether the poles converged (relative change < :data:`_POLE_TOL`). The best iterate by
-    the log-complex error is returned.
+    the log-complex error is returned; the iterations also stop when
+    :data:`_SK_PATIENCE` of them in a row bring no new best.
     """
     vz = sn[:, None] ** np.arange(n_zeros + 1)
     vp = sn[:, None] ** np.arange(n_poles)
@@ -504,7 +507,7 @@ def _sk_iterations(sn, g, w, n_zeros, n_poles, n_iter, den0=None):
     best = None
     prev_poles = None
     converged = False
-    n_run = 0
+    n_run = since_best = 0
     for _ in range(n_iter):
         n_run += 1
         wt = w / np.abs(g * d_prev)
@@ -517,8 +520,13 @@ def _sk_iterations(sn, g, w, n_zeros, n_poles, n_iter, den0=None):
         with np.errstate(all="ignore"):
             r = np.log(n_val / (d_prev * g))
         cost = float(np.sum((w * np.abs(r.real + 1j * _wrap(r.imag))) ** 2))
-        if np.isfinite(cost) and (best is None or cost < best[0]):
+        if np.isfinite(cost) and (best is None or cost < best[0] * (1.0 - 1e-6)):
             best = (cost, num.copy(), den.copy())
+            since_best = 0
+        else:
+            since_best += 1
+            if since_best >= _SK_PATIENCE:
+                break
         poles = np.sort_complex(np.roots(den[::-1]))
         if prev_poles is not None and poles.size == prev_poles.size:
             change = np.max(np.abs(poles - prev_poles) / np.maximum(np.abs(poles), 1e-3))
@@ -789,7 +797,7 @@ def _fit_model_impl(
        * ``n_sk_iter`` Sanathanan–Koerner iterations: min Σ |w (N − G·D)/(G·D_prev)|²
          with monic D of degree ``n_poles`` and N of degree ``n_zeros``, D_prev from the
          previous step (the best iterate is kept; stops early once the poles move by
-         less than 1e-6, relative);
+         less than 1e-5, relative);
        * relaxed vector fitting (Gustavsen & Semlyen 1999, Gustavsen 2006): at most
          ``n_sk_iter`` pole relocations on a partial-fraction basis (same stopping test),
          then N of degree ``n_zeros`` fitted to the VF poles;
