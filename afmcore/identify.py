@@ -26,7 +26,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import linalg, signal
+from scipy import signal
 
 from afmcore.frf_io import Frf
 from afmcore.models import ZpkModel
@@ -456,9 +456,10 @@ _GRAM_COND_MAX = 1e7
 def _lstsq(ar: np.ndarray, br: np.ndarray) -> np.ndarray:
     """min ||ar·x − br||₂ for a tall real ``ar``, columns scaled to unit norm.
 
-    Well-conditioned problems (cond ≤ :data:`_GRAM_COND_MAX` after scaling) are solved by
-    Cholesky of the small Gram matrix with one step of iterative refinement (corrected
-    semi-normal equations, Björck), which needs only matrix products of the tall matrix;
+    Well-conditioned problems (cond ≤ :data:`_GRAM_COND_MAX` after scaling, checked on
+    the eigenvalues of the small Gram matrix, which is then positive definite) are solved
+    by the normal equations with one step of iterative refinement (as in Björck's
+    corrected semi-normal equations), which needs only matrix products of the tall matrix;
     the rest goes to LAPACK's SVD solver. The Gram route avoids LAPACK's blocked QR/SVD of
     a tall-skinny matrix, which is slow when BLAS threads compete for busy cores.
     """
@@ -470,20 +471,10 @@ def _lstsq(ar: np.ndarray, br: np.ndarray) -> np.ndarray:
     if np.all(np.isfinite(gram)):
         ev = np.linalg.eigvalsh(gram)
         ok = ev[0] > ev[-1] / _GRAM_COND_MAX**2
-    if ok:
-        try:
-            c = np.linalg.cholesky(gram)
-        except np.linalg.LinAlgError:
-            ok = False
     if not ok:
         return np.linalg.lstsq(a, br, rcond=None)[0] / scale
-
-    def solve(rhs):
-        y = linalg.solve_triangular(c, rhs, lower=True, check_finite=False)
-        return linalg.solve_triangular(c.T, y, lower=False, check_finite=False)
-
-    x = solve(a.T @ br)
-    x += solve(a.T @ (br - a @ x))
+    x = np.linalg.solve(gram, a.T @ br)
+    x += np.linalg.solve(gram, a.T @ (br - a @ x))
     return x / scale
 
 
