@@ -794,6 +794,9 @@ def _fit_model_impl(
          then N of degree ``n_zeros`` fitted to the VF poles;
        * if ``n_zeros < n_poles − 1``: SK iterations started from the VF poles.
 
+       The plain SK start is used only where VF's relative degree (0 or 1) differs from
+       the model's (``n_zeros < n_poles − 1``) or vector fitting failed.
+
     3. Unstable starting poles are reflected into the left half-plane (Re p → −Re p;
        the result's ``notes`` say so) and N is re-fitted to the reflected D.
     4. ``refine``: nonlinear least squares (Levenberg–Marquardt on the normal
@@ -875,17 +878,14 @@ def _fit_model_impl(
     # 1-2. two initial models: SK on the monomial basis, and vector fitting (poles
     # relocated on a partial-fraction basis, numerator of degree n_zeros re-fitted)
     candidates = []
-    num, den, n_run, converged = _sk_iterations(sn, g, w, n_zeros, n_poles, n_sk_iter)
-    sk_notes = []
-    if not converged and n_sk_iter > 1:
-        sk_notes.append(f"SK poles did not converge in {n_run} iterations (best iterate used)")
-    candidates.append(("SK", np.roots(den[::-1]), num, sk_notes))
+    vf_ok = False
     try:
         vf_p, vf_notes = _vf_poles(sn, g, w, n_poles, n_zeros == n_poles, n_sk_iter)
         vf_den = np.real(np.poly(vf_p))[::-1]
         candidates.append(
             ("vector fitting", vf_p, _fit_numerator(sn, g, w, n_zeros, vf_den), vf_notes)
         )
+        vf_ok = True
         if n_zeros < n_poles - 1:
             # VF's pole step assumes n_poles - 1 zeros: let SK, started from the VF
             # poles, adapt them to the requested relative degree
@@ -893,6 +893,13 @@ def _fit_model_impl(
             candidates.append(("SK started from vector fitting", np.roots(den2[::-1]), num2, []))
     except (np.linalg.LinAlgError, ValueError, RuntimeError) as exc:  # pragma: no cover
         notes.append(f"vector-fitting start failed ({exc})")
+    if n_zeros < n_poles - 1 or not vf_ok:
+        # plain SK: a second opinion where VF's relative degree (0 or 1) is not the model's
+        num, den, n_run, converged = _sk_iterations(sn, g, w, n_zeros, n_poles, n_sk_iter)
+        sk_notes = []
+        if not converged and n_sk_iter > 1:
+            sk_notes.append(f"SK poles did not converge in {n_run} iterations (best iterate used)")
+        candidates.insert(0, ("SK", np.roots(den[::-1]), num, sk_notes))
 
     problems = []
     for name, poles_n, num, c_notes in candidates:
