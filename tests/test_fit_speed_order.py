@@ -226,7 +226,7 @@ def test_unfittable_candidate_scores_inf_with_a_note():
     frf = Frf(f, m.freqresp(f))
     sel = select_order(frf, candidates=[(2, 0), (10, 6)], method="bic")
     bad = sel.score_of(10, 6)
-    assert bad.score == np.inf and "n_poles" in bad.note or "frf" in bad.note
+    assert bad.score == np.inf and ("n_poles" in bad.note or "frf" in bad.note)
     assert sel.order == (2, 0)
 
 
