@@ -1,0 +1,275 @@
+"""K_C and the PID (Eq. 6): the widest closed-loop bandwidth that meets the margins.
+
+Search space (the controller structure the API has: Eq. 5 notch, Eq. 6 PID, K_C). Every
+shape is written relative to the notched resonance f_r and the plant's low-frequency gain
+|G(j2π·0.01f_r)|, so that one grid fits every scanner; the paper's own controller is one
+point of it (a = 0.21, f_d = f_r, f_i = 0.0164 f_r, σ = 10.3 f_r):
+
+* notch (Eq. 5) on one of the model's lightly damped pairs (the two highest peaks), with
+  p₁ = a·f_r and zero damping ratio ζ_z (the pair's own, i.e. exact cancellation, or a
+  broader notch, ζ_z = 0.03 or 0.1, that tolerates a drifting resonance), or no notch;
+* K_P = 20·0.274/|G(j2π·0.01f_r)| (the paper's K_P·|G_x̂(0)|), K_I = K_P·2π·f_i (integral
+  corner f_i), K_D = K_P/(2π·f_d) (derivative corner f_d, or K_D = 0), p_i = 2.06e−4·f_r
+  (the paper's 0.1 Hz for 486 Hz), σ = s·f_r.
+
+For each shape C₀·D the exact set of stabilizing K_C (closed-loop poles,
+:func:`afmcore.loop_analysis.stable_gain_intervals`) gives the largest K_C with the
+required gain margin, K_top = K_max/10^(GM/20) (and, for a conditionally stable loop, the
+smallest, K_min·10^(GM/20)). K_C then steps down from K_top in 0.5 dB steps to the first
+K_C at which every constraint holds, refined by bisection to 1/32 dB:
+
+1. |W·T| < 1 on a dense grid (robustness against the fit error, :mod:`.robust`);
+2. with an FRF: the FRD margins on the measured points (:mod:`.frd_margins`) ≥ spec;
+3. the exact analysis (:func:`afmcore.loop_analysis.analyze_loop`): stable, GM and PM
+   (every gain crossover) ≥ spec;
+4. stable (closed-loop poles) on the four corner models of the perturbation box
+   (:func:`afmcore.autotune.robust.corner_models`: resonances ±2 %, damping ×2^(±1)),
+   so that the notch does not rely on cancelling the resonance exactly.
+
+The shape whose K_C gives the widest −3 dB bandwidth (Fig. 4's definition, as
+loop_analysis computes it) wins; ties go to the earlier shape of the grid.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+
+from afmcore.autotune.frd_margins import frd_margins
+from afmcore.autotune.notch import PAPER_POLE1_RATIO, Resonance, place_notch
+from afmcore.autotune.robust import max_wt
+from afmcore.feedback import ControllerDesign, NotchParams, PidParams
+from afmcore.loop_analysis import analyze_loop, closed_loop_poles_hz
+from afmcore.models import ZpkModel
+from afmcore.units import TWO_PI
+
+__all__ = [
+    "candidate_grid",
+    "build_design",
+    "evaluate_candidates",
+    "PAPER_KP_LOOP_GAIN",
+    "KC_BOUNDS",
+]
+
+#: The paper's K_P = 20 times |G_x̂(0)| = 0.274 V/V (Eq. 1): the loop's proportional DC gain.
+PAPER_KP_LOOP_GAIN = 20.0 * 0.2739648613857736
+#: p_i/f_r of the paper (0.1 Hz / 486 Hz)
+PI_RATIO = 0.1 / 486.0
+#: The server's bounds (server/schemas/controller.py): K_C, K_P, K_I, K_D.
+KC_BOUNDS = (1e-6, 1e3)
+_PID_MAX = {"kp": 1e4, "ki": 1e7, "kd": 10.0}
+_STEP_DB = 0.5
+_SPAN_DB = 60.0
+_BISECT = 4
+
+_GRIDS = {
+    "default": {
+        "pole1_ratio": (0.1, PAPER_POLE1_RATIO, 0.4),
+        "zeta_z": (None, 0.03, 0.1),
+        "fd_ratio": (0.7, 1.0, 1.4, 2.0, 3.0, None),
+        "fi_ratio": (1000.0 / (TWO_PI * 20.0) / 486.0,),
+        "sigma_ratio": (5.0, 5000.0 / 486.0, 20.0),
+        "targets": 2,
+    },
+    "small": {
+        "pole1_ratio": (0.1, PAPER_POLE1_RATIO),
+        "zeta_z": (0.03,),
+        "fd_ratio": (1.0, 2.0),
+        "fi_ratio": (1000.0 / (TWO_PI * 20.0) / 486.0,),
+        "sigma_ratio": (5000.0 / 486.0,),
+        "targets": 1,
+    },
+}
+
+
+def candidate_grid(n_resonances: int, grid: str = "default") -> list[dict]:
+    """The shapes to try: notched on each of the first ``targets`` resonances, then none."""
+    g = _GRIDS[grid]
+    out = []
+    targets = list(range(min(n_resonances, g["targets"]))) + [None]
+    for t in targets:
+        ratios = g["pole1_ratio"] if t is not None else (None,)
+        zetas = g["zeta_z"] if t is not None else (None,)
+        for a, zz, fd, fi, sg in itertools.product(
+            ratios, zetas, g["fd_ratio"], g["fi_ratio"], g["sigma_ratio"]
+        ):
+            out.append(
+                {
+                    "id": len(out),
+                    "target": t,
+                    "pole1_ratio": a,
+                    "zeta_z": zz,
+                    "fd_ratio": fd,
+                    "fi_ratio": fi,
+                    "sigma_ratio": sg,
+                }
+            )
+    return out
+
+
+def build_design(cand: dict, resonances: list[Resonance], model: ZpkModel, kc: float = 1.0):
+    """The :class:`ControllerDesign` of one grid point (K_C = ``kc``)."""
+    t = cand["target"]
+    if t is not None:
+        res = resonances[t]
+        notch = place_notch(res, cand["pole1_ratio"], zero_damping_ratio=cand.get("zeta_z"))
+        fr = res.freq_hz
+        enabled = True
+    else:
+        notch = NotchParams()  # not used (D = 1); kept so that the body is complete
+        enabled = False
+        if resonances:
+            fr = resonances[0].freq_hz
+        else:
+            nz = np.abs(model.poles_hz[np.abs(model.poles_hz) > 0])
+            fr = float(np.min(nz)) if nz.size else 100.0
+    g_ref = float(abs(model.freqresp(0.01 * fr)))
+    kp = PAPER_KP_LOOP_GAIN / g_ref
+    ki = kp * TWO_PI * cand["fi_ratio"] * fr
+    kd = 0.0 if cand["fd_ratio"] is None else kp / (TWO_PI * cand["fd_ratio"] * fr)
+    scale = max(kp / _PID_MAX["kp"], ki / _PID_MAX["ki"], kd / _PID_MAX["kd"], 1.0)
+    pid = PidParams(
+        kp=kp / scale,
+        ki=ki / scale,
+        kd=kd / scale,
+        pi_hz=float(min(PI_RATIO * fr, 1e4)),
+        sigma_hz=float(np.clip(cand["sigma_ratio"] * fr, 1.0, 1e5)),
+    )
+    return ControllerDesign(kc=kc, pid=pid, notch=notch, notch_enabled=enabled)
+
+
+def _analysis_ok(a, gm_db: float, pm_deg: float) -> tuple[bool, str]:
+    if not a.stable:
+        return False, "unstable"
+    if a.gain_margin_db < gm_db - 1e-9:
+        return False, "gain margin"
+    if a.lower_gain_margin_db is not None and a.lower_gain_margin_db > -gm_db + 1e-9:
+        return False, "lower gain margin"
+    if a.phase_margin_deg < pm_deg:
+        return False, "phase margin"
+    return True, ""
+
+
+def _evaluate_one(cand: dict, ctx: dict) -> dict:
+    model = ZpkModel.from_dict(ctx["model"])
+    resonances = [Resonance(**r) for r in ctx["resonances"]]
+    gm, pm = ctx["gain_margin_db"], ctx["phase_margin_deg"]
+    grid_f = np.asarray(ctx["grid_hz"])
+    wt_f = np.asarray(ctx["wt_hz"])
+    w_grid = np.asarray(ctx["w_wt"])
+    frf_f = None if ctx["frf_hz"] is None else np.asarray(ctx["frf_hz"])
+    design = build_design(cand, resonances, model)
+    corners = [ZpkModel.from_dict(m) for m in ctx.get("corners", [])]
+    out = {"id": cand["id"], "feasible": False, "kc": None, "bandwidth_hz": None}
+    try:
+        base = analyze_loop(model, design, freq_hz=grid_f)
+    except ValueError as exc:
+        out["reason"] = f"analysis failed: {exc}"
+        return out
+    shape = design.shape_model()
+    s_grid = (shape * model).freqresp(wt_f)
+    s_frf = None
+    if frf_f is not None:
+        g_meas = np.asarray(ctx["frf_re"]) + 1j * np.asarray(ctx["frf_im"])
+        s_frf = shape.freqresp(frf_f) * g_meas
+    fails: dict[str, int] = {}
+    best_fallback = None  # (violation, kc)
+
+    def cheap(k: float):
+        wt, _ = max_wt(w_grid, k * s_grid)
+        v = wt - 1.0
+        reason = "|W·T| ≥ 1" if wt >= 1 else ""
+        fm = None
+        if s_frf is not None:
+            fm = frd_margins(frf_f, k * s_frf)
+            v_g = (gm - fm.gain_margin_db) / max(gm, 1.0)
+            v_l = (
+                0.0
+                if fm.lower_gain_margin_db is None
+                else (fm.lower_gain_margin_db + gm) / max(gm, 1.0)
+            )
+            v_p = (pm - fm.phase_margin_deg) / max(pm, 1.0)
+            v = max(v, v_g, v_l, v_p)
+            if not reason and v_g > 0:
+                reason = "FRD gain margin"
+            elif not reason and v_l > 0:
+                reason = "FRD lower gain margin"
+            elif not reason and v_p > 0:
+                reason = "FRD phase margin"
+        return v, reason, wt, fm
+
+    def feasible(k: float):
+        v, reason, wt, fm = cheap(k)
+        if reason:
+            return False, reason, v, None, wt, fm
+        a = analyze_loop(model, design.with_kc(k), freq_hz=grid_f)
+        ok, why = _analysis_ok(a, gm, pm)
+        if ok:
+            for c in corners:
+                if np.max(closed_loop_poles_hz(shape * c, k).real) >= 0:
+                    return False, "unstable on a perturbed corner model", v, a, wt, fm
+        return ok, why, v, a, wt, fm
+
+    found = None
+    for lo, hi in base.kc_intervals:
+        k_top = min(hi / 10 ** (gm / 20) * (1 - 1e-9), KC_BOUNDS[1])
+        k_bot = max(lo * 10 ** (gm / 20) * (1 + 1e-9), KC_BOUNDS[0])
+        if not (k_top > k_bot):
+            fails["interval narrower than the gain margin"] = (
+                fails.get("interval narrower than the gain margin", 0) + 1
+            )
+            continue
+        prev_bad = None
+        n = int(math.floor(_SPAN_DB / _STEP_DB)) + 1
+        for j in range(n):
+            k = k_top * 10 ** (-j * _STEP_DB / 20)
+            if k < k_bot:
+                break
+            ok, why, v, a, wt, fm = feasible(k)
+            if best_fallback is None or v < best_fallback[0]:
+                best_fallback = (v, k)
+            if ok:
+                good = (k, a, wt, fm)
+                if prev_bad is not None:
+                    lo_k, hi_k = k, prev_bad
+                    for _ in range(_BISECT):
+                        mid = math.sqrt(lo_k * hi_k)
+                        ok2, _, _, a2, wt2, fm2 = feasible(mid)
+                        if ok2:
+                            lo_k, good = mid, (mid, a2, wt2, fm2)
+                        else:
+                            hi_k = mid
+                found = good
+                break
+            fails[why] = fails.get(why, 0) + 1
+            prev_bad = k
+        if found:
+            break
+    if found is None:
+        out["reason"] = ", ".join(f"{k} ({n}×)" for k, n in sorted(fails.items())) or "no K_C"
+        if best_fallback is not None:
+            out["fallback_kc"] = float(best_fallback[1])
+            out["fallback_violation"] = float(best_fallback[0])
+        return out
+    k, a, wt, fm = found
+    out.update(
+        {
+            "feasible": True,
+            "kc": float(k),
+            "bandwidth_hz": float(a.bandwidth_hz or 0.0),
+            "gain_margin_db": float(a.gain_margin_db),
+            "phase_margin_deg": float(a.phase_margin_deg),
+            "max_wt": float(wt),
+            "frd_gain_margin_db": None if fm is None else float(fm.gain_margin_db),
+            "frd_phase_margin_deg": None if fm is None else float(fm.phase_margin_deg),
+        }
+    )
+    return out
+
+
+def evaluate_candidates(task: dict) -> list[dict]:
+    """Executor task: evaluate a chunk of grid points against one context (pure)."""
+    ctx = task["context"]
+    return [_evaluate_one(c, ctx) for c in task["candidates"]]
