@@ -14,6 +14,7 @@ import sys
 COMMANDS: dict[str, str] = {
     "reproduce": "Reproduce the paper's §3.1 numbers and Table 1 (model or --twin)",
     "fit": "Fit a rational model to a measured FRF CSV",
+    "tune": "Auto-tune notch, PID, K_C and inversion from a spec, with a certificate",
     "serve": "Start the API, the live scanner and the dashboard",
     "ui": "Start the dashboard alone against a running API",
     "bridge": "Start the hardware bridge daemon",

@@ -85,6 +85,8 @@ def format_report(cert: dict) -> str:
         f" phase margin {_num(cc['phase_margin_deg'], '.1f', '°')},"
         f" bandwidth {_num(cc['bandwidth_hz'], '.1f', ' Hz')},"
         f" T(0) = {_num(cc['closed_loop_dc_gain'], '.4f')}",
+        f"  K_C limited by: {cc['search'].get('kc_limited_by') or 'n/a'}"
+        f" ({cc['search']['feasible']}/{cc['search']['shapes']} shapes feasible)",
     ]
     if cc.get("frd_gain_margin_db") is not None or cc.get("frd") is not None:
         lines.append(

@@ -68,37 +68,34 @@ def frd_margins(freq_hz, loop) -> FrdMargins:
     lf = np.log(f)
     lm = np.log(np.abs(L))
     ph = np.unwrap(np.angle(L))
+    # phase crossovers: ∠L = (2m − 1)π, i.e. κ = (∠L/π + 1)/2 passes an integer m; an
+    # interval [i, i+1] owns the crossings with t ∈ [0, 1)
+    kap = (ph / np.pi + 1.0) / 2.0
+    ka, kb = kap[:-1], kap[1:]
+    inc = kb > ka
+    count = np.where(inc, np.ceil(kb) - np.ceil(ka), np.floor(ka) - np.floor(kb))
     pcs: list[tuple[float, float]] = []
+    for i in np.flatnonzero(count > 0):
+        if inc[i]:
+            ms = range(int(np.ceil(ka[i])), int(np.ceil(kb[i])))
+        else:
+            ms = range(int(np.floor(ka[i])), int(np.floor(kb[i])), -1)
+        for m in ms:
+            t = (m - ka[i]) / (kb[i] - ka[i])
+            mag = lm[i] + t * (lm[i + 1] - lm[i])
+            fc = float(np.exp(lf[i] + t * (lf[i + 1] - lf[i])))
+            pcs.append((fc, float(-20.0 * mag / np.log(10.0))))
+    # gain crossovers: ln|L| changes sign (0 counts as the non-negative side)
+    neg = lm < 0
     gcs: list[tuple[float, float]] = []
-    n = f.size
-    for i in range(n - 1):
-        a, b = ph[i], ph[i + 1]
-        last = i == n - 2
-        # phase crossovers: a + t(b − a) = (2m − 1)π, t ∈ [0, 1) (t = 1 only on the last)
-        if a != b:
-            lo, hi = min(a, b), max(a, b)
-            m_lo = int(np.ceil((lo / np.pi + 1) / 2))
-            m_hi = int(np.floor((hi / np.pi + 1) / 2))
-            for m in range(m_lo, m_hi + 1):
-                target = (2 * m - 1) * np.pi
-                t = (target - a) / (b - a)
-                if 0 <= t < 1 or (last and t == 1):
-                    mag = lm[i] + t * (lm[i + 1] - lm[i])
-                    fc = float(np.exp(lf[i] + t * (lf[i + 1] - lf[i])))
-                    pcs.append((fc, float(-20 * mag / np.log(10))))
-        # gain crossovers: ln|L| = 0
+    for i in np.flatnonzero(neg[:-1] != neg[1:]):
         c, d = lm[i], lm[i + 1]
-        if (c > 0) != (d > 0) or c == 0 or (last and d == 0):
-            if c == d:
-                t = 0.0
-            else:
-                t = -c / (d - c)
-            if 0 <= t < 1 or (last and t == 1):
-                p = a + t * (b - a)
-                pm = (np.degrees(p) + 180.0 + 180.0) % 360.0 - 180.0
-                if pm == -180.0:
-                    pm = 180.0
-                gcs.append((float(np.exp(lf[i] + t * (lf[i + 1] - lf[i]))), float(pm)))
+        t = -c / (d - c)
+        p = ph[i] + t * (ph[i + 1] - ph[i])
+        pm = (np.degrees(p) + 360.0) % 360.0 - 180.0
+        if pm == -180.0:
+            pm = 180.0
+        gcs.append((float(np.exp(lf[i] + t * (lf[i + 1] - lf[i]))), float(pm)))
     upper = [m for _, m in pcs if m > 0]
     lower = [m for _, m in pcs if m <= 0]
     gm = min(upper) if upper else float("inf")

@@ -15,13 +15,14 @@ point of it (a = 0.21, f_d = f_r, f_i = 0.0164 f_r, σ = 10.3 f_r):
 For each shape C₀·D the exact set of stabilizing K_C (closed-loop poles,
 :func:`afmcore.loop_analysis.stable_gain_intervals`) gives the largest K_C with the
 required gain margin, K_top = K_max/10^(GM/20) (and, for a conditionally stable loop, the
-smallest, K_min·10^(GM/20)). K_C then steps down from K_top in 0.5 dB steps to the first
+smallest, K_min·10^(GM/20)). K_C then steps down from K_top in 1 dB steps to the first
 K_C at which every constraint holds, refined by bisection to 1/32 dB:
 
 1. |W·T| < 1 on a dense grid (robustness against the fit error, :mod:`.robust`);
 2. with an FRF: the FRD margins on the measured points (:mod:`.frd_margins`) ≥ spec;
-3. the exact analysis (:func:`afmcore.loop_analysis.analyze_loop`): stable, GM and PM
-   (every gain crossover) ≥ spec;
+3. the exact analysis (:func:`afmcore.loop_analysis.analyze_open_loop` of C₀·D·G, what
+   ``analyze_loop`` runs; after a sampled phase-margin pre-filter on the dense grid):
+   stable, GM and PM (every gain crossover) ≥ spec;
 4. stable (closed-loop poles) on the four corner models of the perturbation box
    (:func:`afmcore.autotune.robust.corner_models`: resonances ±2 %, damping ×2^(±1)),
    so that the notch does not rely on cancelling the resonance exactly.
@@ -41,7 +42,7 @@ from afmcore.autotune.frd_margins import frd_margins
 from afmcore.autotune.notch import PAPER_POLE1_RATIO, Resonance, place_notch
 from afmcore.autotune.robust import max_wt
 from afmcore.feedback import ControllerDesign, NotchParams, PidParams
-from afmcore.loop_analysis import analyze_loop, closed_loop_poles_hz
+from afmcore.loop_analysis import analyze_open_loop
 from afmcore.models import ZpkModel
 from afmcore.units import TWO_PI
 
@@ -60,9 +61,10 @@ PI_RATIO = 0.1 / 486.0
 #: The server's bounds (server/schemas/controller.py): K_C, K_P, K_I, K_D.
 KC_BOUNDS = (1e-6, 1e3)
 _PID_MAX = {"kp": 1e4, "ki": 1e7, "kd": 10.0}
-_STEP_DB = 0.5
+_STEP_DB = 1.0
 _SPAN_DB = 60.0
-_BISECT = 4
+_BISECT = 5
+_PM_SLACK_DEG = 0.5  # the sampled phase margin may be this much below the exact one
 
 _GRIDS = {
     "default": {
@@ -140,6 +142,18 @@ def build_design(cand: dict, resonances: list[Resonance], model: ZpkModel, kc: f
     return ControllerDesign(kc=kc, pid=pid, notch=notch, notch_enabled=enabled)
 
 
+def _scaled_polys(shape: ZpkModel) -> tuple[np.ndarray, np.ndarray]:
+    """N(σ), D(σ) of ``shape`` in σ = s/ω₀, ω₀ = 2π·|largest root| (closed-loop poles are
+    the roots of D + k·N)."""
+    roots = np.concatenate([shape.zeros_rad, shape.poles_rad])
+    w0 = float(np.max(np.abs(roots))) if roots.size else 1.0
+    z, p = shape.zeros_rad / w0, shape.poles_rad / w0
+    c = shape.gain * w0 ** (len(z) - len(p))
+    num = c * np.real(np.poly(z)) if len(z) else np.array([c])
+    den = np.real(np.poly(p)) if len(p) else np.array([1.0])
+    return np.atleast_1d(num), np.atleast_1d(den)
+
+
 def _analysis_ok(a, gm_db: float, pm_deg: float) -> tuple[bool, str]:
     if not a.stable:
         return False, "unstable"
@@ -163,13 +177,16 @@ def _evaluate_one(cand: dict, ctx: dict) -> dict:
     design = build_design(cand, resonances, model)
     corners = [ZpkModel.from_dict(m) for m in ctx.get("corners", [])]
     out = {"id": cand["id"], "feasible": False, "kc": None, "bandwidth_hz": None}
+    shape = design.shape_model()
+    loop_shape = shape * model  # one object: loop_analysis caches its polynomials by identity
     try:
-        base = analyze_loop(model, design, freq_hz=grid_f)
-    except ValueError as exc:
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            base = analyze_open_loop(loop_shape, 1.0, grid_f)
+    except (ValueError, np.linalg.LinAlgError) as exc:
         out["reason"] = f"analysis failed: {exc}"
         return out
-    shape = design.shape_model()
-    s_grid = (shape * model).freqresp(wt_f)
+    s_grid = loop_shape.freqresp(wt_f)
+    corner_polys = [_scaled_polys(shape * c) for c in corners]
     s_frf = None
     if frf_f is not None:
         g_meas = np.asarray(ctx["frf_re"]) + 1j * np.asarray(ctx["frf_im"])
@@ -181,6 +198,9 @@ def _evaluate_one(cand: dict, ctx: dict) -> dict:
         wt, _ = max_wt(w_grid, k * s_grid)
         v = wt - 1.0
         reason = "|W·T| ≥ 1" if wt >= 1 else ""
+        # the model's phase margin on the dense grid: a pre-filter for the exact analysis
+        if not reason and frd_margins(wt_f, k * s_grid).phase_margin_deg < pm - _PM_SLACK_DEG:
+            reason = "phase margin"
         fm = None
         if s_frf is not None:
             fm = frd_margins(frf_f, k * s_frf)
@@ -204,12 +224,12 @@ def _evaluate_one(cand: dict, ctx: dict) -> dict:
         v, reason, wt, fm = cheap(k)
         if reason:
             return False, reason, v, None, wt, fm
-        a = analyze_loop(model, design.with_kc(k), freq_hz=grid_f)
+        for num, den in corner_polys:
+            if np.max(np.roots(np.polyadd(den, k * num)).real) >= 0:
+                return False, "unstable on a perturbed corner model", v, None, wt, fm
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            a = analyze_open_loop(loop_shape, k, grid_f)
         ok, why = _analysis_ok(a, gm, pm)
-        if ok:
-            for c in corners:
-                if np.max(closed_loop_poles_hz(shape * c, k).real) >= 0:
-                    return False, "unstable on a perturbed corner model", v, a, wt, fm
         return ok, why, v, a, wt, fm
 
     found = None
@@ -222,6 +242,7 @@ def _evaluate_one(cand: dict, ctx: dict) -> dict:
             )
             continue
         prev_bad = None
+        prev_why = "gain margin (K_C at the top of the interval)"
         n = int(math.floor(_SPAN_DB / _STEP_DB)) + 1
         for j in range(n):
             k = k_top * 10 ** (-j * _STEP_DB / 20)
@@ -236,15 +257,16 @@ def _evaluate_one(cand: dict, ctx: dict) -> dict:
                     lo_k, hi_k = k, prev_bad
                     for _ in range(_BISECT):
                         mid = math.sqrt(lo_k * hi_k)
-                        ok2, _, _, a2, wt2, fm2 = feasible(mid)
+                        ok2, why2, _, a2, wt2, fm2 = feasible(mid)
                         if ok2:
                             lo_k, good = mid, (mid, a2, wt2, fm2)
                         else:
-                            hi_k = mid
+                            hi_k, prev_why = mid, why2
                 found = good
+                limited_by = prev_why
                 break
             fails[why] = fails.get(why, 0) + 1
-            prev_bad = k
+            prev_bad, prev_why = k, why
         if found:
             break
     if found is None:
@@ -258,6 +280,7 @@ def _evaluate_one(cand: dict, ctx: dict) -> dict:
         {
             "feasible": True,
             "kc": float(k),
+            "limited_by": limited_by,
             "bandwidth_hz": float(a.bandwidth_hz or 0.0),
             "gain_margin_db": float(a.gain_margin_db),
             "phase_margin_deg": float(a.phase_margin_deg),

@@ -8,8 +8,7 @@ uncertainty). A controller that stabilizes the model keeps every such plant stab
   |G_meas/G_model − 1| (the complex form of Eq. 2's E_mag, which it bounds from above):
   a running maximum over ±1/12 decade, never below :data:`W_FLOOR`; below the data it is
   held at its first value; above the data it is *not known*, so it is taken as
-  max(W_top, 1)·f/f_top (100 % error, rising 20 dB/decade) — the loop must roll off
-  there instead of relying on the model;
+  max(W_top, 1) (at least 100 % error: |T| < 1 there, the loop may not rely on the model);
 * on the paper's model without an FRF, W is what the paper states about its fit (§2.3,
   Fig. 2): E_mag < 27 % up to 1 kHz, then the same conservative extension. (The paper
   gives the phase error only as a plot, so this W bounds the magnitude error only.)
@@ -73,8 +72,7 @@ class ErrorWeight:
         )
         top = self.f_top_hz
         w_top = float(self.w[-1])
-        beyond = max(w_top, 1.0) * f / top
-        return np.where(f > top, np.maximum(beyond, w_top), inside)
+        return np.where(f > top, max(w_top, 1.0), inside)
 
     def to_dict(self) -> dict:
         return {
@@ -82,7 +80,7 @@ class ErrorWeight:
             "band_hz": [float(self.freq_hz[0]), self.f_top_hz],
             "w_max_in_band": float(np.max(self.w)),
             "w_median_in_band": float(np.median(self.w)),
-            "beyond_band": "max(W_top, 1)·f/f_top (unknown error, 100 % rising 20 dB/decade)",
+            "beyond_band": "max(W_top, 1): the error is unknown there (at least 100 %)",
         }
 
 

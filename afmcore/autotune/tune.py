@@ -37,15 +37,18 @@ def _fin(x):
 
 
 def _grids(model, resonances, weight, frf_hz):
+    """The analysis grid (800 points) and the |W·T| grid (2000 points and the FRF points),
+    from well below the lowest resonance to 20× (analysis) and 10× (|W·T|) the top of the
+    known band."""
     fr = [r.freq_hz for r in resonances] or [float(np.min(np.abs(model.poles_hz)) or 100.0)]
     f_lo = min(0.1, min(fr) / 5000.0)
-    top = [max(fr), weight.f_top_hz if weight.f_top_hz < 1e6 else 0.0]
-    top += [float(v) for v in np.abs(model.poles_hz) if v < 1e5]
-    f_hi = float(min(1e5, 20.0 * max(top)))
-    grid = np.logspace(np.log10(f_lo), np.log10(f_hi), 800)
-    wt = np.logspace(np.log10(f_lo), np.log10(f_hi), 2000)
+    known = max(max(fr), weight.f_top_hz)
+    f_wt = float(min(1e5, 10.0 * known))
+    f_an = float(min(1e5, 20.0 * known))
+    grid = np.logspace(np.log10(f_lo), np.log10(f_an), 800)
+    wt = np.logspace(np.log10(f_lo), np.log10(f_wt), 2000)
     if frf_hz is not None:
-        wt = np.unique(np.concatenate([wt, frf_hz]))
+        wt = np.unique(np.concatenate([wt, frf_hz[frf_hz <= f_wt]]))
     return grid, wt
 
 
@@ -303,6 +306,7 @@ def tune(spec: TuneSpec, progress=None) -> dict:
             "shapes": len(results),
             "feasible": len(feasible),
             "chosen": {k: v for k, v in cand.items()},
+            "kc_limited_by": best.get("limited_by"),
         },
         "notes": notes,
     }

@@ -1,0 +1,115 @@
+"""``afmtune tune``: auto-tune the notch, PID, K_C and inversion weights, with a certificate.
+
+Without ``--frf`` it tunes the paper's model (Eq. 1); with ``--frf FILE.csv`` it fits the
+measured FRF (``--poles N --zeros M``, band ``--fmin/--fmax``; without the order, automatic
+order selection is used when the build has it) and certifies the design on the fit and on
+the measured points. ``--executor dask://HOST:PORT`` (or ``$AFM_DASK_SCHEDULER``) runs the
+sweeps on a Dask cluster; the default is a local process pool. ``--json`` prints the
+certificate as JSON (``controller`` is a PUT /api/v1/controller body).
+
+Exit codes: 0 — the spec is met; 1 — a design was found but the spec is not met (the
+report says why); 2 — bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _rates(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated Hz values, got {text!r}"
+        ) from None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from afmcore.autotune.spec import DEFAULT_MAX_ERROR_PCT, DEFAULT_RATES_HZ
+
+    parser.add_argument(
+        "--frf", metavar="FILE.csv", help="measured FRF (default: the paper's model)"
+    )
+    parser.add_argument("--poles", type=int, metavar="N", help="model order: poles")
+    parser.add_argument("--zeros", type=int, metavar="M", help="model order: zeros")
+    parser.add_argument("--fmin", type=float, metavar="HZ", help="fit band start (Hz)")
+    parser.add_argument("--fmax", type=float, metavar="HZ", help="fit band end (Hz)")
+    parser.add_argument(
+        "--sensor-um-per-v", type=float, default=1.0, metavar="UM", help="µm per FRF output unit"
+    )
+    parser.add_argument("--gain-margin-db", type=float, default=6.0, metavar="DB")
+    parser.add_argument("--phase-margin-deg", type=float, default=30.0, metavar="DEG")
+    parser.add_argument(
+        "--max-error-pct",
+        type=float,
+        default=DEFAULT_MAX_ERROR_PCT,
+        metavar="X",
+        help=f"e_max goal of the scan-rate planner (default {DEFAULT_MAX_ERROR_PCT} %%)",
+    )
+    parser.add_argument("--scan-size-um", type=float, default=2.4, metavar="UM")
+    parser.add_argument(
+        "--rates",
+        type=_rates,
+        default=DEFAULT_RATES_HZ,
+        metavar="HZ,HZ,…",
+        help="line rates to plan (default " + ",".join(f"{r:g}" for r in DEFAULT_RATES_HZ) + ")",
+    )
+    parser.add_argument(
+        "--executor",
+        default=None,
+        metavar="local|dask://HOST:PORT",
+        help="where the sweeps run (default: $AFM_DASK_SCHEDULER if set, else local)",
+    )
+    parser.add_argument("--json", action="store_true", help="print the certificate as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    from afmcore.autotune import TuneSpec, format_report, tune
+
+    frf = None
+    if args.frf is not None:
+        from afmcore.frf_io import FrfFormatError, load_frf_csv
+
+        try:
+            frf = load_frf_csv(args.frf)
+        except FrfFormatError as exc:
+            print(f"afmtune tune: {exc}", file=sys.stderr)
+            return 2
+        except OSError as exc:
+            print(f"afmtune tune: cannot read {args.frf}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
+    elif any(v is not None for v in (args.poles, args.zeros, args.fmin, args.fmax)):
+        print("afmtune tune: --poles/--zeros/--fmin/--fmax need --frf", file=sys.stderr)
+        return 2
+    try:
+        spec = TuneSpec(
+            frf=frf,
+            n_poles=args.poles,
+            n_zeros=args.zeros,
+            fmin_hz=args.fmin,
+            fmax_hz=args.fmax,
+            sensor_um_per_v=args.sensor_um_per_v,
+            gain_margin_db=args.gain_margin_db,
+            phase_margin_deg=args.phase_margin_deg,
+            max_error_pct=args.max_error_pct,
+            scan_size_um=args.scan_size_um,
+            scan_rates_hz=args.rates,
+            executor=args.executor,
+        )
+
+        def progress(stage, done, total):
+            if not args.json and done == total:
+                print(f"  {stage}: {done}/{total}", file=sys.stderr, flush=True)
+
+        cert = tune(spec, progress=progress)
+    except (ValueError, RuntimeError, OSError) as exc:
+        print(f"afmtune tune: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(cert, indent=2, allow_nan=False, default=float))
+    else:
+        print(format_report(cert))
+    return 0 if cert["certificate"]["met"] else 1
