@@ -94,18 +94,13 @@ class _DaskExecutor(TaskExecutor):
         self._client = Client("tcp://" + address, set_as_default=False, timeout="10s")
 
     def map(self, fn, items, progress=None, stage=""):
-        from distributed import as_completed
-
         items = list(items)
         futs = [self._client.submit(fn, it, pure=False) for it in items]
-        index = {f.key: i for i, f in enumerate(futs)}
-        out: list = [None] * len(items)
-        done = 0
-        for f in as_completed(futs):
-            out[index[f.key]] = f.result()
-            done += 1
+        out: list = []
+        for f in futs:  # in submission order (the tasks still run in parallel)
+            out.append(f.result())
             if progress:
-                progress(stage, done, len(items))
+                progress(stage, len(out), len(items))
         return out
 
     def close(self) -> None:

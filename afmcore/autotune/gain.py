@@ -75,12 +75,12 @@ _GRIDS = {
         "sigma_ratio": (5.0, 5000.0 / 486.0, 20.0),
         "targets": 2,
     },
-    "small": {
-        "pole1_ratio": (0.1, PAPER_POLE1_RATIO),
+    "small": {  # for tests: 4 notched shapes and 1 without
+        "pole1_ratio": (PAPER_POLE1_RATIO, 0.4),
         "zeta_z": (0.03,),
-        "fd_ratio": (1.0, 2.0),
+        "fd_ratio": (1.4,),
         "fi_ratio": (1000.0 / (TWO_PI * 20.0) / 486.0,),
-        "sigma_ratio": (5000.0 / 486.0,),
+        "sigma_ratio": (5000.0 / 486.0, 20.0),
         "targets": 1,
     },
 }

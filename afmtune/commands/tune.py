@@ -63,6 +63,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="local|dask://HOST:PORT",
         help="where the sweeps run (default: $AFM_DASK_SCHEDULER if set, else local)",
     )
+    parser.add_argument(
+        "--grid",
+        choices=("default", "small"),
+        default="default",
+        help="controller-shape search size",
+    )
     parser.add_argument("--json", action="store_true", help="print the certificate as JSON")
 
 
@@ -98,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
             scan_size_um=args.scan_size_um,
             scan_rates_hz=args.rates,
             executor=args.executor,
+            grid=args.grid,
         )
 
         def progress(stage, done, total):
