@@ -104,8 +104,10 @@ def fit_frf(spec) -> tuple[ZpkModel, dict, list[str]]:
             else:
                 n_p, n_z = int(sel.n_poles), int(sel.n_zeros)
             fit = fit_model(spec.frf, n_p, n_z, fmin_hz=spec.fmin_hz, fmax_hz=spec.fmax_hz)
+        why = getattr(sel, "rule", "")
         notes.append(
             f"order chosen by afmcore.order_selection: {fit.n_poles} poles, {fit.n_zeros} zeros"
+            + (f" ({why})" if why else "")
         )
     else:
         fit = fit_model(
