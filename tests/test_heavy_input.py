@@ -295,8 +295,12 @@ def test_scanner_stays_on_time_under_heavy_uploads_and_fit(client):
     )
     assert client.post(API + "/scan/start").status_code == 200
     try:
-        time.sleep(1.0)  # past the first frame's set-up
+        # past the first frame's set-up (calibration, settling; slow on a loaded machine)
+        t_end = time.monotonic() + 30
+        while client.get(API + "/scan").json()["lines_run"] < 2 and time.monotonic() < t_end:
+            time.sleep(0.05)
         s0 = client.get(API + "/scan").json()
+        t_load = time.monotonic()
         wide = wide_csv(40_000, duplicate=True).encode()
         heavy = heavy_fit_csv()
         results: dict = {}
@@ -320,6 +324,7 @@ def test_scanner_stays_on_time_under_heavy_uploads_and_fit(client):
             time.sleep(0.05)
         for t in threads:
             t.join(30)
+        time.sleep(max(0.0, 0.5 - (time.monotonic() - t_load)))  # a window of ≥ 15 lines
         s1 = client.get(API + "/scan").json()
     finally:
         client.post(API + "/scan/stop")
