@@ -13,6 +13,10 @@ A configuration is refused when
   cutoff is below the line rate with Q = 0 above it, or R/Q ≫ |G_x|² below it; the
   message gives the span and the weights at the line's fundamental.
 
+Every reason carries ``hint``: the next step, computed from the same analysis (e.g. the
+largest stable K_C × 0.9, the largest K_C meeting the gain-margin policy, the polarity of
+a plant with negative DC gain, the largest scan size the amplifier allows).
+
 Drives and the reference are predicted with the linear model over one scan period
 (:func:`afmcore.tracking.predict_tracking`), on the grid the scanner runs: round(f_s/rate)
 samples at the loop rate f_s (``SafetyLimits.sample_rate_hz``). A coarser grid would miss
@@ -160,14 +164,91 @@ def reference_reason(
             f"cutoff, where R/Q = {rho}"
         )
         fld = "inversion.cutoff_hz"
+    if fld == "inversion.q_low":
+        hint = (
+            f"raise inversion.q_low (or lower inversion.r_low): R/Q must be small against "
+            f"|G_x|² = {g2:.3g} (µm/V)² at {rate:g} Hz"
+        )
+    else:
+        hint = (
+            f"raise inversion.cutoff_hz above the {rate:g} Hz line rate (e.g. to "
+            f"{_nice_up(10 * rate):g} Hz), or lower the scan rate"
+        )
     return {
         "code": "reference_zero",
         "field": fld,
+        "hint": hint,
         "message": f"the reference x_opt (Eq. 10) spans {span:.3g} µm, {100 * span / size:.3g} % "
         f"of the {size:g} µm scan (at least {100 * MIN_REFERENCE_FRACTION:g} % is needed): "
         f"{band}, so Eq. 9 keeps {100 * h1:.3g} % of the {rate:g} Hz fundamental "
         f"(|G_x|² = {g2:.3g} (µm/V)² there)",
     }
+
+
+def _nice_up(x: float) -> float:
+    """The 1-2-5 value at or above ``x`` (> 0)."""
+    e = math.floor(math.log10(x))
+    for m in (1.0, 2.0, 5.0, 10.0):
+        if m * 10.0**e >= x * (1 - 1e-12):
+            return m * 10.0**e
+    return 10.0 ** (e + 1)
+
+
+def _fmt_kc(kc: float) -> str:
+    """K_C rounded *down* to 3 significant digits (a hint never overshoots its bound)."""
+    if not (math.isfinite(kc) and kc > 0):
+        return f"{kc:.3g}"
+    e = math.floor(math.log10(kc)) - 2
+    return f"{math.floor(kc / 10.0**e) * 10.0**e:.3g}"
+
+
+def unstable_hint(profile: ScannerProfile, kc: float, kc_range) -> str:
+    """The next step for an unstable loop at ``kc``: a negative plant gain is a polarity
+    problem (no positive K_C fixes it); otherwise move K_C into the stabilising interval
+    (0.9 × its upper end when K_C is above it, the nearest K_C above its lower end when
+    below it)."""
+    try:
+        k0 = float(profile.g_sensor.dc_gain())
+    except (ValueError, ArithmeticError):
+        k0 = float("nan")
+    if math.isfinite(k0) and k0 < 0:
+        return (
+            f"the plant's gain is negative (DC gain {k0:.3g} V/V): check the sensor "
+            "polarity (swap the sensor's sign or the model's gain), then try again"
+        )
+    if not kc_range:
+        return (
+            "no K_C stabilises this loop: check the notch (D) and the PID (C₀) settings, "
+            "or the active model (Model tab)"
+        )
+    lo, hi = float(kc_range[0]), float(kc_range[1])
+    if kc >= hi:
+        return f"lower K_C below {hi:.4g}, e.g. K_C = {_fmt_kc(0.9 * hi)} (0.9 × the largest stable K_C)"
+    return f"raise K_C above {lo:.4g}, e.g. K_C = {1.1 * lo:.3g}"
+
+
+def gain_margin_hint(kc_range, min_gm_db: float) -> str:
+    """The largest K_C meeting the gain-margin policy: the margin is 20·log10(K_hi/K_C)
+    (K_hi the upper end of the stable interval), so K_C ≤ K_hi·10^(−GM_min/20)."""
+    if not kc_range or not math.isfinite(float(kc_range[1])):
+        return "lower K_C until the gain margin meets the policy"
+    kmax = float(kc_range[1]) * 10.0 ** (-min_gm_db / 20.0)
+    return f"lower K_C to {_fmt_kc(kmax)} or below (gain margin ≥ {min_gm_db:g} dB)"
+
+
+def range_hint(scan: ScanSettings, peak_v: float, limit_v: float, what: str) -> str:
+    """The drive of the linear model is proportional to the scan size: the largest size
+    within ±``limit_v`` at this rate is size·limit/peak (rounded down)."""
+    if not (math.isfinite(peak_v) and peak_v > 0):
+        return "lower the scan size or the scan rate"
+    size = scan.scan_size_um * limit_v / peak_v
+    e = math.floor(math.log10(size)) - 1
+    size = math.floor(size / 10.0**e) * 10.0**e
+    extra = " or lower K_C" if what == "drive" else ""
+    return (
+        f"lower the scan size to {size:.3g} µm or below (at {scan.scan_rate_hz:g} Hz), "
+        f"or lower the scan rate{extra}"
+    )
 
 
 def evaluate(
@@ -191,6 +272,7 @@ def evaluate(
                 "code": "unstable",
                 "field": "kc",
                 "message": f"closed loop is unstable at K_C = {controller.kc:.4g}{rng}",
+                "hint": unstable_hint(profile, controller.kc, lo_hi),
             }
         )
     elif feedback:
@@ -202,6 +284,7 @@ def evaluate(
                     "field": "kc",
                     "message": f"gain margin {gm:.3g} dB is below the required "
                     f"{limits.min_gain_margin_db:g} dB",
+                    "hint": gain_margin_hint(analysis.kc_range, limits.min_gain_margin_db),
                 }
             )
         if limits.min_phase_margin_deg > 0 and not (abs(pm) >= limits.min_phase_margin_deg):
@@ -211,6 +294,8 @@ def evaluate(
                     "field": "kc",
                     "message": f"phase margin {pm:.3g}° is below the required "
                     f"{limits.min_phase_margin_deg:g}°",
+                    "hint": "lower K_C (the crossover moves down where the phase lag is "
+                    "smaller) or add derivative action (PID T_d)",
                 }
             )
     drive = {
@@ -248,6 +333,7 @@ def evaluate(
                     "code": "prediction_failed",
                     "field": None,
                     "message": f"the linear-model drive prediction failed: {exc}",
+                    "hint": "change K_C or the scan rate, or check the active model (Model tab)",
                 }
             )
         else:
@@ -272,6 +358,7 @@ def evaluate(
                         "message": f"feedforward peak {peak_ff:.3g} V ({ff_name}) exceeds "
                         f"the amplifier range ±{lim:g} V for a {scan.scan_size_um:g} µm scan "
                         f"at {scan.scan_rate_hz:g} Hz",
+                        "hint": range_hint(scan, peak_ff, lim, "feedforward"),
                     }
                 )
             elif not (peak_u <= lim):
@@ -281,6 +368,7 @@ def evaluate(
                         "field": "kc",
                         "message": f"drive peak {peak_u:.3g} V exceeds the amplifier range "
                         f"±{lim:g} V",
+                        "hint": range_hint(scan, peak_u, lim, "drive"),
                     }
                 )
     return Verdict(analysis=analysis, drive=drive, reasons=reasons)
