@@ -18,6 +18,7 @@ import afmcore
 from server.allowheader import AllowHeaderMiddleware
 from server.bodylimit import BodyLimitMiddleware
 from server.broadcast import Hub
+from server.docs_offline import install_docs
 from server.errors import JsonOut, install_handlers
 from server.fit_worker import FitWorker
 from server.live import Live
@@ -122,7 +123,10 @@ def create_app(
         ),
         lifespan=lifespan,
         default_response_class=JsonOut,  # the one encoder: NaN → null, NumPy natively
+        docs_url=None,  # /docs and /redoc from local files (install_docs), not a CDN
+        redoc_url=None,
     )
+    install_docs(app)
     app.state.settings = settings
     app.state.store = store
     app.state.hub = hub

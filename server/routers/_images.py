@@ -1,38 +1,230 @@
-"""Encoding a frame as PNG (afmhot, Pillow), .npy or Gwyddion .gsf."""
+"""Encoding a frame as PNG (colour-mapped, µm scale bar, metadata), .npy or Gwyddion .gsf,
+and the metadata every export carries.
+
+The PNG is for people: the frame colour-mapped (:mod:`afmcore.colormap`, the dashboard's
+colours) from its robust range, enlarged by whole pixels to at least
+:data:`PNG_MIN_WIDTH_PX`, with a white strip below holding a black scale bar of a 1-2-5
+length in µm, and the metadata as PNG text chunks. The .npy and .gsf files are the raw
+deflection (V) as the scanner recorded it; the .gsf header carries the same metadata.
+
+Metadata (:func:`frame_metadata`): ``mode``, ``scan_rate_hz``, ``scan_size_um``,
+``e_max_pct``, ``controller`` (JSON), ``run_id``, ``frame_id``, ``z_units`` and, when the
+active scanner knows its deflection sensitivity (the twin:
+``afmcore.twin.profile`` ``imaging.deflection_v_per_nm``), ``deflection_v_per_nm`` and
+``setpoint_nm`` — the height is then h = V / deflection_v_per_nm − setpoint_nm (nm).
+"""
 
 from __future__ import annotations
 
 import io
+import json
+import math
 from typing import Literal
 
 import numpy as np
 from fastapi.responses import Response
 
-from afmcore.colormap import to_rgb
+from afmcore.colormap import to_rgb, value_range
 from server.gsf import write_gsf
 from server.store import encode_npy
+
+__all__ = [
+    "ImageFormat",
+    "IMAGE_RESPONSES",
+    "PNG_MIN_WIDTH_PX",
+    "frame_metadata",
+    "image_response",
+    "imaging_scale",
+    "nice_length_um",
+    "png_bytes",
+    "png_scale_bar",
+]
 
 ImageFormat = Literal["png", "npy", "gsf"]
 
 MEDIA = {"png": "image/png", "npy": "application/octet-stream", "gsf": "application/octet-stream"}
 
+PNG_MIN_WIDTH_PX = 256  # the PNG is enlarged by whole pixels to at least this width
+STRIP_PX = 30  # white strip below the image: scale bar and labels
+BAR_X0_PX = 8  # the scale bar's left end (pixels from the left edge)
+BAR_HEIGHT_PX = 6
+BAR_TOP_PX = 8  # from the top of the strip
 
-def png_bytes(image: np.ndarray, colormap: str = "afmhot") -> bytes:
-    """The frame colour-mapped (:mod:`afmcore.colormap`, the dashboard's colours) from its
-    0.5–99.5 percentile range, NaN (unscanned) in the no-data colour, encoded by Pillow."""
-    from PIL import Image
 
-    rgb = to_rgb(np.asarray(image, dtype=float), name=colormap)
+def imaging_scale(scanner) -> dict:
+    """The active scanner's deflection sensitivity, where it is known.
+
+    The twin knows it (``profile.imaging.deflection_v_per_nm``, V/nm, and the setpoint
+    ``setpoint_nm``); a bridged instrument does not (both None: the image stays in V)."""
+    device = getattr(getattr(scanner, "backend", None), "device", None)
+    imaging = getattr(getattr(device, "profile", None), "imaging", None)
+    v_per_nm = getattr(imaging, "deflection_v_per_nm", None)
+    setpoint = getattr(imaging, "setpoint_nm", None)
+    known = isinstance(v_per_nm, int | float) and math.isfinite(v_per_nm) and v_per_nm > 0
+    return {
+        "z_units": "V",
+        "deflection_v_per_nm": float(v_per_nm) if known else None,
+        "setpoint_nm": float(setpoint) if known and isinstance(setpoint, int | float) else None,
+        "height_known": bool(known),
+        "backend": getattr(getattr(scanner, "backend", None), "name", None),
+    }
+
+
+def frame_metadata(
+    frame: dict, run: dict | None, scale: dict | None, source: str = "latest"
+) -> dict:
+    """What a PNG's text chunks, a .gsf header and ``GET /image/meta`` say about a frame.
+
+    ``run`` is the stored run (controller, scan, metrics), when the frame is one; the
+    scale applies only when the run was recorded by the active scanner's backend."""
+    run = run or {}
+    scan = run.get("scan") or {}
+    ctrl = run.get("controller") or frame.get("controller") or {}
+    metrics = run.get("metrics") or frame.get("metrics") or {}
+    scale = dict(scale or {})
+    recorded_by = (run.get("info") or {}).get("backend")
+    if recorded_by is not None and scale.get("backend") not in (None, recorded_by):
+        scale.update(deflection_v_per_nm=None, setpoint_nm=None, height_known=False)
+    img = np.asarray(frame["image"])
+    return {
+        "source": source,
+        "run_id": frame.get("run_id"),
+        "frame_id": run.get("frame_id", frame.get("frame_id")),
+        "mode": ctrl.get("mode") or frame.get("mode"),
+        "scan_rate_hz": scan.get("scan_rate_hz", frame.get("scan_rate_hz")),
+        "scan_size_um": float(frame["scan_size_um"]),
+        "pixels": int(img.shape[1]),
+        "lines": int(img.shape[0]),
+        "e_max_pct": metrics.get("e_max_pct"),
+        "controller": ctrl or None,
+        "z_units": "V",
+        "deflection_v_per_nm": scale.get("deflection_v_per_nm"),
+        "setpoint_nm": scale.get("setpoint_nm"),
+        "height_known": bool(scale.get("height_known")),
+    }
+
+
+def nice_length_um(size_um: float, fraction: float = 0.25) -> float:
+    """The largest 1-2-5 length (µm) not above ``fraction`` of ``size_um``."""
+    target = max(float(size_um) * fraction, 1e-9)
+    e = math.floor(math.log10(target))
+    best = 10.0**e
+    for m in (1.0, 2.0, 5.0):
+        if m * 10.0**e <= target * (1 + 1e-9):
+            best = m * 10.0**e
+    return best
+
+
+def _len_text(um: float) -> str:
+    return f"{um:g} µm" if um >= 1 else f"{um * 1000:g} nm"
+
+
+def png_scale_bar(size_um: float, width_px: int) -> tuple[float, int]:
+    """(bar length in µm, bar length in pixels) for an image ``width_px`` wide showing
+    ``size_um``: the pixel length is bar_um / size_um · width_px, rounded."""
+    bar_um = nice_length_um(size_um)
+    return bar_um, max(1, int(round(bar_um / size_um * width_px)))
+
+
+def _font(size: int):
+    from PIL import ImageFont
+
+    for path in (
+        "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+        "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+    ):
+        try:
+            return ImageFont.truetype(path, size)
+        except OSError:
+            continue
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1
+        return ImageFont.load_default()
+
+
+def _text_value(v) -> str:
+    if isinstance(v, dict | list):
+        return json.dumps(v, separators=(",", ":"), allow_nan=False, sort_keys=True)
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def png_bytes(
+    image: np.ndarray,
+    size_um: float | None = None,
+    meta: dict | None = None,
+    colormap: str = "afmhot",
+) -> bytes:
+    """The frame as a PNG: colour-mapped from its robust range (NaN in the no-data colour)
+    and — with ``size_um`` — enlarged by a whole factor to ≥ :data:`PNG_MIN_WIDTH_PX` with
+    a strip below holding the µm scale bar (left end at :data:`BAR_X0_PX`) and the z range.
+    ``meta`` goes into text chunks (iTXt, UTF-8), dicts as JSON."""
+    from PIL import Image, ImageDraw
+    from PIL.PngImagePlugin import PngInfo
+
+    z = np.asarray(image, dtype=float)
+    lo, hi = value_range(z)
+    rgb = to_rgb(z, lo, hi, name=colormap)
+    h, w = rgb.shape[:2]
+    k = 1 if size_um is None else max(1, math.ceil(PNG_MIN_WIDTH_PX / w))
+    if k > 1:
+        rgb = np.repeat(np.repeat(rgb, k, axis=0), k, axis=1)
+    h, w = rgb.shape[:2]
+    info = PngInfo()
+    meta = dict(meta or {})
+    meta.setdefault("Software", "AFMTune")
+    meta.update(colormap=colormap, z_min=lo, z_max=hi)
+    if size_um is None:
+        canvas = Image.fromarray(rgb)
+    else:
+        canvas = Image.new("RGB", (w, h + STRIP_PX), (255, 255, 255))
+        canvas.paste(Image.fromarray(rgb), (0, 0))
+        d = ImageDraw.Draw(canvas)
+        font = _font(12)
+        bar_um, bar_px = png_scale_bar(float(size_um), w)
+        y0 = h + BAR_TOP_PX
+        d.rectangle([BAR_X0_PX, y0, BAR_X0_PX + bar_px - 1, y0 + BAR_HEIGHT_PX - 1], fill=(0, 0, 0))
+        label = _len_text(bar_um)
+        d.text((BAR_X0_PX + bar_px + 6, y0 - 4), label, fill=(0, 0, 0), font=font)
+        v_per_nm = meta.get("deflection_v_per_nm")
+        if isinstance(v_per_nm, int | float) and v_per_nm > 0:
+            sp = float(meta.get("setpoint_nm") or 0.0)
+            z_txt = f"z {lo / v_per_nm - sp:.3g}…{hi / v_per_nm - sp:.3g} nm"
+        else:
+            z_txt = f"z {lo:.3g}…{hi:.3g} V"
+        x_z = w - 4 - font.getlength(z_txt)
+        if x_z > BAR_X0_PX + bar_px + 12 + font.getlength(label):
+            d.text((x_z, y0 - 4), z_txt, fill=(70, 70, 70), font=font)
+        meta.update(scale_bar_um=bar_um, scale_bar_px=bar_px, um_per_px=float(size_um) / w)
+    for key, v in meta.items():
+        if v is not None:
+            info.add_itxt(str(key), _text_value(v))
     buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="PNG")
+    canvas.save(buf, format="PNG", pnginfo=info)
     return buf.getvalue()
 
 
-def image_response(frame: dict, fmt: str, name: str) -> Response:
+def _gsf_extra(meta: dict) -> dict:
+    out = {}
+    for key, v in meta.items():
+        if v is None or key in ("scan_size_um", "pixels", "lines"):
+            continue  # sizes are XReal/YReal/XRes/YRes
+        text = _text_value(v)
+        if "\n" in text or "\x00" in text or "=" in text:
+            text = text.replace("\n", " ").replace("\x00", "").replace("=", ":")
+        out[key] = text
+    return out
+
+
+def image_response(frame: dict, fmt: str, name: str, meta: dict | None = None) -> Response:
     img = np.asarray(frame["image"], dtype=np.float32)
-    size_m = float(frame["scan_size_um"]) * 1e-6
+    size_um = float(frame["scan_size_um"])
+    size_m = size_um * 1e-6
+    meta = meta or {}
     if fmt == "png":
-        body = png_bytes(img)
+        body = png_bytes(img, size_um, meta)
     elif fmt == "npy":
         body = encode_npy(img)
     else:
@@ -44,6 +236,7 @@ def image_response(frame: dict, fmt: str, name: str) -> Response:
             title=f"AFMTune {name} deflection",
             x_offset_m=-size_m / 2,
             y_offset_m=-size_m / 2,
+            extra={**_gsf_extra(meta), "scan_size_um": repr(size_um)},
         )
     return Response(
         content=body,
@@ -58,7 +251,8 @@ IMAGE_RESPONSES = {
             "image/png": {"schema": {"type": "string", "format": "binary"}},
             "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
         },
-        "description": "The frame (PNG, NumPy .npy float32, or Gwyddion Simple Field .gsf)",
+        "description": "The frame (PNG with a µm scale bar and metadata text chunks, NumPy "
+        ".npy float32, or Gwyddion Simple Field .gsf with the metadata in its header)",
     },
     404: {"description": "No such frame"},
 }

@@ -1,44 +1,164 @@
-"""GET /api/v1/image — the latest frame as PNG, .npy or Gwyddion .gsf."""
+"""GET /api/v1/image — the latest frame as PNG, .npy or Gwyddion .gsf; the frame in progress
+(``source=live``); a preview of the sample the next scan will image (``source=sample``);
+GET /api/v1/image/meta — what is known about that frame, with the deflection scale."""
 
 from __future__ import annotations
 
+import logging
 from typing import Annotated, Literal
 
+import numpy as np
 from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import Response
 
-from server.deps import ScannerDep, StoreDep
+from server.deps import LiveDep, ScannerDep, StoreDep
 from server.routers import COMMON_RESPONSES, PROTECTED
-from server.routers._images import IMAGE_RESPONSES, ImageFormat, image_response
+from server.routers._images import (
+    IMAGE_RESPONSES,
+    ImageFormat,
+    frame_metadata,
+    image_response,
+    imaging_scale,
+)
+from server.schemas.common import ResponseModel
 
 router = APIRouter(tags=["image"], dependencies=PROTECTED, responses=COMMON_RESPONSES)
+log = logging.getLogger("afmtune.server")
+
+Source = Literal["latest", "live", "sample"]
+SOURCE_QUERY = Query(
+    description="latest: the last completed frame (or stored run); live: the frame in "
+    "progress; sample: the ideal scanner's image of the sample at the current scan "
+    "settings (the simulated scanner only)"
+)
+
+
+class ImagingScale(ResponseModel):
+    z_units: str
+    deflection_v_per_nm: float | None = None
+    setpoint_nm: float | None = None
+    height_known: bool
+    backend: str | None = None
+
+
+class FrameMeta(ResponseModel):
+    source: str
+    run_id: int | None = None
+    frame_id: int | None = None
+    mode: str | None = None
+    scan_rate_hz: float | None = None
+    scan_size_um: float
+    pixels: int
+    lines: int
+    e_max_pct: float | None = None
+    controller: dict | None = None
+    z_units: str
+    deflection_v_per_nm: float | None = None
+    setpoint_nm: float | None = None
+    height_known: bool
+
+
+class ImageMeta(ResponseModel):
+    imaging: ImagingScale
+    frame: FrameMeta | None = None
+
+
+def sample_preview(scanner, live) -> dict | None:
+    """The deflection (V) an ideal scanner would record of the current scan's sample
+    (:func:`afmcore.twin.imaging.ground_truth_image`: x = x_d, no noise), or None when the
+    scanner has no sample model (a bridged instrument)."""
+    device = getattr(getattr(scanner, "backend", None), "device", None)
+    sample_of = getattr(device, "sample", None)
+    profile = getattr(device, "profile", None)
+    if sample_of is None or getattr(profile, "imaging", None) is None:
+        return None
+    from afmcore.trajectory import RasterScan
+    from afmcore.twin.imaging import ground_truth_image
+
+    snap = live.snapshot()
+    s = snap.scan
+    traced = sample_of(s.scan_size_um, s.seed)  # cached by the device (one per size, seed)
+    raster = RasterScan(s.scan_size_um, s.scan_rate_hz, s.pixels, float(device.sample_rate_hz))
+    img = ground_truth_image(traced, raster, profile.imaging).astype(np.float32)
+    return {
+        "image": img,
+        "scan_size_um": s.scan_size_um,
+        "pixels": s.pixels,
+        "frame_id": None,
+        "run_id": None,
+        "mode": snap.controller.mode,
+        "scan_rate_hz": s.scan_rate_hz,
+        "controller": snap.controller.model_dump(),
+    }
+
+
+def _frame(source: str, scanner, store, live) -> tuple[dict, dict | None, str]:
+    """(frame, stored run or None, file name) of ``source``; 404 when there is none."""
+    if source == "live":
+        frame = scanner.live_image()
+        if frame is None:
+            raise HTTPException(404, "no frame in progress")
+        snap = live.snapshot()
+        frame = {
+            **frame,
+            "mode": snap.controller.mode,
+            "scan_rate_hz": snap.scan.scan_rate_hz,
+            "controller": snap.controller.model_dump(),
+        }
+        return frame, None, f"frame-{frame['frame_id']}-live"
+    if source == "sample":
+        try:
+            frame = sample_preview(scanner, live)
+        except (ValueError, ArithmeticError) as exc:
+            raise HTTPException(404, f"no sample preview: {exc}") from None
+        if frame is None:
+            raise HTTPException(404, "no sample preview: this scanner has no sample model")
+        return frame, None, "sample-preview"
+    frame = scanner.latest_frame
+    run_id = frame.get("run_id") if frame else store.latest_run_id()
+    run = store.get_run(run_id) if run_id is not None else None
+    if frame is None:
+        img = store.get_run_image(run_id) if run is not None else None
+        if run is None or img is None:
+            raise HTTPException(404, "no frame yet: start a scan")
+        frame = {"image": img, "scan_size_um": run["scan"]["scan_size_um"], "run_id": run_id}
+    return frame, run, f"run-{frame.get('run_id')}"
 
 
 @router.get(
     "/image",
     response_class=Response,
     responses=IMAGE_RESPONSES,
-    summary="The latest completed frame (or the frame in progress with source=live)",
+    summary="The latest completed frame (the frame in progress with source=live, a preview "
+    "of the sample with source=sample)",
 )
 def get_image(
     scanner: ScannerDep,
     store: StoreDep,
+    live: LiveDep,
     format: Annotated[ImageFormat, Query(description="png | npy | gsf")] = "png",
-    source: Annotated[Literal["latest", "live"], Query()] = "latest",
+    source: Annotated[Source, SOURCE_QUERY] = "latest",
 ):
-    if source == "live":
-        frame = scanner.live_image()
-        if frame is None:
-            raise HTTPException(404, "no frame in progress")
-        return image_response(frame, format, f"frame-{frame['frame_id']}-live")
-    frame = scanner.latest_frame
-    if frame is None:
-        run_id = store.latest_run_id()
-        if run_id is None:
-            raise HTTPException(404, "no frame yet: start a scan")
-        run = store.get_run(run_id)
-        img = store.get_run_image(run_id)
-        if run is None or img is None:
-            raise HTTPException(404, "no frame yet: start a scan")
-        frame = {"image": img, "scan_size_um": run["scan"]["scan_size_um"], "run_id": run_id}
-    return image_response(frame, format, f"run-{frame.get('run_id')}")
+    frame, run, name = _frame(source, scanner, store, live)
+    meta = frame_metadata(frame, run, imaging_scale(scanner), source)
+    return image_response(frame, format, name, meta)
+
+
+@router.get(
+    "/image/meta",
+    response_model=ImageMeta,
+    summary="The scanner's deflection scale (V/nm, when known) and the metadata of a frame "
+    "(null when there is none)",
+)
+def get_image_meta(
+    scanner: ScannerDep,
+    store: StoreDep,
+    live: LiveDep,
+    source: Annotated[Source, SOURCE_QUERY] = "latest",
+) -> dict:
+    scale = imaging_scale(scanner)
+    try:
+        frame, run, _ = _frame(source, scanner, store, live)
+    except HTTPException:
+        return {"imaging": scale, "frame": None}
+    return {"imaging": scale, "frame": frame_metadata(frame, run, scale, source)}

@@ -9,9 +9,15 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path, Query
 from fastapi.responses import Response
 
-from server.deps import StoreDep
+from server.deps import ScannerDep, StoreDep
 from server.routers import COMMON_RESPONSES, PROTECTED
-from server.routers._images import IMAGE_RESPONSES, ImageFormat, image_response
+from server.routers._images import (
+    IMAGE_RESPONSES,
+    ImageFormat,
+    frame_metadata,
+    image_response,
+    imaging_scale,
+)
 from server.schemas.common import ResponseModel
 from server.schemas.runs import RunOut, RunPatch
 
@@ -81,11 +87,15 @@ def patch_run(run_id: RunId, body: RunPatch, store: StoreDep) -> dict:
 
 
 @router.get(
-    "/{run_id}/image", response_class=Response, responses=IMAGE_RESPONSES, summary="A run image"
+    "/{run_id}/image",
+    response_class=Response,
+    responses=IMAGE_RESPONSES,
+    summary="A run image (PNG with scale bar and metadata, raw .npy, or .gsf with metadata)",
 )
 def get_run_image(
     run_id: RunId,
     store: StoreDep,
+    scanner: ScannerDep,
     format: Annotated[ImageFormat, Query(description="png | npy | gsf")] = "png",
 ):
     run = store.get_run(run_id)
@@ -93,4 +103,5 @@ def get_run_image(
     if run is None or img is None:
         raise HTTPException(404, f"run {run_id} not found")
     frame = {"image": img, "scan_size_um": run["scan"]["scan_size_um"], "run_id": run_id}
-    return image_response(frame, format, f"run-{run_id}")
+    meta = frame_metadata(frame, run, imaging_scale(scanner), "run")
+    return image_response(frame, format, f"run-{run_id}", meta)
