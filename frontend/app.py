@@ -27,9 +27,11 @@ from frontend.fmt import esc
 from frontend.limits import Limits
 from frontend.panels.feedback import FeedbackPanel
 from frontend.panels.feedforward import FeedforwardPanel
+from frontend.panels.guide import GuidePanel
 from frontend.panels.image import ImagePanel
 from frontend.panels.model import ModelPanel
 from frontend.panels.paper import PaperPanel
+from frontend.panels.runs import RunsPanel
 from frontend.panels.scan import ScanPanel
 from frontend.state import ControllerEvent, ControllerSync, LiveFrame
 
@@ -96,6 +98,8 @@ class Dashboard:
             "feedforward). Hover a control for its meaning and units."
         )
         self.conn = gui.add_html(self._conn_html())
+        self.guide = GuidePanel(self)  # 1 Model → 2 Feedback → 3 Feedforward → 4 Scan
+        self.guide.build()
         self.feedback = FeedbackPanel(self)
         self.feedback.build_summary()
         self.panels = [
@@ -104,12 +108,14 @@ class Dashboard:
             FeedforwardPanel(self),
             ScanPanel(self),
             ImagePanel(self),
+            RunsPanel(self),
             PaperPanel(self),
         ]
         self.tabs = gui.add_tab_group()
         for p in self.panels:
             with self.tabs.add_tab(p.title):
                 p.build()
+        self.panels.append(self.guide)  # events only: it sits above the tabs
 
     def _conn_html(self) -> str:
         color = "#2b8a3e" if self._connected else "#b00020"

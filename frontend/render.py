@@ -1,5 +1,7 @@
 """Raster images for the Image panel: colour-mapped AFM frame with a µm scale bar and a
-z colour bar (Eq. 13 normalised deflection), and side-by-side comparisons."""
+z colour bar labelled with the data's own range (height in nm where the scanner's
+deflection sensitivity is known, else deflection in V, or Eq. 13's V̂_z), and side-by-side
+comparisons."""
 
 from __future__ import annotations
 
@@ -10,7 +12,58 @@ import numpy as np
 
 from afmcore.colormap import colorbar, to_rgb
 
-__all__ = ["normalize_deflection", "nice_length", "render_frame", "side_by_side", "upscale"]
+__all__ = [
+    "ZScale",
+    "colorbar_image",
+    "normalize_deflection",
+    "nice_length",
+    "render_frame",
+    "side_by_side",
+    "tick_text",
+    "upscale",
+    "z_scale",
+]
+
+
+class ZScale:
+    """How a deflection image (V) is shown: ``height (nm)`` = V / v_per_nm − setpoint_nm
+    when the scanner's sensitivity is known, else the deflection itself in V."""
+
+    def __init__(self, v_per_nm: float | None = None, setpoint_nm: float | None = None):
+        ok = isinstance(v_per_nm, int | float) and math.isfinite(v_per_nm) and v_per_nm > 0
+        self.v_per_nm = float(v_per_nm) if ok else None
+        self.setpoint_nm = float(setpoint_nm or 0.0) if ok else 0.0
+
+    @property
+    def height(self) -> bool:
+        return self.v_per_nm is not None
+
+    @property
+    def label(self) -> str:
+        return "height (nm)" if self.height else "deflection (V)"
+
+    @property
+    def unit(self) -> str:
+        return "nm" if self.height else "V"
+
+    def apply(self, v: np.ndarray) -> np.ndarray:
+        v = np.asarray(v, dtype=float)
+        if self.v_per_nm is None:
+            return v
+        return v / self.v_per_nm - self.setpoint_nm
+
+
+def z_scale(imaging: dict | None) -> ZScale:
+    """The :class:`ZScale` of ``GET /image/meta``'s ``imaging`` block."""
+    imaging = imaging or {}
+    return ZScale(imaging.get("deflection_v_per_nm"), imaging.get("setpoint_nm"))
+
+
+def tick_text(val: float) -> str:
+    """A colour-bar tick: 3 significant digits, "0" for zero."""
+    if val == 0:
+        return "0"
+    return f"{val:.3g}"
 
 
 def normalize_deflection(v: np.ndarray, mean: float | None = None, peak: float | None = None):
@@ -137,8 +190,29 @@ def render_frame(
     for frac, val in ((0.0, hi), (0.5, (hi + lo) / 2), (1.0, lo)):
         yy = pad_t + int(frac * (cb_h - 1))
         d.line([x_cb + 14, yy, x_cb + 18, yy], fill=(0, 0, 0))
-        d.text((x_cb + 20, yy - 7), "0" if val == 0 else f"{val:+.2g}", fill=(0, 0, 0), font=font)
+        d.text((x_cb + 20, yy - 7), tick_text(val), fill=(0, 0, 0), font=font)
     d.text((x_cb - 4, pad_t + cb_h + 8), z_label, fill=(60, 60, 60), font=_font(11))
+    return np.asarray(canvas)
+
+
+def colorbar_image(
+    lo: float, hi: float, label: str, colormap: str = "afmhot", height: int = 220
+) -> np.ndarray:
+    """(H, W, 3) uint8: a vertical colour bar from ``lo`` (bottom) to ``hi`` (top) with
+    three ticks and ``label`` on top (for the 3-D view, where there is no 2-D image)."""
+    from PIL import Image, ImageDraw
+
+    font = _font(13)
+    bar_w, top, left = 18, 24, 6
+    canvas = Image.new("RGB", (118, height + top + 10), (255, 255, 255))
+    canvas.paste(Image.fromarray(colorbar(height, bar_w, colormap)), (left, top))
+    d = ImageDraw.Draw(canvas)
+    d.rectangle([left, top, left + bar_w, top + height - 1], outline=(0, 0, 0))
+    d.text((2, 3), label, fill=(0, 0, 0), font=font)
+    for frac, val in ((0.0, hi), (0.5, (hi + lo) / 2), (1.0, lo)):
+        yy = top + int(frac * (height - 1))
+        d.line([left + bar_w, yy, left + bar_w + 5, yy], fill=(0, 0, 0))
+        d.text((left + bar_w + 8, yy - 8), tick_text(val), fill=(0, 0, 0), font=font)
     return np.asarray(canvas)
 
 

@@ -1,5 +1,11 @@
 """Image: the live frame building line by line (2-D, colour-mapped, µm scale bar), the 3-D
-height surface in the scene, and a side-by-side comparison of two stored runs."""
+height surface in the scene, and a side-by-side comparison of two stored runs.
+
+Before the first line arrives, both views show the last stored frame (``GET /image``) or,
+on a fresh server, a preview of the sample the scan will image (``GET /image?source=sample``).
+Heights are in nm where the scanner's deflection sensitivity is known (``GET /image/meta``:
+h = V / deflection_v_per_nm − setpoint_nm), else the deflection in V; the colour bars are
+labelled with the range of the data shown (the same one colours the 3-D surface)."""
 
 from __future__ import annotations
 
@@ -8,17 +14,27 @@ import time
 
 import numpy as np
 
-from afmcore.colormap import COLORMAPS
+from afmcore.colormap import COLORMAPS, value_range
 from frontend import fmt
 from frontend.client import ApiError
+from frontend.client_extra import get_image, image_meta
 from frontend.panels.base import Panel, client_id
-from frontend.render import normalize_deflection, render_frame, side_by_side
+from frontend.render import (
+    ZScale,
+    colorbar_image,
+    normalize_deflection,
+    render_frame,
+    side_by_side,
+    z_scale,
+)
 from frontend.surface import height_mesh
 
 IMAGE_HZ = 5.0  # live image refresh cap (JPEG: small and quick to decode)
 SURFACE_PERIOD_S = 4.0  # 3-D surface refresh period while scanning (and at each new frame)
 SCENE_SIDE = 2.0  # the surface spans this many scene units
 SURFACE_SIDE = 64  # vertices per side of the 3-D surface (block-averaged)
+Z_PHYSICAL = "height (nm) / deflection (V)"
+Z_EQ13 = "V̂_z, normalised (Eq. 13)"
 
 
 def run_label(run: dict) -> str:
@@ -75,16 +91,29 @@ class ImagePanel(Panel):
         self._surface_version = -1
         self._runs: list[dict] = []
         self._surface = None
+        self.scale = ZScale()  # from GET /image/meta at start-up
+        self.still: dict | None = None  # the last stored frame or the sample preview
+        self._still_drawn = False
 
     def build(self) -> None:
         gui = self.gui
         gui.add_markdown(
-            "Normalised deflection V̂_z = (V_z − V̄_z)/max|V_z| (Eq. 13) against the desired "
-            "x, y position. Distortion shows as fibrils twisted and stretched along x (Fig. 5)."
+            "The topography against the desired x, y position: height in nm where the "
+            "scanner's deflection sensitivity is known (else deflection in V), or the "
+            "normalised V̂_z = (V_z − V̄_z)/max|V_z| of Eq. 13. Distortion shows as fibrils "
+            "twisted and stretched along x (Fig. 5)."
         )
         blank = render_frame(np.full((8, 8), np.nan), 2.4, title="waiting for scan lines")
         self.live_img = gui.add_image(blank, label="Live image", format="jpeg", jpeg_quality=90)
         self.caption = gui.add_markdown("No frame yet: start a scan on the *Scan* tab.")
+        self.zmode = gui.add_dropdown(
+            "z-scale",
+            (Z_PHYSICAL, Z_EQ13),
+            initial_value=Z_PHYSICAL,
+            hint="Height in nm (deflection / the scanner's V/nm, minus the setpoint) where "
+            "the scanner knows its sensitivity, else the deflection in V; or Eq. 13's "
+            "normalised deflection (dimensionless), as the paper's Figs. 5-6.",
+        )
         self.cmap = gui.add_dropdown(
             "Colour map",
             COLORMAPS,
@@ -103,9 +132,10 @@ class ImagePanel(Panel):
             max=0.5,
             step=0.01,
             initial_value=0.12,
-            hint="Height of the 3-D surface as a fraction of the scan size (dimensionless); "
-            "the deflection has no µm scale of its own.",
+            hint="Height of the 3-D surface as a fraction of the scan size (dimensionless): "
+            "the nm heights are exaggerated by the factor the 3-D label shows.",
         )
+        self.zmode.on_update(lambda e: self._force_redraw())
         self.cmap.on_update(lambda e: self._force_redraw())
         self.relief.on_update(lambda e: self._force_redraw())
         self.show3d.on_update(lambda e: self._toggle_surface())
@@ -148,6 +178,7 @@ class ImagePanel(Panel):
         self._label = scene.add_label(
             "/afm/size", "scan 2.4 µm × 2.4 µm", position=(0.0, -SCENE_SIDE * 0.62, 0.0)
         )
+        self._cbar = None
 
     def on_client_connect(self, client) -> None:
         try:
@@ -163,14 +194,99 @@ class ImagePanel(Panel):
         self._drawn_version = -1
         self._surface_version = -1
         self._last_surface = 0.0
+        self._still_drawn = False
+
+    def _z(self, v: np.ndarray, ref: np.ndarray | None = None):
+        """(z, lo, hi, label, unit) of deflection ``v`` (V) on the chosen z-scale; the
+        colour range is the robust range of ``ref`` (default ``v``) on that scale."""
+        if self.zmode.value == Z_EQ13:
+            z = normalize_deflection(v)
+            label, unit = "V̂_z (Eq. 13)", ""
+            zr = z if ref is None else normalize_deflection(ref)
+        else:
+            z = self.scale.apply(v)
+            label, unit = self.scale.label, self.scale.unit
+            zr = z if ref is None else self.scale.apply(ref)
+        lo, hi = value_range(zr)
+        return z, lo, hi, label, unit
+
+    # --- the still (last stored frame or sample preview) ---------------------------------
+
+    def load_still(self) -> None:
+        """At start-up: the deflection scale, then the last stored frame or, on a fresh
+        server, the preview of the sample, for both views until scan lines arrive."""
+        try:
+            meta = image_meta(self.api)
+        except Exception as exc:
+            self.caption.content = f"No frame yet ({fmt.esc(exc)}): start a scan on *Scan*."
+            return
+        self.scale = z_scale(meta.get("imaging"))
+        frame = meta.get("frame")
+        source = "latest"
+        if frame is None:
+            try:
+                frame = (image_meta(self.api, "sample") or {}).get("frame")
+            except Exception:
+                frame = None
+            source = "sample"
+        if not frame:
+            return
+        try:
+            img = np.load(io.BytesIO(get_image(self.api, "npy", source=source)))
+        except (ApiError, ValueError, OSError):
+            return
+        if source == "sample":
+            title = "sample preview · ideal scanner, no distortion"
+            what = "a preview of the sample the next scan images (ideal scanner, no distortion)"
+        else:
+            title = (
+                f"run #{frame.get('run_id')} · last frame · {frame.get('mode', '?')} · "
+                f"{fmt.num(frame.get('scan_rate_hz'), 'g')} Hz"
+            )
+            what = f"the last stored frame (run #{frame.get('run_id')})"
+        self.still = {
+            "image": img,
+            "size_um": float(frame["scan_size_um"]),
+            "title": title,
+            "what": what,
+            "source": source,
+        }
+        self._still_drawn = False
+
+    def _draw_still(self) -> None:
+        st = self.still
+        if st is None:
+            return
+        self._still_drawn = True
+        z, lo, hi, label, unit = self._z(st["image"])
+        self.live_img.image = render_frame(
+            z,
+            st["size_um"],
+            lo=lo,
+            hi=hi,
+            colormap=self.cmap.value,
+            title=st["title"],
+            z_label=label,
+        )
+        self.caption.content = (
+            f"Showing {st['what']}, {fmt.num(st['size_um'], 'g')} µm × "
+            f"{fmt.num(st['size_um'], 'g')} µm. Start a scan on the *Scan* tab."
+        )
+        if self.show3d.value:
+            self._put_surface(z, lo, hi, unit, st["size_um"], st["title"].split(" · ")[0])
 
     def _toggle_surface(self) -> None:
-        if self._surface is not None:
-            self._surface.visible = bool(self.show3d.value)
+        for h in (self._surface, self._cbar):
+            if h is not None:
+                h.visible = bool(self.show3d.value)
         self._force_redraw()
 
     def tick(self, now: float) -> None:
         live = self.app.live
+        if live.frame_id is None:
+            if self.still is not None and not self._still_drawn:
+                self._draw_still()
+            return
         if live.version != self._drawn_version and now - self._last_image >= 1.0 / IMAGE_HZ:
             self._draw_live(now)
         if (
@@ -188,7 +304,7 @@ class ImagePanel(Panel):
         self._last_image = now
         img, stale = composite(snap)
         done = snap["lines_done"]
-        z = normalize_deflection(img)
+        z, lo, hi, label, _ = self._z(img)
         line = snap["last_line"] or {}
         title = (
             f"frame {snap['frame_id']} · line {snap['lines_done']}/{snap['pixels']} · "
@@ -197,6 +313,9 @@ class ImagePanel(Panel):
         rgb = render_frame(
             z,
             snap["size_um"],
+            lo=lo,
+            hi=hi,
+            z_label=label,
             colormap=self.cmap.value,
             title=title,
             current_row=done - 1 if done < snap["pixels"] else None,
@@ -215,21 +334,28 @@ class ImagePanel(Panel):
             return
         self._surface_version = snap["version"]
         self._last_surface = now
-        z = normalize_deflection(composite(snap)[0])
-        size = float(snap["size_um"])
+        z, lo, hi, _, unit = self._z(composite(snap)[0])
+        self._put_surface(z, lo, hi, unit, float(snap["size_um"]), f"frame {snap['frame_id']}")
+        self.app.log_timing("surface-draw", time.monotonic() - now)
+
+    def _put_surface(self, z, lo: float, hi: float, unit: str, size: float, what: str) -> None:
+        """The 3-D surface of ``z`` coloured over [lo, hi] (the 2-D image's colour range),
+        its label (size, z range, exaggeration) and a colour bar standing beside it."""
+        relief = float(self.relief.value)
         try:
             mesh = height_mesh(
                 z,
                 size,
-                relief_fraction=float(self.relief.value),
+                relief_fraction=relief,
                 colormap=self.cmap.value,
-                lo=-1.0,
-                hi=1.0,
+                lo=lo,
+                hi=hi,
                 max_side=SURFACE_SIDE,
             )
         except ValueError:  # fewer than two scanned rows after block-averaging
             return
-        self._surface = self.server.scene.add_mesh_trimesh(
+        scene = self.server.scene
+        self._surface = scene.add_mesh_trimesh(
             "/afm/surface",
             mesh,
             scale=SCENE_SIDE / size,
@@ -237,12 +363,30 @@ class ImagePanel(Panel):
             cast_shadow=False,
             receive_shadow=False,
         )
-        self._label.text = f"scan {size:g} µm × {size:g} µm · frame {snap['frame_id']}"
-        self.app.log_timing("surface-draw", time.monotonic() - now)
+        zr = f"z {lo:.3g}…{hi:.3g} {unit}".rstrip()
+        if unit == "nm" and hi > lo:
+            zr += f" (×{relief * size * 1e3 / (hi - lo):.3g} exaggerated)"
+        self._label.text = f"{what} · {size:g} µm × {size:g} µm · {zr}"
+        label = {"nm": "height (nm)", "V": "deflection (V)"}.get(unit, "V̂_z (Eq. 13)")
+        cb = colorbar_image(lo, hi, label, self.cmap.value)
+        h_scene = SCENE_SIDE * 0.55
+        self._cbar = scene.add_image(
+            "/afm/colorbar",
+            cb,
+            render_width=h_scene * cb.shape[1] / cb.shape[0],
+            render_height=h_scene,
+            format="png",
+            # stand upright in the x-z plane, facing the camera (−y): +90° about x
+            wxyz=(float(np.cos(np.pi / 4)), float(np.sin(np.pi / 4)), 0.0, 0.0),
+            position=(SCENE_SIDE * 0.72, 0.0, h_scene / 2),
+            visible=bool(self.show3d.value),
+        )
 
     # --- runs and comparison -------------------------------------------------------------
 
     def on_event(self, kind: str, payload) -> None:
+        if kind == "initial" and self.still is None:
+            self.app.pool.submit(self.load_still)
         if kind == "runs" and isinstance(payload, list):
             self._set_runs(payload)
         elif kind == "frame":
@@ -294,15 +438,28 @@ class ImagePanel(Panel):
         peak = float(np.max(np.abs(both))) if both.size else 1.0
         za = normalize_deflection(ia, mean, peak)  # one z-scale for both (Eq. 13)
         zb = normalize_deflection(ib, mean, peak)
+        lo, hi = value_range(np.concatenate([za[np.isfinite(za)], zb[np.isfinite(zb)]]))
         size_a = float((ra.get("scan") or {}).get("scan_size_um", 1.0))
         size_b = float((rb.get("scan") or {}).get("scan_size_um", 1.0))
         img = side_by_side(
             [
                 render_frame(
-                    za, size_a, colormap=self.cmap.value, title=f"A: run #{ra['id']}", target=220
+                    za,
+                    size_a,
+                    lo=lo,
+                    hi=hi,
+                    colormap=self.cmap.value,
+                    title=f"A: run #{ra['id']}",
+                    target=220,
                 ),
                 render_frame(
-                    zb, size_b, colormap=self.cmap.value, title=f"B: run #{rb['id']}", target=220
+                    zb,
+                    size_b,
+                    lo=lo,
+                    hi=hi,
+                    colormap=self.cmap.value,
+                    title=f"B: run #{rb['id']}",
+                    target=220,
                 ),
             ]
         )

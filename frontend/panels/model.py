@@ -5,12 +5,20 @@ from __future__ import annotations
 
 from frontend import fmt
 from frontend.client import ApiError
+from frontend.client_extra import example_frf, refusal_hints
 from frontend.limits import Limits, apply_bounds, paper_hint
 from frontend.panels.base import Panel, client_id
 from frontend.plots import apply_spec, fig2_from_fit, fig2_from_model, fig2_specs
 
 POLES_HINT = "Model order: number of poles of G_x̂ (Eq. 1)."
 ZEROS_HINT = "Number of zeros of G_x̂ (Eq. 1)."
+EXAMPLE_ORDERS = (4, 2)  # poles, zeros for the example FRF (its four main modes)
+
+
+def with_hints(message: str, exc) -> str:
+    """``message`` and, for a 409 refusal, the server's next step(s) (``hint``)."""
+    hints = refusal_hints(exc)
+    return message + ("".join(f" Next step: {h}." for h in hints) if hints else "")
 
 
 def _roots_text(roots) -> str:
@@ -71,6 +79,13 @@ class ModelPanel(Panel):
         self.e_mag = gui.add_uplot(**empty["mag"].kwargs(), aspect=2.2, visible=False)
         self.e_pha = gui.add_uplot(**empty["phase"].kwargs(), aspect=2.2, visible=False)
         self.status = gui.add_markdown("")
+        self.example_btn = gui.add_button(
+            "Try the example FRF",
+            hint="Fit the packaged CubeSpec fine-steering-mirror FRF (afmcore/data, CC BY 4.0) "
+            f"with {EXAMPLE_ORDERS[0]} poles and {EXAMPLE_ORDERS[1]} zeros in one click "
+            "(POST /model/fit); it does not become active unless 'Make active' is ticked.",
+        )
+        self.example_btn.on_click(lambda e: self.app.pool.submit(self._example, client_id(e)))
 
         with gui.add_folder("Fit a measured FRF (CSV)"):
             self.upload = gui.add_upload_button(
@@ -160,6 +175,13 @@ class ModelPanel(Panel):
 
     # --- actions (worker threads) ---------------------------------------------------------
 
+    def _example(self, cid) -> None:
+        self._upload = example_frf()
+        with self.server.atomic():
+            self.n_poles.value, self.n_zeros.value = EXAMPLE_ORDERS
+            self.fmin.value = self.fmax.value = 0.0
+        self._fit(cid)
+
     def _fit(self, cid) -> None:
         if self._upload is None:
             self.app.notify("No file", "Upload an FRF CSV first.", color="yellow", client_id=cid)
@@ -177,8 +199,9 @@ class ModelPanel(Panel):
                 activate=bool(self.activate.value),
             )
         except ApiError as exc:
-            self.status.content = f"**Fit failed ({exc.status}):** {fmt.esc(exc.message)}"
-            self.app.notify("Fit failed", exc.message, color="red", client_id=cid)
+            msg = with_hints(exc.message, exc)
+            self.status.content = f"**Fit failed ({exc.status}):** {fmt.esc(msg)}"
+            self.app.notify("Fit failed", msg, color="red", client_id=cid)
             return
         except Exception as exc:
             self.status.content = f"**Fit failed:** {fmt.esc(exc)}"
@@ -234,8 +257,9 @@ class ModelPanel(Panel):
         try:
             self.api.activate_model(profile)
         except ApiError as exc:
-            self.app.notify("Not activated", exc.message, color="red", client_id=cid)
-            self.status.content = f"**Not activated ({exc.status}):** {fmt.esc(exc.message)}"
+            msg = with_hints(exc.message, exc)
+            self.app.notify("Not activated", msg, color="red", client_id=cid)
+            self.status.content = f"**Not activated ({exc.status}):** {fmt.esc(msg)}"
             return
         self.status.content = "The fitted model is now active."
         self.app.refresh_model()
@@ -244,7 +268,8 @@ class ModelPanel(Panel):
         try:
             self.api.reset_model()
         except ApiError as exc:
-            self.app.notify(f"Not reset ({exc.status})", exc.message, color="red", client_id=cid)
+            msg = with_hints(exc.message, exc)
+            self.app.notify(f"Not reset ({exc.status})", msg, color="red", client_id=cid)
             return
         self.status.content = "The paper's model (Eq. 1) is active again."
 

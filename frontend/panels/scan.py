@@ -9,6 +9,7 @@ import numpy as np
 
 from frontend import fmt
 from frontend.client import ApiError
+from frontend.client_extra import refusal_hints
 from frontend.coalesce import Coalescer
 from frontend.limits import Limits, apply_bounds, set_marks
 from frontend.panels.base import Panel, client_id, user_event
@@ -179,8 +180,12 @@ class ScanPanel(Panel):
         try:
             status = self.api.put_scan(settings)
         except ApiError as exc:
+            hints = "".join(f" Next step: {h}." for h in refusal_hints(exc))
             self.app.notify(
-                f"Scan settings refused ({exc.status})", exc.message, color="red", client_id=cid
+                f"Scan settings refused ({exc.status})",
+                exc.message + hints,
+                color="red",
+                client_id=cid,
             )
             self._restore_from_server()
             return
@@ -199,8 +204,9 @@ class ScanPanel(Panel):
         try:
             status = self.api.start_scan() if what == "start" else self.api.stop_scan()
         except ApiError as exc:
+            hints = "".join(f" Next step: {h}." for h in refusal_hints(exc))
             self.app.notify(
-                f"Cannot {what} ({exc.status})", exc.message, color="red", client_id=cid
+                f"Cannot {what} ({exc.status})", exc.message + hints, color="red", client_id=cid
             )
             return
         except Exception as exc:
