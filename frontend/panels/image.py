@@ -365,7 +365,7 @@ class ImagePanel(Panel):
         )
         zr = f"z {lo:.3g}…{hi:.3g} {unit}".rstrip()
         if unit == "nm" and hi > lo:
-            zr += f" (×{relief * size * 1e3 / (hi - lo):.3g} exaggerated)"
+            zr += f" (height ×{relief * size * 1e3 / (hi - lo):.2g})"
         self._label.text = f"{what} · {size:g} µm × {size:g} µm · {zr}"
         label = {"nm": "height (nm)", "V": "deflection (V)"}.get(unit, "V̂_z (Eq. 13)")
         cb = colorbar_image(lo, hi, label, self.cmap.value)
@@ -376,8 +376,8 @@ class ImagePanel(Panel):
             render_width=h_scene * cb.shape[1] / cb.shape[0],
             render_height=h_scene,
             format="png",
-            # stand upright in the x-z plane, facing the camera (−y): +90° about x
-            wxyz=(float(np.cos(np.pi / 4)), float(np.sin(np.pi / 4)), 0.0, 0.0),
+            # stand upright in the x-z plane, its front towards the camera (−y): −90° about x
+            wxyz=(float(np.cos(np.pi / 4)), -float(np.sin(np.pi / 4)), 0.0, 0.0),
             position=(SCENE_SIDE * 0.72, 0.0, h_scene / 2),
             visible=bool(self.show3d.value),
         )

@@ -35,7 +35,7 @@ def runs_table_html(runs: list[dict], first: int, total: int) -> str:
             (
                 f"#{r.get('id')}",
                 r.get("name") or "",
-                "📌" if r.get("pinned") else "",
+                "pinned" if r.get("pinned") else "",
                 c.get("mode", "?"),
                 f"{fmt.num(s.get('scan_rate_hz'), 'g')} Hz",
                 f"{fmt.num(s.get('scan_size_um'), 'g')} µm",
