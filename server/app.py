@@ -68,6 +68,16 @@ def make_backend(settings: Settings) -> ScannerBackend:
     return bridge_backend(host=host, port=port, sample_rate_hz=settings.sample_rate_hz)
 
 
+def _static_y_um_per_v(backend) -> float | None:
+    """The slow-axis calibration of an in-process device (the twin's stage), for the gate's
+    y-range check; None for a linked device, whose daemon enforces its own output limits."""
+    device = getattr(backend, "device", None)
+    if device is None or hasattr(device, "connected"):
+        return None
+    y = getattr(device, "y_um_per_v", None)
+    return float(y) if isinstance(y, int | float) and y > 0 else None
+
+
 def create_app(
     settings: Settings | None = None,
     backend: ScannerBackend | None = None,
@@ -82,6 +92,7 @@ def create_app(
         min_gain_margin_db=settings.min_gain_margin_db,
         min_phase_margin_deg=settings.min_phase_margin_deg,
         sample_rate_hz=settings.sample_rate_hz,
+        y_um_per_v=_static_y_um_per_v(backend),
     )
     live = Live(limits, store=store, publish=hub.publish, sample_rate_hz=settings.sample_rate_hz)
     scanner = ScannerService(

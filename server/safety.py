@@ -69,6 +69,9 @@ class SafetyLimits:
     min_gain_margin_db: float = 0.0
     min_phase_margin_deg: float = 0.0
     sample_rate_hz: float = 100_000.0  # the loop rate: predictions use its sample grid
+    #: slow-axis calibration of the live scanner (µm/V) where it is known (the twin's stage);
+    #: the y drive of a scan of size S peaks at S/2 / y_um_per_v
+    y_um_per_v: float | None = None
 
     def samples_per_period(self, scan_rate_hz: float) -> int:
         """Samples in one line at the loop rate, as the scanner runs it (RasterScan)."""
@@ -371,4 +374,20 @@ def evaluate(
                         "hint": range_hint(scan, peak_u, lim, "drive"),
                     }
                 )
+    if limits.y_um_per_v:
+        peak_y = 0.5 * scan.scan_size_um / limits.y_um_per_v
+        drive["peak_y_v"] = peak_y
+        if not (peak_y <= limits.amp_limit_v):
+            size_max = 2.0 * limits.amp_limit_v * limits.y_um_per_v
+            reasons.append(
+                {
+                    "code": "y_range",
+                    "field": "scan_size_um",
+                    "message": f"the slow-axis drive peaks at {peak_y:.3g} V for a "
+                    f"{scan.scan_size_um:g} µm scan ({limits.y_um_per_v:g} µm/V), beyond the "
+                    f"amplifier range ±{limits.amp_limit_v:g} V",
+                    "hint": f"lower the scan size to {math.floor(size_max * 10) / 10:g} µm or "
+                    "below",
+                }
+            )
     return Verdict(analysis=analysis, drive=drive, reasons=reasons)
