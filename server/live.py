@@ -25,9 +25,10 @@ from afmcore.loop_analysis import default_freq_hz
 from afmcore.models import ScannerProfile, paper_scanner_profile
 from afmcore.units import db
 from server.errors import Refused
+from server.margins import margin_policy
 from server.persist import Settings, SettingsWriter, read_settings
 from server.safety import SafetyLimits, Verdict, evaluate
-from server.schemas.controller import ControllerConfig, paper_controller
+from server.schemas.controller import KC_BOUNDS, ControllerConfig, paper_controller
 from server.schemas.scan import ScanSettings
 from server.schemas.stream import ControllerMessage, ModelMessage, ScanSettingsMessage
 
@@ -124,6 +125,7 @@ class Live:
         self._cache = VerdictCache()
         self._writer = SettingsWriter(store, self._settings)
         self._model_info: tuple[int, dict] | None = None
+        self._policy: cachetools.LRUCache = cachetools.LRUCache(maxsize=32)
         self._restore()
 
     # --- persistence ----------------------------------------------------------------------
@@ -175,6 +177,7 @@ class Live:
         with self._lock:
             self.limits = limits
             self._cache.clear()
+            self._policy.clear()
 
     def _evaluate(self, key, profile, controller, scan) -> Verdict:
         def compute():
@@ -208,17 +211,34 @@ class Live:
 
     def _active(self):
         with self._lock:
-            return self._key(), self._profile, self._controller, self._scan
+            return (
+                self._key(),
+                self._profile,
+                self._controller,
+                self._scan,
+                self._version,
+                self._profile_version,
+            )
+
+    @property
+    def version(self) -> int:
+        """The state version: +1 on every committed change of model, controller or scan."""
+        return self._version
 
     def verdict(self) -> Verdict:
         """The safety verdict of the active configuration (cached)."""
-        key, profile, controller, scan = self._active()
+        key, profile, controller, scan, _v, _pv = self._active()
         return self._evaluate(key, profile, controller, scan)
 
     def analysis(self, bode: bool = True) -> dict:
-        """GET /analysis for the active controller (the verdict is cached)."""
-        key, profile, controller, scan = self._active()
-        return analysis_body(self._evaluate(key, profile, controller, scan), controller, bode)
+        """GET /analysis for the active controller (the verdict is cached): with the state
+        ``version`` it describes, the controller it analysed, and the margin policy's
+        accepted K_C range (:func:`server.margins.margin_policy`)."""
+        key, profile, controller, scan, version, pv = self._active()
+        v = self._evaluate(key, profile, controller, scan)
+        return analysis_body(
+            v, controller, bode, version=version, policy=self.policy(controller, profile, pv)
+        )
 
     def propose(self, controller: ControllerConfig) -> Verdict:
         """The verdict for ``controller`` with the active scan and model (cached)."""
@@ -226,6 +246,47 @@ class Live:
             key = self._key(controller=controller)
             profile, scan = self._profile, self._scan
         return self._evaluate(key, profile, controller, scan)
+
+    def propose_body(
+        self, controller: ControllerConfig, bode: bool = True, verdict: Verdict | None = None
+    ) -> dict:
+        """POST /analysis: the analysis of a proposal against the active state, marked with
+        the state ``version`` it was evaluated on."""
+        with self._lock:
+            version, profile, pv = self._version, self._profile, self._profile_version
+        v = verdict if verdict is not None else self.propose(controller)
+        return analysis_body(
+            v, controller, bode, version=version, policy=self.policy(controller, profile, pv)
+        )
+
+    def policy(
+        self, controller: ControllerConfig, profile=None, profile_version: int | None = None
+    ) -> dict:
+        """The K_C range the gate accepts and the gain margin against K_C for
+        ``controller``'s loop shape (K_C only selects the interval), cached per shape."""
+        if profile is None:
+            with self._lock:
+                profile, profile_version = self._profile, self._profile_version
+        shape_key = controller.model_copy(update={"kc": 1.0}).model_dump_json(
+            include={"kc", "notch_enabled", "pid", "notch"}
+        )
+        lim = self.limits
+        key = (profile_version, shape_key, lim.min_gain_margin_db, lim.min_phase_margin_deg)
+        with self._lock:
+            base = self._policy.get(key)
+        if base is None:
+            design = controller.model_copy(update={"kc": 1.0}).design()
+            with self._compute:
+                base = margin_policy(
+                    design.shape_model() * profile.g_sensor,
+                    1.0,
+                    min_gain_margin_db=lim.min_gain_margin_db,
+                    min_phase_margin_deg=lim.min_phase_margin_deg,
+                    kc_bounds=KC_BOUNDS,
+                )
+            with self._lock:
+                self._policy[key] = base
+        return _select_range(base, controller)
 
     def analysis_summary(self) -> dict:
         return _safety_summary(self.verdict())
@@ -240,7 +301,7 @@ class Live:
             )
             cached = self._model_info
         if cached is not None and cached[0] == version:
-            return cached[1]
+            return {**cached[1], "state_version": self._version}
         try:
             res = p.g_sensor.resonance_hz()
         except ValueError:
@@ -261,7 +322,7 @@ class Live:
         with self._lock:
             if version == self._profile_version:
                 self._model_info = (version, info)
-        return info
+            return {**info, "state_version": self._version}
 
     # --- validation helpers ---------------------------------------------------------------
     def check_scan_geometry(self, scan: ScanSettings) -> None:
@@ -307,11 +368,16 @@ class Live:
                 with self._compute:
                     verdict = evaluate(new_p, new_c, new_s, self.limits, n_points=ANALYSIS_POINTS)
             if not verdict.ok:
+                try:
+                    pol = self.policy(new_c, new_p, new_pv) if profile is None else None
+                except Exception:  # noqa: BLE001 - the refusal must not fail on extras
+                    pol = None
                 raise Refused(
                     f"refused: {verdict.message()}",
                     reasons=verdict.reasons,
-                    analysis=analysis_body(verdict, new_c, bode=True),
+                    analysis=analysis_body(verdict, new_c, bode=True, version=base, policy=pol),
                     active_controller=active.model_dump(),
+                    version=base,
                 )
             with self._lock:
                 if self._version != base:
@@ -343,12 +409,16 @@ class Live:
             self._cache.clear()
         self._cache.put(self._key(), verdict)
         now = time.time()
+        sv = self._version
+        # every change message carries the new state version; a client that has rendered
+        # an older one refetches (GET /analysis carries the version it describes)
         if "controller" in changed:
             self._publish(
                 ControllerMessage(
                     controller=self._controller.model_dump(),
                     safety=_safety_summary(verdict),
                     time=now,
+                    state_version=sv,
                 )
             )
         if "model" in changed:
@@ -358,10 +428,12 @@ class Live:
                     version=self._profile_version,
                     profile=self._profile.to_dict(),
                     time=now,
+                    state_version=sv,
+                    safety=_safety_summary(verdict),
                 )
             )
         if "scan" in changed:
-            self._publish(ScanSettingsMessage(scan=self._scan.model_dump()))
+            self._publish(ScanSettingsMessage(scan=self._scan.model_dump(), state_version=sv))
         return changed
 
 
@@ -379,10 +451,45 @@ def _safety_summary(v: Verdict) -> dict:
     }
 
 
-def analysis_body(v: Verdict, controller: ControllerConfig, bode: bool = True) -> dict:
-    """The JSON of GET/POST /analysis and of a 409: the loop analysis plus the verdict."""
+def _select_range(base: dict, controller: ControllerConfig) -> dict:
+    """``base`` (computed at K_C = 1) with the accepted interval that holds (or is nearest
+    to) ``controller.kc`` and whether the loop rules apply in its mode."""
+    import math
+
+    kc = controller.kc
+    acc = base["kc_accepted_intervals"]
+    rng = None
+    if acc:
+        rng = next(([a, b] for a, b in acc if a <= kc <= b), None)
+        if rng is None:
+            a, b = min(
+                acc, key=lambda iv: min(abs(math.log(iv[0] / kc)), abs(math.log(iv[1] / kc)))
+            )
+            rng = [a, b]
+    out = dict(base)
+    out["kc_accepted_range"] = rng
+    out["policy"] = {**base["policy"], "applies": controller.mode in ("fb", "inv")}
+    return out
+
+
+def analysis_body(
+    v: Verdict,
+    controller: ControllerConfig,
+    bode: bool = True,
+    *,
+    version: int | None = None,
+    policy: dict | None = None,
+) -> dict:
+    """The JSON of GET/POST /analysis and of a 409: the loop analysis plus the verdict;
+    with ``version`` (the state version it was evaluated on), the ``controller`` analysed,
+    and the gate's accepted K_C range and gain-margin curve (``policy``)."""
     body = v.analysis.to_dict(include_arrays=bode)
     body["mode"] = controller.mode
     body["notch_enabled"] = controller.notch_enabled
     body["safety"] = {"safe": v.ok, "reasons": v.reasons, "drive": v.drive}
+    body["controller"] = controller.model_dump()
+    if version is not None:
+        body["state_version"] = int(version)
+    if policy is not None:
+        body.update(policy)
     return body

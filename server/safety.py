@@ -3,8 +3,10 @@
 A configuration is refused when
 
 * ``unstable`` — in mode "fb" or "inv" the closed loop K_C·C₀·D·G_x̂ has poles in the
-  right half-plane (afmcore's pole-verified analysis), or its gain/phase margin is below the
-  configured minimum;
+  right half-plane (afmcore's pole-verified analysis);
+* ``gain_margin`` / ``phase_margin`` — the loop is stable but its gain / phase margin is
+  below the configured minimum (a policy, not instability: :mod:`server.margins` gives the
+  K_C range that meets it);
 * ``feedforward_range`` — the feedforward u_ff (u_opt of Eq. 9 in "inv", u_DC of Eq. 11 in
   "dc") would exceed the amplifier range ±``amp_limit_v``;
 * ``drive_range`` — the total steady-state drive u = u_ff + u_fb would exceed that range;
@@ -198,7 +200,7 @@ def evaluate(
         if limits.min_gain_margin_db > 0 and not (gm >= limits.min_gain_margin_db):
             reasons.append(
                 {
-                    "code": "unstable",
+                    "code": "gain_margin",
                     "field": "kc",
                     "message": f"gain margin {gm:.3g} dB is below the required "
                     f"{limits.min_gain_margin_db:g} dB",
@@ -207,7 +209,7 @@ def evaluate(
         if limits.min_phase_margin_deg > 0 and not (abs(pm) >= limits.min_phase_margin_deg):
             reasons.append(
                 {
-                    "code": "unstable",
+                    "code": "phase_margin",
                     "field": "kc",
                     "message": f"phase margin {pm:.3g}° is below the required "
                     f"{limits.min_phase_margin_deg:g}°",

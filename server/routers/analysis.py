@@ -28,7 +28,8 @@ def get_analysis(live: LiveDep, bode: Bode = True, n_points: NPoints = ANALYSIS_
         return live.analysis(bode)  # the verdict is cached per configuration
     snap = live.snapshot()
     v = evaluate(snap.profile, snap.controller, snap.scan, live.limits, n_points=n_points)
-    return analysis_body(v, snap.controller, bode)
+    pol = live.policy(snap.controller, snap.profile, snap.profile_version)
+    return analysis_body(v, snap.controller, bode, version=snap.version, policy=pol)
 
 
 @router.post(
@@ -40,8 +41,8 @@ def post_analysis(
     body: ControllerConfig, live: LiveDep, bode: Bode = True, n_points: NPoints = ANALYSIS_POINTS
 ) -> dict:
     if n_points == ANALYSIS_POINTS:
-        v = live.propose(body)
-    else:
-        snap = live.snapshot()
-        v = evaluate(snap.profile, body, snap.scan, live.limits, n_points=n_points)
-    return analysis_body(v, body, bode)
+        return live.propose_body(body, bode)
+    snap = live.snapshot()
+    v = evaluate(snap.profile, body, snap.scan, live.limits, n_points=n_points)
+    pol = live.policy(body, snap.profile, snap.profile_version)
+    return analysis_body(v, body, bode, version=snap.version, policy=pol)

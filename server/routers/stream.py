@@ -34,6 +34,7 @@ def snapshot_message(app) -> str:
         scan=scanner.status(),
         model={k: info[k] for k in ("profile", "source", "version", "resonance_hz")},
         safety=live.analysis_summary(),
+        state_version=live.version,
     )
     return dumps(msg.model_dump()).decode("utf-8")
 

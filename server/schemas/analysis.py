@@ -31,6 +31,23 @@ class AnalysisOut(ResponseModel):
     notch_enabled: bool
     safety: SafetyOut
     bode: dict | None = None
+    controller: dict | None = Field(None, description="the controller analysed")
+    state_version: int | None = Field(
+        None, description="version of the live state (model, controller, scan) analysed"
+    )
+    kc_accepted_range: list[float | None] | None = Field(
+        None,
+        description="the K_C interval (holding K_C, or the nearest) the safety gate accepts: "
+        "closed loop stable, gain margin ≥ policy.min_gain_margin_db and phase margin ≥ "
+        "policy.min_phase_margin_deg (within the K_C bounds)",
+    )
+    kc_accepted_intervals: list[list[float | None]] | None = None
+    policy: dict | None = Field(
+        None, description="min_gain_margin_db, min_phase_margin_deg; applies (mode fb/inv)"
+    )
+    gain_margin_curve: dict | None = Field(
+        None, description="kc and gain_margin_db (dB, null = ∞) on a log grid of K_C"
+    )
 
 
 class RefusalOut(ResponseModel):

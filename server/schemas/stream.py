@@ -41,6 +41,17 @@ class _Message(BaseModel):
     seq: int | None = Field(None, description="global sequence number (null on a snapshot)")
 
 
+class _StateChange(_Message):
+    """A committed change of the live state (model, controller or scan settings)."""
+
+    state_version: int | None = Field(
+        None,
+        description="the live state's version after this change: +1 on every committed "
+        "change of model, controller or scan; GET /analysis and GET /model carry the version "
+        "they describe, so a client knows whether what it shows is current",
+    )
+
+
 class SafetySummary(BaseModel):
     """The safety verdict of the active configuration, without the Bode arrays."""
 
@@ -73,7 +84,7 @@ class ModelSummary(BaseModel):
     resonance_hz: float | None = None
 
 
-class SnapshotMessage(_Message):
+class SnapshotMessage(_StateChange):
     """First message of every connection (and after the client lost messages): the state."""
 
     type: Literal["snapshot"] = "snapshot"
@@ -121,7 +132,7 @@ class ScanMessage(_Message):
     scan: ScanStatus
 
 
-class ScanSettingsMessage(_Message):
+class ScanSettingsMessage(_StateChange):
     """New scan settings were committed (they apply from the next line)."""
 
     type: Literal["scan_settings"] = "scan_settings"
@@ -136,7 +147,7 @@ class LinkMessage(_Message):
     reason: str = ""
 
 
-class ControllerMessage(_Message):
+class ControllerMessage(_StateChange):
     """A new controller was committed through the safety gate."""
 
     type: Literal["controller"] = "controller"
@@ -145,14 +156,16 @@ class ControllerMessage(_Message):
     time: float
 
 
-class ModelMessage(_Message):
-    """A new scanner model became active."""
+class ModelMessage(_StateChange):
+    """A new scanner model became active (``version`` counts models only; the margins of
+    the active controller on it are in ``safety``)."""
 
     type: Literal["model"] = "model"
     source: str
     version: int
     profile: dict
     time: float
+    safety: SafetySummary | None = None
 
 
 StreamMessage = Annotated[
