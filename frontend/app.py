@@ -38,7 +38,16 @@ __all__ = ["Dashboard", "run_dashboard"]
 log = logging.getLogger("frontend")
 
 TICK_S = 0.05
-PANEL_WIDTH = 640
+PANEL_WIDTH = 560  # the main panel (tabs), docked left
+TUNING_WIDTH = 540  # the tuning panel (K_C, readouts, loop plots), docked right
+#: while a controller edit is on its way to the browser, the live views (traces, image,
+#: 3-D surface) wait — at most this long — so that the Bode update is not queued behind them
+PRIORITY_MAX_S = 0.4
+#: after the edit's GUI update is flushed: time for the browser to draw it undisturbed
+PRIORITY_GRACE_S = 0.12
+#: while the user tunes (an edit within this many seconds), live views tick at most …
+TUNING_WINDOW_S = 1.5
+TUNING_TICK_S = 0.25  # … every this many seconds (they stay live, at ≈ 4 Hz)
 
 
 class Dashboard:
@@ -68,6 +77,12 @@ class Dashboard:
         self._conn_info = "connecting…"
         self._stream: StreamClient | None = None
         self._last_load = 0.0
+        self._prio_owner: object | None = None
+        self._prio_until = 0.0
+        self._tuning_until = 0.0
+        self._last_tick: dict[int, float] = {}
+        self._toasts: dict[tuple[int, str], Any] = {}
+        self._toast_lock = threading.Lock()
 
         self.server = viser.ViserServer(host=host, port=port, label="AFMTune", verbose=verbose)
         self.host, self.port = host, self.server.get_port()
@@ -97,7 +112,16 @@ class Dashboard:
         )
         self.conn = gui.add_html(self._conn_html())
         self.feedback = FeedbackPanel(self)
-        self.feedback.build_summary()
+        # K_C, the readouts and the loop plots in a panel of their own, so that they stay in
+        # view together whatever tab the main panel shows and however far it is scrolled
+        self.tuning = gui.add_panel()
+        with self.tuning.add_tab("Tuning"):
+            self.feedback.build_summary()
+        try:
+            self.tuning.dock_right()
+            self.tuning.set_width(TUNING_WIDTH)
+        except Exception:
+            pass
         self.panels = [
             ModelPanel(self),
             self.feedback,
@@ -134,8 +158,12 @@ class Dashboard:
         client_id: int | None = None,
         client=None,
         seconds: float | None = 6.0,
+        key: str | None = None,
     ) -> None:
-        """A toast for one browser (``client`` / ``client_id``) or for all of them."""
+        """A toast for one browser (``client`` / ``client_id``) or for all of them.
+
+        With ``key``, a browser has at most one live toast of that key: a new one replaces
+        the previous (refusals during a drag do not pile up)."""
         clients = self.server.get_clients()
         if client is not None:
             targets = [client]
@@ -145,11 +173,49 @@ class Dashboard:
             targets = list(clients.values())
         for c in targets:
             try:
-                c.add_notification(
+                if key is not None:
+                    with self._toast_lock:
+                        old = self._toasts.pop((c.client_id, key), None)
+                    if old is not None:
+                        try:
+                            old.remove()
+                        except Exception:
+                            pass
+                h = c.add_notification(
                     title, body, color=color, auto_close_seconds=seconds, with_close_button=True
                 )
+                if key is not None:
+                    with self._toast_lock:
+                        self._toasts[(c.client_id, key)] = h
             except Exception:
                 log.debug("notification failed", exc_info=True)
+
+    def clear_notification(self, key: str) -> None:
+        """Remove the live toast of ``key`` in every browser (e.g. once the cause is gone)."""
+        with self._toast_lock:
+            items = [(k, h) for k, h in self._toasts.items() if k[1] == key]
+            for k, _h in items:
+                self._toasts.pop(k, None)
+        for _k, h in items:
+            try:
+                h.remove()
+            except Exception:
+                pass
+
+    # --- render priority -------------------------------------------------------------------
+
+    def hold_live(self, owner: object) -> None:
+        """``owner`` (a panel) has an interactive update on its way: the other panels' live
+        pushes wait until :meth:`release_live` (or :data:`PRIORITY_MAX_S`)."""
+        now = time.monotonic()
+        self._prio_owner = owner
+        self._prio_until = now + PRIORITY_MAX_S
+        self._tuning_until = now + TUNING_WINDOW_S
+
+    def release_live(self, owner: object) -> None:
+        """The interactive update is flushed; let the browser draw it, then resume."""
+        if self._prio_owner is owner:
+            self._prio_until = min(self._prio_until, time.monotonic() + PRIORITY_GRACE_S)
 
     def log_timing(self, name: str, seconds: float) -> None:
         self.timings[name].append(seconds * 1e3)
@@ -258,24 +324,38 @@ class Dashboard:
         elif kind == "controller":
             ctrl = msg.get("controller")
             if isinstance(ctrl, dict):
-                self.controller.remote_changed(ctrl)
+                self.controller.remote_changed(ctrl, msg.get("state_version"))
         elif kind == "scan":
             if isinstance(msg.get("scan"), dict):
                 self.set_scan_status(msg["scan"])
         elif kind == "scan_settings":
             if isinstance(msg.get("scan"), dict):
                 self.set_scan_status(msg["scan"])
+            # the drive limits (and so the verdict) depend on the scan: re-render
+            self.controller.remote_changed(None, msg.get("state_version"))
         elif kind == "model":
+            # a new model moves every margin of the unchanged controller: re-render both
             self.pool.submit(self.refresh_model)
+            self.controller.remote_changed(None, msg.get("state_version"))
         elif kind == "frame":
             with self.live.lock:
                 self.live.completed.append(msg)
             self._emit("frame", msg)
 
     def _tick_loop(self) -> None:
+        """Live pushes at bounded rates. While an interactive update has priority, only its
+        owner ticks; while the user tunes, the others tick at ≤ 1/TUNING_TICK_S Hz."""
         while not self._stop.wait(TICK_S):
             now = time.monotonic()
+            prio = self._prio_owner if now < self._prio_until else None
+            tuning = now < self._tuning_until
             for p in self.panels:
+                if prio is not None and p is not prio:
+                    continue
+                if tuning and p is not self._prio_owner:
+                    if now - self._last_tick.get(id(p), 0.0) < TUNING_TICK_S:
+                        continue
+                self._last_tick[id(p)] = now
                 try:
                     p.tick(now)
                 except Exception:

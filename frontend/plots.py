@@ -25,12 +25,16 @@ __all__ = [
     "fig2_from_fit",
     "fig2_from_model",
     "fig4_specs",
+    "gain_margin_curve_spec",
     "feedforward_spec",
     "trace_specs",
     "frf_errors",
     "on_grid",
     "finite",
 ]
+
+#: width of the y axis (tick labels + axis label), px
+Y_AXIS_PX = 64
 
 # colours: solid = current design / measurement, dashed = comparison / model
 BLUE = "#1f77b4"
@@ -130,7 +134,9 @@ def xy_spec(
     if y_range is not None:
         scales["y"] = {"auto": False, "range": list(y_range)}
     series = ({"label": x_label},) + tuple(_series(c) for c in curves)
-    axes = ({"label": x_label}, {"label": y_label})
+    # a fixed, wide y axis: tick labels such as "−540" and the axis label fit (uPlot's
+    # default 50 px clips them)
+    axes = ({"label": x_label}, {"label": y_label, "size": Y_AXIS_PX, "labelSize": 18})
     return UplotSpec(tuple(data), series, scales, axes, title)
 
 
@@ -320,21 +326,54 @@ def _wrap_phase(p: np.ndarray) -> np.ndarray:
     return p - 360.0 * k
 
 
+def _with_marker(f: np.ndarray, at_hz, columns: list[np.ndarray], base: np.ndarray, tip):
+    """Insert a vertical marker at ``at_hz``: three samples at that frequency on every
+    column (interpolated in log f), where the ``base`` line goes base → ``tip`` → base.
+
+    uPlot draws a series as one path over shared x values, so a marker is a spike of a
+    reference line (0 dB, −180°): no gaps or NaNs needed. Returns (f, columns, base)."""
+    if not (isinstance(at_hz, int | float) and np.isfinite(at_hz) and tip is not None):
+        return f, columns, base
+    if not (f[0] < at_hz < f[-1]) or not np.isfinite(tip):
+        return f, columns, base
+    i = int(np.searchsorted(f, at_hz))
+    lf = np.log10(f)
+    la = np.log10(at_hz)
+    new_cols = []
+    for c in columns:
+        v = float(np.interp(la, lf, c))
+        new_cols.append(np.concatenate([c[:i], [v, v, v], c[i:]]))
+    b0 = float(np.interp(la, lf, base))
+    new_base = np.concatenate([base[:i], [b0, float(tip), b0], base[i:]])
+    return np.concatenate([f[:i], [at_hz] * 3, f[i:]]), new_cols, new_base
+
+
 def fig4_specs(
     analysis: dict,
     comparison: dict | None = None,
     *,
     label: str = "current",
     comparison_label: str = "comparison",
+    proposal: dict | None = None,
+    proposal_label: str = "refused proposal (not applied)",
+    keys: Sequence[str] | None = None,
 ) -> dict[str, UplotSpec]:
-    """Fig. 4: open-loop L = K_C·C₀·D·G_x̂ and closed-loop T, current design solid, the
-    comparison (the notch toggled) dashed."""
+    """Fig. 4: open-loop L = K_C·C₀·D·G_x̂ and closed-loop T; the active design solid, the
+    comparison (the notch toggled) dashed, a refused ``proposal`` dotted red.
+
+    The open-loop magnitude carries the 0 dB line with a spike down to |L| at the phase
+    crossover that sets the gain margin (its length is the gain margin); the open-loop
+    phase carries the −180° line (the odd multiple of 180° nearest the phase at the gain
+    crossover) with a spike up to ∠L at the gain crossover (its length is the phase
+    margin). ``keys`` limits which plots are built (hidden plots are not redrawn)."""
     a = _bode_arrays(analysis)
     f = a["freq_hz"]
     if f.size < 2:
         f = np.array([1.0, 10.0])
         a = {k: np.zeros(2) for k in a}
         a["freq_hz"] = f
+    b = _bode_arrays(comparison) if comparison is not None else None
+    p = _bode_arrays(proposal) if proposal is not None else None
     specs: dict[str, UplotSpec] = {}
     for key, title, phase in (
         ("open_loop_mag_db", "Open loop |L(jω)| (dB), L = K_C·C₀·D·G_x̂", False),
@@ -342,19 +381,88 @@ def fig4_specs(
         ("closed_loop_mag_db", "Closed loop |T(jω)| (dB)", False),
         ("closed_loop_phase_deg", "Closed loop ∠T(jω) (°)", True),
     ):
+        if keys is not None and key not in keys:
+            continue
         values = _wrap_phase(a[key]) if phase else a[key]
-        curves = [Curve(label, values, BLUE, width=2.0)]
-        if comparison is not None:
-            b = _bode_arrays(comparison)
-            if b["freq_hz"].size > 1:
-                v = on_grid(f, b["freq_hz"], b[key])
-                curves.append(
-                    Curve(comparison_label, _wrap_phase(v) if phase else v, ORANGE, (6, 4))
-                )
-        if not phase and key.startswith("open"):
-            curves.append(Curve("0 dB", np.zeros(len(f)), GRAY, (2, 3), 1.0))
-        specs[key] = bode_spec(f, curves, title=title, phase=phase)
+        cols = [values]
+        styles = [(label, BLUE, None, 2.0)]
+        if b is not None and b["freq_hz"].size > 1:
+            v = on_grid(f, b["freq_hz"], b[key])
+            cols.append(_wrap_phase(v) if phase else v)
+            styles.append((comparison_label, ORANGE, (6, 4), 1.5))
+        if p is not None and p["freq_hz"].size > 1:
+            v = on_grid(f, p["freq_hz"], p[key])
+            cols.append(_wrap_phase(v) if phase else v)
+            styles.append((proposal_label, RED, (2, 2), 2.0))
+        ff = f
+        if key == "open_loop_mag_db":
+            base = np.zeros(len(f))
+            gm = analysis.get("gain_margin_db") if isinstance(analysis, dict) else None
+            tip = -gm if isinstance(gm, int | float) else None
+            ff, cols, base = _with_marker(
+                f, (analysis or {}).get("gain_margin_freq_hz"), cols, base, tip
+            )
+            cols.append(base)
+            styles.append(("0 dB · spike = gain margin", GRAY, (2, 3), 1.2))
+        elif key == "open_loop_phase_deg":
+            at = (analysis or {}).get("phase_margin_freq_hz")
+            ref = -180.0
+            tip = None
+            if isinstance(at, int | float) and f[0] < at < f[-1]:
+                ph = float(np.interp(np.log10(at), np.log10(f), values))
+                pm = (ph + 360.0) % 360.0 - 180.0  # ∠L + 180°, wrapped to [−180°, 180°)
+                ref = ph - pm
+                tip = ph
+            base = np.full(len(f), ref)
+            ff, cols, base = _with_marker(f, at, cols, base, tip)
+            cols.append(base)
+            styles.append(("−180° · spike = phase margin", GRAY, (2, 3), 1.2))
+        curves = [
+            Curve(lab, c, col, dash, w) for (lab, col, dash, w), c in zip(styles, cols, strict=True)
+        ]
+        specs[key] = bode_spec(ff, curves, title=title, phase=phase)
     return specs
+
+
+def gain_margin_curve_spec(
+    analysis: dict | None, kc: float | None, y_range: tuple[float, float] = (-20.0, 40.0)
+) -> UplotSpec:
+    """Gain margin (dB) against K_C (log) from the server's ``gain_margin_curve``, with the
+    gate's threshold (``policy.min_gain_margin_db``) and the K_C as set (a vertical spike).
+
+    GM(K_C) = 20·log₁₀(K_C,max/K_C) inside the stable interval (the analysis' definition);
+    values beyond ``y_range`` are clipped to it (∞ for an unbounded interval)."""
+    a = analysis or {}
+    curve = a.get("gain_margin_curve") or {}
+    ks = np.asarray(curve.get("kc") or [], dtype=float)
+    lo, hi = y_range
+    if ks.size < 2:
+        ks = np.array([0.1, 10.0])
+        gm = np.zeros(2)
+    else:
+        raw = np.array(
+            [np.inf if v is None else float(v) for v in curve.get("gain_margin_db")], dtype=float
+        )
+        gm = np.clip(np.where(np.isnan(raw), lo, raw), lo, hi)
+    thr = float(((a.get("policy") or {}).get("min_gain_margin_db")) or 0.0)
+    cols = [gm, np.full(ks.size, thr)]
+    floor = np.full(ks.size, lo)
+    if isinstance(kc, int | float) and kc > 0:
+        ks, cols, floor = _with_marker(ks, float(kc), cols, floor, hi)
+    curves = [
+        Curve("gain margin (dB)", cols[0], BLUE, width=2.0),
+        Curve(f"gate: GM ≥ {thr:g} dB", cols[1], RED, (6, 4), 1.5),
+        Curve("K_C as set", floor, GRAY, (2, 3), 1.2),
+    ]
+    return xy_spec(
+        ks,
+        curves,
+        title="Gain margin against K_C",
+        x_label="K_C (V/V)",
+        y_label="GM (dB)",
+        log_x=True,
+        y_range=y_range,
+    )
 
 
 # --- Feedforward (Eqs. 8-10) --------------------------------------------------------------

@@ -27,31 +27,49 @@ __all__ = ["ControllerEvent", "ControllerSync", "LiveFrame"]
 
 log = logging.getLogger(__name__)
 
-#: a local edit keeps remote echoes from moving the controls back for this long (s)
+#: a local edit keeps remote changes from moving the controls back for this long (s)
 ECHO_HOLD_S = 0.6
 
 
 @dataclass
 class ControllerEvent:
-    """What the GUI should show after a controller request or a remote change."""
+    """What the GUI should show after a controller request or a remote change.
 
-    controller: dict  # as shown (what the user set, or the server's after a remote change)
+    The readouts render ``analysis``: always the server's analysis of the *active* state
+    (model × controller × scan) at ``version``. A refused proposal comes separately, as
+    ``proposal`` (its analysis from the 409 body), to be shown as a marked preview.
+    """
+
+    controller: dict  # as shown in the controls (the proposal after a refusal)
     active: dict | None  # as active on the server
-    analysis: dict | None  # analysis of ``controller``
+    analysis: dict | None  # the server's analysis of the active state
     refusal: ApiError | None = None  # 409/422 when ``controller`` was not applied
     error: str | None = None  # transport or server failure
-    source: str = "local"  # "local" (this dashboard), "remote" (stream/REST), "initial"
+    source: str = "local"  # "local", "remote" (stream/REST/model), "initial", "revert"
     client_id: int | None = None  # the browser whose edit caused it
     t_submit: float | None = None  # monotonic time of the edit (for latency stats)
     seq: int = 0
+    proposal: dict | None = None  # analysis of the refused ``controller`` (preview)
+    version: int | None = None  # the server state version ``analysis`` describes
+
+    @property
+    def pending(self) -> bool:
+        """True when the controls hold something other than the active controller."""
+        return self.refusal is not None or self.error is not None
 
 
 class ControllerSync:
-    """Coalesced ``PUT /controller`` of what the GUI shows; remote changes from the stream.
+    """Coalesced ``PUT /controller`` of what the GUI shows; the server's state from the stream.
 
     ``propose(patch)`` merges ``patch`` into the shown controller and queues the *whole*
     controller for the server (latest wins, one request in flight). Listeners get a
     :class:`ControllerEvent` after every answer, on a worker thread.
+
+    Server truth: every change message of the stream (model, controller, scan settings)
+    carries the state's ``state_version``; when it is newer than the version rendered,
+    ``GET /analysis`` (which carries the controller, its analysis and the version) is
+    fetched and rendered — after a model change too, where the controller is unchanged
+    but every margin moved.
     """
 
     def __init__(self, api: ApiClient, executor=None) -> None:
@@ -59,8 +77,11 @@ class ControllerSync:
         self._lock = threading.RLock()
         self.shown: dict | None = None
         self.active: dict | None = None
-        self.analysis: dict | None = None
+        self.analysis: dict | None = None  # of the active state
+        self.proposal: dict | None = None  # of a refused proposal
         self.refusal: ApiError | None = None
+        self.version = -1  # the state version rendered
+        self.announced = -1  # the newest state version the stream announced
         self._listeners: list[Callable[[ControllerEvent], None]] = []
         self._seq = 0
         self._put = Coalescer(
@@ -78,6 +99,8 @@ class ControllerSync:
         with self._lock:
             self._seq += 1
             ev.seq = self._seq
+            if ev.version is None:
+                ev.version = self.version
         for fn in list(self._listeners):
             try:
                 fn(ev)
@@ -108,35 +131,76 @@ class ControllerSync:
             value = (copy.deepcopy(self.shown), client_id, time.monotonic())
         self._put.submit(value)
 
+    def revert(self, client_id: int | None = None) -> ControllerEvent | None:
+        """Drop the refused proposal: the controls go back to the active controller."""
+        with self._lock:
+            if self.active is None:
+                return None
+            self.shown = copy.deepcopy(self.active)
+            self.refusal = None
+            self.proposal = None
+            ev = ControllerEvent(
+                copy.deepcopy(self.active), copy.deepcopy(self.active), self.analysis,
+                None, None, "revert", client_id,
+            )  # fmt: skip
+        self._emit(ev)
+        return ev
+
+    def _adopt(self, analysis: dict | None) -> None:
+        """Under ``_lock``: take the server's analysis (and its version) as the active state."""
+        if not isinstance(analysis, dict):
+            return
+        v = analysis.get("state_version")
+        if isinstance(v, int):
+            if v < self.version:
+                return  # an older state than the one rendered
+            self.version = v
+        self.analysis = analysis
+        if isinstance(analysis.get("controller"), dict):
+            self.active = analysis["controller"]
+
     def _send(self, value) -> None:
         ctrl, client_id, t0 = value
         try:
-            active = self.api.put_controller(ctrl)
+            self.api.put_controller(ctrl)
         except ApiError as exc:
-            analysis = exc.analysis
-            if analysis is None and exc.status == 409:
+            proposal = exc.analysis
+            if proposal is None and exc.status == 409:
                 try:
-                    analysis = self.api.analyze(ctrl)
+                    proposal = self.api.analyze(ctrl)
                 except Exception:
-                    analysis = None
+                    proposal = None
             body = exc.body if isinstance(exc.body, dict) else {}
             with self._lock:
                 if isinstance(body.get("active_controller"), dict):
                     self.active = body["active_controller"]
                 self.refusal = exc
-                if analysis is not None:
-                    self.analysis = analysis
+                self.proposal = proposal
                 active_now = copy.deepcopy(self.active)
+                analysis = self.analysis
             self._emit(
-                ControllerEvent(ctrl, active_now, analysis, exc, None, "local", client_id, t0)
+                ControllerEvent(
+                    ctrl,
+                    active_now,
+                    analysis,
+                    exc,
+                    None,
+                    "local",
+                    client_id,
+                    t0,
+                    proposal=proposal,
+                )  # fmt: skip
             )
+            self._catch_up()
             return
         analysis = self.api.get_analysis()
         with self._lock:
-            self.active = active
+            self._adopt(analysis)
             self.refusal = None
-            self.analysis = analysis
+            self.proposal = None
+            active, analysis = self.active, self.analysis
         self._emit(ControllerEvent(ctrl, active, analysis, None, None, "local", client_id, t0))
+        self._catch_up()
 
     def _send_failed(self, value, exc: BaseException) -> None:
         ctrl, client_id, t0 = value
@@ -144,7 +208,7 @@ class ControllerSync:
             ControllerEvent(
                 ctrl,
                 copy.deepcopy(self.active),
-                None,
+                self.analysis,
                 None,
                 f"{type(exc).__name__}: {exc}",
                 "local",
@@ -153,43 +217,61 @@ class ControllerSync:
             )
         )
 
+    def _catch_up(self) -> None:
+        """After a local request: render a change announced meanwhile (another client's)."""
+        if not self._put.busy and self.announced > self.version:
+            self._remote.submit(None)
+
     # --- remote changes -----------------------------------------------------------------
 
     def load(self) -> ControllerEvent:
         """Fetch the active controller and its analysis (start-up, reconnect)."""
-        ctrl = self.api.get_controller()
         analysis = self.api.get_analysis()
+        ctrl = analysis.get("controller") if isinstance(analysis, dict) else None
+        if not isinstance(ctrl, dict):  # an older server: no controller in the analysis
+            ctrl = self.api.get_controller()
         with self._lock:
-            self.shown = copy.deepcopy(ctrl)
+            self.version = -1
+            self._adopt(analysis)
             self.active = ctrl
-            self.analysis = analysis
+            self.shown = copy.deepcopy(ctrl)
             self.refusal = None
+            self.proposal = None
+            self.announced = max(self.announced, self.version)
         ev = ControllerEvent(ctrl, ctrl, analysis, None, None, "initial")
         self._emit(ev)
         return ev
 
-    def remote_changed(self, controller: dict) -> None:
-        """A ``controller`` stream message: adopt it unless a local edit is under way."""
+    def remote_changed(self, controller: dict | None = None, version: int | None = None) -> None:
+        """A change message of the stream (controller, model or scan settings): render the
+        server's state if it is newer than what is shown."""
+        with self._lock:
+            if isinstance(version, int):
+                if version <= self.version:
+                    return  # already rendered (e.g. the echo of our own PUT)
+                self.announced = max(self.announced, version)
         self._remote.submit(controller)
 
-    def _refresh_remote(self, controller: dict) -> None:
-        if self._put.busy or self._put.seconds_since_submit() < ECHO_HOLD_S:
-            with self._lock:  # our own echo, or superseded by the edit in flight
-                self.active = controller
-            return
-        with self._lock:
-            same = self.shown is not None and _same(self.shown, controller)
-            self.active = controller
-        if same and self.refusal is None and self.analysis is not None:
-            return
+    def _refresh_remote(self, _controller) -> None:
+        if self._put.busy:
+            return  # the request in flight renders the newer state when it returns
         analysis = self.api.get_analysis()
+        ctrl = analysis.get("controller") if isinstance(analysis, dict) else None
+        if not isinstance(ctrl, dict):
+            ctrl = _controller if isinstance(_controller, dict) else self.api.get_controller()
         with self._lock:
             if self._put.busy:
                 return
-            self.shown = copy.deepcopy(controller)
-            self.analysis = analysis
+            v = analysis.get("state_version") if isinstance(analysis, dict) else None
+            if isinstance(v, int) and v < self.version:
+                return  # older than what is shown
+            self._adopt(analysis)
+            self.active = ctrl
+            self.shown = copy.deepcopy(ctrl)
             self.refusal = None
-        self._emit(ControllerEvent(controller, controller, analysis, None, None, "remote"))
+            self.proposal = None
+            analysis = self.analysis
+        self._emit(ControllerEvent(ctrl, ctrl, analysis, None, None, "remote"))
 
     def wait_idle(self, timeout: float = 10.0) -> bool:
         return self._put.wait_idle(timeout) and self._remote.wait_idle(timeout)

@@ -216,3 +216,18 @@ def open_tab(page, name: str) -> None:
 
 def have_chromium() -> bool:
     return shutil.which(CHROMIUM) is not None
+
+
+def text_box(page, label: str):
+    """The input of viser's text field labelled ``label`` (viser's text inputs carry no id
+    for their label, so ``get_by_label`` does not find them)."""
+    return page.locator(
+        f"xpath=//label[normalize-space()='{label}']"
+        "/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
+    ).first
+
+
+def slider_root(page, label: str):
+    """The Mantine slider root of viser's slider labelled ``label``."""
+    uid = page.locator("label", has_text=label).first.get_attribute("for")
+    return page.locator(f"[id='{uid}']")

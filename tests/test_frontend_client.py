@@ -137,7 +137,9 @@ def test_controller_sync_applies_and_reports_refusals(api):
     assert sync.wait_idle(10)
     ev = events[-1]
     assert ev.refusal is not None and ev.refusal.status == 409
-    assert ev.analysis["stable"] is False
+    # the refused proposal's analysis is a preview; the readouts keep the active state's
+    assert ev.proposal["stable"] is False and ev.proposal["kc"] == 40.0
+    assert ev.analysis["kc"] == pytest.approx(0.7) and ev.analysis["stable"] is True
     assert ev.active["kc"] == pytest.approx(0.7)
     assert sync.shown["kc"] == 40.0  # what the user set stays visible with the warning
 

@@ -6,14 +6,16 @@ from __future__ import annotations
 import copy
 import json
 import math
+import threading
 import time
 
 from frontend import fmt
 from frontend.client import ApiError
 from frontend.coalesce import Coalescer
 from frontend.limits import Limits, apply_bounds, decade_marks, paper_hint, set_marks
+from frontend.modelinfo import model_row
 from frontend.panels.base import Panel, client_id, user_event
-from frontend.plots import apply_spec, fig4_specs
+from frontend.plots import apply_spec, fig4_specs, gain_margin_curve_spec
 
 #: (path, label, hint, unit of the paper value, step) of the PID and notch number inputs;
 #: their bounds, defaults and the paper's values come from ``GET /limits``
@@ -57,8 +59,24 @@ NOTCH_FIELDS = (
 )
 KC_HINT = (
     "Loop gain K_C of Eq. 6 (V/V) on a log scale: the slider value is log₁₀ K_C. "
-    "Drags are coalesced: the latest value reaches the scanner at the next line."
+    "Drags are coalesced: the latest value reaches the scanner at the next line. The K_C "
+    "range that is stable, and the range the safety gate accepts (margin policy), for the "
+    "active model are in the readout below."
 )
+KC_TEXT_HINT = (
+    "Loop gain K_C of Eq. 6 (V/V, dimensionless), exact value (e.g. 0.5 or 1e-2); the "
+    "same as the slider above. Invalid input (not a number, ≤ 0, outside the bounds) is "
+    "shown as such and not sent."
+)
+#: typed K_C text is applied once typing pauses this long (s): "0.5" is not sent as "0", "0."
+KC_TEXT_SETTLE_S = 0.35
+PLOT_VIEWS = ("Open loop", "Closed loop", "GM vs K_C")
+PLOT_KEYS = {
+    "Open loop": ("open_loop_mag_db", "open_loop_phase_deg"),
+    "Closed loop": ("closed_loop_mag_db", "closed_loop_phase_deg"),
+    "GM vs K_C": ("gm_curve",),
+}
+POLICY_CODES = {"gain_margin": "gain margin", "phase_margin": "phase margin"}
 CMP_HINT = "K_C (V/V) of the dashed comparison curve: the same PID with the notch toggled."
 
 
@@ -78,28 +96,35 @@ def kc_to_slider(kc: float, log_bounds: tuple[float, float] | None = None) -> fl
     return round(min(hi, max(lo, math.log10(kc))), 2)
 
 
-def readout_html(
-    ev_analysis: dict | None,
-    controller: dict | None,
-    status: str,
-    seq: int,
-    server_ms: float | None = None,
-    stats=None,
-) -> str:
-    """The readout block: gain margin, phase margin, stable K_C range, DC gain, bandwidth.
+def accepted_text(a: dict | None) -> str:
+    """The K_C interval the gate accepts, e.g. ``K_C ≤ 1.517 (GM ≥ 6 dB, PM ≥ 30°)``."""
+    a = a or {}
+    pol = a.get("policy") or {}
+    rng = a.get("kc_accepted_range")
+    rule = (
+        f"GM ≥ {fmt.num(pol.get('min_gain_margin_db'), 'g')} dB, "
+        f"PM ≥ {fmt.num(pol.get('min_phase_margin_deg'), 'g')}°"
+    )
+    if "kc_accepted_range" not in a:
+        return "—"
+    if not rng:
+        return f"none ({rule})"
+    lo, hi = (list(rng) + [None, None])[:2]
+    lo_s = "" if not isinstance(lo, int | float) or lo <= 1.0001e-6 else f"{fmt.num(lo, '.4g')} ≤ "
+    hi_s = "∞" if hi is None else fmt.num(hi, ".4g")
+    return f"{lo_s}K_C ≤ {hi_s} ({rule})"
 
-    ``data-*`` attributes (K_C, gain margin, sequence number and the dashboard-side round
-    trip in ms) let tests and the latency benchmark see an update arrive.
-    """
-    a = ev_analysis or {}
-    kc = (controller or {}).get("kc")
+
+def _loop_rows(a: dict | None, kc) -> list[tuple[str, str]]:
+    a = a or {}
     gm = a.get("gain_margin_db")
     headroom = (
         f" (K_C may rise ×{10 ** (gm / 20):.3g})" if isinstance(gm, int | float) and gm > 0 else ""
     )
     at = a.get("gain_margin_freq_hz")
     pm_at = a.get("phase_margin_freq_hz")
-    rows = [
+    return [
+        ("K_C", fmt.num(kc, ".4g")),
         ("Gain margin", fmt.db(gm) + headroom + (f" at {fmt.hz(at)}" if at else "")),
         (
             "Phase margin",
@@ -107,33 +132,112 @@ def readout_html(
             + (f" at {fmt.hz(pm_at)}" if pm_at else ""),
         ),
         ("Stable K_C range", fmt.kc_range_text(a.get("kc_range"))),
+        ("Gate accepts", accepted_text(a)),
         ("Closed-loop DC gain", fmt.num(a.get("closed_loop_dc_gain"), ".4g")),
         ("Bandwidth (−3 dB)", fmt.hz(a.get("bandwidth_hz"))),
-        ("Loop", status),
     ]
-    body = "".join(
-        f"<tr><td style='padding:1px 8px 1px 0;color:#555;white-space:nowrap'>{fmt.esc(k)}</td>"
-        f"<td style='padding:1px 0;font-weight:600'>{fmt.esc(v)}</td></tr>"
-        for k, v in rows
+
+
+def readout_html(
+    ev_analysis: dict | None,
+    controller: dict | None,
+    status: str,
+    seq: int,
+    server_ms: float | None = None,
+    stats=None,
+    *,
+    active: dict | None = None,
+    proposal: dict | None = None,
+    version: int | None = None,
+    model: dict | None = None,
+) -> str:
+    """The readout block, rendered from the server's state: the active model, then the loop
+    of the *active* controller (``ev_analysis``, its K_C from ``active``): gain and phase
+    margin, the stable K_C range, the range the gate accepts, DC gain, bandwidth. A refused
+    ``proposal`` (its analysis) gets a second column marked as a preview, not applied.
+
+    ``data-*`` attributes: ``kc`` (the K_C the controls hold), ``active-kc``, ``version``
+    (the server state version shown), ``preview`` (1 while a refused proposal is shown),
+    ``gm`` (the active gain margin), ``seq`` and the dashboard-side round trip in ms, for
+    tests and the latency benchmark.
+    """
+    a = ev_analysis or {}
+    kc = (controller or {}).get("kc")
+    akc = (active or {}).get("kc", a.get("kc"))
+    gm = a.get("gain_margin_db")
+    rows_a = _loop_rows(a, akc)
+    rows_p = _loop_rows(proposal, kc) if proposal is not None else None
+    cell = "padding:1px 6px 1px 0;"
+    head = ""
+    if rows_p is not None:
+        head = (
+            f"<tr><td></td><td style='{cell}color:#2b8a3e;font-weight:700'>Active (server)</td>"
+            f"<td style='{cell}color:#b00020;font-weight:700'>Proposal — refused, NOT applied"
+            "</td></tr>"
+        )
+    body = []
+    for i, (k, v) in enumerate(rows_a):
+        pv = (
+            f"<td style='{cell}color:#b00020;font-style:italic'>{fmt.esc(rows_p[i][1])}</td>"
+            if rows_p is not None
+            else ""
+        )
+        body.append(
+            f"<tr><td style='{cell}color:#555;white-space:nowrap'>{fmt.esc(k)}</td>"
+            f"<td style='{cell}font-weight:600'>{fmt.esc(v)}</td>{pv}</tr>"
+        )
+    span = 3 if rows_p is not None else 2
+    if model is not None:
+        body.insert(
+            0,
+            f"<tr><td style='{cell}color:#555'>Active model</td><td colspan='{span - 1}' "
+            f"id='afm-model-row' style='{cell}font-weight:600'>{fmt.esc(model_row(model))}</td></tr>",
+        )
+    body.append(
+        f"<tr><td style='{cell}color:#555'>Loop</td><td colspan='{span - 1}' "
+        f"style='{cell}font-weight:600'>{fmt.esc(status)}</td></tr>"
     )
     return (
         f"<div id='afm-readout' data-seq='{seq}' data-kc='{fmt.num(kc, '.6g')}' "
+        f"data-active-kc='{fmt.num(akc, '.6g')}' data-version='{'' if version is None else version}' "
+        f"data-preview='{int(proposal is not None)}' "
         f"data-rt='{fmt.num(server_ms, '.1f')}' "
         + (f"data-submitted='{stats.submitted}' data-sent='{stats.sent}' " if stats else "")
-        + f"data-gm='{fmt.num(gm, '.6g')}' style='font-size:0.85em;padding:2px 4px'>"
-        f"<table style='border-collapse:collapse'>{body}</table></div>"
+        + f"data-gm='{fmt.num(gm, '.6g')}' style='font-size:0.8em;padding:2px 2px'>"
+        f"<table style='border-collapse:collapse'>{head}{''.join(body)}</table></div>"
     )
+
+
+def parse_kc(text: str, lo: float | None, hi: float | None) -> tuple[float | None, str | None]:
+    """``text`` as a K_C, or (None, why it is invalid). Accepts 0.5, 5e-1, 1E3; refuses
+    empty, non-numbers, NaN/∞, ≤ 0 and values outside [lo, hi] (the server's bounds)."""
+    t = (text or "").strip().replace("−", "-").replace(",", ".")
+    if not t:
+        return None, "empty: type a positive number such as 0.5"
+    try:
+        v = float(t)
+    except ValueError:
+        return None, f"“{text.strip()}” is not a number"
+    if not math.isfinite(v):
+        return None, "must be a finite number"
+    if v <= 0:
+        return None, f"{t} is not allowed: K_C must be > 0"
+    if isinstance(lo, int | float) and v < lo:
+        return None, f"{t} is below the minimum {lo:g}"
+    if isinstance(hi, int | float) and v > hi:
+        return None, f"{t} is above the maximum {hi:g}"
+    return v, None
 
 
 def warning_html(title: str, message: str, extra: str = "", severity: str = "error") -> str:
     bg, border = ("#b00020", "#5c0010") if severity == "error" else ("#f59f00", "#8a5a00")
     return (
         f"<div id='afm-warning' data-severity='{severity}' style='background:{bg};color:#fff;"
-        f"padding:10px 12px;border:3px solid {border};border-radius:6px;margin:4px 0'>"
-        f"<div style='font-size:1.05em;font-weight:800;letter-spacing:0.02em'>⚠ {fmt.esc(title)}</div>"
-        f"<div style='font-size:0.85em;margin-top:4px'>{fmt.esc(message)}</div>"
+        f"padding:5px 8px;border:3px solid {border};border-radius:6px;margin:2px 0'>"
+        f"<div style='font-size:0.95em;font-weight:800;letter-spacing:0.02em'>⚠ {fmt.esc(title)}</div>"
+        f"<div style='font-size:0.78em;margin-top:2px'>{fmt.esc(message)}</div>"
         + (
-            f"<div style='font-size:0.8em;margin-top:4px;opacity:0.9'>{fmt.esc(extra)}</div>"
+            f"<div style='font-size:0.74em;margin-top:2px;opacity:0.9'>{fmt.esc(extra)}</div>"
             if extra
             else ""
         )
@@ -149,12 +253,19 @@ class FeedbackPanel(Panel):
         self.fields: dict[tuple[str, ...], object] = {}
         self._cmp_key: str | None = None
         self._comparison: dict | None = None
-        self._last_analysis: dict | None = None
-        self._last_controller: dict | None = None
+        self._last_analysis: dict | None = None  # of the active state
+        self._last_controller: dict | None = None  # as shown in the controls
+        self._last_active: dict | None = None
+        self._last_ev = None
+        self._proposal: dict | None = None  # analysis of a refused proposal (preview)
         self._warned_msg: str | None = None
+        self._invalid: dict[str, str] = {}  # control label -> why its input is invalid
+        self._kc_bounds: tuple[float | None, float | None] = (None, None)
+        self._kc_timer: threading.Timer | None = None
+        self._view = PLOT_VIEWS[0]
         self._cmp = Coalescer(self._fetch_comparison, executor=app.pool, name="fig4-comparison")
 
-    # --- the always-visible summary (above the tabs) ------------------------------------
+    # --- the tuning panel: K_C, readouts, loop plots (always in view) --------------------
 
     def build_summary(self) -> None:
         gui = self.gui
@@ -168,14 +279,50 @@ class FeedbackPanel(Panel):
             initial_value=0.0,
             hint=KC_HINT,
         )
-        self.kc_number = gui.add_number(
-            "K_C (V/V)",
-            1.0,
-            step=1e-5,
-            hint="Loop gain K_C of Eq. 6 (dimensionless), exact value; same as the slider above.",
-        )
+        # a text box, not a number box: "1e9" must not become 19, and "−1" must say why
+        self.kc_number = gui.add_text("K_C (V/V)", "1", hint=KC_TEXT_HINT)
+        self.invalid = gui.add_html("", visible=False)
         self.banner = gui.add_html("", visible=False)
+        self.revert = gui.add_button(
+            "Revert to active",
+            hint="Put every control back to the controller that is active on the server "
+            "(drops the refused or invalid input).",
+            color="red",
+            visible=False,
+        )
         self.readout = gui.add_html(readout_html(None, None, "waiting for the API…", 0))
+        gui.add_markdown("**Fig. 4 — open and closed loop** (solid: active; see legend)")
+        self.view = gui.add_button_group(
+            "Plots",
+            PLOT_VIEWS,
+            hint="Which loop plots to show: open loop L (Bode, with the margins marked), "
+            "closed loop T, or the gain margin against K_C with the gate's threshold. "
+            "Only the plots shown are redrawn.",
+        )
+        self.plots = {}
+        empty = fig4_specs({})
+        for key in (
+            "open_loop_mag_db",
+            "open_loop_phase_deg",
+            "closed_loop_mag_db",
+            "closed_loop_phase_deg",
+        ):
+            self.plots[key] = gui.add_uplot(
+                **empty[key].kwargs(), aspect=3.0, visible=key in PLOT_KEYS[self._view]
+            )
+        self.plots["gm_curve"] = gui.add_uplot(
+            **gain_margin_curve_spec(None, None).kwargs(),
+            aspect=2.2,
+            visible="gm_curve" in PLOT_KEYS[self._view],
+        )
+
+        @self.view.on_click
+        def _(event) -> None:
+            self._view = self.view.value
+            with self.server.atomic():
+                for key, h in self.plots.items():
+                    h.visible = key in PLOT_KEYS[self._view]
+            self._draw_bode()  # hidden plots were not redrawn: bring the shown ones up to date
 
         @self.kc_slider.on_update
         def _(event) -> None:
@@ -183,18 +330,68 @@ class FeedbackPanel(Panel):
                 return
             kc = float(10**self.kc_slider.value)
             kc = float(f"{kc:.4g}")
-            self.kc_number.value = kc
+            self._set_invalid("K_C (V/V)", None)
+            self.kc_number.value = f"{kc:g}"
+            self.app.hold_live(self)
             self.app.controller.propose({"kc": kc}, client_id(event))
 
         @self.kc_number.on_update
         def _(event) -> None:
             if not user_event(event):
                 return
-            kc = float(self.kc_number.value)
-            if not kc > 0:
+            # typing sends every keystroke: apply once it pauses
+            if self._kc_timer is not None:
+                self._kc_timer.cancel()
+            self._kc_timer = threading.Timer(
+                KC_TEXT_SETTLE_S, self._apply_kc_text, args=(client_id(event),)
+            )
+            self._kc_timer.daemon = True
+            self._kc_timer.start()
+
+        @self.revert.on_click
+        def _(event) -> None:
+            self._invalid.clear()
+            self._show_invalid()
+            self.app.controller.revert(client_id(event))
+
+    def _apply_kc_text(self, cid) -> None:
+        text = str(self.kc_number.value)
+        kc, why = parse_kc(text, *self._kc_bounds)
+        if kc is None:
+            self._set_invalid("K_C (V/V)", f"K_C: {why}. Not sent; the scanner keeps K_C = "
+                              f"{fmt.num((self._last_active or {}).get('kc'), '.4g')}.")  # fmt: skip
+            return
+        self._set_invalid("K_C (V/V)", None)
+        self.kc_slider.value = kc_to_slider(kc, self._kc_log)
+        self.app.hold_live(self)
+        self.app.controller.propose({"kc": kc}, cid)
+
+    def _set_invalid(self, label: str, why: str | None) -> None:
+        if why is None:
+            if self._invalid.pop(label, None) is None:
                 return
-            self.kc_slider.value = kc_to_slider(kc, self._kc_log)
-            self.app.controller.propose({"kc": kc}, client_id(event))
+        else:
+            self._invalid[label] = why
+        self._show_invalid()
+
+    def _show_invalid(self) -> None:
+        with self.server.atomic():
+            if self._invalid:
+                items = "".join(
+                    f"<div data-field='{fmt.esc(k)}'>{fmt.esc(v)}</div>"
+                    for k, v in self._invalid.items()
+                )
+                self.invalid.content = (
+                    "<div id='afm-invalid' style='color:#b00020;border:2px solid #b00020;"
+                    "border-radius:4px;padding:4px 6px;font-size:0.8em;font-weight:600'>"
+                    f"⚠ INVALID INPUT — NOT SENT{items}</div>"
+                )
+            self.invalid.visible = bool(self._invalid)
+            self.revert.visible = (
+                bool(self._invalid)
+                or self._proposal is not None
+                or bool(self._last_ev is not None and self._last_ev.pending)
+            )
 
     # --- the tab ------------------------------------------------------------------------
 
@@ -262,17 +459,6 @@ class FeedbackPanel(Panel):
         apply.on_click(lambda e: self.app.pool.submit(self._apply_design, client_id(e)))
         self._designs: list[dict] = []
 
-        self.plots = {}
-        with gui.add_folder("Fig. 4 — open and closed loop"):
-            empty = fig4_specs({})
-            for key in (
-                "open_loop_mag_db",
-                "open_loop_phase_deg",
-                "closed_loop_mag_db",
-                "closed_loop_phase_deg",
-            ):
-                self.plots[key] = gui.add_uplot(**empty[key].kwargs(), aspect=1.9)
-
     # --- saved designs --------------------------------------------------------------------
 
     def refresh_designs(self) -> None:
@@ -320,6 +506,8 @@ class FeedbackPanel(Panel):
             self.refresh_designs()
         elif kind == "limits":
             self.apply_limits(payload)
+        elif kind == "model":
+            self.on_model()
 
     def apply_limits(self, limits: Limits) -> None:
         """Ranges, defaults and the "Paper: …" hints from ``GET /limits``."""
@@ -330,19 +518,20 @@ class FeedbackPanel(Panel):
                 self._kc_log = kc_log
                 self.kc_slider.min, self.kc_slider.max = kc_log
                 set_marks(self.kc_slider, decade_marks(*kc_log))
-                apply_bounds(self.kc_number, *limits.bounds("controller", "kc"))
+                self._kc_bounds = limits.bounds("controller", "kc")
                 apply_bounds(self.cmp_kc, *limits.bounds("controller", "kc"))
             kc_paper = paper.get("kc")
             if isinstance(kc_paper, int | float) and self._last_controller is None:
-                self.kc_number.value = float(kc_paper)
+                self.kc_number.value = f"{float(kc_paper):g}"
                 self.kc_slider.value = kc_to_slider(float(kc_paper), self._kc_log)
-            kc_max, kc0 = limits.paper("kc_max_with_notch"), limits.paper("kc_without_notch")
+            kc0 = limits.paper("kc_without_notch")
             kc0_max = limits.paper("kc_max_without_notch")
             if kc_paper is not None:
+                # no stability figure here: the paper's limits hold for the paper's model
+                # only, the readout gives the active model's (one truth about K_C limits)
                 self.kc_slider.hint = (
-                    f"{KC_HINT} Paper: K_C = {fmt.num(kc_paper, '.4g')} with the notch "
-                    f"(stable up to {fmt.num(kc_max, '.3g')}), {fmt.num(kc0, '.4g')} without "
-                    f"(up to {fmt.num(kc0_max, '.2g')})."
+                    f"{KC_HINT} Paper's design: K_C = {fmt.num(kc_paper, '.4g')} with the "
+                    f"notch, {fmt.num(kc0, '.4g')} without."
                 )
             if kc0 is not None:
                 self.cmp_kc.hint = (
@@ -352,8 +541,8 @@ class FeedbackPanel(Panel):
             if "notch_enabled" in paper:
                 self.fields[("notch_enabled",)].hint = (
                     "Cascade the notch filter D(s) with the PID (on/off). Paper: "
-                    f"{'on' if paper['notch_enabled'] else 'off'}; without it K_C must stay "
-                    f"below {fmt.num(kc0_max, '.2g')}."
+                    f"{'on' if paper['notch_enabled'] else 'off'}; on the paper's model, "
+                    f"without it K_C must stay below {fmt.num(kc0_max, '.2g')}."
                 )
             for group, spec in (("pid", PID_FIELDS), ("notch", NOTCH_FIELDS)):
                 for key, _label, hint, unit, _step in spec:
@@ -368,10 +557,17 @@ class FeedbackPanel(Panel):
         h = self.gui.add_number(label, 0.0, step=step, hint=hint)
         self.fields[path] = h
 
-        def cb(event, path=path, h=h) -> None:
+        def cb(event, path=path, h=h, label=label) -> None:
             if not user_event(event):
                 return
             v = float(h.value)
+            lo, hi = h.min, h.max
+            if not math.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
+                self._set_invalid(
+                    label, f"{label}: {v:g} is outside [{fmt.num(lo, 'g')}, {fmt.num(hi, 'g')}]"
+                )
+                return
+            self._set_invalid(label, None)
             patch: dict = {}
             node = patch
             for p in path[:-1]:
@@ -385,11 +581,14 @@ class FeedbackPanel(Panel):
 
     def on_controller(self, ev) -> None:
         ctrl = ev.controller or {}
+        self._last_ev = ev
         self._last_controller = ctrl
+        self._last_active = ev.active or self._last_active
         if ev.analysis is not None:
             self._last_analysis = ev.analysis
-        # the controls follow the controller shown (remote changes; after a local edit
-        # they already hold these values, so nothing is sent back)
+        self._proposal = ev.proposal if ev.refusal is not None else None
+        # the controls follow the server after a remote change or a revert; after a local
+        # edit they hold what the user set (a refused value stays, marked as a preview)
         if ev.source != "local":
             self._set_controls(ctrl)
         status, banner = self._status(ev)
@@ -399,19 +598,37 @@ class FeedbackPanel(Panel):
             else:
                 self.banner.content = banner
                 self.banner.visible = True
-            rt = (time.monotonic() - ev.t_submit) * 1e3 if ev.t_submit else None
-            self.readout.content = readout_html(
-                self._last_analysis, ctrl, status, ev.seq, rt, self.app.controller.put_stats
-            )
+            self._render_readout(status, ev)
             self._draw_bode()
         self.server.flush()  # send now rather than at the next 1/60 s message window
+        self.app.release_live(self)
+        self._show_invalid()
+        if not ev.pending:
+            self.app.clear_notification("refusal")
         self._refresh_comparison()
+
+    def _render_readout(self, status: str, ev=None) -> None:
+        ev = ev or self._last_ev
+        rt = (time.monotonic() - ev.t_submit) * 1e3 if ev is not None and ev.t_submit else None
+        self.readout.content = readout_html(
+            self._last_analysis,
+            self._last_controller,
+            status,
+            ev.seq if ev is not None else 0,
+            rt,
+            self.app.controller.put_stats,
+            active=self._last_active,
+            proposal=self._proposal,
+            version=ev.version if ev is not None else None,
+            model=self.app.model,
+        )
 
     def _set_controls(self, ctrl: dict) -> None:
         kc = ctrl.get("kc")
         if isinstance(kc, int | float):
-            self.kc_number.value = float(kc)
+            self.kc_number.value = f"{float(kc):g}"
             self.kc_slider.value = kc_to_slider(float(kc), self._kc_log)
+            self._invalid.pop("K_C (V/V)", None)
         for path, h in self.fields.items():
             node = ctrl
             for p in path:
@@ -420,41 +637,55 @@ class FeedbackPanel(Panel):
                 continue
             try:
                 h.value = bool(node) if path == ("notch_enabled",) else float(node)
+                self._invalid.pop(getattr(h, "label", ""), None)
             except Exception:  # value outside the input's bounds: leave it
                 pass
 
     def _status(self, ev) -> tuple[str, str | None]:
         a = ev.analysis or self._last_analysis or {}
         ctrl = ev.controller or {}
-        mode = ctrl.get("mode")
+        active = ev.active or {}
+        mode = active.get("mode", ctrl.get("mode"))
         if ev.error:
             return "unknown (API error)", warning_html(
                 "API ERROR — NOT APPLIED", ev.error, "The scanner keeps its last controller."
             )
         if ev.refusal is not None:
             r: ApiError = ev.refusal
-            active = ev.active or {}
             keep = (
                 f"The scanner keeps the active controller (K_C = {fmt.num(active.get('kc'), '.4g')})."
                 if active
                 else "The scanner keeps its active controller."
             )
-            unstable = a.get("stable") is False or any(
-                isinstance(x, dict) and x.get("code") == "unstable"
-                for x in (r.body.get("reasons") or [] if isinstance(r.body, dict) else [])
-            )
-            title = "UNSTABLE — NOT APPLIED" if unstable else "REFUSED — NOT APPLIED"
+            reasons = r.body.get("reasons") if isinstance(r.body, dict) else None
+            codes = [x.get("code") for x in reasons or [] if isinstance(x, dict)]
+            prop = ev.proposal or {}
+            if r.status == 422:
+                title = "INVALID INPUT — NOT APPLIED"
+                label = "invalid input, refused by the server"
+            elif "unstable" in codes or prop.get("stable") is False:
+                title = "UNSTABLE — NOT APPLIED"
+                label = "UNSTABLE — refused by the server"
+            elif any(c in POLICY_CODES for c in codes):
+                which = " and ".join(POLICY_CODES[c] for c in codes if c in POLICY_CODES)
+                title = f"MARGIN POLICY — NOT APPLIED ({which} below the minimum)"
+                label = f"stable, but refused: {which} below the policy"
+            else:
+                title = "REFUSED — NOT APPLIED"
+                label = "refused by the server" + (f" ({', '.join(codes)})" if codes else "")
             msg = f"Server said ({r.status}): {r.message}"
+            extra = keep
+            if "kc_accepted_range" in a:
+                extra += f" The gate accepts {accepted_text(a)}."
+            extra += " Press “Revert to active” to drop the proposal."
             self._notify_refusal(title, msg, ev.client_id)
-            return ("UNSTABLE — refused by the server" if unstable else "refused by the server"), (
-                warning_html(title, msg, keep)
-            )
+            return label, warning_html(title, msg, extra)
         self._warned_msg = None
         if a.get("stable") is False:
             if mode == "dc":
                 return "unstable if closed (DC-gain mode: feedback off)", warning_html(
                     "LOOP WOULD BE UNSTABLE",
-                    f"At K_C = {fmt.num(ctrl.get('kc'), '.4g')} the closed loop is unstable "
+                    f"At K_C = {fmt.num(active.get('kc'), '.4g')} the closed loop is unstable "
                     f"(stable range {fmt.kc_range_text(a.get('kc_range'))}).",
                     "Harmless in DC-gain mode, where the feedback loop is open; switching to "
                     "feedback will be refused.",
@@ -463,33 +694,56 @@ class FeedbackPanel(Panel):
             return "UNSTABLE", warning_html(
                 "UNSTABLE", "The closed loop has right-half-plane poles."
             )
-        label = {"initial": "stable (active)", "remote": "stable, applied (changed elsewhere)"}
+        label = {
+            "initial": "stable (active)",
+            "remote": "stable, active (changed elsewhere or new model)",
+            "revert": "stable, active (reverted)",
+        }
         return label.get(ev.source, "stable, applied"), None
 
     def _notify_refusal(self, title: str, msg: str, cid: int | None) -> None:
         if msg == self._warned_msg:
             return  # one toast per distinct refusal, not one per drag step
         self._warned_msg = msg
-        self.app.notify(title, msg, color="red", client_id=cid, seconds=8.0)
+        # at most one live refusal toast per browser: a new refusal replaces the old one
+        self.app.notify(title, msg, color="red", client_id=cid, seconds=8.0, key="refusal")
+
+    def on_model(self) -> None:
+        """The active model changed (GET /model answered): its row in the readout."""
+        if self._last_ev is not None:
+            status, _banner = self._status(self._last_ev)
+            self._render_readout(status)
 
     def _draw_bode(self) -> None:
         if self._last_analysis is None:
             return
-        ctrl = self._last_controller or {}
-        on = bool(ctrl.get("notch_enabled", True))
+        shown = PLOT_KEYS[self._view]
+        active = self._last_active or self._last_controller or {}
+        if "gm_curve" in shown:
+            apply_spec(
+                self.plots["gm_curve"],
+                gain_margin_curve_spec(self._last_analysis, active.get("kc")),
+            )
+            return
+        on = bool(active.get("notch_enabled", True))
         # static labels: a changing label would make every browser rebuild its chart
-        label = f"{'with' if on else 'without'} notch, K_C as set (solid)"
+        label = f"active: {'with' if on else 'without'} notch (solid)"
         cmp_label = f"{'without' if on else 'with'} notch, K_C = {fmt.num(self.cmp_kc.value, '.4g')} (dashed)"
         specs = fig4_specs(
-            self._last_analysis, self._comparison, label=label, comparison_label=cmp_label
+            self._last_analysis,
+            self._comparison,
+            label=label,
+            comparison_label=cmp_label,
+            proposal=self._proposal,
+            keys=shown,
         )
-        for key, h in self.plots.items():
-            apply_spec(h, specs[key])
+        for key in shown:
+            apply_spec(self.plots[key], specs[key])
 
     # --- Fig. 4 comparison curve ----------------------------------------------------------
 
     def _comparison_request(self) -> dict | None:
-        ctrl = self._last_controller
+        ctrl = self._last_active or self._last_controller
         if not ctrl:
             return None
         c = copy.deepcopy(ctrl)

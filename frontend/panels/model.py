@@ -6,6 +6,7 @@ from __future__ import annotations
 from frontend import fmt
 from frontend.client import ApiError
 from frontend.limits import Limits, apply_bounds, paper_hint
+from frontend.modelinfo import model_figures
 from frontend.panels.base import Panel, client_id
 from frontend.plots import apply_spec, fig2_from_fit, fig2_from_model, fig2_specs
 
@@ -24,16 +25,17 @@ def _roots_text(roots) -> str:
     return ", ".join(out) or "—"
 
 
-def model_summary_html(model: dict) -> str:
+def model_summary_html(model: dict, heading: str = "Active model") -> str:
     p = (model or {}).get("profile") or {}
     g = p.get("g_sensor") or {}
+    dc, res = model_figures(model)  # the server's, or from the zpk (a fit not yet active)
     rows = [
-        ("Active model", f"{p.get('name', '—')} (source: {model.get('source', '—')})"),
+        (heading, f"{p.get('name', '—')} (source: {model.get('source', '—')})"),
         ("Poles (Hz)", _roots_text(g.get("poles_hz"))),
         ("Zeros (Hz)", _roots_text(g.get("zeros_hz"))),
         ("Gain k_x̂ (Eq. 1)", fmt.num(g.get("gain"), ".5g")),
-        ("DC gain (V/V)", fmt.num(model.get("dc_gain"), ".4g")),
-        ("Resonance", fmt.hz(model.get("resonance_hz"))),
+        ("DC gain (V/V)", fmt.num(dc, ".4g")),
+        ("Resonance", fmt.hz(res)),
         ("Sensor (µm/V, Eq. 4)", fmt.num(p.get("sensor_um_per_v"), ".4g")),
     ]
     fit = model.get("fit") or {}
@@ -213,7 +215,8 @@ class ModelPanel(Panel):
         self._last_fit = out
         fit = out.get("fit") or {}
         summary = {"profile": out.get("model") or {}, "source": what.lower(), "fit": fit}
-        self._draw_specs(fig2_specs(fig2_from_fit(out)), model_summary_html(summary))
+        heading = "Active model" if out.get("activated") else "Last fit (NOT active)"
+        self._draw_specs(fig2_specs(fig2_from_fit(out)), model_summary_html(summary, heading))
         self.activate_btn.disabled = bool(out.get("activated"))
         e90 = fit.get("e_mag_p90")
         stats = f" E_mag: median {fmt.num(fit.get('e_mag_median'), '.3g')}, 90 % {fmt.num(e90, '.3g')}, max {fmt.num(fit.get('e_mag_max'), '.3g')}."
