@@ -15,8 +15,8 @@ Per change, in the page's own clock:
 Prints JSON with p50/p95/max of both and the dashboard-side round trip (viser callback →
 PUT /controller + GET /analysis → GUI update queued). Goal: plot p95 ≤ 100 ms.
 
-    .venv/bin/python bench/ui_latency.py [--n 50] [--ui URL --api URL] [--scan] [--no-3d]
-                                         [--out FILE]
+    .venv/bin/python bench/ui_latency.py [--n 50] [--ui URL --api URL] [--scan [--rate HZ]]
+                                         [--no-3d] [--out FILE]
 
 ``--scan`` runs a scan meanwhile (traces, metrics, image and 3-D surface stream to the
 same browser), ``--no-3d`` hides the 3-D canvas (software WebGL is most of the browser's
@@ -39,6 +39,7 @@ from frontend.testing import (  # noqa: E402
     chromium_missing_reason,
     launch_chromium,
     open_tab,
+    slider_root,
     start_stack,
 )
 
@@ -127,8 +128,11 @@ def run(ui_url: str, n: int, no_3d: bool, pause_s: float, width: int, height: in
                 "() => document.querySelectorAll('canvas').forEach(c => { if (!c.closest('.uplot')) c.style.display = 'none'; })"
             )
         page.wait_for_timeout(2500)  # let the first render settle
-        track = page.locator(".mantine-Slider-root").first.bounding_box()
-        lo, hi = -4.0, 1.0  # the K_C (log₁₀) slider range
+        root = slider_root(page, "K_C (log₁₀)")
+        track = root.bounding_box()
+        thumb = root.locator("[role=slider]").first
+        lo = float(thumb.get_attribute("aria-valuemin"))  # log₁₀ of the server's K_C bounds
+        hi = float(thumb.get_attribute("aria-valuemax"))
 
         def x_of(v: float) -> float:
             return track["x"] + (v - lo) / (hi - lo) * track["width"]
@@ -168,6 +172,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ui", default=None, help="URL of a running dashboard (default: start one)")
     ap.add_argument("--api", default=None, help="API URL (with --ui, for --scan)")
     ap.add_argument("--scan", action="store_true", help="scan while measuring")
+    ap.add_argument(
+        "--rate", type=float, default=None, help="scan rate in Hz for --scan (e.g. 150)"
+    )
     ap.add_argument("--no-3d", action="store_true", help="hide the 3-D canvas in the page")
     ap.add_argument("--pause", type=float, default=0.15, help="seconds between changes")
     ap.add_argument("--width", type=int, default=1400)
@@ -184,12 +191,18 @@ def main(argv: list[str] | None = None) -> int:
         stack = start_stack(speed_factor=1.0)  # real time: 30 lines/s, as in the lab
         ui_url, api_url = stack.ui_url, stack.api_url
     t0 = time.time()
+    load_before = round(os.getloadavg()[0], 2)
     try:
         if args.scan:
             if not api_url:
                 ap.error("--scan with --ui needs --api")
             import httpx
 
+            if args.rate:
+                r = httpx.patch(
+                    f"{api_url}/api/v1/scan", json={"scan_rate_hz": args.rate}, timeout=30
+                )
+                r.raise_for_status()
             httpx.post(f"{api_url}/api/v1/scan/start", timeout=30)
         result = run(ui_url, args.n, args.no_3d, args.pause, args.width, args.height)
         if args.scan:
@@ -204,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
             "viewport": [args.width, args.height],
             "hide_3d": args.no_3d,
             "scanning": args.scan,
+            "scan_rate_hz": args.rate if args.scan else None,
+            "load_avg_1m_before": load_before,
             "browser": "/usr/bin/chromium headless (software WebGL)",
             "wall_s": round(time.time() - t0, 1),
             "load_avg_1m": round(os.getloadavg()[0], 2),

@@ -22,7 +22,14 @@ import httpx
 import numpy as np
 import pytest
 
-from frontend.testing import chromium_missing_reason, launch_chromium, open_tab, start_stack
+from frontend.testing import (
+    chromium_missing_reason,
+    launch_chromium,
+    open_tab,
+    slider_root,
+    start_stack,
+    text_box,
+)
 
 pytestmark = pytest.mark.browser
 
@@ -90,7 +97,7 @@ def _gain_margin(page) -> float:
 
 
 def _set_kc(page, value: str) -> None:
-    box = page.get_by_label("K_C (V/V)", exact=True)
+    box = text_box(page, "K_C (V/V)")  # a text box: "1e-2" is a number, "-1" is invalid
     box.fill(value)
     box.press("Tab")
     page.wait_for_function(
@@ -144,7 +151,11 @@ def test_unstable_gain_shows_the_server_warning(page, stack):
     text = warning.inner_text()
     assert "UNSTABLE — NOT APPLIED" in text
     assert "409" in text and "unstable at K_C = 5" in text
-    assert _gain_margin(page) < 0
+    # the readout keeps the active loop; the refused proposal is a marked second column
+    ro = _readout(page)["text"]
+    assert "Proposal — refused, NOT applied" in ro
+    gm_line = next(line for line in ro.splitlines() if line.startswith("Gain margin"))
+    assert float(re.findall(r"(-?[\d.]+) dB", gm_line)[-1]) < 0
     # a refused request never changes the active controller
     assert _controller(stack)["kc"] == pytest.approx(0.5)
     page.wait_for_timeout(300)
@@ -157,7 +168,7 @@ def test_unstable_gain_shows_the_server_warning(page, stack):
 
 def test_a_slider_drag_ends_on_the_value_where_the_hand_stopped(page, stack):
     """Drags are coalesced (latest wins): the scanner ends up with the final K_C."""
-    slider = page.locator(".mantine-Slider-root").first
+    slider = slider_root(page, "K_C (log₁₀)")
     slider.scroll_into_view_if_needed()
     track = slider.bounding_box()
 
@@ -314,7 +325,7 @@ def test_two_browsers_and_rest_stay_in_sync(browser, page, stack):
         # a change in one browser reaches the other
         _set_kc(page, "0.8")
         other.wait_for_function("() => document.getElementById('afm-readout').dataset.kc === '0.8'")
-        assert other.get_by_label("K_C (V/V)", exact=True).input_value() == "0.8"
+        assert text_box(other, "K_C (V/V)").input_value() == "0.8"
         # a change through REST reaches both
         ctrl = _controller(stack)
         ctrl["kc"] = 0.6
@@ -324,7 +335,7 @@ def test_two_browsers_and_rest_stay_in_sync(browser, page, stack):
             pg.wait_for_function(
                 "() => document.getElementById('afm-readout').dataset.kc === '0.6'"
             )
-            assert pg.get_by_label("K_C (V/V)", exact=True).input_value() == "0.6"
+            assert text_box(pg, "K_C (V/V)").input_value() == "0.6"
         _shot(other, "09-second-browser-synced")
     finally:
         other.close()

@@ -183,12 +183,18 @@ def test_a_fit_that_is_not_active_is_not_shown_as_active(page, stack):
     assert _api(stack, "GET", "/model").json()["source"] == "paper"
     assert "source: paper" in _readout(page)["text"]
     # DC gain of the fit: from its zpk (the same fit through the API, afmcore's G(0))
+    form = {"n_poles": "4"}  # the rest as the Model tab sent it (0 = the data's band)
+    for key, label in (("n_zeros", "Zeros (count)"), ("fmin_hz", "Fit f_min (Hz)"),
+                       ("fmax_hz", "Fit f_max (Hz)")):  # fmt: skip
+        v = float(page.get_by_label(label, exact=True).input_value() or 0)
+        if v:
+            form[key] = str(int(v)) if key == "n_zeros" else repr(v)
     fit = _api(
         stack,
         "POST",
         "/model/fit",
         files={"file": ("cubespec-fsm-g11-frf.csv", csv.read_bytes(), "text/csv")},
-        data={"n_poles": "4", "n_zeros": "2"},
+        data=form,
     ).json()
     g = fit["model"]["g_sensor"]
     dc = ZpkModel(gain=g["gain"], zeros_hz=g["zeros_hz"], poles_hz=g["poles_hz"]).dc_gain()
@@ -322,7 +328,7 @@ CHARTS_JS = """() => {
     const r = c.root.getBoundingClientRect();
     out.push({title: t.textContent, top: r.top, bottom: r.bottom, visible: r.height > 0,
               labels: c.series.map(s => s.label), data: c.data.map(d => Array.from(d)),
-              ysize: c.axes[1].size});
+              ysize: c.axes[1]._size ?? (typeof c.axes[1].size === "number" ? c.axes[1].size : null)});
   }
   return out;
 }"""
