@@ -33,7 +33,7 @@ def test_feedback_controls_follow_the_server(dash, doc):
     fb = dash.feedback
     lo, hi = doc["controller"]["kc"]["min"], doc["controller"]["kc"]["max"]
     assert (fb.kc_slider.min, fb.kc_slider.max) == pytest.approx((math.log10(lo), math.log10(hi)))
-    assert (fb.kc_number.min, fb.kc_number.max) == (lo, hi)
+    assert fb._kc_bounds == (lo, hi)  # the K_C text box validates against these
     paper = doc["paper"]["controller"]
     for group in ("pid", "notch"):
         for key, spec in doc["controller"][group].items():
@@ -43,7 +43,9 @@ def test_feedback_controls_follow_the_server(dash, doc):
             assert "Paper:" in h.hint
     assert "Paper: 20." in fb.fields[("pid", "kp")].hint
     assert fb.cmp_kc.value == doc["paper"]["kc_without_notch"]
-    assert "2.7" in fb.kc_slider.hint  # stable up to K_C = 2.70 with the notch (§3.1)
+    # no stability figure of the paper's model on the slider (issue 12 item 3): the readout
+    # gives the active model's stable and accepted ranges
+    assert "2.7" not in fb.kc_slider.hint and "readout" in fb.kc_slider.hint
 
 
 def test_other_panels_follow_the_server(dash, doc):
