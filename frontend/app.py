@@ -2,8 +2,13 @@
 
 :func:`run_dashboard` starts it; :class:`Dashboard` holds the viser server, the API client,
 the shared state and the six panels (Model, Feedback, Feedforward, Scan, Image, Paper &
-export). The K_C control and the loop readout ("Gain margin", …) sit above the tabs so
-they are always in view.
+export) in the main panel (docked left); the K_C control, the loop readout ("Gain
+margin", stable and accepted K_C ranges, the active model) and the loop plots sit in a
+second panel, "Tuning" (docked right), so they are always in view together.
+
+Server truth: the readouts render the server's analysis of the active state, refetched
+whenever the stream announces a newer ``state_version`` (model, controller or scan
+change); a refused proposal is shown beside it as a marked preview (ControllerSync).
 
 Threads: viser runs its own event loop; GUI callbacks only queue work. API calls run on a
 worker pool (:attr:`Dashboard.pool`) behind coalescers (latest value wins), the stream
