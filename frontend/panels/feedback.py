@@ -674,6 +674,9 @@ class FeedbackPanel(Panel):
                 title = "REFUSED — NOT APPLIED"
                 label = "refused by the server" + (f" ({', '.join(codes)})" if codes else "")
             msg = f"Server said ({r.status}): {r.message}"
+            hints = [x["hint"] for x in reasons or [] if isinstance(x, dict) and x.get("hint")]
+            if hints:
+                msg += " Next step: " + "; ".join(dict.fromkeys(hints)) + "."
             extra = keep
             if "kc_accepted_range" in a:
                 extra += f" The gate accepts {accepted_text(a)}."
