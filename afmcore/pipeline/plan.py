@@ -7,7 +7,8 @@ For one raster line of the fast axis (one period of the x triangle, forward half
   :func:`afmcore.inversion.optimal_inverse`);
 * x̂_ref = reference_scale · x_opt: the reference of the feedback loop (Fig. 3);
 * u_ff: the feedforward of the mode (Eq. 11 for "dc", none for "fb", u_opt for "inv",
-  Eq. 12, :func:`afmcore.inversion.mode_feedforward`).
+  Eq. 12, :func:`afmcore.inversion.mode_feedforward`; "ilc" is planned as "inv", its
+  learned u_ff replaces the planned one through :meth:`LineDrive.with_feedforward`).
 
 Plans are pure functions of their inputs and cached by a key built from the inputs' values
 (never from object identity), so a repeated line costs a dictionary lookup.
@@ -16,7 +17,7 @@ Plans are pure functions of their inputs and cached by a key built from the inpu
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from cachetools import LRUCache
@@ -28,8 +29,10 @@ from afmcore.trajectory import RasterScan, triangle_wave
 
 __all__ = ["MODES", "LineDrive", "LinePlanner", "model_fingerprint"]
 
-#: Operating modes: DC-gain open loop (Eq. 11), feedback alone, feedback + optimal inverse.
-MODES = ("dc", "fb", "inv")
+#: Operating modes: DC-gain open loop (Eq. 11), feedback alone, feedback + optimal inverse,
+#: feedback + learned feedforward (:mod:`afmcore.ilc`; planned as "inv": u_ff = u_opt is the
+#: learning's seed, which :meth:`afmcore.ilc.IlcLearner.line_drive` replaces line by line).
+MODES = ("dc", "fb", "inv", "ilc")
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,6 +63,17 @@ class LineDrive:
     @property
     def samples_per_line(self) -> int:
         return int(self.x_opt_um.shape[0])
+
+    def with_feedforward(self, u_ff_v: np.ndarray, mode: str | None = None) -> LineDrive:
+        """This drive with another feedforward (e.g. the learned one of mode "ilc"): a
+        finite array of ``samples_per_line`` values, stored read-only."""
+        u = np.array(u_ff_v, dtype=float)
+        if u.shape != self.x_opt_um.shape or not np.all(np.isfinite(u)):
+            raise ParameterError(
+                "u_ff_v", f"need {self.samples_per_line} finite values, got shape {u.shape}"
+            )
+        u.setflags(write=False)
+        return replace(self, u_ff_v=u, mode=self.mode if mode is None else mode)
 
 
 def model_fingerprint(model: ZpkModel) -> tuple:
@@ -143,7 +157,8 @@ class LinePlanner:
             x_d, self.sample_rate_hz, g_cal, weights, reference_scale=reference_scale
         )
         x_opt = np.ascontiguousarray(inv.x_opt_um, dtype=float)
-        u_ff = np.ascontiguousarray(mode_feedforward(mode, inv, k), dtype=float)
+        ff_mode = "inv" if mode == "ilc" else mode  # ILC is seeded with u_opt
+        u_ff = np.ascontiguousarray(mode_feedforward(ff_mode, inv, k), dtype=float)
         x_ref = np.ascontiguousarray(reference_scale * x_opt)
         for a in (x_d, x_opt, x_ref, u_ff):
             a.setflags(write=False)

@@ -30,6 +30,7 @@ from functools import cached_property
 import numpy as np
 
 from afmcore.feedback import ControllerDesign, paper_design
+from afmcore.ilc import DriveLimits, IlcLearner, IlcSettings, IlcStatus, ModelUncertainty
 from afmcore.inversion import InversionWeights
 from afmcore.metrics import TrackingMetrics, tracking_metrics
 from afmcore.models import ZpkModel
@@ -37,6 +38,7 @@ from afmcore.pipeline import LineDrive, LinePlanner, measure_batch
 from afmcore.trajectory import RasterScan
 from afmcore.twin.amplifier import SATURATION_KEYS
 from afmcore.twin.device import TwinDevice
+from afmcore.twin.dynamics import model_error
 from afmcore.twin.engine import calibrate_dc_gain
 from afmcore.twin.imaging import distortion, ground_truth_image, normalize_eq13
 from afmcore.twin.profile import TwinProfile, default_twin_profile
@@ -50,16 +52,33 @@ __all__ = [
     "LineResult",
     "FrameResult",
     "TwinScanner",
+    "twin_model_uncertainty",
 ]
 
-MODES = ("dc", "fb", "inv")
+MODES = ("dc", "fb", "inv", "ilc")
 # A line whose reference x_opt spans less than this fraction of the scan size is refused:
 # the weights suppress the trajectory (the error metrics, relative to its span, would
 # be meaningless). The server's safety gate refuses far earlier (1 %).
 MIN_REFERENCE_FRACTION = 1e-6
 #: Lines played per kernel call while nothing changes (see the module docstring).
 BATCH_LINES = 16
-_LINE_KEYS = ("mode", "design", "cutoff_hz", "weights", "inverse_model", "scan_rate_hz")
+_LINE_KEYS = ("mode", "design", "cutoff_hz", "weights", "inverse_model", "scan_rate_hz", "ilc")
+
+
+def twin_model_uncertainty(profile: TwinProfile, up_to_hz: float = 5000.0) -> ModelUncertainty:
+    """The stated uncertainty of the twin's nominal model, as a fit would state it: the
+    disk bound of Fig. 2's errors (E_mag of Eq. 2 and the phase difference,
+    :func:`afmcore.twin.dynamics.model_error`) on a 5 Hz grid, widened to its running
+    maximum over ±10 Hz, × 1.25 + 0.02 (margin for what the comparison omits: the
+    sampled loop, hysteresis), unknown above ``up_to_hz``. The learner sees only this
+    envelope, not the true response."""
+    from scipy.ndimage import maximum_filter1d
+
+    f = np.arange(0.0, up_to_hz + 2.5, 5.0)
+    err = model_error(profile.scanner, profile.mismatch, np.maximum(f, 0.5))
+    disk = ModelUncertainty.from_fit(f, err["e_mag"], err["phase_diff_deg"])
+    rel = maximum_filter1d(np.asarray(disk.rel), size=5, mode="nearest") * 1.25 + 0.02
+    return ModelUncertainty(tuple(f), tuple(rel), source=f"twin model error ({profile.name})")
 _FRAME_KEYS = ("scan_size_um", "pixels")
 
 
@@ -102,6 +121,8 @@ class LineResult:
     sat_total: tuple  # … since the scanner was created
     resonance_hz: float = 486.0
     metrics_on: str = "sensor"
+    #: mode "ilc": the learner's status after this line (None in the other modes)
+    ilc: IlcStatus | None = None
     _metrics: TrackingMetrics | None = field(default=None, repr=False)
 
     @property
@@ -174,6 +195,8 @@ class LineResult:
             "saturation": dict(self.saturation),
             "saturation_total": dict(self.saturation_total),
         }
+        if self.ilc is not None:
+            d["ilc"] = self.ilc.to_dict()
         if arrays:
             s = slice(None, None, max(1, int(decimate)))
             d["t_s"] = self.t_s[s].tolist()
@@ -237,7 +260,15 @@ class TwinScanner:
     for the scan size), ``imaging`` (False skips the deflection channel), ``settle_s``
     (time the loop runs before the first imaged line), ``preroll_s`` (duration of the
     smooth move from the current position to the raster start), ``batch_lines`` (lines
-    per kernel call while nothing changes, 1–256; the output does not depend on it).
+    per kernel call while nothing changes, 1–256; the output does not depend on it),
+    ``ilc`` (:class:`~afmcore.ilc.IlcSettings` of mode "ilc"; ``update(ilc=...)`` changes
+    them, keeping what was learned).
+
+    Mode "ilc" (:mod:`afmcore.ilc`): feedback + a feedforward learned line by line, seeded
+    with u_opt; ``ilc_learner`` (:class:`~afmcore.ilc.IlcLearner`, limits from the
+    profile's amplifier, uncertainty :func:`twin_model_uncertainty`) updates after every
+    line from the sensor-measured error; ``ilc_status`` and ``LineResult.ilc`` report it.
+    Its drive changes every line, so in this mode lines are played one by one (no batch).
 
     ``planner`` (:class:`LinePlanner`) forms the drives, ``device``
     (:class:`TwinDevice`) plays them; ``engine`` is the device's :class:`TwinEngine`.
@@ -260,6 +291,7 @@ class TwinScanner:
         settle_s: float = 0.2,
         preroll_s: float = 0.02,
         batch_lines: int = BATCH_LINES,
+        ilc: IlcSettings | None = None,
     ) -> None:
         self.profile = profile or default_twin_profile()
         design = design or paper_design()
@@ -283,6 +315,12 @@ class TwinScanner:
         self.resonance_hz = self.profile.scanner.g_sensor.resonance_hz()
         self._um_per_v = self.profile.scanner.sensor_um_per_v
         self._lock = threading.Lock()
+        amp = self.profile.amplifier
+        self.ilc_learner = IlcLearner(
+            self._validate({"ilc": ilc})["ilc"] if ilc is not None else None,
+            DriveLimits(amp.v_min, amp.v_max, amp.slew_v_per_s),
+            twin_model_uncertainty(self.profile),
+        )
         self._pending: dict = {}
         self._mode = "inv"
         self._design = design
@@ -337,6 +375,9 @@ class TwinScanner:
                     if not v.is_stable():
                         raise ValueError("inverse_model: the model must be stable")
                     v.dc_gain()  # raises for a pole at s = 0
+            elif k == "ilc":
+                if not isinstance(v, IlcSettings):
+                    raise ValueError("ilc: expected an IlcSettings")
             elif k in ("scan_rate_hz", "scan_size_um"):
                 v = check_positive(v, k)
             elif k == "pixels":
@@ -380,6 +421,8 @@ class TwinScanner:
                 self._weights = v
             elif k == "inverse_model":
                 self._inv_model = v
+            elif k == "ilc":
+                self.ilc_learner.configure(settings=v)
             elif k == "scan_rate_hz":
                 self._rate = v
             elif k == "scan_size_um":
@@ -418,6 +461,15 @@ class TwinScanner:
     scan_rate_hz = property(lambda self: self._rate, lambda self, v: self.update(scan_rate_hz=v))
     scan_size_um = property(lambda self: self._size, lambda self, v: self.update(scan_size_um=v))
     pixels = property(lambda self: self._pixels, lambda self, v: self.update(pixels=v))
+
+    ilc_settings = property(
+        lambda self: self.ilc_learner.settings, lambda self, v: self.update(ilc=v)
+    )
+
+    @property
+    def ilc_status(self) -> IlcStatus:
+        """The learner's status (mode "ilc")."""
+        return self.ilc_learner.status
 
     @property
     def scan(self) -> RasterScan:
@@ -460,7 +512,23 @@ class TwinScanner:
         d = self._drive
         if d is None:
             self._drive = d = self._plan()
+        if d.mode == "ilc":
+            lrn = self.ilc_learner
+            lrn.prepare(
+                d,
+                model=self._model(),
+                design=self._design,
+                sensor_um_per_v=self._um_per_v,
+                prewarp_hz=self.profile.prewarp_hz,
+            )
+            return lrn.line_drive()
         return d
+
+    def _ilc_update(self, d: LineDrive, ln, j: int = 0) -> IlcStatus | None:
+        """Mode "ilc": the learner learns from line ``j`` of ``ln`` (sensor reading only)."""
+        if d.mode != "ilc":
+            return None
+        return self.ilc_learner.update(ln.block(j))
 
     def _plan(self) -> LineDrive:
         """The current line's drive from the planner (Eqs. 9–12; cached by value)."""
@@ -510,6 +578,7 @@ class TwinScanner:
         dev = self.device
         dev.configure(None, d.closed_loop)
         ln = dev.run_lines(d.x_ref_v, d.u_ff_v, np.zeros(1), image_samples=0, checked=False)
+        ilc = self._ilc_update(d, ln)
         m = measure_batch(
             d,
             ln.x_hat_v,
@@ -542,6 +611,7 @@ class TwinScanner:
             sat_total=tuple(self.engine.counts.tolist()),
             resonance_hz=self.resonance_hz,
             metrics_on=self.profile.metrics_on,
+            ilc=ilc,
         )
 
     def scan_frame(
@@ -608,7 +678,7 @@ class TwinScanner:
                 self._apply_pending(frame_start=False)
                 d = self._line_drive()
                 dev.configure(None, d.closed_loop)
-                k = min(batch, n_lines - i)
+                k = 1 if d.mode == "ilc" else min(batch, n_lines - i)
                 cp = dev.checkpoint() if k > 1 else None
                 s0 = self.engine.samples
                 c0 = counts.copy()  # clipped samples so far, before the batch
@@ -633,6 +703,7 @@ class TwinScanner:
                 if rows is not None:
                     image[i : i + k] = rows  # rows not yielded are reset by _end_batch
                 open_batch = [cp, ln, 0, image, i]
+                ilc = self._ilc_update(d, ln)
                 x_true = ln.x_true_um
                 err_true = d.x_opt_um - x_true
                 sat = ln.sat
@@ -683,6 +754,7 @@ class TwinScanner:
                         sat_total=tuple(tot_l[j]),
                         resonance_hz=res_hz,
                         metrics_on=metrics_on,
+                        ilc=ilc,
                     )
                 self._end_batch(open_batch, sat_frame)
                 open_batch = None
