@@ -9,7 +9,7 @@ import numpy as np
 
 from afmcore.errors import ParameterError
 from afmcore.feedback import ControllerDesign
-from afmcore.ilc.lifted import LiftedLoop, nominal_lifted_loop
+from afmcore.ilc.lifted import nominal_lifted_loop
 from afmcore.ilc.types import (
     MAX_UNCERTAINTY,
     DriveLimits,
@@ -128,9 +128,11 @@ class IlcLearner:
             raise ParameterError("model", "expected a ZpkModel (V → µm)")
         su = float(sensor_um_per_v)
         inputs = (drive, model, design, su, prewarp_hz)
-        if self._key is not None and all(a is b for a, b in zip(inputs[:3], self._inputs[:3])):
+        if self._key is not None and all(
+            a is b for a, b in zip(inputs[:3], self._inputs[:3], strict=False)
+        ):
             if inputs[3:] == self._inputs[3:]:
-                return False  # the very same (immutable) inputs: the same key  # the very same (immutable) inputs: the same key
+                return False  # the very same (immutable) inputs: the same key
         if not (math.isfinite(su) and su > 0):
             raise ParameterError("sensor_um_per_v", f"must be finite and > 0, got {su}")
         g_cal = model.scaled(drive.k_dc_um_per_v / model.dc_gain())
@@ -224,8 +226,12 @@ class IlcLearner:
             e_max_pct=e_max,
             e_rms_pct=e_rms,
             band_error_pct=band,
-            best_e_rms_pct=None if self._key is None or math.isinf(self._best_rms) else self._best_rms,
-            band_hz=float(self._loop.freq_hz[self._idx].max()) if self._key and self._idx.size else 0.0,
+            best_e_rms_pct=None
+            if self._key is None or math.isinf(self._best_rms)
+            else self._best_rms,
+            band_hz=float(self._loop.freq_hz[self._idx].max())
+            if self._key and self._idx.size
+            else 0.0,
             learned_bins=int(self._idx.size) if self._key is not None else 0,
             contraction_bound=self._contraction if self._key is not None else None,
             gain=self._rho if self._key is not None else self._settings.gain,
@@ -356,9 +362,8 @@ class IlcLearner:
             if band <= st.converge_pct or self._stall >= _STALL_LINES:
                 self._to_converge = self._lines
                 state = "converged"
-                reason = (
-                    f"learnable error {band:.3g} % RMS after {self._lines} lines"
-                    + (" (at the tolerance)" if band <= st.converge_pct else " (stopped falling)")
+                reason = f"learnable error {band:.3g} % RMS after {self._lines} lines" + (
+                    " (at the tolerance)" if band <= st.converge_pct else " (stopped falling)"
                 )
         self._min_band = min(self._min_band, band)
         if not contiguous:

@@ -29,7 +29,6 @@ import numpy as np
 from afmcore.errors import ParameterError
 from afmcore.feedback import ControllerDesign
 from afmcore.models import ZpkModel
-from afmcore.twin.realize import cascade_realization, discretize_tustin, discretize_zoh
 
 __all__ = ["LiftedLoop", "nominal_lifted_loop"]
 
@@ -81,6 +80,9 @@ def nominal_lifted_loop(
     (None or K_C = 0: no feedback), at ``sample_rate_hz``, for lines of
     ``samples_per_line`` samples. ``prewarp_hz`` None: the notch zero frequency when the
     notch is on (the twin's default), else the plain bilinear map."""
+    # imported here: afmcore.twin imports afmcore.ilc (TwinScanner's mode "ilc")
+    from afmcore.twin.realize import cascade_realization, discretize_tustin, discretize_zoh
+
     n = int(samples_per_line)
     if n < 4:
         raise ParameterError("samples_per_line", f"must be >= 4, got {n}")

@@ -131,7 +131,11 @@ class DriveLimits:
 
     def to_dict(self) -> dict:
         s = self.slew_v_per_s
-        return {"v_min": self.v_min, "v_max": self.v_max, "slew_v_per_s": None if math.isinf(s) else s}
+        return {
+            "v_min": self.v_min,
+            "v_max": self.v_max,
+            "slew_v_per_s": None if math.isinf(s) else s,
+        }
 
 
 @dataclass(frozen=True, eq=False)

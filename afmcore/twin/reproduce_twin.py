@@ -9,6 +9,13 @@ reproduction's schema (:mod:`afmcore.reproduce`) with ``"source": "twin"``, plus
   steady-state scan period after the loop has settled (0.2 s, at least two periods);
   the first five keys use the sensor-measured error (``TwinProfile.metrics_on``), the
   ``*_true_*`` ones the true position;
+* ``table1``/``table2`` rows also carry ``"ilc"``: mode "ilc" (:func:`ilc_steady_state`,
+  inversion cutoff ``ILC_CUTOFF_HZ`` = 950 Hz, learned until converged + 5 lines, at most
+  60), the same keys plus ``lines_to_converge``, ``lines``, ``state``, ``band_hz``,
+  ``cutoff_hz``;
+* ``beyond_paper``: rows at 200, 300, 400, 500 Hz (2.4 µm, cutoff 950 Hz) for ``inv`` and
+  ``ilc``: ``scan_rate_hz``, ``mode``, ``e_max_pct``, ``e_rms_pct``, ``lines_to_converge``;
+  ``ilc_cutoff_hz`` states the cutoff used;
 * ``images``: ``[{"mode": "dc"|"inv", "scan_rate_hz", "distortion": {...}, "file"}]`` —
   a frame of the same collagen sample per mode and rate, formed against the desired
   position and normalised jointly by Eq. 13; ``distortion`` compares each with the
@@ -60,6 +67,58 @@ __all__ = [
 ]
 
 _KEYS = ("e_max_pct", "e_rms_pct", "e_s_db", "f_n_hz", "e_n_db")
+#: Mode "ilc" (afmcore.ilc): the inversion cutoff it runs with (the paper's INV: 650 Hz) —
+#: raised to 950 Hz, where the closed-loop uncertainty of the twin's stated model error
+#: still allows a guaranteed contraction (the band the learner reports), and the lines it
+#: may learn for (it stops earlier, 5 lines after converging).
+ILC_CUTOFF_HZ = 950.0
+ILC_MAX_LINES = 60
+ILC_EXTRA_LINES = 5
+BEYOND_PAPER_RATES_HZ = (200.0, 300.0, 400.0, 500.0)
+
+
+def ilc_steady_state(
+    profile: TwinProfile,
+    scan_size_um: float,
+    scan_rate_hz: float,
+    cutoff_hz: float = ILC_CUTOFF_HZ,
+    seed: int = 1,
+    settings=None,
+    max_lines: int = ILC_MAX_LINES,
+):
+    """Mode "ilc" on one steady-state period: settle as the tables do, learn line by line
+    until converged (+ ILC_EXTRA_LINES) or ``max_lines``; the last line and its status."""
+    sc = TwinScanner(
+        profile,
+        paper_design(),
+        mode="ilc",
+        scan_size_um=scan_size_um,
+        scan_rate_hz=scan_rate_hz,
+        pixels=64,
+        cutoff_hz=cutoff_hz,
+        seed=seed,
+        imaging=False,
+        ilc=settings,
+    )
+    lr = sc.steady_state_line()
+    for _ in range(max_lines - 1):
+        st = lr.ilc
+        if not st.learning or (
+            st.lines_to_converge is not None and st.lines >= st.lines_to_converge + ILC_EXTRA_LINES
+        ):
+            break
+        lr = sc.steady_state_line()
+    return lr, lr.ilc
+
+
+def _ilc_metrics(lr, st) -> dict:
+    out = _metrics(lr)
+    out["lines_to_converge"] = st.lines_to_converge
+    out["lines"] = st.lines
+    out["state"] = st.state
+    out["band_hz"] = st.band_hz
+    out["cutoff_hz"] = ILC_CUTOFF_HZ
+    return out
 
 
 def _metrics(lr) -> dict:
@@ -78,8 +137,10 @@ def twin_table(
     scan_rates_hz=paper.SCAN_RATES_HZ,
     cutoff_hz: float = paper.INVERSION_CUTOFF_HZ,
     seed: int = 1,
+    ilc: bool = False,
 ) -> list[dict]:
-    """DC-gain and inversion-based tracking on the twin, one steady-state period each."""
+    """DC-gain and inversion-based tracking on the twin, one steady-state period each;
+    with ``ilc`` also mode "ilc" (:func:`ilc_steady_state`, cutoff ILC_CUTOFF_HZ)."""
     design = paper_design()
     rows = []
     for rate in scan_rates_hz:
@@ -99,7 +160,57 @@ def twin_table(
             lr = sc.steady_state_line()
             row[mode] = _metrics(lr)
             row[mode + "_saturation"] = lr.saturation
+        if ilc:
+            lr, st = ilc_steady_state(profile, scan_size_um, rate, seed=seed)
+            row["ilc"] = _ilc_metrics(lr, st)
+            row["ilc_saturation"] = lr.saturation
         rows.append(row)
+    return rows
+
+
+def beyond_paper(
+    profile: TwinProfile, scan_size_um: float = paper.SCAN_SIZE_TABLE1_UM, seed: int = 1
+) -> list[dict]:
+    """Faster than the paper: INV (cutoff ILC_CUTOFF_HZ) and ILC at 200–500 Hz."""
+    rows = []
+    for rate in BEYOND_PAPER_RATES_HZ:
+        sc = TwinScanner(
+            profile,
+            paper_design(),
+            mode="inv",
+            scan_size_um=scan_size_um,
+            scan_rate_hz=rate,
+            pixels=64,
+            cutoff_hz=ILC_CUTOFF_HZ,
+            seed=seed,
+            imaging=False,
+        )
+        lr = sc.steady_state_line()
+        base = {"scan_rate_hz": float(rate), "scan_size_um": scan_size_um}
+        base["cutoff_hz"] = ILC_CUTOFF_HZ
+        rows.append(
+            {
+                **base,
+                "mode": "inv",
+                "e_max_pct": lr.e_max_pct,
+                "e_rms_pct": lr.e_rms_pct,
+                "lines_to_converge": None,
+                "saturation": lr.saturation,
+            }
+        )
+        lr, st = ilc_steady_state(profile, scan_size_um, rate, seed=seed)
+        rows.append(
+            {
+                **base,
+                "mode": "ilc",
+                "e_max_pct": lr.e_max_pct,
+                "e_rms_pct": lr.e_rms_pct,
+                "lines_to_converge": st.lines_to_converge,
+                "state": st.state,
+                "band_hz": st.band_hz,
+                "saturation": lr.saturation,
+            }
+        )
     return rows
 
 
@@ -299,8 +410,8 @@ def run_twin_reproduction(
     if out_dir is not None and write_image is None:
         raise ValueError("write_image: needed with out_dir, to write the PNG images")
     profile = profile or default_twin_profile()
-    table1 = twin_table(profile, paper.SCAN_SIZE_TABLE1_UM)
-    table2 = twin_table(profile, paper.SCAN_SIZE_TABLE2_UM)
+    table1 = twin_table(profile, paper.SCAN_SIZE_TABLE1_UM, ilc=True)
+    table2 = twin_table(profile, paper.SCAN_SIZE_TABLE2_UM, ilc=True)
     # how much of the 32 µm / 5 Hz DC-gain error is hysteresis
     no_h = replace(profile, hysteresis=replace(profile.hysteresis, enabled=False))
     lin32 = twin_table(no_h, paper.SCAN_SIZE_TABLE2_UM, scan_rates_hz=(5.0,))[0]
@@ -333,6 +444,8 @@ def run_twin_reproduction(
         "table1": table1,
         "table2": table2,
         "images": images,
+        "ilc_cutoff_hz": ILC_CUTOFF_HZ,
+        "beyond_paper": beyond_paper(profile),
         "linear_only_32um_5hz_dc": lin32["dc"],
         "paper": {"table1": paper.TABLE1, "table2": paper.TABLE2},
         "parameters": twin_parameter_provenance(profile),
@@ -475,6 +588,35 @@ def format_twin_report(d: dict) -> str:
             f"{b['e_max_pct']:6.2f}/{pb['e_max_pct']:<6.2f} | {a['e_rms_pct']:6.2f}/"
             f"{pa['e_rms_pct']:<6.2f} {b['e_rms_pct']:6.2f}/{pb['e_rms_pct']:<6.2f}"
         )
+    for name, size in (("table1", d["scan_size_um"]), ("table2", d["scan_size_table2_um"])):
+        if d[name] and "ilc" in d[name][0]:
+            lines += [
+                "",
+                f"ILC ({size} µm, cutoff {d.get('ilc_cutoff_hz', ILC_CUTOFF_HZ):g} Hz; INV at "
+                f"{d['inversion_cutoff_hz']:g} Hz)",
+                f"{'rate':>5s} | {'e_max INV':>9s} {'e_max ILC':>9s} | {'e_rms INV':>9s} "
+                f"{'e_rms ILC':>9s} | {'lines':>5s} {'state':>9s}",
+            ]
+            for row in d[name]:
+                b, c = row["inv"], row["ilc"]
+                ltc = c.get("lines_to_converge")
+                lines.append(
+                    f"{row['scan_rate_hz']:5.0f} | {b['e_max_pct']:9.2f} {c['e_max_pct']:9.2f} | "
+                    f"{b['e_rms_pct']:9.2f} {c['e_rms_pct']:9.2f} | "
+                    f"{'—' if ltc is None else ltc:>5} {c.get('state', ''):>9s}"
+                )
+    if d.get("beyond_paper"):
+        lines += [
+            "",
+            "Beyond the paper (2.4 µm, cutoff "
+            f"{d.get('ilc_cutoff_hz', ILC_CUTOFF_HZ):g} Hz): e_max / e_rms (%), lines to converge",
+        ]
+        for r in d["beyond_paper"]:
+            ltc = r.get("lines_to_converge")
+            lines.append(
+                f"  {r['scan_rate_hz']:5.0f} Hz {r['mode']:>4s}: {r['e_max_pct']:6.2f} / "
+                f"{r['e_rms_pct']:6.2f}  {'—' if ltc is None else ltc}"
+            )
     lines += [
         "",
         "Images (Figs. 5–6; distortion against the ideal-scanner image)",

@@ -79,6 +79,8 @@ def twin_model_uncertainty(profile: TwinProfile, up_to_hz: float = 5000.0) -> Mo
     disk = ModelUncertainty.from_fit(f, err["e_mag"], err["phase_diff_deg"])
     rel = maximum_filter1d(np.asarray(disk.rel), size=5, mode="nearest") * 1.25 + 0.02
     return ModelUncertainty(tuple(f), tuple(rel), source=f"twin model error ({profile.name})")
+
+
 _FRAME_KEYS = ("scan_size_um", "pixels")
 
 

@@ -8,7 +8,10 @@ from afmcore.jsonout import dumps_text
 def add_arguments(p) -> None:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument(
-        "--twin", action="store_true", help="run Tables 1-2 and Figs. 5-6 on the digital twin"
+        "--twin",
+        action="store_true",
+        help="run Tables 1-2 (DC, INV and ILC columns), the beyond-paper rates "
+        "(200-500 Hz, INV vs ILC) and Figs. 5-6 on the digital twin",
     )
     p.add_argument(
         "--out", metavar="DIR", help="(with --twin) write images (PNG) and tables (CSV/JSON)"
