@@ -23,6 +23,7 @@ from server.fit_worker import FitWorker
 from server.live import Live
 from server.routers import (
     analysis,
+    autotune,
     controller,
     designs,
     export,
@@ -106,6 +107,7 @@ def create_app(
             yield
         finally:
             await asyncio.to_thread(fit_worker.close)
+            await asyncio.to_thread(autotune.close_jobs, app)
             await asyncio.to_thread(scanner.close)
             await asyncio.to_thread(live.close)
             store.close()
@@ -162,6 +164,7 @@ def create_app(
         stream_router.stats_router,
         limits_router.router,
         export.router,
+        autotune.router,
     ):
         app.include_router(r, prefix=API_PREFIX)
     return app

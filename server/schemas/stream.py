@@ -29,6 +29,7 @@ __all__ = [
     "LinkMessage",
     "ControllerMessage",
     "ModelMessage",
+    "AutotuneMessage",
     "StreamMessage",
     "STREAM_MESSAGE",
     "parse_message",
@@ -155,6 +156,17 @@ class ModelMessage(_Message):
     time: float
 
 
+class AutotuneMessage(_Message):
+    """Progress of an auto-tune job (``/api/v1/autotune/{job}``): stage, tasks done, state."""
+
+    type: Literal["autotune"] = "autotune"
+    job: str
+    stage: str
+    done: int
+    total: int
+    state: Literal["running", "done", "failed", "cancelled"]
+
+
 StreamMessage = Annotated[
     SnapshotMessage
     | LineMessage
@@ -163,7 +175,8 @@ StreamMessage = Annotated[
     | ScanSettingsMessage
     | LinkMessage
     | ControllerMessage
-    | ModelMessage,
+    | ModelMessage
+    | AutotuneMessage,
     Field(discriminator="type"),
 ]
 
