@@ -257,6 +257,8 @@ class AutotuneJobs:
         finally:
             conn.close()
             self._stop_process(proc)
+            if outcome[0] == "failed" and cancel.is_set():
+                outcome = ("cancelled", None, "cancelled")  # the child died of the SIGTERM
             state, result, error = outcome
             self._finish(job_id, state, result=result, error=error)
 
