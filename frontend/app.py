@@ -25,6 +25,7 @@ import viser
 from frontend.client import ApiClient, ApiError, StreamClient
 from frontend.fmt import esc
 from frontend.limits import Limits
+from frontend.panels.autotune import AutotunePanel
 from frontend.panels.feedback import FeedbackPanel
 from frontend.panels.feedforward import FeedforwardPanel
 from frontend.panels.image import ImagePanel
@@ -105,6 +106,7 @@ class Dashboard:
             ScanPanel(self),
             ImagePanel(self),
             PaperPanel(self),
+            AutotunePanel(self),
         ]
         self.tabs = gui.add_tab_group()
         for p in self.panels:

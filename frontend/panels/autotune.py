@@ -1,0 +1,448 @@
+"""Auto-tune: ask the server's auto-tuner (``POST /api/v1/autotune``, issue 13) for a
+controller that meets a spec, follow its progress, read the certificate in words, and
+apply it through the safety gate (or discard it).
+
+The tune runs on the server (its own process); this panel only sends the spec, polls
+``GET /autotune/{job}`` (and takes ``autotune`` stream messages when the dashboard forwards
+them: :meth:`AutotunePanel.on_event`), and posts ``/autotune/{job}/apply``. The result is a
+**proposal**: nothing changes on the scanner until *Apply*, and the gate may still refuse
+it (its reasons are shown, with *Suggest a safe design*).
+
+:meth:`AutotunePanel.suggest_safe_design` is the hook for every gate refusal in the
+dashboard (e.g. the Feedback tab's refusal banner): it starts a tune of the active model
+with margins at least those the refusal says the gate requires.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import threading
+import time
+from typing import Any
+
+from frontend import fmt
+from frontend.client import ApiError
+from frontend.client_autotune import AutotuneApi
+from frontend.fmt import esc
+from frontend.panels.base import Panel
+
+__all__ = ["AutotunePanel", "explain", "spec_from_form", "EXAMPLE_FRF"]
+
+log = logging.getLogger("frontend.panels.autotune")
+
+SOURCES = ("Active model", "Example FRF (CubeSpec mirror)")
+#: the shipped example FRF and the fit README.md gives for it
+EXAMPLE_FRF = {"n_poles": 9, "n_zeros": 9, "fmin_hz": 5.0, "fmax_hz": 1250.0}
+DEFAULT_RATES = "5, 30, 50, 90, 150, 200, 300"
+POLL_S = 0.4
+_MODE_NAMES = {"dc": "DC (feedforward only)", "fb": "feedback only", "inv": "feedback + inversion"}
+#: the HTML blocks' style (viser's HTML element has no padding of its own)
+BOX = "padding:0 12px;font-size:0.9em;line-height:1.4;overflow-wrap:anywhere"
+_REQ_DB = re.compile(r"required\s+([\d.]+)\s*dB")
+_REQ_DEG = re.compile(r"required\s+([\d.]+)\s*°")
+
+
+def _box(elem_id: str, data: dict, body: str = "", color: str | None = None) -> str:
+    attrs = "".join(f" data-{k}='{esc(v)}'" for k, v in data.items())
+    style = BOX + (f";color:{color}" if color else "")
+    return f"<div id='{elem_id}'{attrs} style='{style}'>{body}</div>"
+
+
+def _rates(text: str) -> list[float]:
+    out = []
+    for part in str(text).replace(";", ",").split(","):
+        part = part.strip()
+        if part:
+            out.append(float(part))  # ValueError: shown to the user
+    return out
+
+
+def spec_from_form(
+    gain_margin_db: float,
+    phase_margin_deg: float,
+    max_error_pct: float,
+    scan_size_um: float,
+    source: str,
+    rates: str = DEFAULT_RATES,
+    grid: str = "default",
+) -> dict:
+    """The ``POST /autotune`` body for the form's values (the server validates it)."""
+    spec: dict[str, Any] = {
+        "gain_margin_db": float(gain_margin_db),
+        "phase_margin_deg": float(phase_margin_deg),
+        "max_error_pct": float(max_error_pct),
+        "scan_size_um": float(scan_size_um),
+        "scan_rates_hz": _rates(rates),
+        "grid": grid,
+    }
+    if source == SOURCES[1]:
+        from afmcore.frf_io import example_frf_path  # a shipped data file, read as text
+
+        spec["use_active_model"] = False
+        spec["frf"] = {"csv": example_frf_path().read_text(encoding="utf-8"), **EXAMPLE_FRF}
+    else:
+        spec["use_active_model"] = True
+    return spec
+
+
+def _rate_limit_reason(cert: dict, mode: str) -> str:
+    """Why the mode's fastest rate is what it is: the first tried rate over the goal."""
+    goal = cert["spec"]["max_error_pct"]
+    basis = "e_max_pct_twin" if cert.get("max_line_rate_basis") == "twin" else "e_max_pct_predicted"
+    rows = sorted(
+        (r for r in cert.get("rates", []) if r["mode"] == mode), key=lambda r: r["scan_rate_hz"]
+    )
+    for r in rows:
+        v = r.get(basis)
+        if v is None or not (v <= goal):
+            return (
+                f"limited because at {fmt.hz(r['scan_rate_hz'])} e_max is {fmt.pct(v)} > {goal:g} %"
+            )
+    if not rows:
+        return "no rate tried"
+    return "the fastest rate tried: every tried rate meets the goal (try faster ones)"
+
+
+def explain(cert: dict) -> str:
+    """The certificate in words (HTML): verdict, margins, bandwidth, K_C range, fastest
+    line rate per mode and what limits it, polarity, robustness, notes."""
+    c = cert["certificate"]
+    ctl = cert["controller"]
+    spec = cert["spec"]
+    out = []
+    if c["met"]:
+        out.append("<p><b style='color:#2b8a3e'>Spec met.</b> ")
+    else:
+        out.append(
+            "<p><b style='color:#b00020'>Spec NOT met:</b> " + esc("; ".join(c["reasons"])) + ". "
+        )
+    out.append(f"Plant: {esc(c['plant']['source'])}. {esc(cert['polarity']['statement'])}.</p>")
+    out.append(
+        "<p><b>Margins</b> (closed-loop poles of the model): gain margin "
+        f"<b>{fmt.db(c['gain_margin_db'])}</b> (asked {spec['gain_margin_db']:g} dB), "
+        f"phase margin <b>{fmt.num(c['phase_margin_deg'], '.1f')}°</b> "
+        f"(asked {spec['phase_margin_deg']:g}°)"
+    )
+    if c.get("frd_gain_margin_db") is not None:
+        out.append(
+            f"; on the measured points {fmt.db(c['frd_gain_margin_db'])} and "
+            f"{fmt.num(c['frd_phase_margin_deg'], '.1f')}°"
+        )
+    kr = c.get("kc_range") or [None, None]
+    out.append(
+        f". <b>Bandwidth</b> {fmt.hz(c['bandwidth_hz'])} (−3 dB of T). "
+        f"<b>K_C = {fmt.num(ctl['kc'])}</b>, stable for K_C in {fmt.num(kr[0])} … "
+        f"{fmt.num(kr[1])}; K_C limited by: {esc(c['search'].get('kc_limited_by') or 'n/a')}.</p>"
+    )
+    rb = c["robust"]
+    pt = rb.get("perturbed") or {}
+    out.append(
+        f"<p><b>Robustness</b>: max |W·T| = {fmt.num(rb['max_wt'], '.3f')} at "
+        f"{fmt.hz(rb['max_wt_freq_hz'])} — {'proven' if rb['proven'] else 'NOT proven'}"
+        + (f"; {pt['n_stable']}/{pt['n']} perturbed models stable" if pt.get("n") else "")
+        + f". Notch: {esc(c['notch']['placement'])}. Inversion cutoff "
+        f"{fmt.hz(ctl['inversion']['cutoff_hz'])}: {esc(c['cutoff'].get('reason', ''))}.</p>"
+    )
+    basis = (
+        "checked on the digital twin"
+        if cert.get("max_line_rate_basis") == "twin"
+        else "model prediction"
+    )
+    items = []
+    for mode, rate in (cert.get("max_line_rate_hz") or {}).items():
+        name = _MODE_NAMES.get(mode, mode)
+        head = f"{fmt.hz(rate)}" if rate is not None else "none of the tried rates"
+        items.append(
+            f"<li data-mode='{esc(mode)}'>{esc(name)}: <b>{head}</b> — "
+            f"{esc(_rate_limit_reason(cert, mode))}</li>"
+        )
+    out.append(
+        f"<p><b>Fastest line rate</b> at {spec['scan_size_um']:g} µm with e_max ≤ "
+        f"{spec['max_error_pct']:g} % ({basis}):</p><ul>" + "".join(items) + "</ul>"
+    )
+    notes = list(c.get("notes") or [])
+    if cert.get("twin_note"):
+        notes.append("twin: " + cert["twin_note"])
+    if notes:
+        out.append("<p style='color:#555;font-size:0.9em'>" + esc(" · ".join(notes)) + "</p>")
+    return "".join(out)
+
+
+class AutotunePanel(Panel):
+    title = "Auto-tune"
+
+    def __init__(self, app) -> None:
+        super().__init__(app)
+        self.tuner = AutotuneApi(app.api)
+        self.job: str | None = None
+        self.state = "idle"
+        self.cert: dict | None = None
+        self._lock = threading.Lock()
+        self._follow_thread: threading.Thread | None = None
+        self._last_refusal: Any = None
+        app.autotune = self  # the refusal hook: app.autotune.suggest_safe_design(err)
+
+    # --- GUI ----------------------------------------------------------------------------
+    def build(self) -> None:
+        gui = self.gui
+        gui.add_markdown(
+            "The server's auto-tuner designs notch, PID, K_C and inversion weights for a spec "
+            "and certifies them (margins from closed-loop poles, robustness, the fastest line "
+            "rate per mode). The result is a **proposal**: *Apply* sends it through the "
+            "safety gate like any controller."
+        )
+        self.gm = gui.add_number(
+            "Gain margin (dB)", 6.0, min=0.0, max=40.0, step=0.5,
+            hint="Gain margin the design must prove on the model (dB).",
+        )  # fmt: skip
+        self.pm = gui.add_number(
+            "Phase margin (deg)", 30.0, min=0.0, max=89.0, step=1.0,
+            hint="Phase margin the design must prove (degrees).",
+        )  # fmt: skip
+        self.emax = gui.add_number(
+            "Max error e_max (%)", 2.64, min=0.001, max=100.0, step=0.01,
+            hint="Tracking goal of the scan-rate planner (Eq. 14, %): the paper's INV at 150 Hz is 2.64 %.",
+        )  # fmt: skip
+        self.size = gui.add_number(
+            "Scan size (µm)", 2.4, min=0.001, max=1000.0, step=0.1,
+            hint="Scan size the line rates are planned for (µm).",
+        )  # fmt: skip
+        self.source = gui.add_dropdown(
+            "Plant", SOURCES, initial_value=SOURCES[0],
+            hint="Tune the server's active model, or fit the shipped example FRF (9/9, 5–1250 Hz).",
+        )  # fmt: skip
+        self.rates = gui.add_text(
+            "Line rates (Hz)", DEFAULT_RATES, hint="Comma-separated line rates the planner tries."
+        )
+        self.grid = gui.add_dropdown(
+            "Search", ("default", "small"), initial_value="default",
+            hint="Controller-shape search size (small: faster, coarser).",
+        )  # fmt: skip
+        self.run_btn = gui.add_button("Run auto-tune", hint="POST /autotune (one tune at a time).")
+        self.progress = gui.add_progress_bar(0.0, animated=False)
+        self.status = gui.add_html(self._status_html("idle", "no tune yet"))
+        self.result = gui.add_html(_box("afm-autotune-result", {"state": "none"}))
+        self.apply_btn = gui.add_button(
+            "Apply", disabled=True, color="green",
+            hint="POST /autotune/{id}/apply = PUT /controller through the safety gate.",
+        )  # fmt: skip
+        self.discard_btn = gui.add_button(
+            "Discard", disabled=True, hint="Drop the proposal (cancels a running tune)."
+        )
+        self.verdict = gui.add_html(_box("afm-autotune-verdict", {"applied": "0"}))
+        self.suggest_btn = gui.add_button(
+            "Suggest a safe design", visible=False,
+            hint="Tune the active model again with the margins the gate requires.",
+        )  # fmt: skip
+
+        @self.run_btn.on_click
+        def _(event) -> None:
+            self.app.pool.submit(self._start, self._form_spec, getattr(event, "client", None))
+
+        @self.apply_btn.on_click
+        def _(event) -> None:
+            self.app.pool.submit(self._apply, getattr(event, "client", None))
+
+        @self.discard_btn.on_click
+        def _(event) -> None:
+            self.app.pool.submit(self._discard)
+
+        @self.suggest_btn.on_click
+        def _(event) -> None:
+            refusal = self._last_refusal
+            self.app.pool.submit(self.suggest_safe_design, refusal, getattr(event, "client", None))
+
+    def _status_html(self, state: str, text: str) -> str:
+        job = esc(self.job or "")
+        return (
+            f"<div id='afm-autotune-status' data-state='{esc(state)}' data-job='{job}' "
+            f"style='{BOX}'>{esc(text)}</div>"
+        )
+
+    def _form_spec(self) -> dict:
+        return spec_from_form(
+            self.gm.value, self.pm.value, self.emax.value, self.size.value,
+            self.source.value, self.rates.value, self.grid.value,
+        )  # fmt: skip
+
+    # --- actions (worker threads) ----------------------------------------------------------
+    def _toast(self, title: str, body: str, client=None, color: str | None = None) -> None:
+        self.app.notify(title, body, client=client, color=color)
+
+    def _start(self, make_spec, client=None) -> None:
+        try:
+            spec = make_spec()
+        except ValueError as exc:
+            self._toast("Auto-tune", f"Line rates (Hz): {exc}", client, "red")
+            return
+        try:
+            st = self.tuner.start(spec)
+        except ApiError as exc:
+            self.status.content = self._status_html("error", f"not started: {exc.message}")
+            self._toast("Auto-tune not started", exc.message, client, "red")
+            return
+        except Exception as exc:  # the API is unreachable
+            self._toast("Auto-tune not started", str(exc), client, "red")
+            return
+        with self._lock:
+            self.job, self.state, self.cert = st["job"], "running", None
+        self.result.content = _box("afm-autotune-result", {"state": "none"})
+        self.verdict.content = _box("afm-autotune-verdict", {"applied": "0"})
+        self.suggest_btn.visible = False
+        self.apply_btn.disabled = True
+        self.discard_btn.disabled = False
+        self.run_btn.disabled = True
+        self._show_progress(st)
+        t = threading.Thread(target=self._follow, args=(st["job"],), daemon=True)
+        self._follow_thread = t
+        t.start()
+
+    def _show_progress(self, st: dict) -> None:
+        state = st.get("state", "running")
+        frac = float(st.get("fraction") or 0.0)
+        self.progress.value = max(0.0, min(100.0, 100.0 * frac))
+        self.progress.animated = state == "running"
+        self.progress.color = {"done": "green", "failed": "red", "cancelled": "gray"}.get(state)
+        text = (
+            f"{state}: {st.get('stage')} {st.get('done')}/{st.get('total')} · "
+            f"{100 * frac:.0f} % · {st.get('elapsed_s', 0):.1f} s"
+        )
+        if st.get("error"):
+            text += f" — {st['error']}"
+        self.status.content = self._status_html(state, text)
+
+    def _follow(self, job: str) -> None:
+        st: dict = {}
+        while not self.app._stop.is_set() and self.job == job:
+            try:
+                st = self.tuner.get(job)
+            except Exception as exc:  # noqa: BLE001 - keep polling through a blip
+                log.debug("GET /autotune/%s failed: %s", job, exc)
+                time.sleep(1.0)
+                continue
+            self._show_progress(st)
+            if st["state"] != "running":
+                break
+            time.sleep(POLL_S)
+        if self.job != job:
+            return
+        self.run_btn.disabled = False
+        with self._lock:
+            self.state = st.get("state", "failed")
+            self.cert = st.get("result")
+        if self.state == "done" and self.cert:
+            self.result.content = _box(
+                "afm-autotune-result",
+                {"state": "done", "kc": f"{self.cert['controller']['kc']:.6g}"},
+                explain(self.cert),
+            )
+            self.apply_btn.disabled = False
+        else:
+            self.discard_btn.disabled = True
+
+    def _apply(self, client=None) -> None:
+        job = self.job
+        if not job or self.state != "done":
+            return
+        try:
+            out = self.tuner.apply(job)
+        except ApiError as exc:
+            self._last_refusal = exc
+            self.verdict.content = _box(
+                "afm-autotune-verdict",
+                {"applied": "0", "refused": "1"},
+                f"<b>The safety gate refused the proposal:</b> {esc(exc.message)}",
+                color="#b00020",
+            )
+            self.suggest_btn.visible = exc.status == 409
+            self._toast("Auto-tune: refused", exc.message, client, "red")
+            return
+        except Exception as exc:
+            self._toast("Auto-tune: apply failed", str(exc), client, "red")
+            return
+        s = out.get("safety") or {}
+        ctl = out["controller"]
+        self.verdict.content = _box(
+            "afm-autotune-verdict",
+            {"applied": "1", "kc": f"{ctl['kc']:.6g}"},
+            "<b>Applied</b> through the gate: K_C = "
+            f"{fmt.num(ctl['kc'])}, mode {esc(ctl['mode'])}, gain margin "
+            f"{fmt.db(s.get('gain_margin_db'))}, phase margin "
+            f"{fmt.num(s.get('phase_margin_deg'), '.1f')}°."
+            + "".join(f"<br><i>{esc(n)}</i>" for n in out.get("notes") or []),
+            color="#2b8a3e",
+        )
+        self.suggest_btn.visible = False
+        self.apply_btn.disabled = True
+        try:  # the stream carries the change too; load it now for a snappy UI
+            self.app.controller.load()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def _discard(self) -> None:
+        job = self.job
+        with self._lock:
+            self.job, self.cert, self.state = None, None, "idle"
+        if job:
+            try:
+                self.tuner.cancel(job)  # cancels a running tune; forgets a finished one
+            except Exception:  # noqa: BLE001 - already gone
+                pass
+        self.progress.value = 0.0
+        self.progress.animated = False
+        self.status.content = self._status_html("idle", "proposal discarded")
+        self.result.content = _box("afm-autotune-result", {"state": "none"})
+        self.verdict.content = _box("afm-autotune-verdict", {"applied": "0"})
+        self.apply_btn.disabled = True
+        self.discard_btn.disabled = True
+        self.suggest_btn.visible = False
+        self.run_btn.disabled = False
+
+    # --- the hook for every gate refusal ---------------------------------------------------
+    def suggest_safe_design(self, refusal: Any = None, client=None) -> None:
+        """Start a tune of the active model whose margins are at least what the gate
+        requires. ``refusal`` is an :class:`ApiError` (409) or its body/detail dict (or
+        None): the required margins are read from its reasons ("… below the required
+        6 dB" / "30°") and asked for with a little headroom (+0.5 dB, +2°), because the
+        gate analyses on its own frequency grid. Call it on a worker thread (it makes HTTP
+        requests), e.g. ``app.pool.submit(app.autotune.suggest_safe_design, err)``."""
+        text = ""
+        if isinstance(refusal, ApiError):
+            text = refusal.message
+        elif isinstance(refusal, dict):
+            from frontend.client import error_message
+
+            text = error_message(
+                refusal.get("detail", refusal) if "reasons" not in refusal else refusal
+            )
+        elif isinstance(refusal, str):
+            text = refusal
+        gm, pm = float(self.gm.value), float(self.pm.value)
+        m = _REQ_DB.findall(text)
+        if m:
+            gm = max(gm, max(float(x) for x in m) + 0.5)
+        m = _REQ_DEG.findall(text)
+        if m:
+            pm = max(pm, max(float(x) for x in m) + 2.0)
+        self.gm.value, self.pm.value = min(gm, 40.0), min(pm, 89.0)
+        self.source.value = SOURCES[0]
+        self._toast(
+            "Auto-tune",
+            f"Designing for the active model with gain margin ≥ {self.gm.value:g} dB and phase "
+            f"margin ≥ {self.pm.value:g}° — see the Auto-tune tab.",
+            client,
+        )
+        self._start(self._form_spec, client)
+
+    # --- stream (when the dashboard forwards "autotune" messages) ----------------------------
+    def on_event(self, kind: str, payload: Any) -> None:
+        """An ``autotune`` stream message of the followed job moves the bar at once (the
+        poll still brings the result)."""
+        if kind != "autotune" or not isinstance(payload, dict) or payload.get("job") != self.job:
+            return
+        stages = ("fit", "design", "robust", "rates")
+        if payload.get("state") == "running" and payload.get("stage") in stages:
+            i = stages.index(payload["stage"])
+            part = min(1.0, int(payload.get("done") or 0) / max(1, int(payload.get("total") or 1)))
+            self.progress.value = 100.0 * (i + part) / len(stages)
