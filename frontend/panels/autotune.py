@@ -22,12 +22,12 @@ import time
 from typing import Any
 
 from frontend import fmt
-from frontend.client import ApiError
+from frontend.client import ApiError, error_message
 from frontend.client_autotune import AutotuneApi
 from frontend.fmt import esc
 from frontend.panels.base import Panel
 
-__all__ = ["AutotunePanel", "explain", "spec_from_form", "EXAMPLE_FRF"]
+__all__ = ["AutotunePanel", "explain", "spec_from_form", "safe_margins", "EXAMPLE_FRF"]
 
 log = logging.getLogger("frontend.panels.autotune")
 
@@ -47,6 +47,28 @@ def _box(elem_id: str, data: dict, body: str = "", color: str | None = None) -> 
     attrs = "".join(f" data-{k}='{esc(v)}'" for k, v in data.items())
     style = BOX + (f";color:{color}" if color else "")
     return f"<div id='{elem_id}'{attrs} style='{style}'>{body}</div>"
+
+
+def safe_margins(refusal: Any, gm_db: float, pm_deg: float) -> tuple[float, float]:
+    """The margins to ask for after a gate refusal: at least the form's, and at least the
+    required ones the refusal names ("… below the required 6 dB" / "30°") plus headroom
+    (+0.5 dB, +2°: the gate analyses on its own frequency grid); capped at the spec's
+    bounds (40 dB, 89°). ``refusal``: an :class:`ApiError`, its body dict, text or None."""
+    if isinstance(refusal, ApiError):  # its reasons and its detail line
+        body = refusal.body if isinstance(refusal.body, dict) else {}
+        text = error_message(body) + " " + refusal.message
+    elif isinstance(refusal, dict):
+        text = error_message(refusal) + " " + error_message(refusal.get("detail"))
+    else:
+        text = str(refusal or "")
+    gm, pm = float(gm_db), float(pm_deg)
+    req = [float(x) for x in _REQ_DB.findall(text)]
+    if req:
+        gm = max(gm, max(req) + 0.5)
+    req = [float(x) for x in _REQ_DEG.findall(text)]
+    if req:
+        pm = max(pm, max(req) + 2.0)
+    return min(gm, 40.0), min(pm, 89.0)
 
 
 def _rates(text: str) -> list[float]:
@@ -407,24 +429,7 @@ class AutotunePanel(Panel):
         6 dB" / "30°") and asked for with a little headroom (+0.5 dB, +2°), because the
         gate analyses on its own frequency grid. Call it on a worker thread (it makes HTTP
         requests), e.g. ``app.pool.submit(app.autotune.suggest_safe_design, err)``."""
-        text = ""
-        if isinstance(refusal, ApiError):
-            text = refusal.message
-        elif isinstance(refusal, dict):
-            from frontend.client import error_message
-
-            text = error_message(
-                refusal.get("detail", refusal) if "reasons" not in refusal else refusal
-            )
-        elif isinstance(refusal, str):
-            text = refusal
-        gm, pm = float(self.gm.value), float(self.pm.value)
-        m = _REQ_DB.findall(text)
-        if m:
-            gm = max(gm, max(float(x) for x in m) + 0.5)
-        m = _REQ_DEG.findall(text)
-        if m:
-            pm = max(pm, max(float(x) for x in m) + 2.0)
+        gm, pm = safe_margins(refusal, float(self.gm.value), float(self.pm.value))
         self.gm.value, self.pm.value = min(gm, 40.0), min(pm, 89.0)
         self.source.value = SOURCES[0]
         self._toast(
