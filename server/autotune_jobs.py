@@ -21,6 +21,7 @@ its pool down) and, after :data:`KILL_AFTER_S`, SIGKILL. Finished jobs are kept 
 
 from __future__ import annotations
 
+import atexit
 import logging
 import multiprocessing as mp
 import os
@@ -33,7 +34,14 @@ from collections import OrderedDict
 from server.schemas.autotune import STAGES
 from server.schemas.stream import AutotuneMessage
 
-__all__ = ["AutotuneJobs", "TuneBusy", "PUBLISH_EVERY_S", "KEEP_JOBS", "TUNE_TIMEOUT_S"]
+__all__ = [
+    "AutotuneJobs",
+    "TuneBusy",
+    "stub_tune",
+    "PUBLISH_EVERY_S",
+    "KEEP_JOBS",
+    "TUNE_TIMEOUT_S",
+]
 
 log = logging.getLogger("afmtune.autotune")
 
@@ -48,6 +56,8 @@ TUNE_TIMEOUT_S = 900.0
 KILL_AFTER_S = 15.0
 #: Niceness added to the tuning process (its pool workers inherit it).
 NICE = 10
+#: What the tuning process runs ("module:function", called as ``fn(spec, progress)``).
+DEFAULT_RUNNER = "afmcore.autotune:tune"
 
 
 class TuneBusy(RuntimeError):
@@ -58,8 +68,34 @@ class TuneBusy(RuntimeError):
         super().__init__(f"a tune is already running (job {job}); one runs at a time")
 
 
-def _child(spec, conn) -> None:
-    """The tuning process: run ``tune(spec)``, reporting over ``conn``."""
+def stub_tune(spec, progress=None) -> dict:
+    """A stand-in for :func:`afmcore.autotune.tune` (API fuzzing, where the endpoint logic
+    is what is tested): one progress message per stage, the paper's controller as the
+    proposal. Select it with ``AutotuneJobs(runner="server.autotune_jobs:stub_tune")``."""
+    from server.schemas.controller import paper_controller
+
+    for stage in STAGES:
+        if progress:
+            progress(stage, 1, 1)
+    return {
+        "controller": paper_controller().model_dump(),
+        "certificate": {"met": True, "reasons": [], "stub": True},
+        "rates": [],
+        "max_line_rate_hz": {},
+        "spec": spec.to_dict(),
+    }
+
+
+def _resolve(runner: str):
+    module, _, name = runner.partition(":")
+    import importlib
+
+    return getattr(importlib.import_module(module), name)
+
+
+def _child(spec, conn, runner: str = DEFAULT_RUNNER) -> None:
+    """The tuning process: run ``runner(spec, progress)`` (default
+    :func:`afmcore.autotune.tune`), reporting over ``conn``."""
 
     def on_term(signum, frame):
         raise SystemExit(143)  # unwinds tune(): its finally shuts the pool down
@@ -70,7 +106,7 @@ def _child(spec, conn) -> None:
     except OSError:
         pass
     try:
-        from afmcore.autotune import tune
+        tune = _resolve(runner)
 
         def progress(stage, done, total):
             conn.send(("progress", str(stage), int(done), int(total)))
@@ -99,8 +135,16 @@ def _fraction(stage: str, done: int, total: int, state: str) -> float:
 class AutotuneJobs:
     """The app's tuning jobs (``app.state``; see the module docstring)."""
 
-    def __init__(self, publish=None, timeout_s: float = TUNE_TIMEOUT_S, keep: int = KEEP_JOBS):
+    def __init__(
+        self,
+        publish=None,
+        timeout_s: float = TUNE_TIMEOUT_S,
+        keep: int = KEEP_JOBS,
+        runner: str = DEFAULT_RUNNER,
+    ):
         self._publish = publish or (lambda msg: None)
+        self.runner = str(runner)
+        self._atexit = False
         self.timeout_s = float(timeout_s)
         self.keep = int(keep)
         self._lock = threading.Lock()
@@ -177,8 +221,16 @@ class AutotuneJobs:
             recv, send = ctx.Pipe(duplex=False)
             # not a daemon: the tuner's own process pool lives in it
             proc = ctx.Process(
-                target=_child, args=(spec, send), name=f"afmtune-tune-{job_id}", daemon=False
+                target=_child,
+                args=(spec, send, self.runner),
+                name=f"afmtune-tune-{job_id}",
+                daemon=False,
             )
+            if not self._atexit:
+                # before multiprocessing's own exit handler joins the (non-daemon) child:
+                # an interpreter that exits mid-tune cancels it instead of waiting for it
+                atexit.register(self.close)
+                self._atexit = True
             self._procs[job_id] = proc
         try:
             proc.start()

@@ -22,6 +22,7 @@ import hypothesis
 import schemathesis
 from schemathesis import GenerationMode
 
+from server.autotune_jobs import AutotuneJobs
 from server.testing import TOKEN, make_app
 
 _DATA = tempfile.mkdtemp(prefix="afmtune-schemathesis-")
@@ -29,6 +30,9 @@ atexit.register(shutil.rmtree, _DATA, True)
 
 app = make_app(_DATA, api_token=TOKEN, speed_factor=1.0)
 app.state.jobs._compute = lambda source: {"source": source, "stub": True, "table1": []}
+app.state.autotune_jobs = AutotuneJobs(
+    app.state.hub.publish, runner="server.autotune_jobs:stub_tune"
+)
 
 CROSS_FIELD_TYPES = {"value_error", "frf_format"}
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import AfterValidator, Field, StringConstraints, WithJsonSchema
 
 from afmcore.autotune.spec import DEFAULT_MAX_ERROR_PCT, DEFAULT_RATES_HZ
 from server.schemas.common import ResponseModel, StrictModel, bounded_int
@@ -32,6 +32,22 @@ FRF_CSV_MAX_CHARS = 1_000_000
 #: The tuner's stages, in order (``tune(spec, progress)`` reports them).
 STAGES = ("fit", "design", "robust", "rates")
 JobState = Literal["running", "done", "failed", "cancelled"]
+
+
+def _csv_length(v: str) -> str:
+    if len(v) > FRF_CSV_MAX_CHARS:
+        raise ValueError(f"at most {FRF_CSV_MAX_CHARS} characters, got {len(v)}")
+    return v
+
+
+#: The CSV text. Its length bound is checked here but not stated in the JSON schema: the
+#: request body limit (1 MiB by default, 413) is what a client meets first.
+CsvText = Annotated[
+    str,
+    StringConstraints(min_length=1),
+    AfterValidator(_csv_length),
+    WithJsonSchema({"type": "string", "minLength": 1}),
+]
 #: A line rate of the planner (Hz).
 Rate = Annotated[float, Field(ge=0.01, le=5000.0)]
 
@@ -39,11 +55,8 @@ Rate = Annotated[float, Field(ge=0.01, le=5000.0)]
 class AutotuneFrf(StrictModel):
     """A measured FRF (drive → sensor) to fit, and the model order and band of the fit."""
 
-    csv: str = Field(
-        ...,
-        min_length=1,
-        max_length=FRF_CSV_MAX_CHARS,
-        description="the FRF CSV text: freq_hz plus re/im or mag_db/phase_deg columns",
+    csv: CsvText = Field(
+        ..., description="the FRF CSV text: freq_hz plus re/im or mag_db/phase_deg columns"
     )
     n_poles: bounded_int(1, 60) | None = Field(
         None, description="model poles (null with n_zeros null: automatic order selection)"
