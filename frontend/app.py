@@ -30,6 +30,7 @@ import viser
 from frontend.client import ApiClient, ApiError, StreamClient
 from frontend.fmt import esc
 from frontend.limits import Limits
+from frontend.panels.autotune import AutotunePanel
 from frontend.panels.feedback import FeedbackPanel
 from frontend.panels.feedforward import FeedforwardPanel
 from frontend.panels.guide import GuidePanel
@@ -139,6 +140,7 @@ class Dashboard:
             ImagePanel(self),
             RunsPanel(self),
             PaperPanel(self),
+            AutotunePanel(self),
         ]
         self.tabs = gui.add_tab_group()
         for p in self.panels:
@@ -352,6 +354,8 @@ class Dashboard:
             with self.live.lock:
                 self.live.completed.append(msg)
             self._emit("frame", msg)
+        elif kind == "autotune":
+            self._emit("autotune", msg)
 
     def _tick_loop(self) -> None:
         """Live pushes at bounded rates. While an interactive update has priority, only its

@@ -231,6 +231,9 @@ def test_a_margin_policy_refusal_is_labelled_and_shows_the_accepted_range(page, 
     assert "MARGIN POLICY — NOT APPLIED" in text and "UNSTABLE" not in text
     assert f"K_C ≤ {_fmt4(hi_acc)}" in text  # the range the gate accepts, right there
     assert "stable, but refused" in _readout(page)["text"]
+    assert "Next step: lower K_C to" in text  # the gate's hint, in the banner
+    # the refusal offers a design that meets the gate
+    page.get_by_role("button", name="Suggest a safe design").wait_for(state="visible")
     _shot(page, "03-margin-policy-refusal")
     # K_C = 5: really unstable, and labelled so
     _type_kc(page, "5")

@@ -290,6 +290,12 @@ class FeedbackPanel(Panel):
             color="red",
             visible=False,
         )
+        self.suggest = gui.add_button(
+            "Suggest a safe design",
+            hint="Auto-tune the active model for the margins the gate requires (Auto-tune "
+            "tab); the result is a proposal you apply or discard.",
+            visible=False,
+        )
         self.readout = gui.add_html(readout_html(None, None, "waiting for the API…", 0))
         gui.add_markdown("**Fig. 4 — open and closed loop** (solid: active; see legend)")
         self.view = gui.add_button_group(
@@ -347,6 +353,14 @@ class FeedbackPanel(Panel):
             )
             self._kc_timer.daemon = True
             self._kc_timer.start()
+
+        @self.suggest.on_click
+        def _(event) -> None:
+            tuner = getattr(self.app, "autotune", None)
+            ev = self._last_ev
+            if tuner is not None:
+                refusal = ev.refusal if ev is not None else None
+                self.app.pool.submit(tuner.suggest_safe_design, refusal)
 
         @self.revert.on_click
         def _(event) -> None:
@@ -598,6 +612,8 @@ class FeedbackPanel(Panel):
             else:
                 self.banner.content = banner
                 self.banner.visible = True
+            # a gate refusal (409) offers a design that meets the gate
+            self.suggest.visible = bool(ev.refusal is not None and ev.refusal.status == 409)
             self._render_readout(status, ev)
             self._draw_bode()
         self.server.flush()  # send now rather than at the next 1/60 s message window

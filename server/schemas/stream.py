@@ -29,6 +29,7 @@ __all__ = [
     "LinkMessage",
     "ControllerMessage",
     "ModelMessage",
+    "AutotuneMessage",
     "StreamMessage",
     "STREAM_MESSAGE",
     "parse_message",
@@ -168,6 +169,17 @@ class ModelMessage(_StateChange):
     safety: SafetySummary | None = None
 
 
+class AutotuneMessage(_Message):
+    """Progress of an auto-tune job (``/api/v1/autotune/{job}``): stage, tasks done, state."""
+
+    type: Literal["autotune"] = "autotune"
+    job: str
+    stage: str
+    done: int
+    total: int
+    state: Literal["running", "done", "failed", "cancelled"]
+
+
 StreamMessage = Annotated[
     SnapshotMessage
     | LineMessage
@@ -176,7 +188,8 @@ StreamMessage = Annotated[
     | ScanSettingsMessage
     | LinkMessage
     | ControllerMessage
-    | ModelMessage,
+    | ModelMessage
+    | AutotuneMessage,
     Field(discriminator="type"),
 ]
 
