@@ -31,7 +31,11 @@ boundaries; closed-loop poles within a relative 1e-9 of the axis count as unstab
 
 from __future__ import annotations
 
+import cmath
+import functools
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -150,24 +154,51 @@ class LoopAnalysis:
         return d
 
 
-# --- polynomial helpers (scaled variable σ = s/ω₀) ---------------------------------------
+# --- caches (keyed by value) -------------------------------------------------------------
+#
+# A slider move, the safety gate and the tuner analyse the same loop shape (same plant, same
+# C₀·D) for many K_C. Everything that depends only on the shape (its polynomials, the phase
+# crossovers, the stable K_C set, the magnitude extrema) and on the shape and the frequency
+# grid (its response there) is computed once per *value*: the keys are the gain and the raw
+# bytes of the roots (and of the grid), so a changed plant or controller never gets an old
+# answer, and equal values built as new objects still hit. Entries are immutable (arrays
+# read-only, per-call results are fresh copies); a small LRU bounds the memory.
+
+_CACHE_MAX = 64
+_cache: OrderedDict = OrderedDict()
+_cache_lock = threading.Lock()
 
 
-_POLY_CACHE: list = [None, None]  # last (shape, polys): one analysis asks several times
+def _cached(key, build):
+    with _cache_lock:
+        hit = _cache.get(key)
+        if hit is not None:
+            _cache.move_to_end(key)
+            return hit
+    value = build()  # outside the lock: a concurrent duplicate build is harmless
+    with _cache_lock:
+        _cache[key] = value
+        while len(_cache) > _CACHE_MAX:
+            _cache.popitem(last=False)
+    return value
 
 
-def _scaled_polys(shape: ZpkModel) -> tuple[np.ndarray, np.ndarray]:
-    """N(σ), D(σ) of the loop shape in the scaled variable σ = s/ω₀ (real coefficients)."""
-    cached_shape, cached = _POLY_CACHE
-    if cached_shape is shape:
-        return cached
-    polys = _scaled_polys_uncached(shape)
-    if not (np.all(np.isfinite(polys[0])) and np.all(np.isfinite(polys[1]))):
-        raise ParameterError(
-            "plant_sensor", "the loop's polynomial form is not finite (gain or roots out of range)"
-        )
-    _POLY_CACHE[:] = [shape, polys]
-    return polys
+def _cache_clear() -> None:
+    """Forget every cached shape and grid (tests and the cold-path benchmark)."""
+    with _cache_lock:
+        _cache.clear()
+
+
+def _model_key(m: ZpkModel) -> tuple:
+    return (m.gain, m.zeros_hz.tobytes(), m.poles_hz.tobytes())
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+# --- polynomial helpers (scaled variable σ = s/ω₀, ν = ω/ω₀, u = ν²) -----------------------
 
 
 def _scaled_polys_uncached(shape: ZpkModel) -> tuple[np.ndarray, np.ndarray]:
@@ -179,89 +210,237 @@ def _scaled_polys_uncached(shape: ZpkModel) -> tuple[np.ndarray, np.ndarray]:
     return np.atleast_1d(num), np.atleast_1d(den)
 
 
-def _jw_poly(coeffs: np.ndarray) -> np.ndarray:
-    """Coefficients (in ν) of P(jν) for a real polynomial P(σ), highest power first."""
-    n = len(coeffs) - 1
-    powers = np.arange(n, -1, -1)
-    return coeffs * (1j**powers)
+def _even_odd(coeffs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """P(jν) = Pe(ν²) + jν·Po(ν²) for a real P(σ): (Pe, Po) as polynomials in u = ν²
+    (highest power first)."""
+    a = coeffs[::-1]  # ascending powers of σ
+    e = a[0::2].copy()
+    o = a[1::2].copy()
+    e[1::2] *= -1.0  # j^(2k) = (−1)^k
+    o[1::2] *= -1.0  # j^(2k+1) = j·(−1)^k
+    return e[::-1], (o[::-1] if len(o) else np.zeros(1))
+
+
+def _trim(p: np.ndarray) -> np.ndarray:
+    nz = np.flatnonzero(p)
+    return p[nz[0] :] if len(nz) else p[-1:]
+
+
+def _positive_real_roots_nu(poly_u: np.ndarray, tol: float) -> np.ndarray:
+    """ν > 0 with poly_u(ν²) = 0: the roots u of poly_u mapped to ν = √u and kept when
+    |Im ν| < tol·max(1, |ν|) and Re ν > 0 (the criterion on the roots in ν)."""
+    p = _trim(poly_u)
+    if len(p) < 2:
+        return np.zeros(0)
+    nu = np.sqrt(np.roots(p).astype(complex))
+    keep = (np.abs(nu.imag) < tol * np.maximum(1.0, np.abs(nu))) & (nu.real > 0)
+    return nu[keep].real
+
+
+class _Shape:
+    """What depends on the loop shape only (immutable once built)."""
+
+    __slots__ = (
+        "gain",
+        "zl",
+        "pl",
+        "num",
+        "den",
+        "k_inf",
+        "w_poly",
+        "w_extrema",
+        "l0",
+        "abs_inf",
+    )
+
+    def __init__(self, shape: ZpkModel):
+        self.gain = complex(shape.gain)
+        self.zl = shape.zeros_rad.tolist()
+        self.pl = shape.poles_rad.tolist()
+        num, den = _scaled_polys_uncached(shape)
+        if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
+            raise ParameterError(
+                "plant_sensor",
+                "the loop's polynomial form is not finite (gain or roots out of range)",
+            )
+        self.num, self.den = _readonly(num), _readonly(den)
+        self.k_inf = None
+        if len(num) == len(den):  # biproper: a pole passes through s = ∞ at k = −1/L(∞)
+            k_inf = -den[0] / num[0]
+            if np.isfinite(k_inf) and k_inf > 0:
+                self.k_inf = float(k_inf)
+        # |N|², |D|² and N·D must be representable (as the polynomial forms were before they
+        # were normalised): beyond that the loop is numerically absurd (a clear error)
+        mn, md = float(np.max(np.abs(num))), float(np.max(np.abs(den)))
+        if not (math.isfinite(mn * mn) and math.isfinite(md * md) and math.isfinite(mn * md)):
+            raise np.linalg.LinAlgError("the loop's polynomial products overflow")
+        # root-finding polynomials, normalised (their roots do not depend on the scale)
+        ne, no = _even_odd(num / np.max(np.abs(num)))
+        de, do = _even_odd(den / np.max(np.abs(den)))
+        # Im{D(jν)·N*(jν)} = ν·(Do·Ne − De·No)(ν²): phase crossovers (plus ν = 0)
+        q = np.polysub(np.polymul(do, ne), np.polymul(de, no))
+        self.w_poly = _readonly(self._polish_phase(_positive_real_roots_nu(q, 1e-6) * _W0))
+        # |N|², |D|² in u; extrema of |shape|² = A/B: roots of A'·B − A·B' (u > 0). Between
+        # consecutive extrema |shape(jω)| is monotonic, so each gain crossover is bracketed.
+        a_ = np.polyadd(np.polymul(ne, ne), np.polymul([1.0, 0.0], np.polymul(no, no)))
+        b_ = np.polyadd(np.polymul(de, de), np.polymul([1.0, 0.0], np.polymul(do, do)))
+        a_, b_ = a_ / np.max(np.abs(a_)), b_ / np.max(np.abs(b_))
+        dq = np.polysub(np.polymul(np.polyder(a_), b_), np.polymul(a_, np.polyder(b_)))
+        try:
+            ext = _positive_real_roots_nu(dq, 0.05)  # generous: extra breakpoints are harmless
+        except np.linalg.LinAlgError:  # absurd scaling: fall back to the grid breakpoints
+            ext = np.zeros(0)
+        self.w_extrema = _readonly(np.unique(np.append(ext, 1.0)) * _W0)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            self.l0 = complex(self.response(np.zeros(1))[0])
+        self.abs_inf = abs(num[0] / den[0]) if len(num) == len(den) else 0.0
+
+    # evaluation in the well-conditioned product form (ω in rad/s)
+    def at(self, w: float) -> complex:
+        s = 1j * w
+        v = self.gain
+        for z in self.zl:
+            v *= s - z
+        try:
+            for p in self.pl:
+                v /= s - p
+        except ZeroDivisionError:  # on a pole (numpy would give inf/nan)
+            return complex(math.inf, math.nan)
+        return v
+
+    def response(self, w: np.ndarray) -> np.ndarray:
+        s = 1j * np.asarray(w, dtype=float)
+        n = np.full(s.shape, self.gain, dtype=complex)
+        d = np.ones(s.shape, dtype=complex)
+        tmp = np.empty_like(s)
+        for z in self.zl:
+            np.subtract(s, z, out=tmp)
+            n *= tmp
+        for p in self.pl:
+            np.subtract(s, p, out=tmp)
+            d *= tmp
+        out = n / d
+        if not np.all(np.isfinite(out)):  # n or d overflowed: interleave (the slow way)
+            out = np.full(s.shape, self.gain, dtype=complex)
+            for z in self.zl:
+                out *= s - z
+            for p in self.pl:
+                out /= s - p
+        return out
+
+    def _im_rel(self, w: float) -> float:
+        v = self.at(w)
+        a = abs(v)
+        return v.imag / a if a else 0.0
+
+    def _polish_phase(self, cands: np.ndarray) -> np.ndarray:
+        """Polish polynomial phase-crossover roots in the product form (a sign change of
+        Im L/|L| within ±1e-4 relative; otherwise the root is kept as it is)."""
+        out = []
+        f = self._im_rel
+        for w in cands.tolist():
+            lo, hi = w * (1 - 1e-4), w * (1 + 1e-4)
+            flo, fhi = f(lo), f(hi)
+            if flo * fhi < 0:
+                try:
+                    w = brentq(f, lo, hi, xtol=1e-12 * w, maxiter=60)
+                except (ValueError, RuntimeError):
+                    pass
+            out.append(w)
+        return np.asarray(out, dtype=float)
+
+
+def _shape_data(shape: ZpkModel) -> _Shape:
+    return _cached(("shape", *_model_key(shape)), lambda: _Shape(shape))
+
+
+def _scaled_polys(shape: ZpkModel) -> tuple[np.ndarray, np.ndarray]:
+    """N(σ), D(σ) of the loop shape in the scaled variable σ = s/ω₀ (real coefficients)."""
+    sd = _shape_data(shape)
+    return sd.num, sd.den
+
+
+def _shape_response_rad(shape: ZpkModel, w: np.ndarray | float) -> np.ndarray | complex:
+    """shape(jω) in the well-conditioned product form (ω in rad/s)."""
+    sd = _shape_data(shape)
+    if np.ndim(w) == 0:
+        return sd.at(float(w))
+    return sd.response(w)
+
+
+def _roots_rows(c: np.ndarray) -> list[np.ndarray]:
+    """Roots of each row of c (highest power first), exactly as ``np.roots`` computes them
+    (companion-matrix eigenvalues), with one batched eigenvalue call for the regular rows."""
+    m_, n1 = c.shape
+    n = n1 - 1
+    out: list = [None] * m_
+    regular = np.flatnonzero((c[:, 0] != 0) & (c[:, -1] != 0) & np.all(np.isfinite(c), axis=1))
+    if n >= 1 and len(regular):
+        cr = c[regular]
+        comp = np.zeros((len(regular), n, n))
+        comp[:, 0, :] = -cr[:, 1:] / cr[:, :1]
+        if n > 1:
+            comp[:, np.arange(1, n), np.arange(n - 1)] = 1.0
+        ev = np.linalg.eigvals(comp)
+        for i, r in zip(regular.tolist(), ev, strict=True):
+            out[i] = r
+    for i in range(m_):
+        if out[i] is None:
+            out[i] = np.roots(c[i])
+    return out
+
+
+def _stable_rows(num: np.ndarray, den: np.ndarray, ks: np.ndarray) -> np.ndarray:
+    """Closed-loop stability (roots of D + k·N, relative tolerance) for each k in ks."""
+    pad = np.concatenate([np.zeros(len(den) - len(num)), num])
+    c = den[None, :] + ks[:, None] * pad[None, :]
+    res = np.zeros(len(ks), bool)
+    for i, r in enumerate(_roots_rows(c)):
+        if len(r) == 0:
+            res[i] = True
+            continue
+        scale = max(1.0, float(np.max(np.abs(r))))
+        res[i] = bool(np.max(r.real) < -_STABILITY_TOL * scale)
+    return res
 
 
 def _char_poly(num: np.ndarray, den: np.ndarray, k: float) -> np.ndarray:
     return np.polyadd(den, k * num)
 
 
-def _max_real_scaled(num: np.ndarray, den: np.ndarray, k: float) -> float:
-    r = np.roots(_char_poly(num, den, k))
-    return float(np.max(r.real)) if len(r) else -np.inf
-
-
 def _is_stable(num, den, k: float) -> bool:
-    r = np.roots(_char_poly(num, den, k))
-    if len(r) == 0:
-        return True
-    scale = max(1.0, float(np.max(np.abs(r))))
-    return bool(np.max(r.real) < -_STABILITY_TOL * scale)
+    return bool(_stable_rows(num, den, np.array([float(k)]))[0])
 
 
-def _shape_response_rad(shape: ZpkModel, w: np.ndarray | float) -> np.ndarray | complex:
-    """shape(jω) in the well-conditioned product form (ω in rad/s)."""
-    if np.ndim(w) == 0:  # scalar path for root polishing: plain complex arithmetic
-        s = 1j * float(w)
-        v = complex(shape.gain)
-        for z in shape.zeros_rad.tolist():
-            v *= s - z
-        for p in shape.poles_rad.tolist():
-            v /= s - p
-        return v
-    s = 1j * np.asarray(w, dtype=float)
-    out = np.full(s.shape, shape.gain, dtype=complex)
-    for z in shape.zeros_rad:
-        out *= s - z
-    for p in shape.poles_rad:
-        out /= s - p
-    return out
+def _phase_crossings(sd: _Shape, grid_w: np.ndarray | None, grid_resp) -> np.ndarray:
+    """All ω ≥ 0 where the loop shape is real (Im L(jω) = 0), including ω = 0: the real
+    roots of Im{D(jν)·N*(jν)}/ν (a polynomial in ν², polished in the product form), plus a
+    sign-change search of Im L on the grid as a safety net."""
+    polished = np.concatenate([[0.0], sd.w_poly])
+    if grid_w is not None and len(grid_w) > 1:
+        sg = np.sign(grid_resp.imag)
+        idx = np.flatnonzero(sg[:-1] * sg[1:] < 0)
+        if len(idx):
+            known = np.sort(polished)
+            a, b = grid_w[idx], grid_w[idx + 1]
+            j = np.searchsorted(known, a, side="left")
+            inside = (j < len(known)) & (known[np.minimum(j, len(known) - 1)] <= b)
+            extra = []
+            for ai, bi in zip(a[~inside].tolist(), b[~inside].tolist(), strict=True):
+                try:
+                    extra.append(brentq(sd._im_rel, ai, bi, xtol=1e-12 * bi, maxiter=80))
+                except (ValueError, RuntimeError):
+                    pass
+            if extra:
+                polished = np.concatenate([polished, extra])
+    return np.unique(polished)
 
 
 def _phase_crossover_freqs_rad(shape: ZpkModel, grid_w: np.ndarray | None = None) -> np.ndarray:
     """All ω ≥ 0 where the loop shape is real (Im L(jω) = 0), including ω = 0."""
-    num, den = _scaled_polys(shape)
-    prod = np.polymul(_jw_poly(den), np.conj(_jw_poly(num)))
-    im = np.imag(prod)
-    im = np.trim_zeros(np.where(np.abs(im) > 1e-300, im, 0.0), "f")
-    cands: list[float] = [0.0]
-    if len(im) > 1:
-        roots = np.roots(im)
-        scale = np.maximum(1.0, np.abs(roots))
-        real_roots = roots[(np.abs(roots.imag) < 1e-6 * scale) & (roots.real > 0)].real
-        cands.extend((real_roots * _W0).tolist())
-
-    def f(w):
-        v = _shape_response_rad(shape, w)
-        return v.imag / abs(v)
-
-    polished = [0.0]
-    for w in cands[1:]:
-        # polish in the product form: bracket a sign change around the polynomial root
-        lo, hi = w * (1 - 1e-4), w * (1 + 1e-4)
-        try:
-            if f(lo) * f(hi) < 0:
-                w = brentq(f, lo, hi, xtol=1e-12 * w, maxiter=60)
-        except ValueError:
-            pass
-        polished.append(w)
-    # safety net: sign changes on a dense grid
-    if grid_w is not None and len(grid_w) > 1:
-        vals = _shape_response_rad(shape, grid_w)
-        im_g = np.sign(vals.imag)
-        idx = np.flatnonzero(im_g[:-1] * im_g[1:] < 0)
-        for i in idx:
-            a, b = grid_w[i], grid_w[i + 1]
-            if not any(a <= w <= b for w in polished):
-                try:
-                    polished.append(brentq(f, a, b, xtol=1e-12 * b, maxiter=80))
-                except ValueError:
-                    pass
-    return np.unique(np.asarray(polished))
+    sd = _shape_data(shape)
+    resp = None if grid_w is None else sd.response(grid_w)
+    return _phase_crossings(sd, grid_w, resp)
 
 
 def _interior_gain(lo: float, hi: float) -> float:
@@ -271,6 +450,40 @@ def _interior_gain(lo: float, hi: float) -> float:
     if not np.isfinite(hi):
         return lo * 2
     return float(np.sqrt(lo) * np.sqrt(hi))  # no overflow for huge ends
+
+
+def _stable_set(sd: _Shape, grid_w: np.ndarray | None, grid_resp):
+    """(intervals, crossover frequencies in Hz, crossover gains) — see stable_gain_intervals."""
+    w_pc = _phase_crossings(sd, grid_w, grid_resp)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        vals = sd.response(w_pc)
+        k_cand = -1.0 / vals.real
+    positive = np.isfinite(k_cand) & (k_cand > 0)
+    # reported crossovers: the loop really is real there; boundaries: every candidate that
+    # may be one (an extra boundary only splits an interval, a missing one would merge two)
+    exact = positive & (np.abs(vals.imag) <= 1e-6 * np.abs(vals) + 1e-300)
+    loose = positive & (np.abs(vals.imag) <= 1e-2 * np.abs(vals) + 1e-300)
+    w_rep, k_rep = w_pc[exact], k_cand[exact]
+    k_bounds = [k_cand[loose]]
+    if sd.k_inf is not None:
+        w_rep = np.append(w_rep, np.inf)
+        k_rep = np.append(k_rep, sd.k_inf)
+        k_bounds.append([sd.k_inf])
+    order = np.argsort(k_rep, kind="stable")
+    w_rep, k_rep = w_rep[order], k_rep[order]
+    bounds = np.unique(np.concatenate(k_bounds))
+    edges = np.concatenate([[0.0], bounds, [np.inf]])
+    lows, highs = edges[:-1], edges[1:]
+    tests = np.array([_interior_gain(lo, hi) for lo, hi in zip(lows, highs, strict=True)])
+    ok = _stable_rows(sd.num, sd.den, tests)
+    intervals: list[tuple[float, float]] = []
+    for lo, hi, s in zip(lows.tolist(), highs.tolist(), ok.tolist(), strict=True):
+        if s:
+            if intervals and intervals[-1][1] == lo:
+                intervals[-1] = (intervals[-1][0], float(hi))  # a pole only touched the axis
+            else:
+                intervals.append((float(lo), float(hi)))
+    return intervals, w_rep / TWO_PI, k_rep
 
 
 def stable_gain_intervals(shape: ZpkModel, grid_w: np.ndarray | None = None):
@@ -283,97 +496,136 @@ def stable_gain_intervals(shape: ZpkModel, grid_w: np.ndarray | None = None):
     ``k_hi`` may be ``inf``. Returns ``(intervals, crossover_freqs_hz, crossover_gains)``,
     sorted by gain; a crossing at s = ∞ has frequency ``inf``.
     """
-    num, den = _scaled_polys(shape)
-    w_pc = _phase_crossover_freqs_rad(shape, grid_w)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        vals = _shape_response_rad(shape, w_pc)
-        k_cand = -1.0 / vals.real
-    positive = np.isfinite(k_cand) & (k_cand > 0)
-    # reported crossovers: the loop really is real there; boundaries: every candidate that
-    # may be one (an extra boundary only splits an interval, a missing one would merge two)
-    exact = positive & (np.abs(vals.imag) <= 1e-6 * np.abs(vals) + 1e-300)
-    loose = positive & (np.abs(vals.imag) <= 1e-2 * np.abs(vals) + 1e-300)
-    w_rep, k_rep = w_pc[exact], k_cand[exact]
-    k_bounds = [k_cand[loose]]
-    if len(num) == len(den):  # biproper: a pole passes through s = ∞ at k = −1/L(∞)
-        k_inf = -den[0] / num[0]
-        if np.isfinite(k_inf) and k_inf > 0:
-            w_rep = np.append(w_rep, np.inf)
-            k_rep = np.append(k_rep, k_inf)
-            k_bounds.append([k_inf])
-    order = np.argsort(k_rep, kind="stable")
-    w_rep, k_rep = w_rep[order], k_rep[order]
-    bounds = np.unique(np.concatenate(k_bounds))
-    edges = np.concatenate([[0.0], bounds, [np.inf]])
-    intervals: list[tuple[float, float]] = []
-    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
-        if _is_stable(num, den, _interior_gain(lo, hi)):
-            if intervals and intervals[-1][1] == lo:
-                intervals[-1] = (intervals[-1][0], float(hi))  # a pole only touched the axis
-            else:
-                intervals.append((float(lo), float(hi)))
-    return intervals, w_rep / TWO_PI, k_rep
+    sd = _shape_data(shape)
+    resp = None
+    if grid_w is not None:
+        grid_w = np.asarray(grid_w, dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            resp = sd.response(grid_w)
+    return _stable_set(sd, grid_w, resp)
 
 
 def closed_loop_poles_hz(shape: ZpkModel, k: float) -> np.ndarray:
     """Poles of k·shape/(1 + k·shape), in Hz (s/2π)."""
-    num, den = _scaled_polys(shape)
-    return np.roots(_char_poly(num, den, k)) * _W0 / TWO_PI
+    sd = _shape_data(shape)
+    return np.roots(_char_poly(sd.num, sd.den, k)) * _W0 / TWO_PI
 
 
-def _gain_crossovers_rad(shape: ZpkModel, k: float, grid_w: np.ndarray | None) -> np.ndarray:
-    """All ω > 0 where |k·shape(jω)| = 1."""
-    num, den = _scaled_polys(shape)
-    jn, jd = _jw_poly(num), _jw_poly(den)
-    p = np.real(np.polysub(k * k * np.polymul(jn, np.conj(jn)), np.polymul(jd, np.conj(jd))))
-    p = np.trim_zeros(p, "f")
-    out: list[float] = []
+class _Grid:
+    """What depends on the loop shape and the frequency grid (immutable once built)."""
+
+    __slots__ = ("sd", "resp", "intervals", "pc_f", "pc_k", "bp", "log_bp", "bw_f", "bw_resp")
+
+    def __init__(self, sd: _Shape, freq_hz: np.ndarray):
+        self.sd = sd
+        grid_w = TWO_PI * np.asarray(freq_hz, dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            self.resp = _readonly(sd.response(grid_w))
+            self.intervals, pc_f, pc_k = _stable_set(sd, grid_w, self.resp)
+            self.pc_f, self.pc_k = _readonly(pc_f), _readonly(pc_k)
+            # gain-crossover breakpoints: the magnitude extrema and the grid
+            w_all = np.concatenate([grid_w, sd.w_extrema])
+            mag = np.concatenate([np.abs(self.resp), np.abs(sd.response(sd.w_extrema))])
+            bp, first = np.unique(w_all, return_index=True)
+            keep = bp > 0
+            self.bp = _readonly(bp[keep])
+            self.log_bp = _readonly(np.log(np.clip(mag[first][keep], 1e-300, 1e300)))
+            self.bw_f = _readonly(np.logspace(-4, np.log10(float(freq_hz[-1]) * 10), 600))
+            self.bw_resp = _readonly(sd.response(TWO_PI * self.bw_f))
+
+
+def _grid_data(shape: ZpkModel, freq_hz: np.ndarray) -> _Grid:
+    key = ("grid", *_model_key(shape), freq_hz.dtype.str, freq_hz.tobytes())
+    return _cached(key, lambda: _Grid(_shape_data(shape), freq_hz))
+
+
+def _limit_sign(mag: float, k: float) -> float:
+    """Sign of log(k·mag) for a limit magnitude mag ∈ [0, ∞] (0 when undefined)."""
+    if math.isnan(mag):
+        return 0.0
+    if mag == 0:
+        return -1.0
+    if math.isinf(mag):
+        return 1.0
+    return float(np.sign(math.log(k * mag)))
+
+
+def _gain_crossings(gd: _Grid, k: float) -> np.ndarray:
+    """All ω > 0 where |k·shape(jω)| = 1.
+
+    |shape(jω)| is monotonic between consecutive breakpoints (its extrema, the roots of
+    d|shape|²/dν² — a polynomial in ν² — merged with the grid), so every crossing is a sign
+    change of log|k·shape| between breakpoints, or beyond the first/last one towards the
+    limits at ω → 0 and ω → ∞; each is solved by bracketing (brentq) in the product form.
+    """
+    sd = gd.sd
 
     def g(w):
-        return math.log(k * abs(_shape_response_rad(shape, w)))
+        return math.log(min(max(k * abs(sd.at(w)), 1e-300), 1e300))
 
-    if len(p) > 1:
-        roots = np.roots(p)
-        scale = np.maximum(1.0, np.abs(roots))
-        for r in roots[(np.abs(roots.imag) < 1e-6 * scale) & (roots.real > 0)].real:
-            w = r * _W0
-            lo, hi = w * (1 - 1e-4), w * (1 + 1e-4)
-            try:
-                if g(lo) * g(hi) < 0:
-                    w = brentq(g, lo, hi, xtol=1e-12 * w)
-            except ValueError:
-                pass
-            out.append(w)
-    if grid_w is not None and len(grid_w) > 1:
-        lg = np.log(k * np.abs(_shape_response_rad(shape, grid_w)))
-        idx = np.flatnonzero(np.sign(lg[:-1]) * np.sign(lg[1:]) < 0)
-        for i in idx:
-            a, b = grid_w[i], grid_w[i + 1]
-            if not any(a <= w <= b for w in out):
-                out.append(brentq(g, a, b, xtol=1e-12 * b))
+    v = gd.log_bp + math.log(k)
+    sg = np.sign(v)
+    idx = np.flatnonzero(sg[:-1] * sg[1:] < 0)
+    bp = gd.bp
+    out = [brentq(g, a, b, xtol=1e-12 * b) for a, b in zip(bp[idx], bp[idx + 1], strict=True)]
+    # below the first breakpoint, towards |shape(0)| (∞ with an integrator)
+    s0 = _limit_sign(abs(sd.l0), k)
+    if s0 != 0 and sg[0] != 0 and s0 != sg[0]:
+        hi, a = float(bp[0]), float(bp[0])
+        for _ in range(100):
+            a /= 8.0
+            if np.sign(g(a)) == s0:
+                out.append(brentq(g, a, hi, xtol=1e-12 * hi))
+                break
+            hi = a
+    # above the last breakpoint, towards |shape(∞)|
+    s_inf = _limit_sign(sd.abs_inf, k)
+    if s_inf != 0 and sg[-1] != 0 and s_inf != sg[-1]:
+        lo, b = float(bp[-1]), float(bp[-1])
+        for _ in range(100):
+            b *= 8.0
+            if np.sign(g(b)) == s_inf:
+                out.append(brentq(g, lo, b, xtol=1e-12 * b))
+                break
+            lo = b
     return np.unique(np.asarray(out, dtype=float))
 
 
-def _bandwidth_hz(shape: ZpkModel, k: float, t0: complex, fmax_hz: float) -> float | None:
+def _bandwidth_hz(gd: _Grid, k: float, t0: complex) -> float | None:
     """First frequency where |T| differs from |T(0)| by 3 dB (Fig. 4's ω_b)."""
     if not np.isfinite(t0) or t0 == 0:
         return None
-    ref = db(t0)
-
-    def dev(f):
-        l_ = k * _shape_response_rad(shape, TWO_PI * np.asarray(f))
-        t = l_ / (1 + l_)
-        return np.abs(db(t) - ref) - 3.0
-
-    grid = np.logspace(-4, np.log10(fmax_hz), 600)
-    d = dev(grid)
+    ref = 20.0 * math.log10(abs(t0))
+    l_ = k * gd.bw_resp
+    d = np.abs(db(l_ / (1 + l_)) - ref) - 3.0
     idx = np.flatnonzero(d >= 0)
     if len(idx) == 0:
         return None
-    i = idx[0]
+    i = int(idx[0])
+    grid = gd.bw_f
     if i == 0:
         return float(grid[0])
-    return float(brentq(lambda f: float(dev(f)), grid[i - 1], grid[i], xtol=1e-9 * grid[i]))
+    sd = gd.sd
+
+    def dev(f):
+        lf = k * sd.at(TWO_PI * f)
+        t = lf / (1 + lf)
+        at = abs(t)
+        return (abs(20.0 * math.log10(at) - ref) if at > 0 else math.inf) - 3.0
+
+    return float(brentq(dev, grid[i - 1], grid[i], xtol=1e-9 * grid[i]))
+
+
+def _check_freq(freq_hz) -> np.ndarray:
+    freq_hz = check_finite_array(freq_hz, "freq_hz", ndim=1, min_len=2)
+    if not np.all(freq_hz > 0) or not np.all(np.diff(freq_hz) > 0):
+        raise ParameterError("freq_hz", "must be positive and strictly increasing")
+    return freq_hz
+
+
+@functools.lru_cache(maxsize=8)
+def _default_grid(n_points: int) -> np.ndarray:
+    return _readonly(default_freq_hz(n_points))
 
 
 def analyze_open_loop(
@@ -383,20 +635,23 @@ def analyze_open_loop(
 ) -> LoopAnalysis:
     """Analyse the unity-feedback loop kc·shape (shape = C₀·D·G, or any loop shape)."""
     check_positive(kc, "kc")
-    if freq_hz is None:
-        freq_hz = default_freq_hz()
-    freq_hz = check_finite_array(freq_hz, "freq_hz", ndim=1, min_len=2)
-    if not np.all(freq_hz > 0) or not np.all(np.diff(freq_hz) > 0):
-        raise ParameterError("freq_hz", "must be positive and strictly increasing")
-    notes: list[str] = []
-    grid_w = TWO_PI * freq_hz
-    lshape = _shape_response_rad(shape, grid_w)
-    ol = kc * lshape
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cl = ol / (1 + ol)
+    freq_hz = _default_grid(2000).copy() if freq_hz is None else _check_freq(freq_hz)
+    return _open_loop(shape, kc, freq_hz)
 
-    intervals, pc_f, pc_k = stable_gain_intervals(shape, grid_w)
-    poles = closed_loop_poles_hz(shape, kc)
+
+def _open_loop(shape: ZpkModel, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        return _analyze(_grid_data(shape, freq_hz), float(kc), freq_hz)
+
+
+def _analyze(gd: _Grid, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
+    sd = gd.sd
+    notes: list[str] = []
+    ol = kc * gd.resp
+    cl = ol / (1 + ol)
+    intervals = list(gd.intervals)
+    pc_f, pc_k = gd.pc_f, gd.pc_k
+    poles = np.roots(_char_poly(sd.num, sd.den, kc)) * _W0 / TWO_PI
     stable = any(lo < kc < hi for lo, hi in intervals)
     # interval containing kc, or the nearest one
     kc_range = None
@@ -431,28 +686,26 @@ def analyze_open_loop(
         notes.append("no K_C > 0 stabilizes this loop")
 
     pcs = [
-        Crossover(float(f), float(20 * np.log10(k / kc)))
-        for f, k in zip(pc_f, pc_k, strict=True)
-        if np.isfinite(f)
+        Crossover(f, 20.0 * math.log10(k / kc))
+        for f, k in zip(pc_f.tolist(), pc_k.tolist(), strict=True)
+        if math.isfinite(f)
     ]
-    w_gc = _gain_crossovers_rad(shape, kc, grid_w)
     gcs = []
-    for w in w_gc:
-        ph = np.degrees(np.angle(kc * _shape_response_rad(shape, w)))
+    for w in _gain_crossings(gd, kc).tolist():
+        ph = math.degrees(cmath.phase(kc * sd.at(w)))
         pm = (ph + 180.0 + 180.0) % 360.0 - 180.0
-        gcs.append(Crossover(float(w / TWO_PI), float(pm)))
+        gcs.append(Crossover(w / TWO_PI, pm))
     if gcs:
         worst = min(gcs, key=lambda c: abs(c.margin))
         pm_deg, pm_f = worst.margin, worst.freq_hz
     else:
         pm_deg, pm_f = np.inf, None
 
-    with np.errstate(divide="ignore", invalid="ignore"):
-        l0 = kc * _shape_response_rad(shape, np.zeros(1))[0]
-    t0 = complex(l0 / (1 + l0)) if np.isfinite(l0) else 1.0 + 0j
-    if not np.isfinite(l0):
+    l0 = kc * sd.l0
+    t0 = complex(l0 / (1 + l0)) if cmath.isfinite(l0) else 1.0 + 0j
+    if not cmath.isfinite(l0):
         notes.append("loop has an integrator: closed-loop DC gain is 1")
-    bw = _bandwidth_hz(shape, kc, t0, float(freq_hz[-1]) * 10) if stable else None
+    bw = _bandwidth_hz(gd, kc, t0) if stable else None
     if not stable:
         notes.append("closed loop is unstable at this K_C (closed-loop poles in the RHP)")
     return LoopAnalysis(
@@ -492,13 +745,18 @@ def analyze_loop(
     if not isinstance(design, ControllerDesign):
         raise ParameterError("design", "expected a ControllerDesign")
     if freq_hz is None:
-        freq_hz = default_freq_hz(check_int(n_points, "n_points", 2, 200_000))
-    shape = design.shape_model() * plant_sensor
+        freq_hz = _default_grid(check_int(n_points, "n_points", 2, 200_000)).copy()
+    else:
+        freq_hz = _check_freq(freq_hz)
+    # C₀·D·G once per value of (plant, PID, notch): a K_C slider move reuses it
+    key = ("loop", *_model_key(plant_sensor), design.pid, design.notch, design.notch_enabled)
+    shape = _cached(key, lambda: design.shape_model() * plant_sensor)
     if design.kc == 0:
         raise ParameterError("kc", "must be > 0 for loop analysis")
+    check_positive(design.kc, "kc")
     try:
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            return analyze_open_loop(shape, design.kc, freq_hz)
+            return _open_loop(shape, float(design.kc), freq_hz)
     except np.linalg.LinAlgError as exc:
         raise ParameterError(
             "plant_sensor", f"loop analysis is numerically singular ({exc})"
