@@ -201,13 +201,30 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 # --- polynomial helpers (scaled variable σ = s/ω₀, ν = ω/ω₀, u = ν²) -----------------------
 
 
-def _scaled_polys_uncached(shape: ZpkModel) -> tuple[np.ndarray, np.ndarray]:
-    z = shape.zeros_rad / _W0
-    p = shape.poles_rad / _W0
-    c = shape.gain * _W0 ** (len(z) - len(p))
+def _scaled_polys_uncached(gain: float, zeros_rad, poles_rad) -> tuple[np.ndarray, np.ndarray]:
+    z = zeros_rad / _W0
+    p = poles_rad / _W0
+    c = gain * _W0 ** (len(z) - len(p))
     num = c * np.real(np.poly(z)) if len(z) else np.array([c])
     den = np.real(np.poly(p)) if len(p) else np.array([1.0])
     return np.atleast_1d(num), np.atleast_1d(den)
+
+
+def _pmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.convolve(a, b)
+
+
+def _padd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    if len(a) < len(b):
+        a, b = b, a
+    out = np.array(a, dtype=float)
+    out[len(a) - len(b) :] += b
+    return out
+
+
+def _pder(p: np.ndarray) -> np.ndarray:
+    n = len(p) - 1
+    return p[:-1] * np.arange(n, 0, -1) if n >= 1 else np.zeros(1)
 
 
 def _even_odd(coeffs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -251,13 +268,14 @@ class _Shape:
         "w_extrema",
         "l0",
         "abs_inf",
+        "abs_0",
     )
 
-    def __init__(self, shape: ZpkModel):
-        self.gain = complex(shape.gain)
-        self.zl = shape.zeros_rad.tolist()
-        self.pl = shape.poles_rad.tolist()
-        num, den = _scaled_polys_uncached(shape)
+    def __init__(self, gain: float, zeros_rad: np.ndarray, poles_rad: np.ndarray):
+        self.gain = complex(gain)
+        self.zl = zeros_rad.tolist()
+        self.pl = poles_rad.tolist()
+        num, den = _scaled_polys_uncached(gain, zeros_rad, poles_rad)
         if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
             raise ParameterError(
                 "plant_sensor",
@@ -278,14 +296,14 @@ class _Shape:
         ne, no = _even_odd(num / np.max(np.abs(num)))
         de, do = _even_odd(den / np.max(np.abs(den)))
         # Im{D(jν)·N*(jν)} = ν·(Do·Ne − De·No)(ν²): phase crossovers (plus ν = 0)
-        q = np.polysub(np.polymul(do, ne), np.polymul(de, no))
+        q = _padd(_pmul(do, ne), -_pmul(de, no))
         self.w_poly = _readonly(self._polish_phase(_positive_real_roots_nu(q, 1e-6) * _W0))
         # |N|², |D|² in u; extrema of |shape|² = A/B: roots of A'·B − A·B' (u > 0). Between
         # consecutive extrema |shape(jω)| is monotonic, so each gain crossover is bracketed.
-        a_ = np.polyadd(np.polymul(ne, ne), np.polymul([1.0, 0.0], np.polymul(no, no)))
-        b_ = np.polyadd(np.polymul(de, de), np.polymul([1.0, 0.0], np.polymul(do, do)))
+        a_ = _padd(_pmul(ne, ne), np.append(_pmul(no, no), 0.0))  # Ne² + u·No²
+        b_ = _padd(_pmul(de, de), np.append(_pmul(do, do), 0.0))
         a_, b_ = a_ / np.max(np.abs(a_)), b_ / np.max(np.abs(b_))
-        dq = np.polysub(np.polymul(np.polyder(a_), b_), np.polymul(a_, np.polyder(b_)))
+        dq = _padd(_pmul(_pder(a_), b_), -_pmul(a_, _pder(b_)))
         try:
             ext = _positive_real_roots_nu(dq, 0.05)  # generous: extra breakpoints are harmless
         except np.linalg.LinAlgError:  # absurd scaling: fall back to the grid breakpoints
@@ -294,6 +312,17 @@ class _Shape:
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             self.l0 = complex(self.response(np.zeros(1))[0])
         self.abs_inf = abs(num[0] / den[0]) if len(num) == len(den) else 0.0
+        # lim_{ω→0} |shape(jω)|: ∞ with an integrator, 0 with a zero at the origin
+        z0 = sum(1 for z in self.zl if z == 0)
+        p0 = sum(1 for p in self.pl if p == 0)
+        if p0 > z0:
+            self.abs_0 = math.inf
+        elif z0 > p0:
+            self.abs_0 = 0.0
+        else:
+            lg = math.log(abs(gain)) + sum(math.log(abs(z)) for z in self.zl if z != 0)
+            lg -= sum(math.log(abs(p)) for p in self.pl if p != 0)
+            self.abs_0 = math.exp(min(lg, 700.0))
 
     # evaluation in the well-conditioned product form (ω in rad/s)
     def at(self, w: float) -> complex:
@@ -350,8 +379,19 @@ class _Shape:
         return np.asarray(out, dtype=float)
 
 
+def _shape_data_of(key: tuple) -> _Shape:
+    """The shape data for a model key (gain, zeros_hz bytes, poles_hz bytes)."""
+
+    def build():
+        z = np.frombuffer(key[1], dtype=complex) * TWO_PI
+        p = np.frombuffer(key[2], dtype=complex) * TWO_PI
+        return _Shape(key[0], z, p)
+
+    return _cached(("shape", *key), build)
+
+
 def _shape_data(shape: ZpkModel) -> _Shape:
-    return _cached(("shape", *_model_key(shape)), lambda: _Shape(shape))
+    return _shape_data_of(_model_key(shape))
 
 
 def _scaled_polys(shape: ZpkModel) -> tuple[np.ndarray, np.ndarray]:
@@ -406,10 +446,6 @@ def _stable_rows(num: np.ndarray, den: np.ndarray, ks: np.ndarray) -> np.ndarray
 
 def _char_poly(num: np.ndarray, den: np.ndarray, k: float) -> np.ndarray:
     return np.polyadd(den, k * num)
-
-
-def _is_stable(num, den, k: float) -> bool:
-    return bool(_stable_rows(num, den, np.array([float(k)]))[0])
 
 
 def _phase_crossings(sd: _Shape, grid_w: np.ndarray | None, grid_resp) -> np.ndarray:
@@ -534,9 +570,9 @@ class _Grid:
             self.bw_resp = _readonly(sd.response(TWO_PI * self.bw_f))
 
 
-def _grid_data(shape: ZpkModel, freq_hz: np.ndarray) -> _Grid:
-    key = ("grid", *_model_key(shape), freq_hz.dtype.str, freq_hz.tobytes())
-    return _cached(key, lambda: _Grid(_shape_data(shape), freq_hz))
+def _grid_data(mkey: tuple, freq_hz: np.ndarray) -> _Grid:
+    key = ("grid", *mkey, freq_hz.dtype.str, freq_hz.tobytes())
+    return _cached(key, lambda: _Grid(_shape_data_of(mkey), freq_hz))
 
 
 def _limit_sign(mag: float, k: float) -> float:
@@ -569,7 +605,7 @@ def _gain_crossings(gd: _Grid, k: float) -> np.ndarray:
     bp = gd.bp
     out = [brentq(g, a, b, xtol=1e-12 * b) for a, b in zip(bp[idx], bp[idx + 1], strict=True)]
     # below the first breakpoint, towards |shape(0)| (∞ with an integrator)
-    s0 = _limit_sign(abs(sd.l0), k)
+    s0 = _limit_sign(sd.abs_0, k)
     if s0 != 0 and sg[0] != 0 and s0 != sg[0]:
         hi, a = float(bp[0]), float(bp[0])
         for _ in range(100):
@@ -636,12 +672,12 @@ def analyze_open_loop(
     """Analyse the unity-feedback loop kc·shape (shape = C₀·D·G, or any loop shape)."""
     check_positive(kc, "kc")
     freq_hz = _default_grid(2000).copy() if freq_hz is None else _check_freq(freq_hz)
-    return _open_loop(shape, kc, freq_hz)
+    return _open_loop(_model_key(shape), kc, freq_hz)
 
 
-def _open_loop(shape: ZpkModel, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
+def _open_loop(mkey: tuple, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        return _analyze(_grid_data(shape, freq_hz), float(kc), freq_hz)
+        return _analyze(_grid_data(mkey, freq_hz), float(kc), freq_hz)
 
 
 def _analyze(gd: _Grid, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
@@ -674,8 +710,13 @@ def _analyze(gd: _Grid, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
             # the factor K_C must change by to reach the nearest stable interval
             edge = hi if hi < kc else lo
             gm_db = db(edge / kc)
-        j = np.flatnonzero(np.isclose(pc_k, edge, rtol=1e-9))
-        gm_f = float(pc_f[j[0]]) if len(j) else None
+        # np.isclose(pc_k, edge, rtol=1e-9) (atol 1e-8; an infinite edge matches only itself)
+        j = [
+            i
+            for i, k in enumerate(pc_k.tolist())
+            if (k == edge if math.isinf(edge) else abs(k - edge) <= 1e-8 + 1e-9 * abs(edge))
+        ]
+        gm_f = float(pc_f[j[0]]) if j else None
         if gm_f is not None and not np.isfinite(gm_f):
             gm_f = None
             notes.append(
@@ -748,15 +789,23 @@ def analyze_loop(
         freq_hz = _default_grid(check_int(n_points, "n_points", 2, 200_000)).copy()
     else:
         freq_hz = _check_freq(freq_hz)
-    # C₀·D·G once per value of (plant, PID, notch): a K_C slider move reuses it
-    key = ("loop", *_model_key(plant_sensor), design.pid, design.notch, design.notch_enabled)
-    shape = _cached(key, lambda: design.shape_model() * plant_sensor)
+    # C₀·D once per value of (PID, notch); the loop shape C₀·D·G is keyed by its value
+    # (exactly the roots and gain of design.shape_model() * plant_sensor, not rebuilt)
+    ctrl = _cached(("ctrl", design.pid, design.notch, design.notch_enabled), design.shape_model)
+    gain = ctrl.gain * plant_sensor.gain
+    if not (math.isfinite(gain) and gain != 0):
+        design.shape_model() * plant_sensor  # raises the model's own error for the gain
+    mkey = (
+        gain,
+        np.concatenate([ctrl.zeros_hz, plant_sensor.zeros_hz]).tobytes(),
+        np.concatenate([ctrl.poles_hz, plant_sensor.poles_hz]).tobytes(),
+    )
     if design.kc == 0:
         raise ParameterError("kc", "must be > 0 for loop analysis")
     check_positive(design.kc, "kc")
     try:
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            return _open_loop(shape, float(design.kc), freq_hz)
+            return _open_loop(mkey, float(design.kc), freq_hz)
     except np.linalg.LinAlgError as exc:
         raise ParameterError(
             "plant_sensor", f"loop analysis is numerically singular ({exc})"
