@@ -12,8 +12,9 @@ the boundary of the left half-plane of the Riemann sphere, i.e.
 
 1. on the imaginary axis, σ = jν with ν ≥ 0 (ν = 0 included): D(jν) + k·N(jν) = 0, so
    k = −D(jν)/N(jν) is real — ν is a phase crossover of the loop, a root of
-   Im{D(jν)·N*(jν)} (found as polynomial roots, polished in the well-conditioned product
-   form, plus a dense-grid sign-change search as a safety net);
+   Im{D(jν)·N*(jν)} = ν·q(ν²) (the real positive roots of q, found as polynomial roots,
+   polished in the well-conditioned product form, plus a dense-grid sign-change search as
+   a safety net);
 2. at σ = ∞: a pole passes through infinity (from one side of the plane to the other)
    exactly where the degree of P_k drops. That happens only for a biproper loop
    (deg N = deg D), at k = −D_lead/N_lead = −1/L(∞); a strictly proper loop has
@@ -27,6 +28,18 @@ candidate where a pole only touches the axis). A pole that sits on the axis for 
 (pole–zero cancellation on the axis) makes every interval unstable, as it should. The
 result is the exact set of stabilizing K_C intervals, up to floating point near the
 boundaries; closed-loop poles within a relative 1e-9 of the axis count as unstable.
+
+Gain crossovers (|K·L(jω)| = 1, for the phase margin): |L(jν)|² = A(ν²)/B(ν²) with
+A = |N|², B = |D|², so |L| is monotonic between the real roots of A'B − AB' (its extrema);
+with the frequency grid merged in as further breakpoints, every crossover is a sign change
+of log|K·L| between breakpoints (or beyond the last ones, towards |L(0)| and |L(∞)|) and is
+solved by bracketing in the product form — no per-K polynomial roots.
+
+Speed (issue 13 item 7): everything above except the K-dependent parts (closed-loop poles,
+gain crossovers, bandwidth, the responses scaled by K) depends only on the loop shape and
+the grid, and is cached keyed by *value* (gain and root bytes, grid bytes), so a K_C slider
+move, the safety gate and the tuner's K_C sweeps reuse it; a changed plant or controller
+is a different key.
 """
 
 from __future__ import annotations
