@@ -178,7 +178,7 @@ def _evaluate_one(cand: dict, ctx: dict) -> dict:
     corners = [ZpkModel.from_dict(m) for m in ctx.get("corners", [])]
     out = {"id": cand["id"], "feasible": False, "kc": None, "bandwidth_hz": None}
     shape = design.shape_model()
-    loop_shape = shape * model  # one object: loop_analysis caches its polynomials by identity
+    loop_shape = shape * model  # one object: loop_analysis caches its polynomials by value
     try:
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
             base = analyze_open_loop(loop_shape, 1.0, grid_f)
