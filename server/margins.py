@@ -11,7 +11,7 @@ the *accepted* range, the K_C where all three hold, from the same exact analysis
   the loop shape C₀·D·G_x̂ (K_C excluded): inside an interval (lo, hi) the gain margin is
   GM(K_C) = 20·log₁₀(hi/K_C) dB, so GM ≥ g ⇔ K_C ≤ hi·10^(−g/20) (exact);
 * the phase margin is the smallest |PM| over all gain crossovers |K_C·L₀(jω)| = 1, found
-  as polynomial roots (afmcore's ``_gain_crossovers_rad``): scanned on a log grid of K_C
+  by the same exact analysis (:func:`afmcore.loop_analysis.analyze_open_loop`, cached by value): scanned on a log grid of K_C
   inside each interval, each change of the verdict located by bisection in log K_C to a
   relative 1e-4.
 
@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from afmcore.loop_analysis import _gain_crossovers_rad, _shape_response_rad, stable_gain_intervals
+from afmcore.loop_analysis import analyze_open_loop, stable_gain_intervals
 from afmcore.models import ZpkModel
 
 __all__ = ["margin_policy", "phase_margin_deg", "gain_margin_db_at"]
@@ -37,15 +37,10 @@ CURVE_POINTS = 121
 
 def phase_margin_deg(shape: ZpkModel, kc: float) -> float:
     """Smallest |phase margin| (°) over all gain crossovers of kc·shape; ∞ if none."""
-    w = _gain_crossovers_rad(shape, kc, None)
-    if len(w) == 0:
+    crossings = analyze_open_loop(shape, kc).gain_crossovers
+    if not crossings:
         return math.inf
-    pm = [
-        abs((math.degrees(np.angle(kc * _shape_response_rad(shape, float(x)))) + 360.0) % 360.0
-            - 180.0)
-        for x in w
-    ]  # fmt: skip
-    return float(min(pm))
+    return float(min(abs(((c.margin + 180.0) % 360.0) - 180.0) for c in crossings))
 
 
 def gain_margin_db_at(intervals, kc: float) -> float:
