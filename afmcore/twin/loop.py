@@ -34,6 +34,8 @@ from afmcore.twin import loop_layout as L
 
 __all__ = ["run_lines", "run_loop"]
 
+_VIEW_ACC = 12  # index of ``acc`` in the tuple :func:`_views` returns
+
 
 @njit(cache=True, nogil=True)
 def _views(int_params, coefs, states):  # pragma: no cover - compiled
@@ -78,35 +80,9 @@ def run_loop(
     drive (V) and the sensor reading (V); ``row`` the pixel row."""
     if int_params[L.I_LAYOUT_SIG] != L.LAYOUT_SIG:
         return -1
-    psec, pst, csec, cst, h_r, h_w, h_y, c_a, c_b, c_z, dbuf, fstate, acc = _views(
-        int_params, coefs, states
-    )
-    return _loop_core(
-        x_ref,
-        u_ff,
-        float_params,
-        int_params,
-        noise,
-        psec,
-        pst,
-        csec,
-        cst,
-        h_r,
-        h_w,
-        h_y,
-        c_a,
-        c_b,
-        c_z,
-        dbuf,
-        fstate,
-        topo,
-        out[0],
-        out[1],
-        out[2],
-        out[3],
-        row,
-        acc,
-    )
+    views = _views(int_params, coefs, states)
+    ctx = (x_ref, u_ff, float_params, int_params, noise, topo, views)
+    return _loop_core(ctx, out[0], out[1], out[2], out[3], row)
 
 
 @njit(cache=True, nogil=True)
@@ -137,9 +113,9 @@ def run_lines(
     samples simulated, or −1 (touching nothing) for a stale layout."""
     if int_params[L.I_LAYOUT_SIG] != L.LAYOUT_SIG:
         return -1
-    psec, pst, csec, cst, h_r, h_w, h_y, c_a, c_b, c_z, dbuf, fstate, acc = _views(
-        int_params, coefs, states
-    )
+    views = _views(int_params, coefs, states)
+    ctx = (x_ref, u_ff, float_params, int_params, noise, topo, views)
+    acc = views[_VIEW_ACC]
     n_lines = y_um.shape[0]
     before = np.empty(L.N_COUNTS, np.int64)
     total = 0
@@ -149,32 +125,7 @@ def run_lines(
         int_params[L.I_NOISE_OFF_D] = noise_offsets[j, 1]
         for m in range(L.N_COUNTS):
             before[m] = int_params[L.I_CNT_DRIVE + m]
-        total += _loop_core(
-            x_ref,
-            u_ff,
-            float_params,
-            int_params,
-            noise,
-            psec,
-            pst,
-            csec,
-            cst,
-            h_r,
-            h_w,
-            h_y,
-            c_a,
-            c_b,
-            c_z,
-            dbuf,
-            fstate,
-            topo,
-            out[0, j],
-            out[1, j],
-            out[2, j],
-            out[3, j],
-            rows[j],
-            acc,
-        )
+        total += _loop_core(ctx, out[0, j], out[1, j], out[2, j], out[3, j], rows[j])
         for m in range(L.N_ACC):
             line_acc[j, m] = acc[m]
         for m in range(L.N_COUNTS):
@@ -182,34 +133,41 @@ def run_lines(
     return total
 
 
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _convert(v, lsb, inv_lsb, lo, hi):  # pragma: no cover - compiled
+    """One converter reading (the sensor ADC, the deflection ADC): ``v`` rounded to the
+    nearest multiple of ``lsb`` (``inv_lsb`` = 1/lsb; none when ``lsb`` <= 0), then
+    clipped to [lo, hi]; returns (reading, 1 if clipped else 0)."""
+    if lsb > 0.0:
+        v = np.floor(v * inv_lsb + 0.5) * lsb
+    if v > hi:
+        return hi, 1
+    if v < lo:
+        return lo, 1
+    return v, 0
+
+
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _grid_cell(p, p0, inv_dx, n):  # pragma: no cover - compiled
+    """The topography grid cell of position ``p`` (µm) on a grid of ``n`` points from
+    ``p0`` at spacing 1/``inv_dx``: (index i, fraction t in [0, 1)) with p clamped to the
+    grid, so that points i and i + 1 both exist (bilinear interpolation)."""
+    f = (p - p0) * inv_dx
+    if f < 0.0:
+        f = 0.0
+    if f > n - 1.000001:
+        f = n - 1.000001
+    i = int(f)
+    return i, f - i
+
+
 @njit(cache=True, nogil=True, fastmath=True)
-def _loop_core(  # pragma: no cover - compiled
-    x_ref,
-    u_ff,
-    float_params,
-    int_params,
-    noise,
-    psec,
-    pst,
-    csec,
-    cst,
-    h_r,
-    h_w,
-    h_y,
-    c_a,
-    c_b,
-    c_z,
-    dbuf,
-    fstate,
-    topo,
-    out_x,
-    out_e,
-    out_u,
-    out_s,
-    row,
-    acc,
-):
+def _loop_core(ctx, out_x, out_e, out_u, out_s, row):  # pragma: no cover - compiled
     """Simulate ``len(x_ref)`` samples; see the module docstring for the per-sample order.
+
+    ``ctx`` is what both entry points pass alike, the tuple (x_ref, u_ff, float_params,
+    int_params, noise, topo, views) with ``views`` the named blocks :func:`_views`
+    returns (numba unpacks the tuples at no cost).
 
     ``psec`` is the plant's parallel bank, rows (a11, a12, a21, a22, b1, b2, c1, c2, d,
     ca1, ca2, cb) with (ca1, ca2) = C·A and cb = C·B of the section (so the next output
@@ -223,6 +181,8 @@ def _loop_core(  # pragma: no cover - compiled
     ``out_s`` (sensor reading, V), ``row`` (pixel means, V), ``acc`` = [max |e|, Σ e²] of
     the true or (``err_sensor``) the sensor-measured error.
     """
+    x_ref, u_ff, float_params, int_params, noise, topo, views = ctx
+    psec, pst, csec, cst, h_r, h_w, h_y, c_a, c_b, c_z, dbuf, fstate, acc = views
     n = x_ref.shape[0]
     nps = psec.shape[0]
     ncs = csec.shape[0]
@@ -294,13 +254,7 @@ def _loop_core(  # pragma: no cover - compiled
     if n_img > 0:
         for j in range(pixels):
             row[j] = 0.0
-        fy = (y0 - ty0) * tinv
-        if fy < 0.0:
-            fy = 0.0
-        if fy > nyt - 1.000001:
-            fy = nyt - 1.000001
-        iy = int(fy)
-        ty = fy - iy
+        iy, ty = _grid_cell(y0, ty0, tinv, nyt)
 
     # 1. true position at the segment start (carried over exactly from the last sample of
     # the previous segment, so that segmenting a run does not change a single bit)
@@ -315,37 +269,19 @@ def _loop_core(  # pragma: no cover - compiled
         xs = x * sens_gain
         if sens_sigma > 0.0:
             xs += sens_sigma * noise[(off_s + k) & mask]
-        if adc_lsb > 0.0:
-            xs = np.floor(xs * adc_inv + 0.5) * adc_lsb
-        if xs > adc_hi:
-            xs = adc_hi
-            n_adc += 1
-        elif xs < adc_lo:
-            xs = adc_lo
-            n_adc += 1
+        xs, clipped = _convert(xs, adc_lsb, adc_inv, adc_lo, adc_hi)
+        n_adc += clipped
         # 3. deflection at the tip's actual position
         if k < n_img:
-            fx = (x - tx0) * tinv
-            if fx < 0.0:
-                fx = 0.0
-            if fx > nxt - 1.000001:
-                fx = nxt - 1.000001
-            ix = int(fx)
-            tx = fx - ix
+            ix, tx = _grid_cell(x, tx0, tinv, nxt)
             h = (1.0 - ty) * ((1.0 - tx) * topo[iy, ix] + tx * topo[iy, ix + 1]) + ty * (
                 (1.0 - tx) * topo[iy + 1, ix] + tx * topo[iy + 1, ix + 1]
             )
             vz = defl_gain * h + defl_offset
             if defl_sigma > 0.0:
                 vz += defl_sigma * noise[(off_d + k) & mask]
-            if defl_lsb > 0.0:
-                vz = np.floor(vz * defl_inv + 0.5) * defl_lsb
-            if vz > defl_hi:
-                vz = defl_hi
-                n_defl += 1
-            elif vz < defl_lo:
-                vz = defl_lo
-                n_defl += 1
+            vz, clipped = _convert(vz, defl_lsb, defl_inv, defl_lo, defl_hi)
+            n_defl += clipped
             # pixel bin (k·pixels)//n_img without a division per sample
             while k >= next_edge:
                 pix += 1
