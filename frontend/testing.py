@@ -188,6 +188,66 @@ def launch_chromium(playwright, headless: bool = True):
     )
 
 
+# --- the browser tests' module fixtures ----------------------------------------------------
+
+#: where the browser tests put screenshots and the stack's logs
+ARTIFACTS_DIR = Path(__file__).resolve().parents[1] / "test-artifacts"
+
+#: JS: true once the dashboard's loop readout shows a gain margin (the page is live)
+READOUT_READY_JS = (
+    "() => { const e = document.getElementById('afm-readout'); return e && e.dataset.gm !== '—'; }"
+)
+
+
+def require_browser() -> None:
+    """Skip the calling test without Chromium/Playwright (with the install hint), fail
+    instead when ``CI`` is set (a CI box must run the browser tests)."""
+    import pytest
+
+    why = chromium_missing_reason()
+    if why is None:
+        return
+    if os.environ.get("CI"):
+        pytest.fail(f"CI is set but the browser tests cannot run: {why}")
+    pytest.skip(why)
+
+
+@contextlib.contextmanager
+def browser_stack(speed_factor: float, artifacts: Path):
+    """One API + dashboard for a browser test module (:func:`require_browser` first), its
+    logs under ``artifacts/logs``; stopped on exit."""
+    require_browser()
+    artifacts.mkdir(exist_ok=True)
+    stack = start_stack(speed_factor=speed_factor, log_dir=artifacts / "logs")
+    try:
+        yield stack
+    finally:
+        stack.stop()
+
+
+@contextlib.contextmanager
+def chromium():
+    """One headless Chromium (Playwright) for a test module; closed on exit."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = launch_chromium(p)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+def open_dashboard(browser, url: str, ready_js: str = READOUT_READY_JS):
+    """A new 1400×900 page on the dashboard at ``url``, returned once ``ready_js`` holds
+    (20 s per action, 60 s for the first render)."""
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    page.set_default_timeout(20_000)
+    page.goto(url)
+    page.wait_for_function(ready_js, timeout=60_000)
+    return page
+
+
 # --- driving viser's GUI -------------------------------------------------------------------
 
 #: JS: resolves when the readout shows K_C == kc (data attribute written by the dashboard)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import io
 import math
-import os
 import re
 from pathlib import Path
 
@@ -23,64 +22,17 @@ import numpy as np
 import pytest
 
 from frontend.testing import (
-    chromium_missing_reason,
-    launch_chromium,
+    ARTIFACTS_DIR,
+    open_dashboard,
     open_tab,
     slider_root,
-    start_stack,
     text_box,
 )
 
 pytestmark = pytest.mark.browser
 
-ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
+ARTIFACTS = ARTIFACTS_DIR
 GM_RE = re.compile(r"Gain margin\s+(-?[\d.]+) dB")
-
-
-def _require_browser() -> None:
-    why = chromium_missing_reason()
-    if why is None:
-        return
-    if os.environ.get("CI"):
-        pytest.fail(f"CI is set but the browser tests cannot run: {why}")
-    pytest.skip(why)
-
-
-@pytest.fixture(scope="module")
-def stack():
-    _require_browser()
-    ARTIFACTS.mkdir(exist_ok=True)
-    s = start_stack(speed_factor=4.0, log_dir=ARTIFACTS / "logs")
-    yield s
-    s.stop()
-
-
-@pytest.fixture(scope="module")
-def browser(stack):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = launch_chromium(p)
-        yield b
-        b.close()
-
-
-def _new_page(browser, stack):
-    page = browser.new_page(viewport={"width": 1400, "height": 900})
-    page.set_default_timeout(20_000)
-    page.goto(stack.ui_url)
-    page.wait_for_function(
-        "() => { const e = document.getElementById('afm-readout'); return e && e.dataset.gm !== '—'; }",
-        timeout=60_000,
-    )
-    return page
-
-
-@pytest.fixture(scope="module")
-def page(browser, stack):
-    p = _new_page(browser, stack)
-    yield p
-    p.close()
 
 
 def _readout(page) -> dict:
@@ -320,7 +272,7 @@ def test_compare_dc_gain_against_inversion_at_90_hz(page, stack):
 
 
 def test_two_browsers_and_rest_stay_in_sync(browser, page, stack):
-    other = _new_page(browser, stack)
+    other = open_dashboard(browser, stack.ui_url)
     try:
         # a change in one browser reaches the other
         _set_kc(page, "0.8")

@@ -13,65 +13,38 @@ Screenshots go to ``test-artifacts/tuning-*.png``.
 from __future__ import annotations
 
 import math
-import os
 import re
 import time
-from pathlib import Path
 
 import httpx
 import pytest
 
 from frontend.testing import (
-    chromium_missing_reason,
-    launch_chromium,
+    ARTIFACTS_DIR,
+    open_dashboard,
     open_tab,
     slider_root,
-    start_stack,
     text_box,
 )
 
 pytestmark = pytest.mark.browser
 
-ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
+ARTIFACTS = ARTIFACTS_DIR
 KC_BOX = "K_C (V/V)"
 #: a remote change must reach the screen within this (the issue's bound)
 LIVENESS_S = 2.0
 
 
-def _require_browser() -> None:
-    why = chromium_missing_reason()
-    if why is None:
-        return
-    if os.environ.get("CI"):
-        pytest.fail(f"CI is set but the browser tests cannot run: {why}")
-    pytest.skip(why)
+#: JS: the page is live and shows the server's state version
+TUNING_READY_JS = (
+    "() => { const e = document.getElementById('afm-readout');"
+    " return e && e.dataset.gm !== '—' && e.dataset.version !== ''; }"
+)
 
 
 @pytest.fixture(scope="module")
-def stack():
-    _require_browser()
-    ARTIFACTS.mkdir(exist_ok=True)
-    s = start_stack(speed_factor=4.0, log_dir=ARTIFACTS / "logs")
-    yield s
-    s.stop()
-
-
-@pytest.fixture(scope="module")
-def page(stack):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = launch_chromium(p)
-        pg = b.new_page(viewport={"width": 1400, "height": 900})
-        pg.set_default_timeout(20_000)
-        pg.goto(stack.ui_url)
-        pg.wait_for_function(
-            "() => { const e = document.getElementById('afm-readout');"
-            " return e && e.dataset.gm !== '—' && e.dataset.version !== ''; }",
-            timeout=60_000,
-        )
-        yield pg
-        b.close()
+def page(browser, stack):
+    return open_dashboard(browser, stack.ui_url, TUNING_READY_JS)
 
 
 def _api(stack, method: str, path: str, **kw) -> httpx.Response:

@@ -8,55 +8,18 @@ screenshots go to ``test-artifacts/views-*.png``. Skips without Chromium unless 
 from __future__ import annotations
 
 import io
-import os
 import time
-from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 
-from frontend.testing import chromium_missing_reason, launch_chromium, open_tab, start_stack
+from frontend.testing import ARTIFACTS_DIR, open_tab
 
 pytestmark = pytest.mark.browser
 
-ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
-
-
-@pytest.fixture(scope="module")
-def stack():
-    why = chromium_missing_reason()
-    if why is not None:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI is set but the browser tests cannot run: {why}")
-        pytest.skip(why)
-    ARTIFACTS.mkdir(exist_ok=True)
-    s = start_stack(speed_factor=8.0, log_dir=ARTIFACTS / "logs")
-    yield s
-    s.stop()
-
-
-@pytest.fixture(scope="module")
-def browser(stack):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = launch_chromium(p)
-        yield b
-        b.close()
-
-
-@pytest.fixture(scope="module")
-def page(browser, stack):
-    pg = browser.new_page(viewport={"width": 1400, "height": 900})
-    pg.set_default_timeout(20_000)
-    pg.goto(stack.ui_url)
-    pg.wait_for_function(
-        "() => { const e = document.getElementById('afm-readout'); return e && e.dataset.gm !== '—'; }",
-        timeout=60_000,
-    )
-    yield pg
-    pg.close()
+ARTIFACTS = ARTIFACTS_DIR
+STACK_SPEED_FACTOR = 8.0  # the stack fixture (tests/conftest.py)
 
 
 def _shot(page, name: str) -> None:
