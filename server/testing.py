@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+import os
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
+
+import httpx
 
 from server.app import create_app
 from server.scanner.linear import LinearBackend
 from server.settings import Settings
 
-__all__ = ["make_app", "recv", "TOKEN"]
+__all__ = ["make_app", "recv", "serve_env", "start_serve", "TOKEN"]
 
 TOKEN = "test-token-0123456789abcdef"
 
@@ -26,3 +33,41 @@ def recv(ws, allow_fault: bool = False) -> dict:
     if not allow_fault and m.get("type") == "scan" and m["scan"].get("state") == "fault":
         raise AssertionError(f"scanner faulted: {m['scan'].get('fault')}")
     return m
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def serve_env(**extra: str) -> dict:
+    """The environment for an ``afmtune serve`` subprocess: this one without any ``AFM_*``
+    setting, this checkout first on PYTHONPATH, plus ``extra``."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("AFM_")}
+    return dict(env, PYTHONPATH=str(ROOT), **extra)
+
+
+def start_serve(
+    data_dir: Path, env: dict, timeout_s: float, headers: dict | None = None
+) -> tuple[subprocess.Popen, str]:
+    """``afmtune serve --no-ui`` on ``data_dir`` and a free loopback port, returned as
+    (process, API base URL) once ``/health`` answers 200; an early exit (with the end of
+    its stderr) or no answer within ``timeout_s`` (the process killed) is an AssertionError."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    cmd = [sys.executable, "-m", "afmtune", "serve", "--no-ui", "--port", str(port)]
+    cmd += ["--data-dir", str(data_dir), "--log-level", "warning"]
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    url = f"http://127.0.0.1:{port}/api/v1"
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if p.poll() is not None:
+            raise AssertionError(f"serve exited with {p.returncode}: {p.stderr.read()[-2000:]}")
+        try:
+            if httpx.get(url + "/health", headers=headers, timeout=2).status_code == 200:
+                return p, url
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.05)
+    p.kill()
+    p.wait()
+    raise AssertionError("server did not come up")

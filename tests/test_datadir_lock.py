@@ -15,6 +15,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from server.testing import serve_env, start_serve
+
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="needs flock and SIGKILL")
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,8 +31,7 @@ def _free_port() -> int:
 
 
 def _env() -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("AFM_")}
-    return dict(env, PYTHONPATH=str(ROOT))
+    return serve_env()
 
 
 def _serve_cmd(data_dir: Path, port: int) -> list[str]:
@@ -43,24 +44,7 @@ def _serve_cmd(data_dir: Path, port: int) -> list[str]:
 
 
 def _start(data_dir: Path) -> tuple[subprocess.Popen, str]:
-    port = _free_port()
-    p = subprocess.Popen(
-        _serve_cmd(data_dir, port), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-    )
-    url = f"http://127.0.0.1:{port}/api/v1"
-    deadline = time.monotonic() + START_TIMEOUT_S
-    while time.monotonic() < deadline:
-        if p.poll() is not None:
-            raise AssertionError(f"serve exited with {p.returncode}: {p.stderr.read()[-2000:]}")
-        try:
-            if httpx.get(url + "/health", timeout=2).status_code == 200:
-                return p, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.05)
-    p.kill()
-    p.wait()
-    raise AssertionError("server did not come up")
+    return start_serve(data_dir, _env(), START_TIMEOUT_S)
 
 
 def _sigkill(p: subprocess.Popen) -> None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,6 +18,8 @@ from pathlib import Path
 
 import httpx
 import pytest
+
+from server.testing import serve_env, start_serve
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="needs SIGKILL")
 
@@ -28,40 +29,9 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 START_TIMEOUT_S = 90.0  # liveness bound for a start-up on a loaded 2-core box
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _env() -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("AFM_")}
-    return dict(env, PYTHONPATH=str(ROOT), AFM_API_TOKEN=TOKEN)
-
-
 def _start(data_dir: Path) -> tuple[subprocess.Popen, httpx.Client]:
-    port = _free_port()
-    p = subprocess.Popen(
-        [sys.executable, "-m", "afmtune", "serve", "--no-ui", "--port", str(port)]
-        + ["--data-dir", str(data_dir), "--log-level", "warning"],
-        env=_env(),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
-    client = httpx.Client(base_url=f"http://127.0.0.1:{port}/api/v1", headers=AUTH, timeout=30)
-    deadline = time.monotonic() + START_TIMEOUT_S
-    while time.monotonic() < deadline:
-        if p.poll() is not None:
-            raise AssertionError(f"serve exited with {p.returncode}: {p.stderr.read()[-2000:]}")
-        try:
-            if client.get("/health").status_code == 200:
-                return p, client
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.05)
-    p.kill()
-    p.wait()
-    raise AssertionError("server did not come up")
+    p, url = start_serve(data_dir, serve_env(AFM_API_TOKEN=TOKEN), START_TIMEOUT_S, AUTH)
+    return p, httpx.Client(base_url=url, headers=AUTH, timeout=30)
 
 
 def _sigkill(p: subprocess.Popen) -> None:

@@ -251,25 +251,10 @@ class BridgeDevice:
             self._sent = None
 
 
-def bridge_backend(
-    host: str,
-    port: int,
-    sample_rate_hz: float = 100_000.0,
-    reconnect_period_s: float = 0.25,
-    heartbeat_period_s: float = 0.1,
-    link_timeout_s: float = 2.0,
-    token: str | None = None,
-) -> DeviceBackend:
-    """The bridge scanner: DeviceBackend over a :class:`BridgeDevice`."""
-    device = BridgeDevice(
-        host,
-        port,
-        sample_rate_hz,
-        reconnect_period_s=reconnect_period_s,
-        heartbeat_period_s=heartbeat_period_s,
-        link_timeout_s=link_timeout_s,
-        token=token,
-    )
+def bridge_backend(host: str, port: int, *args, **kwargs) -> DeviceBackend:
+    """The bridge scanner: DeviceBackend over a :class:`BridgeDevice` (the arguments are
+    :class:`BridgeDevice`'s: sample rate, link periods and timeout, token)."""
+    device = BridgeDevice(host, port, *args, **kwargs)
     return DeviceBackend(
         device,
         name=device.name,
