@@ -279,9 +279,12 @@ def test_busy_is_503_and_overtime_is_504(client, small_worker):
         assert r.headers["retry-after"] == "2"
         t.join(30)
         timeouts = small_worker.timeouts
-        r = _fit(client, heavy_fit_csv(), n_poles=12, n_zeros=12)  # ≥ 4 s of work, 0.5 s bound
+        # a 12/12 fit on 1000 points takes tens of ms with the fast fitter: a 5 ms bound
+        # makes it overtime whatever the machine's load
+        small_worker.timeout_s = 0.005
+        r = _fit(client, heavy_fit_csv(), n_poles=12, n_zeros=12)
         assert r.status_code == 504, r.text
-        assert "0.5 s" in r.json()["detail"] and "cancelled" in r.json()["detail"]
+        assert "0.005 s" in r.json()["detail"] and "cancelled" in r.json()["detail"]
         assert small_worker.timeouts == timeouts + 1 and small_worker.pid is None
     finally:
         app.state.fit_worker = default
