@@ -692,7 +692,7 @@ class FeedbackPanel(Panel):
             msg = f"Server said ({r.status}): {r.message}"
             hints = [x["hint"] for x in reasons or [] if isinstance(x, dict) and x.get("hint")]
             if hints:
-                msg += " Next step: " + "; ".join(dict.fromkeys(hints)) + "."
+                msg = msg.rstrip(". ") + ". Next step: " + "; ".join(dict.fromkeys(hints)) + "."
             extra = keep
             if "kc_accepted_range" in a:
                 extra += f" The gate accepts {accepted_text(a)}."
