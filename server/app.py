@@ -95,6 +95,9 @@ def create_app(
         y_um_per_v=_static_y_um_per_v(backend),
     )
     live = Live(limits, store=store, publish=hub.publish, sample_rate_hz=settings.sample_rate_hz)
+    set_ilc_limits = getattr(backend, "set_ilc_limits", None)
+    if set_ilc_limits is not None:  # mode "ilc": the learner's guard uses the gate's range
+        set_ilc_limits(settings.amp_limit_v)
     scanner = ScannerService(
         backend,
         live,

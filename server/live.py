@@ -468,7 +468,7 @@ def _select_range(base: dict, controller: ControllerConfig) -> dict:
             rng = [a, b]
     out = dict(base)
     out["kc_accepted_range"] = rng
-    out["policy"] = {**base["policy"], "applies": controller.mode in ("fb", "inv")}
+    out["policy"] = {**base["policy"], "applies": controller.mode in ("fb", "inv", "ilc")}
     return out
 
 

@@ -2,13 +2,15 @@
 
 A configuration is refused when
 
-* ``unstable`` — in mode "fb" or "inv" the closed loop K_C·C₀·D·G_x̂ has poles in the
+* ``unstable`` — in mode "fb", "inv" or "ilc" the closed loop K_C·C₀·D·G_x̂ has poles in the
   right half-plane (afmcore's pole-verified analysis);
 * ``gain_margin`` / ``phase_margin`` — the loop is stable but its gain / phase margin is
   below the configured minimum (a policy, not instability: :mod:`server.margins` gives the
   K_C range that meets it);
-* ``feedforward_range`` — the feedforward u_ff (u_opt of Eq. 9 in "inv", u_DC of Eq. 11 in
-  "dc") would exceed the amplifier range ±``amp_limit_v``;
+* ``feedforward_range`` — the feedforward u_ff (u_opt of Eq. 9 in "inv" and, as the seed of
+  the learning, in "ilc"; u_DC of Eq. 11 in "dc") would exceed the amplifier range
+  ±``amp_limit_v`` (in "ilc" the learner's guard keeps the learned drive within the range and
+  slew, :class:`afmcore.ilc.DriveLimits`);
 * ``drive_range`` — the total steady-state drive u = u_ff + u_fb would exceed that range;
 * ``reference_zero`` — the reference x_opt (Eq. 10) spans less than 1 % of the scan size
   (:data:`MIN_REFERENCE_FRACTION`): the weights suppress the trajectory, e.g. the inversion
@@ -268,7 +270,7 @@ def evaluate(
     if analysis is None:
         analysis = analyze(profile, controller, n_points)
     reasons: list[dict] = []
-    feedback = controller.mode in ("fb", "inv")
+    feedback = controller.mode in ("fb", "inv", "ilc")
     if feedback and not analysis.stable:
         lo_hi = analysis.kc_range
         rng = f" (stable K_C range {lo_hi[0]:.4g}…{lo_hi[1]:.4g})" if lo_hi else ""
@@ -324,7 +326,9 @@ def evaluate(
                 pt = predict_tracking(
                     profile,
                     controller.design(),
-                    controller.mode,
+                    # "ilc" is seeded with u_opt (Eq. 9); the learner's own guard keeps the
+                    # learned drive within the amplifier's range and slew (DriveLimits)
+                    "inv" if controller.mode == "ilc" else controller.mode,
                     scan.scan_size_um,
                     scan.scan_rate_hz,
                     controller.weights(),
@@ -352,14 +356,14 @@ def evaluate(
             lim = limits.amp_limit_v
             ff_name = (
                 f"u_opt of Eq. 9, inversion cutoff {controller.inversion.cutoff_hz:g} Hz"
-                if controller.mode == "inv"
+                if controller.mode in ("inv", "ilc")
                 else "u_DC = x_opt/k of Eq. 11"
             )
             if not (peak_ff <= lim):
                 reasons.append(
                     {
                         "code": "feedforward_range",
-                        "field": "inversion" if controller.mode == "inv" else "mode",
+                        "field": "inversion" if controller.mode in ("inv", "ilc") else "mode",
                         "message": f"feedforward peak {peak_ff:.3g} V ({ff_name}) exceeds "
                         f"the amplifier range ±{lim:g} V for a {scan.scan_size_um:g} µm scan "
                         f"at {scan.scan_rate_hz:g} Hz",

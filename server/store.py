@@ -27,7 +27,7 @@ import numpy as np
 
 __all__ = ["Store", "DuplicateName", "check_run_name", "encode_npy", "decode_npy"]
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 RUN_NAME_MAX_CHARS = 100
 
 _SCHEMA = """
@@ -52,6 +52,12 @@ CREATE TABLE IF NOT EXISTS designs (
     controller TEXT NOT NULL,
     created_at REAL NOT NULL,
     updated_at REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS design_ilc (
+    design_id INTEGER PRIMARY KEY REFERENCES designs(id) ON DELETE CASCADE,
+    meta TEXT NOT NULL,
+    snapshot TEXT NOT NULL,
+    saved_at REAL NOT NULL
 );
 CREATE TABLE IF NOT EXISTS kv (
     key TEXT PRIMARY KEY,
@@ -132,6 +138,8 @@ class Store:
                 "CREATE INDEX IF NOT EXISTS runs_unkept ON runs(id)"
                 " WHERE name IS NULL AND pinned = 0"
             )
+            # schema 2 → 3: the design_ilc table (learned ILC drives kept with a design) is
+            # created by _SCHEMA's CREATE TABLE IF NOT EXISTS
             c.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
             self._retain(c)
         if conn.execute("PRAGMA auto_vacuum").fetchone()[0] != 2:
@@ -315,8 +323,14 @@ class Store:
         return None if row[0] is None else int(row[0])
 
     # --- designs ------------------------------------------------------------------------
+    _DESIGN_SELECT = (
+        "SELECT d.*, i.meta AS ilc_meta, i.saved_at AS ilc_saved_at FROM designs d"
+        " LEFT JOIN design_ilc i ON i.design_id = d.id"
+    )
+
     @staticmethod
     def _design_row(row: sqlite3.Row) -> dict:
+        meta = row["ilc_meta"]
         return {
             "id": row["id"],
             "name": row["name"],
@@ -324,6 +338,7 @@ class Store:
             "controller": json.loads(row["controller"]),
             "created_at": row["created_at"],
             "updated_at": row["updated_at"],
+            "ilc": None if meta is None else {**json.loads(meta), "saved_at": row["ilc_saved_at"]},
         }
 
     def create_design(self, name: str, controller: dict, notes: str = "") -> dict:
@@ -341,12 +356,14 @@ class Store:
         return self.get_design(design_id)  # type: ignore[return-value]
 
     def list_designs(self) -> list[dict]:
-        rows = self._conn().execute("SELECT * FROM designs ORDER BY id")
+        rows = self._conn().execute(self._DESIGN_SELECT + " ORDER BY d.id")
         return [self._design_row(r) for r in rows]
 
     def get_design(self, design_id: int) -> dict | None:
         row = (
-            self._conn().execute("SELECT * FROM designs WHERE id = ?", (int(design_id),)).fetchone()
+            self._conn()
+            .execute(self._DESIGN_SELECT + " WHERE d.id = ?", (int(design_id),))
+            .fetchone()
         )
         return None if row is None else self._design_row(row)
 
@@ -376,6 +393,9 @@ class Store:
                         int(design_id),
                     ),
                 )
+                if controller is not None and _dumps(controller) != row["controller"]:
+                    # a learned drive belongs to its controller: it would never restore
+                    conn.execute("DELETE FROM design_ilc WHERE design_id = ?", (int(design_id),))
         except sqlite3.IntegrityError as exc:
             raise DuplicateName(f"name: a design named {name!r} already exists") from exc
         return self.get_design(design_id)
@@ -383,6 +403,35 @@ class Store:
     def delete_design(self, design_id: int) -> bool:
         with self._write() as conn:
             cur = conn.execute("DELETE FROM designs WHERE id = ?", (int(design_id),))
+            return cur.rowcount > 0
+
+    def set_design_ilc(self, design_id: int, meta: dict, snapshot: dict) -> bool:
+        """Keep a learned ILC drive (``IlcSnapshot.to_dict()``) with design ``design_id``,
+        replacing any before; ``meta`` is its small summary. False: no such design."""
+        with self._write() as conn:
+            if conn.execute("SELECT 1 FROM designs WHERE id = ?", (int(design_id),)).fetchone():
+                conn.execute(
+                    "INSERT INTO design_ilc (design_id, meta, snapshot, saved_at)"
+                    " VALUES (?, ?, ?, ?) ON CONFLICT(design_id) DO UPDATE SET"
+                    " meta = excluded.meta, snapshot = excluded.snapshot,"
+                    " saved_at = excluded.saved_at",
+                    (int(design_id), _dumps(meta), _dumps(snapshot), time.time()),
+                )
+                return True
+            return False
+
+    def get_design_ilc(self, design_id: int) -> dict | None:
+        """The learned drive kept with design ``design_id`` (the snapshot dict), or None."""
+        row = (
+            self._conn()
+            .execute("SELECT snapshot FROM design_ilc WHERE design_id = ?", (int(design_id),))
+            .fetchone()
+        )
+        return None if row is None else json.loads(row[0])
+
+    def delete_design_ilc(self, design_id: int) -> bool:
+        with self._write() as conn:
+            cur = conn.execute("DELETE FROM design_ilc WHERE design_id = ?", (int(design_id),))
             return cur.rowcount > 0
 
     # --- key/value (the live settings, restored at start-up) ----------------------------

@@ -89,6 +89,7 @@ from afmcore.ilc.lifted import LiftedLoop, nominal_lifted_loop
 from afmcore.ilc.types import (
     GAIN_MAX,
     MAX_UNCERTAINTY,
+    SETTINGS_BOUNDS,
     STATES,
     DriveLimits,
     IlcKey,
@@ -102,6 +103,7 @@ __all__ = [
     "GAIN_MAX",
     "MAX_UNCERTAINTY",
     "PAPER_UNCERTAINTY",
+    "SETTINGS_BOUNDS",
     "STATES",
     "DriveLimits",
     "IlcKey",

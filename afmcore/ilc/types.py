@@ -17,6 +17,7 @@ from afmcore.validation import check_finite_array, check_finite_scalar, check_in
 __all__ = [
     "GAIN_MAX",
     "MAX_UNCERTAINTY",
+    "SETTINGS_BOUNDS",
     "STATES",
     "DriveLimits",
     "IlcKey",
@@ -32,6 +33,15 @@ GAIN_MAX = 1.0
 #: Bins whose closed-loop relative uncertainty δ_P reaches this are not learned
 #: (|1 − ρ·P/P̂| < 1 is guaranteed for every plant of the uncertainty disk only if δ_P < 1).
 MAX_UNCERTAINTY = 0.9
+#: (lo, hi) of IlcSettings' numeric fields, inclusive (``gain``: lo exclusive); the server's
+#: schema takes its bounds from here
+SETTINGS_BOUNDS = {
+    "gain": (0.0, GAIN_MAX),
+    "band_hz": (1.0, 20_000.0),
+    "diverge_lines": (1, 50),
+    "limit_margin": (0.1, 1.0),
+    "converge_pct": (1e-4, 10.0),
+}
 #: learning: updating the drive every line; converged: the learnable error is at its floor
 #: (still updating, to follow drift); held: learning stopped, the current (good) drive is
 #: kept because the next one would near the amplifier's limits; fallback: learning stopped
@@ -74,13 +84,14 @@ class IlcSettings:
     transient_model: bool = True
 
     def __post_init__(self) -> None:
+        b = SETTINGS_BOUNDS
         g = check_finite_scalar(self.gain, "gain")
-        if not (0 < g <= GAIN_MAX):
+        if not (b["gain"][0] < g <= b["gain"][1]):
             raise ParameterError("gain", f"must be in (0, {GAIN_MAX}], got {g}")
-        check_range(self.band_hz, "band_hz", 1.0, 20_000.0)
-        check_int(self.diverge_lines, "diverge_lines", 1, 50)
-        check_range(self.limit_margin, "limit_margin", 0.1, 1.0)
-        check_range(self.converge_pct, "converge_pct", 1e-4, 10.0)
+        check_range(self.band_hz, "band_hz", *b["band_hz"])
+        check_int(self.diverge_lines, "diverge_lines", *b["diverge_lines"])
+        check_range(self.limit_margin, "limit_margin", *b["limit_margin"])
+        check_range(self.converge_pct, "converge_pct", *b["converge_pct"])
         _check_bool(self.transient_model, "transient_model")
 
     def to_dict(self) -> dict:

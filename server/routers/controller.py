@@ -1,10 +1,11 @@
-"""GET/PUT/PATCH /api/v1/controller — the active controller, behind the safety gate."""
+"""GET/PUT/PATCH /api/v1/controller — the active controller, behind the safety gate;
+GET /controller/ilc and POST /controller/ilc/reset — the learning feedforward (mode "ilc")."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, HTTPException
 
-from server.deps import LiveDep
+from server.deps import LiveDep, ScannerDep
 from server.routers import COMMON_RESPONSES, PROTECTED
 from server.schemas.analysis import RefusalOut
 from server.schemas.controller import ControllerConfig, ControllerPatch
@@ -41,3 +42,35 @@ def put_controller(body: ControllerConfig, live: LiveDep) -> ControllerConfig:
 def patch_controller(body: ControllerPatch, live: LiveDep) -> ControllerConfig:
     live.apply(controller=body.apply_to(live.controller))
     return live.controller
+
+
+_NO_ILC = {503: {"description": "The scanner backend has no learning feedforward"}}
+
+
+def _backend_ilc(scanner, name: str):
+    fn = getattr(scanner.backend, name, None)
+    if fn is None:
+        raise HTTPException(503, "this scanner backend has no learning feedforward (mode ilc)")
+    return fn
+
+
+@router.get(
+    "/ilc",
+    responses=_NO_ILC,
+    summary='The learning feedforward (mode "ilc"): status, learned band, e_max history',
+)
+def get_ilc(live: LiveDep, scanner: ScannerDep) -> dict:
+    out = _backend_ilc(scanner, "ilc_status")()
+    out["active"] = live.controller.mode == "ilc"
+    return out
+
+
+@router.post(
+    "/ilc/reset",
+    responses=_NO_ILC,
+    summary="Reset learning: forget the learned feedforward, play u_opt (Eq. 9) again",
+)
+def reset_ilc(live: LiveDep, scanner: ScannerDep) -> dict:
+    out = _backend_ilc(scanner, "ilc_reset")()
+    out["active"] = live.controller.mode == "ilc"
+    return out

@@ -1,12 +1,17 @@
-"""/api/v1/designs — named controller designs: save, list, rename, delete, re-apply."""
+"""/api/v1/designs — named controller designs: save, list, rename, delete, re-apply; and the
+learned ILC drive kept with a design (``/designs/{id}/ilc``), restored when the design is
+applied and the drive belongs to what it would learn (else 409 naming the differing field)."""
 
 from __future__ import annotations
 
+import json
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Response
 
-from server.deps import LiveDep, StoreDep
+from afmcore.errors import ParameterError
+from afmcore.ilc import IlcSnapshot
+from server.deps import LiveDep, ScannerDep, StoreDep
 from server.errors import Refused
 from server.routers import COMMON_RESPONSES, PROTECTED
 from server.schemas.analysis import RefusalOut
@@ -84,11 +89,109 @@ def delete_design(design_id: DesignId, store: StoreDep) -> Response:
     responses={**_404, **_409},
     summary="Make a saved design the active controller (safety-checked)",
 )
-def apply_design(design_id: DesignId, store: StoreDep, live: LiveDep) -> ControllerConfig:
+def apply_design(
+    design_id: DesignId, store: StoreDep, live: LiveDep, scanner: ScannerDep
+) -> ControllerConfig:
     d = _get(store, design_id)
     try:
         controller = ControllerConfig.model_validate(d["controller"])
     except Exception as exc:  # noqa: BLE001 - stored under older bounds
         raise Refused(f"design {design_id} is no longer valid: {exc}") from None
+    snap = _stored_snapshot(store, design_id)
+    backend = scanner.backend
+    if snap is not None and hasattr(backend, "ilc_check_restore"):
+        try:
+            backend.ilc_check_restore(snap, controller, live.scan, live.profile)
+        except ParameterError as exc:
+            raise Refused(
+                f"design {design_id}: its learned ILC drive does not fit: {exc.field}: "
+                f"{exc.reason}; nothing was changed (set the {exc.field} it was learned "
+                f"with, or delete it: DELETE /designs/{design_id}/ilc)",
+                reasons=[
+                    {
+                        "code": "ilc_key",
+                        "field": exc.field,
+                        "message": exc.reason,
+                        "hint": "the learned drive belongs to one model, controller, sample "
+                        "rate, line rate and scan size",
+                    }
+                ],
+            ) from None
     live.apply(controller=controller)
+    if snap is not None and hasattr(backend, "ilc_queue_restore"):
+        backend.ilc_queue_restore(snap, f"design {design_id} ({d['name']})")
     return live.controller
+
+
+def _stored_snapshot(store, design_id: int) -> IlcSnapshot | None:
+    raw = store.get_design_ilc(design_id)
+    if raw is None:
+        return None
+    try:
+        return IlcSnapshot.from_dict(raw)
+    except (ParameterError, ValueError, TypeError) as exc:
+        raise Refused(f"design {design_id}: its stored ILC drive is unreadable: {exc}") from None
+
+
+def _snapshot_meta(snap: IlcSnapshot) -> dict:
+    k = snap.key
+    return {
+        "lines": snap.lines,
+        "state": snap.state,
+        "lines_to_converge": snap.lines_to_converge,
+        "best_e_rms_pct": snap.best_e_rms_pct,
+        "sample_rate_hz": k.sample_rate_hz,
+        "samples_per_line": k.samples_per_line,
+        "line_rate_hz": k.line_rate_hz,
+        "scan_size_um": k.scan_size_um,
+    }
+
+
+@router.post(
+    "/{design_id}/ilc",
+    response_model=DesignOut,
+    responses={**_404, **_409},
+    summary="Keep the drive learned now (mode ilc) with this design",
+)
+def save_design_ilc(design_id: DesignId, store: StoreDep, scanner: ScannerDep) -> dict:
+    d = _get(store, design_id)
+    fn = getattr(scanner.backend, "ilc_snapshot", None)
+    if fn is None:
+        raise Refused("this scanner backend has no learning feedforward (mode ilc)")
+    try:
+        snap = fn()
+    except ParameterError as exc:
+        raise Refused(f"nothing learned to keep: {exc.reason}") from None
+    try:
+        design = ControllerConfig.model_validate(d["controller"]).design()
+    except Exception as exc:  # noqa: BLE001 - stored under older bounds
+        raise Refused(f"design {design_id} is no longer valid: {exc}") from None
+    if snap.key.controller != json.dumps(design.to_dict(), sort_keys=True):  # as IlcKey.build
+        raise Refused(
+            f"controller: the drive was learned with another controller than design "
+            f"{design_id}'s (apply the design, scan in mode ilc, then keep it)",
+            reasons=[{"code": "ilc_key", "field": "controller", "message": "other controller"}],
+        )
+    store.set_design_ilc(design_id, _snapshot_meta(snap), snap.to_dict())
+    return _get(store, design_id)
+
+
+@router.get(
+    "/{design_id}/ilc",
+    responses=_404,
+    summary="The learned ILC drive kept with this design (IlcSnapshot JSON)",
+)
+def get_design_ilc(design_id: DesignId, store: StoreDep) -> dict:
+    _get(store, design_id)
+    raw = store.get_design_ilc(design_id)
+    if raw is None:
+        raise HTTPException(404, f"design {design_id} has no learned ILC drive")
+    return raw
+
+
+@router.delete("/{design_id}/ilc", status_code=204, responses=_404, response_class=Response)
+def delete_design_ilc(design_id: DesignId, store: StoreDep) -> Response:
+    _get(store, design_id)
+    if not store.delete_design_ilc(design_id):
+        raise HTTPException(404, f"design {design_id} has no learned ILC drive")
+    return Response(status_code=204)

@@ -22,6 +22,20 @@ client). A device may also offer these server-side extras, used when present:
 * ``identify(u_v, sample_rate_hz, seed) -> x̂`` (the twin measures on a fresh copy of itself,
   never disturbing the scan); without it identification is one open-loop block.
 
+Mode "ilc" (:mod:`afmcore.ilc`): one :class:`~afmcore.ilc.IlcLearner` per backend learns
+the fast axis' feedforward line by line from the sensor reading, seeded with u_opt (the
+"inv" plan): prepare (cheap unless the key — model, controller, rate, size, sensor — changed:
+then it re-seeds and says why), play the learned drive, measure, update. A line counts as
+back to back with the last learned one only if no other block (positioning, settle lines,
+calibration, another mode) was played in between; otherwise the learner does not learn
+from it (``contiguous=False``). The learner's guard keeps the learned drive within the
+amplifier's range and slew (``ilc_limits``, :class:`~afmcore.ilc.DriveLimits`); the stated
+model uncertainty defaults to the paper's (Fig. 2: < 27 % below 1 kHz). Each line's metrics
+carry the learner's status under ``"ilc"``; :meth:`DeviceBackend.ilc_status`,
+:meth:`~DeviceBackend.ilc_reset`, :meth:`~DeviceBackend.ilc_snapshot` and
+:meth:`~DeviceBackend.ilc_check_restore` / :meth:`~DeviceBackend.ilc_queue_restore` serve the
+REST API.
+
 DC-gain calibration (§4.2): the outputs ramp to 0 V, the loop opens and the device plays two
 periods of a slow triangle of the scan size (``calibration_rate_hz``, starting at 0, rising)
 with u = x_d / k₀ (k₀ the model's DC gain); k = ptp(x) / ptp(u) over the second period, x the
@@ -36,10 +50,12 @@ import json
 import math
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
 from afmcore.errors import ParameterError
+from afmcore.ilc import DriveLimits, IlcKey, IlcLearner, IlcSnapshot, ModelUncertainty
 from afmcore.pipeline import BlockResult, LineDrive, LinePlanner, measure_line, model_fingerprint
 from afmcore.trajectory import RasterScan, triangle_wave
 from server.scanner.base import BackendError, FrameSpec, LineCommand, LineData, LinkLost
@@ -52,6 +68,8 @@ MIN_REFERENCE_FRACTION = 1e-6
 #: The Eq. 16 entries of a line's metrics dict (besides e_max_pct / e_rms_pct).
 METRIC_KEYS = ("e_s_db", "e_n_db", "f_n_hz", "harmonic")
 _SMOOTH_S = 2e-4  # moving average of the calibration's sensor reading
+#: lines of (line, e_max) the learner's history keeps (GET /controller/ilc)
+ILC_HISTORY = 400
 
 
 class DeviceBackend:
@@ -62,7 +80,10 @@ class DeviceBackend:
     line, after a ``preroll_s`` smooth move from the last commanded position;
     ``calibrate_dc_gain`` False uses the model's DC gain as k; ``use_true_position`` measures
     against the device's true position where it knows it (the twin's ``metrics_on="true"``);
-    ``ramp_s``: duration of the ramp to 0 V on abort and before a calibration.
+    ``ramp_s``: duration of the ramp to 0 V on abort and before a calibration;
+    ``ilc_limits``: the amplifier's range and slew for the learner (default ±10 V, no slew
+    limit; :meth:`set_ilc_limits` from the server's amp limit); ``ilc_uncertainty``: the
+    stated model uncertainty (default the paper's).
     """
 
     def __init__(
@@ -78,6 +99,8 @@ class DeviceBackend:
         use_true_position: bool = False,
         ramp_s: float = 0.05,
         planner_cache: int = 64,
+        ilc_limits: DriveLimits | None = None,
+        ilc_uncertainty: ModelUncertainty | None = None,
     ) -> None:
         self.device = device
         self.name = name
@@ -109,6 +132,15 @@ class DeviceBackend:
         self.last_weights = None
         self.configures = 0
         self.calibrations = 0
+        # mode "ilc": one learner per backend
+        self.ilc_learner = IlcLearner(None, ilc_limits, ilc_uncertainty)
+        prof = getattr(device, "profile", None)
+        self._ilc_prewarp_hz = getattr(prof, "prewarp_hz", None)
+        self._ilc_end = -1  # scanner clock (samples) at the end of the last learned line
+        self._ilc_pending: tuple | None = None  # (snapshot, label) to restore on the next line
+        self._ilc_note = ""
+        self._ilc_history: deque = deque(maxlen=ILC_HISTORY)
+        self._ilc_seeds = -1
 
     # --- link (delegated to the device when it has one) ----------------------------------
     @property
@@ -326,11 +358,16 @@ class DeviceBackend:
             model = cmd.profile.g_position
             k = self._dc_gain(model, cmd.frame.scan_size_um)
             drive = self._plan(cmd, raster, k)
-            self._configure(c.design(), drive.closed_loop)
+            design = c.design()
+            self._configure(design, drive.closed_loop)
+            learning = c.mode == "ilc"
+            if learning:
+                drive = self._ilc_prepare(c, drive, model, design)
             y_v = raster.y_line_um(cmd.line) / self.device.y_um_per_v
             if not self._positioned:
                 self._position(drive, float(y_v[0]))
             t0 = self._clock_samples / self.sample_rate_hz
+            contiguous = self._clock_samples == self._ilc_end
             t_call = time.perf_counter()
             block = self._play(drive.x_ref_v, drive.u_ff_v, y_v)
             elapsed = time.perf_counter() - t_call
@@ -356,6 +393,7 @@ class DeviceBackend:
             if cmd.line == cmd.frame.pixels - 1:
                 self._finish_frame(cmd.frame)
             frame_rms = 100.0 * math.sqrt(fr["ss"] / fr["n"])
+            ilc = self._ilc_update(block, contiguous) if learning else None
         try:
             m = meas.metrics.to_dict()
         except ValueError:  # e.g. a line too short for Eq. 16
@@ -375,6 +413,7 @@ class DeviceBackend:
                 "frame_e_max_pct": fr["e_max"],
                 "frame_e_rms_pct": frame_rms,
                 "metrics_on": "true" if meas.on_true_position else "sensor",
+                **({"ilc": ilc} if ilc is not None else {}),
             },
             saturation={
                 "samples": block.saturated_samples,
@@ -383,6 +422,137 @@ class DeviceBackend:
             },
             extra={"scan_rate_hz": drive.line_rate_hz, "device_block_s": elapsed},
         )
+
+    # --- mode "ilc" -----------------------------------------------------------------------------
+    def set_ilc_limits(self, amp_limit_v: float, slew_v_per_s: float | None = None) -> None:
+        """The learner's drive limits: ±``amp_limit_v`` (the gate's range) and the slew
+        limit (default the device profile's amplifier slew where known, else none)."""
+        if slew_v_per_s is None:
+            amp = getattr(getattr(self.device, "profile", None), "amplifier", None)
+            slew_v_per_s = float(getattr(amp, "slew_v_per_s", math.inf))
+        lim = DriveLimits(-float(amp_limit_v), float(amp_limit_v), slew_v_per_s)
+        with self._lock:
+            self.ilc_learner.configure(limits=lim)
+
+    def _ilc_prepare(self, c, drive: LineDrive, model, design) -> LineDrive:
+        lrn = self.ilc_learner
+        settings = c.ilc_settings()
+        if settings != lrn.settings:
+            lrn.configure(settings=settings)
+        try:
+            seeded = lrn.prepare(
+                drive,
+                model=model,
+                design=design,
+                sensor_um_per_v=self.device.sensor_um_per_v,
+                prewarp_hz=self._ilc_prewarp_hz,
+            )
+        except (ParameterError, ValueError) as exc:
+            raise BackendError(f"{self.name} refused the learning: {exc}") from exc
+        if seeded:
+            self._ilc_history.clear()
+            self._ilc_note = ""
+        pend = self._ilc_pending
+        if pend is not None and pend[0].key.controller == lrn.key.controller:
+            # (a line still planned with the controller before the design's keeps it pending)
+            snap, label = pend
+            self._ilc_pending = None
+            try:
+                lrn.restore(snap)
+            except (ParameterError, ValueError) as exc:
+                self._ilc_note = f"restore of {label} refused: {exc}"
+            else:
+                self._ilc_history.clear()
+                self._ilc_note = f"restored {label}"
+        return lrn.line_drive()
+
+    def _ilc_update(self, block: BlockResult, contiguous: bool) -> dict:
+        st = self.ilc_learner.update(block, contiguous=contiguous)
+        self._ilc_end = self._clock_samples
+        if st.e_max_pct is not None:
+            self._ilc_history.append((st.lines, st.e_max_pct))
+        return {**st.to_dict(), "contiguous": bool(contiguous), "note": self._ilc_note}
+
+    def ilc_status(self) -> dict:
+        """The learner: status, learned band (bin frequencies), settings, limits, what it
+        is learning for (the key's rate/size fields) and the e_max history since the seed."""
+        with self._lock:
+            lrn = self.ilc_learner
+            key = lrn.key
+            return {
+                "status": lrn.status.to_dict(),
+                "band_freq_hz": lrn.band_freq_hz.tolist(),
+                "settings": lrn.settings.to_dict(),
+                "limits": lrn.limits.to_dict(),
+                "uncertainty_source": lrn.uncertainty.source,
+                "key": None
+                if key is None
+                else {
+                    k: getattr(key, k)
+                    for k in ("sample_rate_hz", "samples_per_line", "line_rate_hz", "scan_size_um")
+                },
+                "history": [{"line": n, "e_max_pct": e} for n, e in self._ilc_history],
+                "note": self._ilc_note,
+                "restore_pending": None if self._ilc_pending is None else self._ilc_pending[1],
+            }
+
+    def ilc_reset(self) -> dict:
+        """Forget what was learned: the next line plays u_opt again."""
+        with self._lock:
+            self.ilc_learner.reset()
+            self._ilc_history.clear()
+            self._ilc_note = "reset"
+            self._ilc_pending = None
+        return self.ilc_status()
+
+    def ilc_snapshot(self) -> IlcSnapshot:
+        """What was learned (ParameterError "snapshot" when nothing was)."""
+        with self._lock:
+            return self.ilc_learner.snapshot()
+
+    def ilc_expected_key(self, controller, scan, profile) -> tuple[IlcKey, bool]:
+        """The key a line with these settings would have, and whether its model part is
+        exact (False until the DC gain for this size and model is calibrated)."""
+        with self._lock:
+            model = profile.g_position
+            raster = self.planner.raster(scan.scan_size_um, scan.scan_rate_hz, scan.pixels)
+            k = float(model.dc_gain())
+            exact = True
+            if self.calibrate:
+                kc = self._k_dc.get((float(scan.scan_size_um), model_fingerprint(model)))
+                exact = kc is not None
+                k = kc if kc is not None else k
+            drive = self.planner.plan(
+                model=model,
+                reference_scale=profile.reference_scale,
+                mode="ilc",
+                weights=controller.weights(),
+                scan=raster,
+                k_dc_um_per_v=k,
+            )
+            g_cal = model.scaled(drive.k_dc_um_per_v / model.dc_gain())
+            key = IlcKey.build(drive, g_cal, controller.design(), self.device.sensor_um_per_v)
+            return key, exact
+
+    def ilc_check_restore(self, snapshot: IlcSnapshot, controller, scan, profile) -> None:
+        """ParameterError naming the first key field in which ``snapshot`` differs from
+        what these settings would learn (the model only once calibrated: else the check
+        of the model is left to the line, where the restore is checked in full)."""
+        key, exact = self.ilc_expected_key(controller, scan, profile)
+        diff = snapshot.key.first_difference(key)
+        if diff is None or (diff == "model" and not exact):
+            return
+        raise ParameterError(
+            diff,
+            f"the learned drive is for another {diff} "
+            f"({IlcKey.why(diff).split(':')[0]}): not restored",
+        )
+
+    def ilc_queue_restore(self, snapshot: IlcSnapshot, label: str) -> None:
+        """Restore ``snapshot`` right after the next mode-"ilc" line's prepare."""
+        with self._lock:
+            self._ilc_pending = (snapshot, label)
+            self._ilc_note = f"restore of {label} pending"
 
     def _finish_frame(self, frame: FrameSpec) -> None:
         fr = self._frame

@@ -419,6 +419,7 @@ class ScannerService:
             "deflection": _rounded(row, 7),
             "metrics": metrics,
             "saturation": sat,
+            "ilc": metrics.get("ilc") if isinstance(metrics, dict) else None,
         }
         with self._lock:
             self._last_line = {"metrics": metrics, "saturation": sat}

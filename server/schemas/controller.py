@@ -14,6 +14,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 
 from afmcore.feedback import ControllerDesign, NotchParams, PidParams
+from afmcore.ilc import SETTINGS_BOUNDS, IlcSettings
 from afmcore.inversion import InversionWeights
 from server.schemas.common import StrictModel
 
@@ -22,12 +23,13 @@ __all__ = [
     "NotchIn",
     "PidIn",
     "InversionIn",
+    "IlcIn",
     "ControllerConfig",
     "ControllerPatch",
     "paper_controller",
 ]
 
-Mode = Literal["dc", "fb", "inv"]
+Mode = Literal["dc", "fb", "inv", "ilc"]
 
 # (ge, le) bounds, shared by the full and the partial models
 _NOTCH = {
@@ -60,6 +62,23 @@ _INV = {
     "q_high": (0.0, 1e6, "Q above the cutoff"),
 }
 KC_BOUNDS = (1e-6, 1e3)
+# the learning feedforward's settings: bounds from afmcore.ilc (IlcSettings checks the same)
+_ILC_DESC = {
+    "gain": "ρ, learning gain per line: 0 < ρ ≤ 1",
+    "band_hz": "highest frequency learned (Hz); bins with too large a model uncertainty are "
+    "not learned either",
+    "diverge_lines": "lines of growing error that stop the learning (fallback to the best drive)",
+    "limit_margin": "fraction of the amplifier's half range and slew the learned drive may use",
+    "converge_pct": "learnable (in-band RMS) error counted as converged (% of A_x,opt)",
+}
+_ILC_DEFAULTS = IlcSettings()
+
+
+def _ilc_field(name: str, required_default: bool = True):
+    lo, hi = SETTINGS_BOUNDS[name]
+    default = getattr(_ILC_DEFAULTS, name) if required_default else None
+    lower = {"gt": lo} if name == "gain" else {"ge": lo}
+    return Field(default, le=hi, description=_ILC_DESC[name], **lower)
 
 
 def _f(spec, required: bool = True):
@@ -140,16 +159,38 @@ class InversionIn(StrictModel):
         return InversionWeights(**self.model_dump())
 
 
+class IlcIn(StrictModel):
+    """Settings of the learning feedforward of mode "ilc" (:class:`afmcore.ilc.IlcSettings`,
+    the same fields and bounds): u_{k+1} = u_k + ρ·P̂⁻¹·e_k on the learned band, seeded
+    with u_opt (Eq. 9)."""
+
+    gain: float = _ilc_field("gain")
+    band_hz: float = _ilc_field("band_hz")
+    diverge_lines: int = _ilc_field("diverge_lines")
+    limit_margin: float = _ilc_field("limit_margin")
+    converge_pct: float = _ilc_field("converge_pct")
+    transient_model: bool = Field(
+        _ILC_DEFAULTS.transient_model,
+        description="remove the model-predicted transient of a drive change before the update",
+    )
+
+    def to_afmcore(self) -> IlcSettings:
+        return IlcSettings(**self.model_dump())
+
+
 class ControllerConfig(StrictModel):
     """The complete controller. ``mode``: "dc" (DC-gain open loop, Eq. 11), "fb" (notch + PID
-    feedback only) or "inv" (feedback + optimal-inverse feedforward, Eq. 12)."""
+    feedback only), "inv" (feedback + optimal-inverse feedforward, Eq. 12) or "ilc" (as
+    "inv", with the feedforward learned line by line from u_opt; settings in ``ilc``, which
+    may be omitted: the defaults)."""
 
     kc: float = Field(..., ge=KC_BOUNDS[0], le=KC_BOUNDS[1], description="K_C, loop gain (Eq. 6)")
-    mode: Mode = Field(..., description="dc | fb | inv")
+    mode: Mode = Field(..., description="dc | fb | inv | ilc")
     notch_enabled: bool = Field(..., description="cascade the notch D(s) with the PID")
     notch: NotchIn
     pid: PidIn
     inversion: InversionIn
+    ilc: IlcIn = Field(default_factory=IlcIn, description='learning settings (mode "ilc")')
 
     def design(self) -> ControllerDesign:
         return ControllerDesign(
@@ -161,6 +202,9 @@ class ControllerConfig(StrictModel):
 
     def weights(self) -> InversionWeights:
         return self.inversion.to_afmcore()
+
+    def ilc_settings(self) -> IlcSettings:
+        return self.ilc.to_afmcore()
 
 
 class NotchPatch(StrictModel):
@@ -191,6 +235,15 @@ class InversionPatch(StrictModel):
     q_high: float | None = _f(_INV["q_high"], False)
 
 
+class IlcPatch(StrictModel):
+    gain: float | None = _ilc_field("gain", False)
+    band_hz: float | None = _ilc_field("band_hz", False)
+    diverge_lines: int | None = _ilc_field("diverge_lines", False)
+    limit_margin: float | None = _ilc_field("limit_margin", False)
+    converge_pct: float | None = _ilc_field("converge_pct", False)
+    transient_model: bool | None = None
+
+
 class ControllerPatch(StrictModel):
     """Any subset of the controller; omitted (or null) fields keep their active values."""
 
@@ -200,6 +253,7 @@ class ControllerPatch(StrictModel):
     notch: NotchPatch | None = None
     pid: PidPatch | None = None
     inversion: InversionPatch | None = None
+    ilc: IlcPatch | None = None
 
     def apply_to(self, current: ControllerConfig) -> ControllerConfig:
         """The merged controller (raises pydantic.ValidationError if the merge is invalid)."""

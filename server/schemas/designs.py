@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pydantic import Field
+
 from server.schemas.common import Name, Notes, ResponseModel, StrictModel
 from server.schemas.controller import ControllerConfig
 
@@ -29,3 +31,8 @@ class DesignOut(ResponseModel):
     controller: dict
     created_at: float
     updated_at: float
+    ilc: dict | None = Field(
+        None,
+        description="the learned ILC drive kept with this design (a summary: lines, state, "
+        "sample/line rate, scan size, saved_at), or null",
+    )

@@ -94,6 +94,28 @@ class SnapshotMessage(_StateChange):
     safety: SafetySummary
 
 
+class IlcLineStatus(BaseModel):
+    """The learning feedforward after a line (:class:`afmcore.ilc.IlcStatus` plus the
+    backend's ``contiguous`` and ``note``); unknown extra fields are kept."""
+
+    model_config = ConfigDict(extra="allow")
+
+    state: Literal["learning", "converged", "held", "fallback"]
+    reason: str
+    lines: int
+    e_max_pct: float | None = None
+    e_rms_pct: float | None = None
+    band_error_pct: float | None = None
+    band_hz: float = 0.0
+    learned_bins: int = 0
+    gain: float = 0.0
+    lines_to_converge: int | None = None
+    seeds: int = 0
+    seed_reason: str = ""
+    contiguous: bool | None = None
+    note: str = ""
+
+
 class LineMessage(_Message):
     """One scan line: the trajectories (decimated), the image row and running metrics."""
 
@@ -113,6 +135,9 @@ class LineMessage(_Message):
     deflection: list[float | None]
     metrics: dict | None = None
     saturation: dict | None = None
+    ilc: IlcLineStatus | None = Field(
+        None, description='mode "ilc": the learner after this line (else null)'
+    )
 
 
 class FrameMessage(_Message):
