@@ -283,6 +283,17 @@ class ApiClient:
     def apply_design(self, design_id: int) -> dict:
         return self._json("POST", f"/designs/{int(design_id)}/apply")
 
+    def get_ilc(self) -> dict:
+        """The learning feedforward (mode ilc): status, band, e_max history."""
+        return self._json("GET", "/controller/ilc")
+
+    def reset_ilc(self) -> dict:
+        """Reset learning: the next line plays u_opt (Eq. 9) again."""
+        return self._json("POST", "/controller/ilc/reset")
+
+    def save_design_ilc(self, design_id: int) -> dict:
+        return self._json("POST", f"/designs/{int(design_id)}/ilc")
+
     def reproduce(self, source: str = "model") -> dict:
         return self._json("GET", "/reproduce", params={"source": source}, timeout=300.0)
 

@@ -91,11 +91,11 @@ class GuidePanel(Panel):
         a = ev.analysis or {}
         ok = ev.refusal is None and ev.error is None and bool(a.get("stable"))
         self._update(
-            feedback=ok and mode in ("fb", "inv"),
+            feedback=ok and mode in ("fb", "inv", "ilc"),
             feedback_text=(
                 "the last K_C was refused: see the warning on *Feedback*"
                 if ev.refusal is not None
                 else "set a stable K_C on *Feedback* (mode feedback or inversion)"
             ),
-            feedforward=mode == "inv",
+            feedforward=mode in ("inv", "ilc"),
         )

@@ -1,9 +1,12 @@
 """Scan: rate, size, pixels, mode, start/stop; live traces of x against x_opt and of the
-error (Figs. 7–8); the per-line metrics table; the frame progress bar."""
+error (Figs. 7–8); the per-line metrics table; the frame progress bar; in mode ILC the
+learning's state, band and e_max per line (from the stream's line messages) and "Reset
+learning"."""
 
 from __future__ import annotations
 
 import time
+from collections import deque
 
 import numpy as np
 
@@ -13,12 +16,23 @@ from frontend.client_extra import refusal_hints
 from frontend.coalesce import Coalescer
 from frontend.limits import Limits, apply_bounds, set_marks
 from frontend.panels.base import Panel, client_id, user_event
-from frontend.plots import apply_spec, trace_specs
+from frontend.plots import apply_spec, ilc_spec, trace_specs
 
 MODES = {
     "dc": "DC-gain (open loop, Eq. 11)",
     "fb": "Feedback (notch + PID)",
     "inv": "Feedback + inversion (Eq. 12)",
+    "ilc": "Feedback + learning (ILC)",
+}
+#: e_max points the learning plot keeps (line numbers since the seed)
+ILC_POINTS = 300
+#: the issue's e_max goal at 150 Hz (dashed line on the learning plot)
+ILC_GOAL_PCT = 1.5
+ILC_COLORS = {
+    "learning": "#1f77b4",
+    "converged": "#2b8a3e",
+    "held": "#e8590c",
+    "fallback": "#b00020",
 }
 MODE_BY_LABEL = {v: k for k, v in MODES.items()}
 RATE_HINT = "Line (fast x) scan rate ω_s in Hz. Applies from the next line."
@@ -56,6 +70,52 @@ def saturation_text(s: dict | None) -> str:
     if s.get("total") is not None:
         parts.append(f"{_count_text(s['total'])} in total")
     return " · ".join(parts) or "—"
+
+
+def ilc_html(ilc: dict | None, mode: str | None) -> str:
+    """The learner's state, reason, band and seed (from a line message's ``ilc``)."""
+    if not ilc:
+        txt = (
+            "waiting for the first line"
+            if mode == "ilc"
+            else "not learning (choose mode <i>Feedback + learning (ILC)</i>)"
+        )
+        return f"<div id='afm-ilc-state' data-state='' style='font-size:0.85em'>{txt}</div>"
+    state = str(ilc.get("state", "?"))
+    color = ILC_COLORS.get(state, "#555")
+    band = ilc.get("band_hz")
+    rows = [
+        ("State", f"<b style='color:{color}'>{fmt.esc(state)}</b>"),
+        ("Why", fmt.esc(ilc.get("reason", ""))),
+        (
+            "Band learned",
+            f"0 – {fmt.num(band, '.4g')} Hz ({int(ilc.get('learned_bins') or 0)} harmonics)"
+            if band
+            else "none",
+        ),
+        (
+            "Lines",
+            f"{int(ilc.get('lines') or 0)}"
+            + (
+                f" · converged after {ilc['lines_to_converge']}"
+                if ilc.get("lines_to_converge") is not None
+                else ""
+            )
+            + f" · gain ρ {fmt.num(ilc.get('gain'), '.3g')}",
+        ),
+        ("Seeded", fmt.esc(ilc.get("seed_reason", "")) + f" (#{int(ilc.get('seeds') or 0)})"),
+    ]
+    if ilc.get("note"):
+        rows.append(("Note", fmt.esc(ilc["note"])))
+    body = "".join(
+        f"<tr><td style='color:#555;padding-right:8px;vertical-align:top'>{k}</td><td>{v}</td></tr>"
+        for k, v in rows
+    )
+    return (
+        f"<div id='afm-ilc-state' data-state='{fmt.esc(state)}' "
+        f"data-lines='{int(ilc.get('lines') or 0)}' style='font-size:0.85em'>"
+        f"<table>{body}</table></div>"
+    )
 
 
 def metrics_html(metrics: dict | None, saturation: dict | None, line: dict | None) -> str:
@@ -101,6 +161,9 @@ class ScanPanel(Panel):
         self._drawn_version = -1
         self._last_draw = 0.0
         self.status: dict = {}
+        self._ilc_pts: deque = deque(maxlen=ILC_POINTS)  # (lines since seed, e_max %)
+        self._ilc_seq = -1  # line_seq of the last line taken into the plot
+        self._ilc_seeds = None
 
     def build(self) -> None:
         gui = self.gui
@@ -125,7 +188,8 @@ class ScanPanel(Panel):
             tuple(MODES.values()),
             initial_value=MODES["inv"],
             hint="How the x axis is driven (§4.2): DC-gain u = x_opt/k (Eq. 11, open loop), "
-            "notch + PID feedback only, or feedback + optimal-inverse feedforward (Eq. 12).",
+            "notch + PID feedback only, feedback + optimal-inverse feedforward (Eq. 12), or "
+            "feedback + a feedforward learned line by line from u_opt (ILC).",
         )
         with gui.add_folder("Run", expand_by_default=True):
             self.start_btn = gui.add_button(
@@ -142,6 +206,20 @@ class ScanPanel(Panel):
         empty = trace_specs(np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2))
         self.pos_plot = gui.add_uplot(**empty["position"].kwargs(), aspect=2.0)
         self.err_plot = gui.add_uplot(**empty["error"].kwargs(), aspect=2.0)
+        with gui.add_folder("Learning (ILC)", expand_by_default=True):
+            self.ilc_state = gui.add_html(ilc_html(None, None))
+            self.ilc_reset_btn = gui.add_button(
+                "Reset learning",
+                hint="Forget the learned feedforward: the next line plays u_opt (Eq. 9) again "
+                "(POST /controller/ilc/reset).",
+            )
+            self.ilc_plot = gui.add_uplot(
+                **ilc_spec([0.0, 1.0], [0.0, 0.0], goal_pct=ILC_GOAL_PCT).kwargs(), aspect=2.5
+            )
+
+        @self.ilc_reset_btn.on_click
+        def _(event) -> None:
+            self.app.pool.submit(self._reset_ilc, client_id(event))
 
         for h in (self.rate, self.size, self.pixels, self.seed):
             h.on_update(self._settings_changed)
@@ -213,6 +291,26 @@ class ScanPanel(Panel):
             self.app.notify(f"Cannot {what}", str(exc), color="red", client_id=cid)
             return
         self.app.set_scan_status(status)
+
+    def _reset_ilc(self, cid) -> None:
+        try:
+            out = self.api.reset_ilc()
+        except ApiError as exc:
+            self.app.notify(
+                f"Reset learning refused ({exc.status})", exc.message, color="red", client_id=cid
+            )
+            return
+        except Exception as exc:
+            self.app.notify("Reset learning failed", str(exc), color="red", client_id=cid)
+            return
+        self._ilc_pts.clear()
+        st = out.get("status") or {}
+        self.app.notify(
+            "Learning reset",
+            f"{st.get('reason', 'reset')}; the next line plays u_opt again.",
+            color="green",
+            client_id=cid,
+        )
 
     # --- updates ------------------------------------------------------------------------
 
@@ -303,6 +401,7 @@ class ScanPanel(Panel):
             version = live.version
             lines_done = live.lines_done
             pixels = live.pixels
+            recent = list(live.history)
         if not line:
             return
         self._drawn_version = version
@@ -319,9 +418,41 @@ class ScanPanel(Panel):
         specs = trace_specs(t, x[:n], xo[:n], e[:n], title_suffix=suffix)
         html = metrics_html(line.get("metrics"), line.get("saturation"), line)
         pct = 100.0 * lines_done / pixels if pixels else 0.0
+        ilc_plot = self._collect_ilc(recent)
+        ilc_state = ilc_html(line.get("ilc"), line.get("mode"))
         with self.server.atomic():
             apply_spec(self.pos_plot, specs["position"])
             apply_spec(self.err_plot, specs["error"])
             self.metrics.content = html
             self.progress.value = float(min(100.0, max(0.0, pct)))
+            self.ilc_state.content = ilc_state
+            if ilc_plot is not None:
+                apply_spec(self.ilc_plot, ilc_plot)
         self.app.log_timing("trace-draw", time.monotonic() - now)
+
+    def _collect_ilc(self, recent: list[dict]):
+        """Take the learner's e_max of the lines not yet plotted (the stream's line
+        messages, by ``line_seq``); a re-seed or reset (the line count falls) starts the
+        plot afresh. Returns the new plot spec, or None when nothing changed."""
+        changed = False
+        for m in recent:
+            seq = m.get("line_seq")
+            ilc = m.get("ilc")
+            if not isinstance(seq, int) or seq <= self._ilc_seq:
+                continue
+            self._ilc_seq = seq
+            if not isinstance(ilc, dict) or not isinstance(ilc.get("e_max_pct"), int | float):
+                continue
+            n = int(ilc.get("lines") or 0)
+            if (self._ilc_pts and n <= self._ilc_pts[-1][0]) or ilc.get("seeds") != self._ilc_seeds:
+                self._ilc_pts.clear()
+                self._ilc_seeds = ilc.get("seeds")
+            self._ilc_pts.append((n, float(ilc["e_max_pct"])))
+            changed = True
+        if not changed or len(self._ilc_pts) < 1:
+            return None
+        pts = list(self._ilc_pts)
+        if len(pts) == 1:
+            pts = pts + pts
+        x, e = zip(*pts, strict=True)
+        return ilc_spec(list(x), list(e), goal_pct=ILC_GOAL_PCT)
