@@ -26,14 +26,16 @@ def test_limits_are_the_bounds_the_server_enforces(client):
     lim = client.get(API + "/limits").json()
     kc = lim["controller"]["kc"]
     assert (kc["min"], kc["max"]) == (1e-6, 1e3)
-    assert lim["controller"]["mode"]["options"] == ["dc", "fb", "inv"]
+    assert lim["controller"]["mode"]["options"] == ["dc", "fb", "inv", "ilc"]
     assert lim["scan"]["pixels"]["type"] == "integer"
     assert lim["identify"]["n_poles"]["default"] == 6
     ctrl = client.get(API + "/controller").json()
     # every numeric bound of the controller: at the bound → accepted by /analysis,
     # just outside → 422 naming the field (so the limits cannot drift from validation)
-    for group in ("notch", "pid", "inversion"):
+    for group in ("notch", "pid", "inversion", "ilc"):
         for key, spec in lim["controller"][group].items():
+            if "min" not in spec:  # e.g. ilc.transient_model (a boolean)
+                continue
             for bound, outside in (("min", -1), ("max", +1)):
                 edge = spec[bound]
                 bad = edge + outside * max(1.0, abs(edge)) * 1e-3

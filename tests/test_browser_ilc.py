@@ -1,0 +1,103 @@
+"""End-to-end: mode ILC in the dashboard (issue 11 item 4), real headless Chromium against
+the real server at speed factor 1 (real-time pace).
+
+Pick "Feedback + learning (ILC)" in the Scan tab, start a scan at 150 Hz, watch the
+learning's state reach "converged" with e_max per line falling (the Learning (ILC) plot;
+the same points are checked through GET /controller/ilc), click "Reset learning" and see
+the learner re-seeded; a screenshot goes to ``test-artifacts/``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import httpx
+import pytest
+
+from frontend.testing import chromium_missing_reason, launch_chromium, open_tab, start_stack
+
+pytestmark = pytest.mark.browser
+
+ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
+STATE_JS = (
+    "(s) => { const e = document.getElementById('afm-ilc-state');"
+    " return !!e && e.dataset.state === s; }"
+)
+
+
+@pytest.fixture(scope="module")
+def stack():
+    why = chromium_missing_reason()
+    if why is not None:
+        if os.environ.get("CI"):
+            pytest.fail(f"CI is set but the browser tests cannot run: {why}")
+        pytest.skip(why)
+    ARTIFACTS.mkdir(exist_ok=True)
+    s = start_stack(speed_factor=1.0, log_dir=ARTIFACTS / "logs")
+    yield s
+    s.stop()
+
+
+def _pick(page, label: str, option_prefix: str) -> None:
+    page.get_by_label(label, exact=True).click()
+    page.get_by_role("option").filter(has_text=option_prefix).first.click()
+
+
+def test_pick_ilc_converge_and_reset(stack):
+    from playwright.sync_api import sync_playwright
+
+    r = httpx.put(
+        stack.api("/scan"),
+        json={"scan_rate_hz": 150.0, "scan_size_um": 2.4, "pixels": 64, "seed": 1},
+        timeout=20,
+    )
+    assert r.status_code == 200, r.text
+    with sync_playwright() as p:
+        b = launch_chromium(p)
+        try:
+            page = b.new_page(viewport={"width": 1400, "height": 1400})
+            page.set_default_timeout(20_000)
+            page.goto(stack.ui_url)
+            page.wait_for_function(
+                "() => { const e = document.getElementById('afm-readout');"
+                " return e && e.dataset.gm !== '—'; }",
+                timeout=60_000,
+            )
+            open_tab(page, "Scan")
+            _pick(page, "Mode", "Feedback + learning (ILC)")
+            for _ in range(50):  # the proposal goes out through the coalescer
+                if httpx.get(stack.api("/controller"), timeout=10).json()["mode"] == "ilc":
+                    break
+                page.wait_for_timeout(100)
+            assert httpx.get(stack.api("/controller"), timeout=10).json()["mode"] == "ilc"
+            assert "not learning" in page.locator("#afm-ilc-state").inner_text()
+
+            page.get_by_role("button", name="Start scan").click()
+            page.wait_for_function(STATE_JS, arg="converged", timeout=30_000)
+            page.wait_for_timeout(1500)  # a few hundred lines on the plot
+            st = httpx.get(stack.api("/controller/ilc"), timeout=10).json()
+            hist = [h["e_max_pct"] for h in st["history"]]
+            assert st["status"]["state"] == "converged"
+            assert hist[0] > 1.5 >= max(hist[-20:])  # INV's seed line, then below the goal
+            text = page.locator("#afm-ilc-state").inner_text()
+            assert "converged" in text and "Band learned" in text and "Hz" in text
+            page.locator("#afm-ilc-state").scroll_into_view_if_needed()
+            page.wait_for_timeout(300)
+            shot = ARTIFACTS / "ilc-01-converged.png"
+            page.screenshot(path=str(shot), full_page=True)
+
+            seeds = st["status"]["seeds"]
+            page.get_by_role("button", name="Reset learning").click()
+            page.get_by_text("Learning reset").first.wait_for(timeout=10_000)
+            after = httpx.get(stack.api("/controller/ilc"), timeout=10).json()
+            # reset re-seeds from u_opt in place (same key: the seed count stays)
+            assert after["status"]["seeds"] == seeds
+            assert after["history"][0]["line"] == 1 or after["note"] == "reset"
+            page.wait_for_function(STATE_JS, arg="converged", timeout=30_000)
+            page.wait_for_timeout(500)
+            page.locator("#afm-ilc-state").scroll_into_view_if_needed()
+            page.screenshot(path=str(ARTIFACTS / "ilc-02-after-reset.png"), full_page=True)
+        finally:
+            httpx.post(stack.api("/scan/stop"), timeout=20)
+            b.close()
