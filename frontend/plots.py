@@ -529,10 +529,11 @@ def trace_specs(t_s, x_um, x_opt_um, error_um, *, title_suffix: str = "") -> dic
 
 def ilc_spec(lines, e_max_pct, *, goal_pct: float | None = None) -> UplotSpec:
     """e_max (Eq. 14) of each line against the line number since the learning was seeded
-    (mode ilc), with the goal as a dashed line."""
+    (mode ilc), with the goal as a dashed line. The options never depend on the data (the
+    y axis scales itself): :func:`apply_spec` then sends only the data, and the browser keeps
+    its uPlot (changing options on every push left the plot stuck at its first points)."""
     x = finite(lines)
     e = finite(e_max_pct)
-    hi = max(float(np.max(e)) if e.size else 0.0, goal_pct or 0.0) * 1.15 or 1.0
     curves = [Curve("e_max (%), this line", e, PURPLE, width=2.0)]
     if goal_pct is not None:
         curves.append(Curve(f"goal {goal_pct:g} %", np.full(len(x), goal_pct), GRAY, (6, 4)))
@@ -542,5 +543,4 @@ def ilc_spec(lines, e_max_pct, *, goal_pct: float | None = None) -> UplotSpec:
         title="Learning (ILC): e_max per line",
         x_label="line since seed",
         y_label="e_max (%)",
-        y_range=(0.0, hi),
     )

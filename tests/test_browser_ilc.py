@@ -75,15 +75,15 @@ def test_pick_ilc_converge_and_reset(stack):
 
             page.get_by_role("button", name="Start scan").click()
             page.wait_for_function(STATE_JS, arg="converged", timeout=30_000)
-            page.wait_for_timeout(1500)  # a few hundred lines on the plot
+            page.wait_for_timeout(500)  # some lines on the plot after it converged
             st = httpx.get(stack.api("/controller/ilc"), timeout=10).json()
             hist = [h["e_max_pct"] for h in st["history"]]
             assert st["status"]["state"] == "converged"
             assert hist[0] > 1.5 >= max(hist[-20:])  # INV's seed line, then below the goal
             text = page.locator("#afm-ilc-state").inner_text()
             assert "converged" in text and "Band learned" in text and "Hz" in text
-            page.locator("#afm-ilc-state").scroll_into_view_if_needed()
-            page.wait_for_timeout(300)
+            page.evaluate("() => document.getElementById('afm-ilc-state').scrollIntoView()")
+            page.wait_for_timeout(2000)  # (software WebGL/uPlot redraws are slow here)
             shot = ARTIFACTS / "ilc-01-converged.png"
             page.screenshot(path=str(shot), full_page=True)
 
@@ -96,7 +96,8 @@ def test_pick_ilc_converge_and_reset(stack):
             assert after["history"][0]["line"] == 1 or after["note"] == "reset"
             page.wait_for_function(STATE_JS, arg="converged", timeout=30_000)
             page.wait_for_timeout(500)
-            page.locator("#afm-ilc-state").scroll_into_view_if_needed()
+            page.evaluate("() => document.getElementById('afm-ilc-state').scrollIntoView()")
+            page.wait_for_timeout(2000)
             page.screenshot(path=str(ARTIFACTS / "ilc-02-after-reset.png"), full_page=True)
         finally:
             httpx.post(stack.api("/scan/stop"), timeout=20)

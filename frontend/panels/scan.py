@@ -24,8 +24,11 @@ MODES = {
     "inv": "Feedback + inversion (Eq. 12)",
     "ilc": "Feedback + learning (ILC)",
 }
-#: e_max points the learning plot keeps (line numbers since the seed)
-ILC_POINTS = 300
+#: e_max points kept per seed (line numbers since the seed; the most recent ones), and
+#: drawn: the first ILC_HEAD (the fall from INV's error) and the rest decimated evenly
+ILC_KEEP = 20_000
+ILC_DRAW = 400
+ILC_HEAD = 40
 #: the issue's e_max goal at 150 Hz (dashed line on the learning plot)
 ILC_GOAL_PCT = 1.5
 ILC_COLORS = {
@@ -161,7 +164,7 @@ class ScanPanel(Panel):
         self._drawn_version = -1
         self._last_draw = 0.0
         self.status: dict = {}
-        self._ilc_pts: deque = deque(maxlen=ILC_POINTS)  # (lines since seed, e_max %)
+        self._ilc_pts: deque = deque(maxlen=ILC_KEEP)  # (lines since seed, e_max %)
         self._ilc_seq = -1  # line_seq of the last line taken into the plot
         self._ilc_seeds = None
 
@@ -452,6 +455,10 @@ class ScanPanel(Panel):
         if not changed or len(self._ilc_pts) < 1:
             return None
         pts = list(self._ilc_pts)
+        if len(pts) > ILC_DRAW:
+            rest = pts[ILC_HEAD:]
+            idx = np.linspace(0, len(rest) - 1, ILC_DRAW - ILC_HEAD).round().astype(int)
+            pts = pts[:ILC_HEAD] + [rest[i] for i in np.unique(idx)]
         if len(pts) == 1:
             pts = pts + pts
         x, e = zip(*pts, strict=True)
