@@ -3,9 +3,10 @@ GET /controller/ilc and POST /controller/ilc/reset — the learning feedforward 
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter
 
 from server.deps import LiveDep, ScannerDep
+from server.errors import Refused
 from server.routers import COMMON_RESPONSES, PROTECTED
 from server.schemas.analysis import RefusalOut
 from server.schemas.controller import ControllerConfig, ControllerPatch
@@ -44,13 +45,13 @@ def patch_controller(body: ControllerPatch, live: LiveDep) -> ControllerConfig:
     return live.controller
 
 
-_NO_ILC = {503: {"description": "The scanner backend has no learning feedforward"}}
+_NO_ILC = {409: {"model": RefusalOut, "description": "The backend has no learning feedforward"}}
 
 
 def _backend_ilc(scanner, name: str):
     fn = getattr(scanner.backend, name, None)
     if fn is None:
-        raise HTTPException(503, "this scanner backend has no learning feedforward (mode ilc)")
+        raise Refused("this scanner backend has no learning feedforward (mode ilc)")
     return fn
 
 

@@ -16,7 +16,7 @@ from pydantic import Field, field_validator, model_validator
 from afmcore.feedback import ControllerDesign, NotchParams, PidParams
 from afmcore.ilc import SETTINGS_BOUNDS, IlcSettings
 from afmcore.inversion import InversionWeights
-from server.schemas.common import StrictModel
+from server.schemas.common import StrictModel, bounded_int
 
 __all__ = [
     "Mode",
@@ -74,9 +74,15 @@ _ILC_DESC = {
 _ILC_DEFAULTS = IlcSettings()
 
 
+#: an integer in its bounds that also accepts an integral JSON number (38.0)
+DivergeLines = bounded_int(*SETTINGS_BOUNDS["diverge_lines"])
+
+
 def _ilc_field(name: str, required_default: bool = True):
     lo, hi = SETTINGS_BOUNDS[name]
     default = getattr(_ILC_DEFAULTS, name) if required_default else None
+    if isinstance(lo, int):  # the bounds live in the type (DivergeLines)
+        return Field(default, description=_ILC_DESC[name])
     lower = {"gt": lo} if name == "gain" else {"ge": lo}
     return Field(default, le=hi, description=_ILC_DESC[name], **lower)
 
@@ -166,7 +172,7 @@ class IlcIn(StrictModel):
 
     gain: float = _ilc_field("gain")
     band_hz: float = _ilc_field("band_hz")
-    diverge_lines: int = _ilc_field("diverge_lines")
+    diverge_lines: DivergeLines = _ilc_field("diverge_lines")
     limit_margin: float = _ilc_field("limit_margin")
     converge_pct: float = _ilc_field("converge_pct")
     transient_model: bool = Field(
@@ -238,7 +244,7 @@ class InversionPatch(StrictModel):
 class IlcPatch(StrictModel):
     gain: float | None = _ilc_field("gain", False)
     band_hz: float | None = _ilc_field("band_hz", False)
-    diverge_lines: int | None = _ilc_field("diverge_lines", False)
+    diverge_lines: DivergeLines | None = _ilc_field("diverge_lines", False)
     limit_margin: float | None = _ilc_field("limit_margin", False)
     converge_pct: float | None = _ilc_field("converge_pct", False)
     transient_model: bool | None = None
