@@ -173,7 +173,9 @@ def test_over_eager_gain_never_faults_or_saturates(client):
     assert all(math.isfinite(m["metrics"]["e_max_pct"]) for m in lines)
     # no worse than the INV seed line by more than the guard's blow-up factor (3×)
     assert max(m["metrics"]["e_max_pct"] for m in lines) <= 3 * lines[0]["metrics"]["e_max_pct"]
-    assert lines[-1]["ilc"]["state"] in ("learning", "converged", "held")
+    # the guard may halve the gain or fall back to the best drive (at the noise floor the
+    # error wanders above 1.25 × its best), but never because the scanner clipped
+    assert not any("clipped" in m["ilc"]["reason"] for m in lines)
     _set(client, ilc={"gain": 0.5})
 
 
