@@ -364,10 +364,16 @@ class AutotuneJobs:
         return True
 
     def close(self) -> None:
-        """Cancel a running tune and wait for its process (the app's shutdown)."""
+        """Cancel a running tune and wait for its process (the app's shutdown). No tune
+        starts meanwhile; afterwards one may again, since an app's lifespan can run more
+        than once (test clients, schemathesis), like the fit worker's."""
         with self._lock:
             self._closed = True
             running = self._running
-        if running is not None:
-            self.cancel(running)
-            self.wait(running, KILL_AFTER_S + 15.0)
+        try:
+            if running is not None:
+                self.cancel(running)
+                self.wait(running, KILL_AFTER_S + 15.0)
+        finally:
+            with self._lock:
+                self._closed = False
