@@ -14,7 +14,7 @@ from pydantic import ValidationError
 
 from afmtune.cli import main
 from server.settings import DEFAULT_KEEP_RUNS, Settings
-from server.store import Store, encode_npy
+from server.store import SCHEMA_VERSION, Store, encode_npy
 from server.testing import make_app
 
 API = "/api/v1"
@@ -215,7 +215,7 @@ def test_a_schema_1_database_is_migrated_and_trimmed(tmp_path):
         assert s.run_ids() == [5, 6]
         assert s.get_run(5)["pinned"] is False and s.get_run(5)["name"] is None
         assert s._conn().execute("PRAGMA auto_vacuum").fetchone()[0] == 2
-        assert s._conn().execute("PRAGMA user_version").fetchone()[0] == 2
+        assert s._conn().execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
         assert s.update_run(5, pinned=True)["pinned"] is True
         s.add_run(frame_id=7, controller={}, scan={}, metrics={}, image=np.zeros((2, 2)))
         s.add_run(frame_id=8, controller={}, scan={}, metrics={}, image=np.zeros((2, 2)))

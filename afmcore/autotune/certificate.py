@@ -27,8 +27,13 @@ __all__ = ["controller_body", "format_report"]
 _INV_KEYS = ("cutoff_hz", "transition_hz", "r_low", "q_low", "r_high", "q_high")
 
 
-def controller_body(design, weights, mode: str = "inv") -> dict:
-    """A GET /api/v1/controller body (plain dict) for ``design`` and ``weights``."""
+def controller_body(design, weights, mode: str = "inv", ilc=None) -> dict:
+    """A GET /api/v1/controller body (plain dict) for ``design`` and ``weights``; ``ilc``
+    (:class:`afmcore.ilc.IlcSettings`, default its defaults) fills the learning settings,
+    which the tuner does not design."""
+    from afmcore.ilc import IlcSettings
+
+    ilc = ilc if ilc is not None else IlcSettings()
     n, p = design.notch, design.pid
     return {
         "kc": float(design.kc),
@@ -49,6 +54,7 @@ def controller_body(design, weights, mode: str = "inv") -> dict:
             "sigma_hz": float(p.sigma_hz),
         },
         "inversion": {k: float(getattr(weights, k)) for k in _INV_KEYS},
+        "ilc": ilc.to_dict(),
     }
 
 
