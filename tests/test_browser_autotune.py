@@ -8,32 +8,15 @@ goes to ``test-artifacts/``. Without /usr/bin/chromium it skips (fails when ``CI
 
 from __future__ import annotations
 
-import os
 import re
-from pathlib import Path
 
 import httpx
 import pytest
 
 from frontend.panels.autotune import DEFAULT_RATES
-from frontend.testing import chromium_missing_reason, launch_chromium, open_tab, start_stack
+from frontend.testing import ARTIFACTS_DIR, launch_chromium, open_tab
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
-
-ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
-
-
-@pytest.fixture(scope="module")
-def stack():
-    why = chromium_missing_reason()
-    if why is not None:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI is set but the browser tests cannot run: {why}")
-        pytest.skip(why)
-    ARTIFACTS.mkdir(exist_ok=True)
-    s = start_stack(speed_factor=4.0, log_dir=ARTIFACTS / "logs")
-    yield s
-    s.stop()
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +83,7 @@ def test_tune_from_the_panel_and_apply(page, stack):
     assert "checked on the digital twin" in text
     assert "positive" in text  # polarity statement
     page.get_by_text("Fastest line rate", exact=True).scroll_into_view_if_needed()
-    page.screenshot(path=str(ARTIFACTS / "autotune-panel-result.png"))
+    page.screenshot(path=str(ARTIFACTS_DIR / "autotune-panel-result.png"))
     # nothing applied yet
     assert httpx.get(stack.api("/controller"), timeout=10).json() == before
 
@@ -114,4 +97,4 @@ def test_tune_from_the_panel_and_apply(page, stack):
     assert after == cert["controller"] and after != before
     assert "Applied" in _data(page, "afm-autotune-verdict")["text"]
     page.locator("#afm-autotune-verdict").scroll_into_view_if_needed()
-    page.screenshot(path=str(ARTIFACTS / "autotune-panel-applied.png"))
+    page.screenshot(path=str(ARTIFACTS_DIR / "autotune-panel-applied.png"))

@@ -9,34 +9,18 @@ the learner re-seeded; a screenshot goes to ``test-artifacts/``.
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import httpx
 import pytest
 
-from frontend.testing import chromium_missing_reason, launch_chromium, open_tab, start_stack
+from frontend.testing import ARTIFACTS_DIR, launch_chromium, open_tab
 
 pytestmark = pytest.mark.browser
 
-ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
+STACK_SPEED_FACTOR = 1.0  # real-time pace (tests/conftest.py builds the stack)
 STATE_JS = (
     "(s) => { const e = document.getElementById('afm-ilc-state');"
     " return !!e && e.dataset.state === s; }"
 )
-
-
-@pytest.fixture(scope="module")
-def stack():
-    why = chromium_missing_reason()
-    if why is not None:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI is set but the browser tests cannot run: {why}")
-        pytest.skip(why)
-    ARTIFACTS.mkdir(exist_ok=True)
-    s = start_stack(speed_factor=1.0, log_dir=ARTIFACTS / "logs")
-    yield s
-    s.stop()
 
 
 def _pick(page, label: str, option_prefix: str) -> None:
@@ -84,7 +68,7 @@ def test_pick_ilc_converge_and_reset(stack):
             assert "converged" in text and "Band learned" in text and "Hz" in text
             page.evaluate("() => document.getElementById('afm-ilc-state').scrollIntoView()")
             page.wait_for_timeout(2000)  # (software WebGL/uPlot redraws are slow here)
-            shot = ARTIFACTS / "ilc-01-converged.png"
+            shot = ARTIFACTS_DIR / "ilc-01-converged.png"
             page.screenshot(path=str(shot), full_page=True)
 
             seeds = st["status"]["seeds"]
@@ -98,7 +82,7 @@ def test_pick_ilc_converge_and_reset(stack):
             page.wait_for_timeout(500)
             page.evaluate("() => document.getElementById('afm-ilc-state').scrollIntoView()")
             page.wait_for_timeout(2000)
-            page.screenshot(path=str(ARTIFACTS / "ilc-02-after-reset.png"), full_page=True)
+            page.screenshot(path=str(ARTIFACTS_DIR / "ilc-02-after-reset.png"), full_page=True)
         finally:
             httpx.post(stack.api("/scan/stop"), timeout=20)
             b.close()
