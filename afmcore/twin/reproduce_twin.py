@@ -77,6 +77,22 @@ ILC_EXTRA_LINES = 5
 BEYOND_PAPER_RATES_HZ = (200.0, 300.0, 400.0, 500.0)
 
 
+def _table_scanner(profile, design, mode, scan_size_um, scan_rate_hz, cutoff_hz, seed, **kw):
+    """The scanner the tables measure on: 64 pixels, no imaging (one steady-state line)."""
+    return TwinScanner(
+        profile,
+        design,
+        mode=mode,
+        scan_size_um=scan_size_um,
+        scan_rate_hz=scan_rate_hz,
+        pixels=64,
+        cutoff_hz=cutoff_hz,
+        seed=seed,
+        imaging=False,
+        **kw,
+    )
+
+
 def ilc_steady_state(
     profile: TwinProfile,
     scan_size_um: float,
@@ -88,17 +104,8 @@ def ilc_steady_state(
 ):
     """Mode "ilc" on one steady-state period: settle as the tables do, learn line by line
     until converged (+ ILC_EXTRA_LINES) or ``max_lines``; the last line and its status."""
-    sc = TwinScanner(
-        profile,
-        paper_design(),
-        mode="ilc",
-        scan_size_um=scan_size_um,
-        scan_rate_hz=scan_rate_hz,
-        pixels=64,
-        cutoff_hz=cutoff_hz,
-        seed=seed,
-        imaging=False,
-        ilc=settings,
+    sc = _table_scanner(
+        profile, paper_design(), "ilc", scan_size_um, scan_rate_hz, cutoff_hz, seed, ilc=settings
     )
     lr = sc.steady_state_line()
     for _ in range(max_lines - 1):
@@ -146,17 +153,7 @@ def twin_table(
     for rate in scan_rates_hz:
         row: dict = {"scan_rate_hz": float(rate)}
         for mode in ("dc", "inv"):
-            sc = TwinScanner(
-                profile,
-                design,
-                mode=mode,
-                scan_size_um=scan_size_um,
-                scan_rate_hz=rate,
-                pixels=64,
-                cutoff_hz=cutoff_hz,
-                seed=seed,
-                imaging=False,
-            )
+            sc = _table_scanner(profile, design, mode, scan_size_um, rate, cutoff_hz, seed)
             lr = sc.steady_state_line()
             row[mode] = _metrics(lr)
             row[mode + "_saturation"] = lr.saturation
@@ -174,17 +171,7 @@ def beyond_paper(
     """Faster than the paper: INV (cutoff ILC_CUTOFF_HZ) and ILC at 200–500 Hz."""
     rows = []
     for rate in BEYOND_PAPER_RATES_HZ:
-        sc = TwinScanner(
-            profile,
-            paper_design(),
-            mode="inv",
-            scan_size_um=scan_size_um,
-            scan_rate_hz=rate,
-            pixels=64,
-            cutoff_hz=ILC_CUTOFF_HZ,
-            seed=seed,
-            imaging=False,
-        )
+        sc = _table_scanner(profile, paper_design(), "inv", scan_size_um, rate, ILC_CUTOFF_HZ, seed)
         lr = sc.steady_state_line()
         base = {"scan_rate_hz": float(rate), "scan_size_um": scan_size_um}
         base["cutoff_hz"] = ILC_CUTOFF_HZ
