@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ipaddress
 import logging
 import math
 import secrets
@@ -46,6 +45,7 @@ import numpy as np
 
 from bridge import protocol as P
 from bridge.drivers.base import DaqDriver
+from bridge.protocol import is_loopback
 
 log = logging.getLogger("afmtune.bridge")
 
@@ -53,15 +53,6 @@ MIN_TOKEN_CHARS = 16
 HELLO_MAX_HEADER_BYTES = 4096  # before authentication: small headers, no payload
 CHANNELS = ("x_ref_v", "u_ff_v", "y_v")
 DEFAULT_SLEW_FULL_SCALE_S = 1e-3  # default slew: the full range (2·limit) in 1 ms
-
-
-def is_loopback(host: str) -> bool:
-    if host in ("localhost", "localhost.localdomain"):
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
 
 
 def _positive(name: str, v) -> float | None:

@@ -28,6 +28,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import hmac
+import ipaddress
 import json
 import math
 import re
@@ -78,6 +79,20 @@ REPLY_TYPES = {
 MESSAGE_TYPES = REQUEST_TYPES | REPLY_TYPES
 
 _MAX_SEQ = 2**63 - 1
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (a name, or an address, IPv6 with or without brackets) is this
+    machine's loopback. Who listens elsewhere needs a token: the daemon refuses a
+    non-loopback bind without ``AFM_BRIDGE_TOKEN``, the API server without its own."""
+    if host in ("localhost", "localhost.localdomain"):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
 _HEX_RE = re.compile(r"[0-9a-f]+")
 # JSON strings (with their escapes), removed before the brackets are counted
 _JSON_STRING_RE = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)

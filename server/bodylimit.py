@@ -7,7 +7,7 @@ buffered and replayed to the application.
 
 from __future__ import annotations
 
-import json
+from server.asgi import send_detail
 
 __all__ = ["BodyLimitMiddleware"]
 
@@ -18,19 +18,7 @@ class BodyLimitMiddleware:
         self.max_body_bytes = int(max_body_bytes)
 
     async def _reject(self, send, detail: str) -> None:
-        body = json.dumps({"detail": detail}).encode()
-        await send(
-            {
-                "type": "http.response.start",
-                "status": 413,
-                "headers": [
-                    (b"content-type", b"application/json"),
-                    (b"content-length", str(len(body)).encode()),
-                    (b"connection", b"close"),
-                ],
-            }
-        )
-        await send({"type": "http.response.body", "body": body})
+        await send_detail(send, 413, detail, close=True)
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":

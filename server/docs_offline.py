@@ -35,30 +35,44 @@ def install_docs(app: FastAPI, docs_url: str = "/docs", redoc_url: str = "/redoc
     app.mount(ASSETS_URL, StaticFiles(directory=assets_dir()), name="docs-assets")
     oauth_url = app.swagger_ui_oauth2_redirect_url or "/docs/oauth2-redirect"
 
-    @app.get(docs_url, include_in_schema=False)
-    async def swagger_ui(request: Request) -> HTMLResponse:
-        root = request.scope.get("root_path", "")
-        return get_swagger_ui_html(
-            openapi_url=f"{root}{app.openapi_url}",
-            title=f"{app.title} — Swagger UI",
-            oauth2_redirect_url=f"{root}{oauth_url}",
-            swagger_js_url=f"{root}{ASSETS_URL}/swagger-ui-bundle.js",
-            swagger_css_url=f"{root}{ASSETS_URL}/swagger-ui.css",
-            swagger_favicon_url=f"{root}{ASSETS_URL}/favicon.png",
-            swagger_ui_parameters=app.swagger_ui_parameters,
-        )
+    def page(render, name: str, urls: dict, **options):
+        """A docs page: FastAPI's ``render`` with the API document and ``urls`` (paths on
+        this server) under the request's root path."""
+
+        async def handler(request: Request) -> HTMLResponse:
+            root = request.scope.get("root_path", "")
+            return render(
+                openapi_url=f"{root}{app.openapi_url}",
+                title=f"{app.title} — {name}",
+                **{key: f"{root}{url}" for key, url in urls.items()},
+                **options,
+            )
+
+        return handler
+
+    swagger_ui = page(
+        get_swagger_ui_html,
+        "Swagger UI",
+        {
+            "oauth2_redirect_url": oauth_url,
+            "swagger_js_url": f"{ASSETS_URL}/swagger-ui-bundle.js",
+            "swagger_css_url": f"{ASSETS_URL}/swagger-ui.css",
+            "swagger_favicon_url": f"{ASSETS_URL}/favicon.png",
+        },
+        swagger_ui_parameters=app.swagger_ui_parameters,
+    )
+    redoc = page(
+        get_redoc_html,
+        "ReDoc",
+        {
+            "redoc_js_url": f"{ASSETS_URL}/redoc.standalone.js",
+            "redoc_favicon_url": f"{ASSETS_URL}/favicon.png",
+        },
+        with_google_fonts=False,
+    )
+    app.get(docs_url, include_in_schema=False)(swagger_ui)
+    app.get(redoc_url, include_in_schema=False)(redoc)
 
     @app.get(oauth_url, include_in_schema=False)
     async def swagger_ui_redirect() -> HTMLResponse:
         return get_swagger_ui_oauth2_redirect_html()
-
-    @app.get(redoc_url, include_in_schema=False)
-    async def redoc(request: Request) -> HTMLResponse:
-        root = request.scope.get("root_path", "")
-        return get_redoc_html(
-            openapi_url=f"{root}{app.openapi_url}",
-            title=f"{app.title} — ReDoc",
-            redoc_js_url=f"{root}{ASSETS_URL}/redoc.standalone.js",
-            redoc_favicon_url=f"{root}{ASSETS_URL}/favicon.png",
-            with_google_fonts=False,
-        )

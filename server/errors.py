@@ -27,6 +27,7 @@ __all__ = [
     "JsonOut",
     "Refused",
     "unprocessable",
+    "found",
     "install_handlers",
     "validation_detail",
 ]
@@ -91,6 +92,14 @@ def unprocessable(field: str | list, message: str, location: str = "body") -> HT
         status_code=422,
         detail=[{"type": "value_error", "loc": loc, "msg": message}],
     )
+
+
+def found(value, detail: str):
+    """``value``, or a 404 with ``detail`` when it is None (what a lookup by id gives for an
+    unknown id)."""
+    if value is None:
+        raise HTTPException(404, detail)
+    return value
 
 
 class Refused(Exception):

@@ -209,16 +209,10 @@ class Live:
     def profile(self) -> ScannerProfile:
         return self._profile
 
-    def _active(self):
+    def _active(self) -> tuple[tuple, Snapshot]:
+        """The verdict cache key of the active state, and the state, read together."""
         with self._lock:
-            return (
-                self._key(),
-                self._profile,
-                self._controller,
-                self._scan,
-                self._version,
-                self._profile_version,
-            )
+            return self._key(), self.snapshot()
 
     @property
     def version(self) -> int:
@@ -227,18 +221,17 @@ class Live:
 
     def verdict(self) -> Verdict:
         """The safety verdict of the active configuration (cached)."""
-        key, profile, controller, scan, _v, _pv = self._active()
-        return self._evaluate(key, profile, controller, scan)
+        key, s = self._active()
+        return self._evaluate(key, s.profile, s.controller, s.scan)
 
     def analysis(self, bode: bool = True) -> dict:
         """GET /analysis for the active controller (the verdict is cached): with the state
         ``version`` it describes, the controller it analysed, and the margin policy's
         accepted K_C range (:func:`server.margins.margin_policy`)."""
-        key, profile, controller, scan, version, pv = self._active()
-        v = self._evaluate(key, profile, controller, scan)
-        return analysis_body(
-            v, controller, bode, version=version, policy=self.policy(controller, profile, pv)
-        )
+        key, s = self._active()
+        v = self._evaluate(key, s.profile, s.controller, s.scan)
+        policy = self.policy(s.controller, s.profile, s.profile_version)
+        return analysis_body(v, s.controller, bode, version=s.version, policy=policy)
 
     def propose(self, controller: ControllerConfig) -> Verdict:
         """The verdict for ``controller`` with the active scan and model (cached)."""

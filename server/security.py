@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import ipaddress
-import json
 import re
 import secrets
 from typing import Annotated
@@ -22,6 +21,7 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, WebSocket, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from server.asgi import send_detail
 from server.settings import Settings
 
 __all__ = [
@@ -126,18 +126,7 @@ class OriginCheckMiddleware:
                 host = headers.get(b"host", b"").decode("latin-1")
                 own = {f"http://{host}", f"https://{host}"} if host else set()
                 if o not in self.allowed and o not in own:
-                    body = b'{"detail":"origin not allowed"}'
-                    await send(
-                        {
-                            "type": "http.response.start",
-                            "status": 403,
-                            "headers": [
-                                (b"content-type", b"application/json"),
-                                (b"content-length", str(len(body)).encode()),
-                            ],
-                        }
-                    )
-                    await send({"type": "http.response.body", "body": body})
+                    await send_detail(send, 403, "origin not allowed")
                     return
         await self.app(scope, receive, send)
 
@@ -222,13 +211,9 @@ def _local_address(scope) -> str | None:
 
 
 async def _deny(scope, send, detail: str) -> None:
-    body = json.dumps({"detail": detail}).encode()
-    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
     if scope["type"] == "http":
-        await send({"type": "http.response.start", "status": 400, "headers": headers})
-        await send({"type": "http.response.body", "body": body})
+        await send_detail(send, 400, detail)
     elif "websocket.http.response" in scope.get("extensions", {}):
-        await send({"type": "websocket.http.response.start", "status": 400, "headers": headers})
-        await send({"type": "websocket.http.response.body", "body": body})
+        await send_detail(send, 400, detail, kind="websocket.http")
     else:  # the server cannot send a denial response: a plain refusal (403)
         await send({"type": "websocket.close", "code": 1008, "reason": detail[:120]})

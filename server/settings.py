@@ -41,15 +41,6 @@ def parse_scanner_url(value: str) -> tuple[str, str | None, int | None]:
     return "bridge", m.group(1).strip("[]"), port
 
 
-def _is_loopback(host: str) -> bool:
-    if host in ("localhost", "localhost.localdomain"):
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
-
-
 class Settings(BaseSettings):
     """Configuration of the API server and the live scanner (environment prefix ``AFM_``)."""
 
@@ -83,9 +74,10 @@ class Settings(BaseSettings):
         ),
     )
 
-    @field_validator("allowed_hosts", mode="before")
+    @field_validator("allowed_hosts", "allowed_origins", mode="before")
     @classmethod
-    def _split_hosts(cls, v):
+    def _split_commas(cls, v):
+        """A comma-separated list (the environment's form) as a list of its items."""
         if isinstance(v, str):
             v = [s.strip() for s in v.split(",") if s.strip()]
         return v
@@ -156,13 +148,6 @@ class Settings(BaseSettings):
         default=True, description="Run the twin reproduction in its fast mode."
     )
 
-    @field_validator("allowed_origins", mode="before")
-    @classmethod
-    def _split_origins(cls, v):
-        if isinstance(v, str):
-            v = [s.strip() for s in v.split(",") if s.strip()]
-        return v
-
     @field_validator("allowed_origins")
     @classmethod
     def _check_origins(cls, v: list[str]) -> list[str]:
@@ -230,8 +215,10 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _check_exposure(self) -> Settings:
+        from bridge.protocol import is_loopback  # (it imports numpy: not when settings load)
+
         if (
-            not _is_loopback(self.host)
+            not is_loopback(self.host)
             and self.api_token is None
             and not self.allow_remote_without_token
         ):

@@ -13,6 +13,7 @@ import argparse
 import sys
 
 from afmcore.jsonout import dumps_text
+from afmtune.commands import read_frf
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,16 +63,10 @@ def format_result(res, source: str = "") -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from afmcore.frf_io import FrfFormatError, load_frf_csv
     from afmcore.identify import fit_model
 
-    try:
-        frf = load_frf_csv(args.file)
-    except FrfFormatError as exc:
-        print(f"afmtune fit: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"afmtune fit: cannot read {args.file}: {exc.strerror or exc}", file=sys.stderr)
+    frf = read_frf(args.file, "fit")
+    if frf is None:
         return 2
     try:
         res = fit_model(

@@ -17,6 +17,8 @@ import argparse
 import json
 import sys
 
+from afmtune.commands import read_frf
+
 
 def _rates(text: str) -> tuple[float, ...]:
     try:
@@ -77,15 +79,8 @@ def run(args: argparse.Namespace) -> int:
 
     frf = None
     if args.frf is not None:
-        from afmcore.frf_io import FrfFormatError, load_frf_csv
-
-        try:
-            frf = load_frf_csv(args.frf)
-        except FrfFormatError as exc:
-            print(f"afmtune tune: {exc}", file=sys.stderr)
-            return 2
-        except OSError as exc:
-            print(f"afmtune tune: cannot read {args.frf}: {exc.strerror or exc}", file=sys.stderr)
+        frf = read_frf(args.frf, "tune")
+        if frf is None:
             return 2
     elif any(v is not None for v in (args.poles, args.zeros, args.fmin, args.fmax)):
         print("afmtune tune: --poles/--zeros/--fmin/--fmax need --frf", file=sys.stderr)

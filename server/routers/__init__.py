@@ -1,6 +1,6 @@
 """One router per resource, all under ``/api/v1``."""
 
-from fastapi import Depends
+from fastapi import APIRouter, Depends
 
 from server.security import require_token
 
@@ -12,3 +12,9 @@ COMMON_RESPONSES = {
     413: {"description": "Request body over the limit (1 MiB by default)"},
 }
 PROTECTED = [Depends(require_token)]
+
+
+def protected_router(tag: str, prefix: str = "") -> APIRouter:
+    """A router for the ``tag`` section under ``prefix``: its routes need the token
+    (:data:`PROTECTED`) and document :data:`COMMON_RESPONSES`."""
+    return APIRouter(prefix=prefix, tags=[tag], dependencies=PROTECTED, responses=COMMON_RESPONSES)

@@ -5,18 +5,16 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import Query
 
 from server.deps import LiveDep
 from server.live import ANALYSIS_POINTS, analysis_body
-from server.routers import COMMON_RESPONSES, PROTECTED
+from server.routers import protected_router
 from server.safety import evaluate
 from server.schemas.analysis import AnalysisOut
 from server.schemas.controller import ControllerConfig
 
-router = APIRouter(
-    prefix="/analysis", tags=["analysis"], dependencies=PROTECTED, responses=COMMON_RESPONSES
-)
+router = protected_router("analysis", "/analysis")
 
 Bode = Annotated[bool, Query(description="include the open/closed-loop Bode arrays")]
 NPoints = Annotated[int, Query(ge=20, le=5000, description="Bode points, 0.1 Hz … 10 kHz")]

@@ -22,23 +22,21 @@ from __future__ import annotations
 import threading
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Path, Request
+from fastapi import HTTPException, Path, Request
 from pydantic import ValidationError
 
 from afmcore.errors import ParameterError
 from server.autotune_jobs import AutotuneJobs, TuneBusy
 from server.deps import LiveDep
-from server.errors import Refused, unprocessable, validation_detail
-from server.routers import COMMON_RESPONSES, PROTECTED
+from server.errors import Refused, found, unprocessable, validation_detail
+from server.routers import protected_router
 from server.schemas.analysis import RefusalOut
 from server.schemas.autotune import AutotuneApplied, AutotuneJob, AutotuneRequest
 from server.schemas.controller import ControllerConfig
 
 __all__ = ["router", "jobs_of", "close_jobs"]
 
-router = APIRouter(
-    prefix="/autotune", tags=["autotune"], dependencies=PROTECTED, responses=COMMON_RESPONSES
-)
+router = protected_router("autotune", "/autotune")
 
 _LOCK = threading.Lock()
 JobId = Annotated[str, Path(pattern="^[0-9a-f]{12}$", description="job id (12 hex digits)")]
@@ -93,16 +91,8 @@ def _spec(body: AutotuneRequest, live):
             frf = parse_frf_csv(f.csv, source="frf.csv", min_points=4)
         except FrfFormatError as exc:
             raise unprocessable(["frf", "csv"], str(exc)) from None
-        try:
-            spec = TuneSpec(
-                frf=frf,
-                n_poles=f.n_poles,
-                n_zeros=f.n_zeros,
-                fmin_hz=f.fmin_hz,
-                fmax_hz=f.fmax_hz,
-                sensor_um_per_v=f.sensor_um_per_v,
-                **common,
-            )
+        try:  # the fit's fields (n_poles, n_zeros, fmin_hz, fmax_hz, ...) are TuneSpec's
+            spec = TuneSpec(frf=frf, **f.model_dump(exclude={"csv"}), **common)
         except ParameterError as exc:
             raise exc.prefixed("frf") if exc.field in _FRF_FIELDS else exc from None
         return spec, f"measured FRF ({len(frf)} points)"
@@ -158,10 +148,7 @@ def start_autotune(body: AutotuneRequest, request: Request, live: LiveDep) -> di
     summary="A tune's state, progress and (when done) its certificate",
 )
 def get_autotune(job: JobId, request: Request) -> dict:
-    j = jobs_of(request.app).get(job)
-    if j is None:
-        raise HTTPException(404, f"no autotune job {job}")
-    return j
+    return found(jobs_of(request.app).get(job), f"no autotune job {job}")
 
 
 @router.delete(
@@ -172,9 +159,7 @@ def get_autotune(job: JobId, request: Request) -> dict:
 )
 def delete_autotune(job: JobId, request: Request) -> dict:
     jobs = jobs_of(request.app)
-    j = jobs.get(job)
-    if j is None:
-        raise HTTPException(404, f"no autotune job {job}")
+    j = found(jobs.get(job), f"no autotune job {job}")
     if j["state"] == "running":
         jobs.cancel(job)
         jobs.wait(job, 30.0)
@@ -198,9 +183,7 @@ def delete_autotune(job: JobId, request: Request) -> dict:
 )
 def apply_autotune(job: JobId, request: Request, live: LiveDep) -> dict:
     jobs = jobs_of(request.app)
-    j = jobs.raw(job)
-    if j is None:
-        raise HTTPException(404, f"no autotune job {job}")
+    j = found(jobs.raw(job), f"no autotune job {job}")
     if j["state"] != "done" or not j.get("result"):
         raise Refused(
             f"the tune is {j['state']}: only a finished tune has a proposal to apply",

@@ -3,29 +3,25 @@ GET /controller/ilc and POST /controller/ilc/reset — the learning feedforward 
 
 from __future__ import annotations
 
-from fastapi import APIRouter
-
 from server.deps import LiveDep, ScannerDep
 from server.errors import Refused
-from server.routers import COMMON_RESPONSES, PROTECTED
+from server.routers import protected_router
 from server.schemas.analysis import RefusalOut
 from server.schemas.controller import ControllerConfig, ControllerPatch
 
-router = APIRouter(
-    prefix="/controller", tags=["controller"], dependencies=PROTECTED, responses=COMMON_RESPONSES
-)
+router = protected_router("controller", "/controller")
 
+# the response model of each route is its return annotation (ControllerConfig)
 _REFUSED = {409: {"model": RefusalOut, "description": "Unsafe: unstable loop or drive over range"}}
 
 
-@router.get("", response_model=ControllerConfig, summary="The active controller")
+@router.get("", summary="The active controller")
 def get_controller(live: LiveDep) -> ControllerConfig:
     return live.controller
 
 
 @router.put(
     "",
-    response_model=ControllerConfig,
     responses=_REFUSED,
     summary="Replace the active controller (applies from the next scan line)",
 )
@@ -34,12 +30,7 @@ def put_controller(body: ControllerConfig, live: LiveDep) -> ControllerConfig:
     return live.controller
 
 
-@router.patch(
-    "",
-    response_model=ControllerConfig,
-    responses=_REFUSED,
-    summary="Change some fields of the active controller",
-)
+@router.patch("", responses=_REFUSED, summary="Change some fields of the active controller")
 def patch_controller(body: ControllerPatch, live: LiveDep) -> ControllerConfig:
     live.apply(controller=body.apply_to(live.controller))
     return live.controller
@@ -48,11 +39,15 @@ def patch_controller(body: ControllerPatch, live: LiveDep) -> ControllerConfig:
 _NO_ILC = {409: {"model": RefusalOut, "description": "The backend has no learning feedforward"}}
 
 
-def _backend_ilc(scanner, name: str):
+def _backend_ilc(live, scanner, name: str) -> dict:
+    """The backend's ``ilc_status`` or ``ilc_reset`` answer, with ``active``: whether the
+    active controller's mode is "ilc". A backend without a learner is refused (409)."""
     fn = getattr(scanner.backend, name, None)
     if fn is None:
         raise Refused("this scanner backend has no learning feedforward (mode ilc)")
-    return fn
+    out = fn()
+    out["active"] = live.controller.mode == "ilc"
+    return out
 
 
 @router.get(
@@ -61,9 +56,7 @@ def _backend_ilc(scanner, name: str):
     summary='The learning feedforward (mode "ilc"): status, learned band, e_max history',
 )
 def get_ilc(live: LiveDep, scanner: ScannerDep) -> dict:
-    out = _backend_ilc(scanner, "ilc_status")()
-    out["active"] = live.controller.mode == "ilc"
-    return out
+    return _backend_ilc(live, scanner, "ilc_status")
 
 
 @router.post(
@@ -72,6 +65,4 @@ def get_ilc(live: LiveDep, scanner: ScannerDep) -> dict:
     summary="Reset learning: forget the learned feedforward, play u_opt (Eq. 9) again",
 )
 def reset_ilc(live: LiveDep, scanner: ScannerDep) -> dict:
-    out = _backend_ilc(scanner, "ilc_reset")()
-    out["active"] = live.controller.mode == "ilc"
-    return out
+    return _backend_ilc(live, scanner, "ilc_reset")

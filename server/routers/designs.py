@@ -7,21 +7,19 @@ from __future__ import annotations
 import json
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Path, Response
+from fastapi import HTTPException, Path, Response
 
 from afmcore.errors import ParameterError
 from afmcore.ilc import IlcSnapshot
 from server.deps import LiveDep, ScannerDep, StoreDep
-from server.errors import Refused
-from server.routers import COMMON_RESPONSES, PROTECTED
+from server.errors import Refused, found
+from server.routers import protected_router
 from server.schemas.analysis import RefusalOut
 from server.schemas.controller import ControllerConfig
 from server.schemas.designs import DesignIn, DesignOut, DesignUpdate
 from server.store import DuplicateName
 
-router = APIRouter(
-    prefix="/designs", tags=["designs"], dependencies=PROTECTED, responses=COMMON_RESPONSES
-)
+router = protected_router("designs", "/designs")
 
 DesignId = Annotated[int, Path(ge=1, le=2**62)]
 _404 = {404: {"description": "No such design"}}
@@ -29,10 +27,7 @@ _409 = {409: {"model": RefusalOut, "description": "Name taken, or the design is 
 
 
 def _get(store, design_id: int) -> dict:
-    d = store.get_design(design_id)
-    if d is None:
-        raise HTTPException(404, f"design {design_id} not found")
-    return d
+    return found(store.get_design(design_id), f"design {design_id} not found")
 
 
 @router.get("", response_model=list[DesignOut], summary="All saved designs")
@@ -71,9 +66,7 @@ def update_design(design_id: DesignId, body: DesignUpdate, store: StoreDep) -> d
         )
     except DuplicateName as exc:
         raise Refused(str(exc)) from None
-    if d is None:
-        raise HTTPException(404, f"design {design_id} not found")
-    return d
+    return found(d, f"design {design_id} not found")
 
 
 @router.delete("/{design_id}", status_code=204, responses=_404, response_class=Response)
@@ -183,10 +176,7 @@ def save_design_ilc(design_id: DesignId, store: StoreDep, scanner: ScannerDep) -
 )
 def get_design_ilc(design_id: DesignId, store: StoreDep) -> dict:
     _get(store, design_id)
-    raw = store.get_design_ilc(design_id)
-    if raw is None:
-        raise HTTPException(404, f"design {design_id} has no learned ILC drive")
-    return raw
+    return found(store.get_design_ilc(design_id), f"design {design_id} has no learned ILC drive")
 
 
 @router.delete("/{design_id}/ilc", status_code=204, responses=_404, response_class=Response)

@@ -8,19 +8,14 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import Query
 
 from afmcore.discretize import discretize_controller
 from server.deps import LiveDep
-from server.routers import COMMON_RESPONSES, PROTECTED
+from server.routers import protected_router
 from server.schemas.export import PREWARP_BOUNDS_HZ, SAMPLE_RATE_BOUNDS_HZ, SosOut
 
-router = APIRouter(
-    prefix="/controller/export",
-    tags=["controller"],
-    dependencies=PROTECTED,
-    responses=COMMON_RESPONSES,
-)
+router = protected_router("controller", "/controller/export")
 
 
 def _pairs(roots) -> list[list[float]]:

@@ -10,17 +10,17 @@ from __future__ import annotations
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, Query
+from fastapi import Query
 
 from afmcore.inversion import InversionWeights, dc_gain_input, optimal_inverse
 from afmcore.trajectory import triangle_wave
 from server.deps import LiveDep
-from server.routers import COMMON_RESPONSES, PROTECTED
+from server.routers import protected_router
 from server.schemas.common import ResponseModel
 from server.schemas.controller import _INV
 from server.schemas.scan import _BOUNDS as _SCAN
 
-router = APIRouter(tags=["feedforward"], dependencies=PROTECTED, responses=COMMON_RESPONSES)
+router = protected_router("feedforward")
 
 
 def _q(spec):

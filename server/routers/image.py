@@ -8,11 +8,11 @@ import logging
 from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import HTTPException, Query
 from fastapi.responses import Response
 
 from server.deps import LiveDep, ScannerDep, StoreDep
-from server.routers import COMMON_RESPONSES, PROTECTED
+from server.routers import protected_router
 from server.routers._images import (
     IMAGE_RESPONSES,
     ImageFormat,
@@ -22,7 +22,7 @@ from server.routers._images import (
 )
 from server.schemas.common import ResponseModel
 
-router = APIRouter(tags=["image"], dependencies=PROTECTED, responses=COMMON_RESPONSES)
+router = protected_router("image")
 log = logging.getLogger("afmtune.server")
 
 Source = Literal["latest", "live", "sample"]

@@ -10,11 +10,9 @@ from __future__ import annotations
 
 from functools import lru_cache
 
-from fastapi import APIRouter
-
 from afmcore import paper
 from afmcore.models import paper_scanner_model
-from server.routers import COMMON_RESPONSES, PROTECTED
+from server.routers import protected_router
 from server.schemas.controller import ControllerConfig, paper_controller
 from server.schemas.export import (
     DEFAULT_SAMPLE_RATE_HZ,
@@ -25,7 +23,7 @@ from server.schemas.limits import LimitsOut, field_limits
 from server.schemas.model import IdentifyRequest
 from server.schemas.scan import ScanSettings
 
-router = APIRouter(tags=["limits"], dependencies=PROTECTED, responses=COMMON_RESPONSES)
+router = protected_router("limits")
 
 
 def _paper() -> dict:

@@ -22,7 +22,7 @@ from __future__ import annotations
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, File, Form, HTTPException, Request, UploadFile
+from fastapi import File, Form, HTTPException, Request, UploadFile
 
 from afmcore.errors import ParameterError
 from afmcore.models import ScannerProfile, ZpkModel, paper_scanner_profile
@@ -37,14 +37,12 @@ from server.fit_worker import (
     fit_csv_job,
     identify_fit_job,
 )
-from server.routers import COMMON_RESPONSES, PROTECTED
+from server.routers import protected_router
 from server.schemas.analysis import RefusalOut
 from server.schemas.common import ResponseModel, clean_name
 from server.schemas.model import IdentifyRequest, ModelOut, ProfileIn
 
-router = APIRouter(
-    prefix="/model", tags=["model"], dependencies=PROTECTED, responses=COMMON_RESPONSES
-)
+router = protected_router("model", "/model")
 
 _409 = {409: {"model": RefusalOut, "description": "The active controller would be unsafe"}}
 _FIT = {

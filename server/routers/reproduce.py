@@ -9,13 +9,13 @@ import threading
 import time
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import HTTPException, Query
 
 from server.deps import JobsDep
 from server.errors import JsonOut
-from server.routers import COMMON_RESPONSES, PROTECTED
+from server.routers import protected_router
 
-router = APIRouter(tags=["reproduce"], dependencies=PROTECTED, responses=COMMON_RESPONSES)
+router = protected_router("reproduce")
 
 
 class ReproduceJobs:

@@ -6,11 +6,12 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Path, Query
+from fastapi import HTTPException, Path, Query
 from fastapi.responses import Response
 
 from server.deps import ScannerDep, StoreDep
-from server.routers import COMMON_RESPONSES, PROTECTED
+from server.errors import found
+from server.routers import protected_router
 from server.routers._images import (
     IMAGE_RESPONSES,
     ImageFormat,
@@ -21,11 +22,10 @@ from server.routers._images import (
 from server.schemas.common import ResponseModel
 from server.schemas.runs import RunOut, RunPatch
 
-router = APIRouter(
-    prefix="/runs", tags=["runs"], dependencies=PROTECTED, responses=COMMON_RESPONSES
-)
+router = protected_router("runs", "/runs")
 
 RunId = Annotated[int, Path(ge=1, le=2**62, description="run id")]
+_404 = {404: {"description": "No such run"}}
 
 
 class RunList(ResponseModel):
@@ -64,26 +64,20 @@ def list_runs(
     }
 
 
-@router.get("/{run_id}", response_model=RunOut, responses={404: {"description": "No such run"}})
+@router.get("/{run_id}", response_model=RunOut, responses=_404)
 def get_run(run_id: RunId, store: StoreDep) -> dict:
-    run = store.get_run(run_id)
-    if run is None:
-        raise HTTPException(404, f"run {run_id} not found")
-    return run
+    return found(store.get_run(run_id), f"run {run_id} not found")
 
 
 @router.patch(
     "/{run_id}",
     response_model=RunOut,
-    responses={404: {"description": "No such run"}},
+    responses=_404,
     summary="Name and/or pin a run (named and pinned runs are kept by retention)",
 )
 def patch_run(run_id: RunId, body: RunPatch, store: StoreDep) -> dict:
     changes = {k: getattr(body, k) for k in body.model_fields_set}
-    run = store.update_run(run_id, **changes)
-    if run is None:
-        raise HTTPException(404, f"run {run_id} not found")
-    return run
+    return found(store.update_run(run_id, **changes), f"run {run_id} not found")
 
 
 @router.get(

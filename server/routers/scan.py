@@ -2,18 +2,15 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
 from pydantic import Field
 
 from server.deps import LiveDep, ScannerDep
-from server.routers import COMMON_RESPONSES, PROTECTED
+from server.routers import protected_router
 from server.schemas.analysis import RefusalOut
 from server.schemas.common import StrictModel, bounded_int
 from server.schemas.scan import ScanPatch, ScanSettings, ScanStatus
 
-router = APIRouter(
-    prefix="/scan", tags=["scan"], dependencies=PROTECTED, responses=COMMON_RESPONSES
-)
+router = protected_router("scan", "/scan")
 
 _409 = {409: {"model": RefusalOut, "description": "Unsafe settings or illegal transition"}}
 

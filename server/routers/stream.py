@@ -16,12 +16,12 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from afmcore.jsonout import dumps
 from server.deps import HubDep
-from server.routers import COMMON_RESPONSES, PROTECTED
+from server.routers import protected_router
 from server.schemas.stream import SnapshotMessage
 from server.security import websocket_denial
 
 router = APIRouter(tags=["stream"])
-stats_router = APIRouter(tags=["stream"], dependencies=PROTECTED, responses=COMMON_RESPONSES)
+stats_router = protected_router("stream")
 
 
 def snapshot_message(app) -> str:

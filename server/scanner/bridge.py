@@ -24,6 +24,7 @@ logged once per distinct reason and retried only every ``AUTH_RETRY_S``.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import threading
@@ -156,14 +157,18 @@ class BridgeDevice:
         )
         self._connector.start()
 
-    def close(self) -> None:
-        self._closing.set()
+    def _make_safe(self):
+        """Ask a connected bridge to ramp its outputs to 0 V (best effort: a link that
+        fails now is the bridge's own fail-safe); returns the client, if any."""
         c = self._client
         if c is not None and c.connected:
-            try:
+            with contextlib.suppress(BridgeError, BridgeUnavailable):
                 c.make_safe()
-            except (BridgeError, BridgeUnavailable):
-                pass
+        return c
+
+    def close(self) -> None:
+        self._closing.set()
+        c = self._make_safe()
         if c is not None:
             c.close()
         if self._connector is not None:
@@ -240,12 +245,7 @@ class BridgeDevice:
     def ramp_to_zero(self, duration_s: float) -> None:
         """The bridge's fail-safe (``safe``: it ramps over its own ``--ramp`` duration); the
         bridge needs configure again afterwards."""
-        c = self._client
-        if c is not None and c.connected:
-            try:
-                c.make_safe()
-            except (BridgeError, BridgeUnavailable):
-                pass
+        self._make_safe()
         with self._lock:
             self._config = None
             self._sent = None

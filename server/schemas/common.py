@@ -88,29 +88,25 @@ NAME_PATTERN = f"^[^{_NAME_BAD}]*[^\\s{_NAME_BAD}][^{_NAME_BAD}]*$"
 NOTES_PATTERN = f"^[^{_NOTES_BAD}]*$"
 
 
-def _bad_char(m: re.Match) -> str:
-    return f"U+{ord(m.group()):04X}"
+def _refuse_bad_char(bad: re.Pattern, v: str, why: str) -> None:
+    """A ValueError naming the first character of ``v`` that ``bad`` matches (code point
+    and position), followed by ``why``."""
+    m = bad.search(v)
+    if m:
+        raise ValueError(
+            f"control or format character U+{ord(m.group()):04X} at position {m.start()}{why}"
+        )
 
 
 def _check_name(v: str) -> str:
-    m = _NAME_BAD_RE.search(v)
-    if m:
-        raise ValueError(
-            f"control or format character {_bad_char(m)} at position {m.start()}: a name is "
-            "one line of printable text"
-        )
+    _refuse_bad_char(_NAME_BAD_RE, v, ": a name is one line of printable text")
     if not v.strip():
         raise ValueError("a name must not be blank")
     return v
 
 
 def _check_notes(v: str) -> str:
-    m = _NOTES_BAD_RE.search(v)
-    if m:
-        raise ValueError(
-            f"control or format character {_bad_char(m)} at position {m.start()} "
-            "(tab, newline and carriage return are allowed)"
-        )
+    _refuse_bad_char(_NOTES_BAD_RE, v, " (tab, newline and carriage return are allowed)")
     return v
 
 
