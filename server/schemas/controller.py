@@ -9,9 +9,9 @@ fields are checked by building the afmcore objects, whose errors name the field.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, create_model, field_validator, model_validator
 
 from afmcore.feedback import ControllerDesign, NotchParams, PidParams
 from afmcore.ilc import SETTINGS_BOUNDS, IlcSettings
@@ -111,61 +111,84 @@ def _pole_floor(v, info):
     return v
 
 
-class NotchIn(StrictModel):
-    """D(s) = gain·(s − 2πz)(s − 2πz*)/((s + 2π·pole1)(s + 2π·pole2)), z = −damping + j·freq."""
+class _Section(StrictModel):
+    """A part of the controller; ``to_afmcore`` builds its afmcore object (``AFMCORE``)
+    from the same fields."""
 
-    gain: float = _f(_NOTCH["gain"])
-    zero_freq_hz: float = _f(_NOTCH["zero_freq_hz"])
-    zero_damping_hz: float = _f(_NOTCH["zero_damping_hz"])
-    pole1_hz: float = _f(_NOTCH["pole1_hz"])
-    pole2_hz: float = _f(_NOTCH["pole2_hz"])
+    AFMCORE: ClassVar[type]
 
-    def to_afmcore(self) -> NotchParams:
-        return NotchParams(**self.model_dump())
+    def to_afmcore(self):
+        return self.AFMCORE(**self.model_dump())
 
 
-class PidIn(StrictModel):
-    """C₀(s) = K_P + K_I/(s + 2πp_i) + K_D·s·(2πσ)²/(s + 2πσ)² (Eq. 6, without K_C)."""
-
-    kp: float = _f(_PID["kp"])
-    ki: float = _f(_PID["ki"])
-    kd: float = _f(_PID["kd"])
-    pi_hz: float = _f(_PID["pi_hz"])
-    sigma_hz: float = _f(_PID["sigma_hz"])
-
-    _floor = field_validator("kp", "ki", "kd")(_gain_floor)
-    _pi_floor = field_validator("pi_hz")(_pole_floor)
+class _CheckedSection(_Section):
+    """A part whose rules across fields are checked as it is validated, by building the
+    afmcore object: its ParameterError names the field (e.g. "pid: kp, ki and kd are all
+    zero", "r_low, q_low: both zero makes R + G*QG = 0")."""
 
     @model_validator(mode="after")
-    def _check(self) -> PidIn:
-        self.to_afmcore()  # e.g. "pid: kp, ki and kd are all zero"
+    def _check(self):
+        self.to_afmcore()
         return self
 
-    def to_afmcore(self) -> PidParams:
-        return PidParams(**self.model_dump())
+
+def _pid_floors() -> dict:
+    """The validators of the PID gain and pole floors (for the full and the patch form)."""
+    return {
+        "_floor": field_validator("kp", "ki", "kd")(_gain_floor),
+        "_pi_floor": field_validator("pi_hz")(_pole_floor),
+    }
 
 
-class InversionIn(StrictModel):
-    """Weights of the optimal inverse (Eq. 8): (R, Q) = (r_low, q_low) below ``cutoff_hz``
-    and (r_high, q_high) above. The paper: R = 0, Q = 1 up to 650 Hz, R = 1, Q = 0 above."""
+def _float_part(
+    name: str,
+    table: dict,
+    afmcore: type | None = None,
+    *,
+    checked: bool = False,
+    doc: str | None = None,
+    **validators,
+) -> type[StrictModel]:
+    """A part of the controller whose fields are the rows of ``table`` (ge, le,
+    description), all numbers. With ``afmcore``, the full part (as PUT takes it and GET
+    returns it): every field required, and ``to_afmcore`` builds that object (on
+    validation too if ``checked``). Without, the PATCH form: each field may be omitted or
+    null (keep the active value), with the same bounds."""
+    required = afmcore is not None
+    kind = float if required else float | None
+    fields: dict = {key: (kind, _f(spec, required)) for key, spec in table.items()}
+    base = StrictModel
+    if required:
+        base = _CheckedSection if checked else _Section
+        fields["AFMCORE"] = (ClassVar[type], afmcore)
+    return create_model(name, __base__=base, __doc__=doc, __validators__=validators, **fields)
 
-    cutoff_hz: float = _f(_INV["cutoff_hz"])
-    transition_hz: float = _f(_INV["transition_hz"])
-    r_low: float = _f(_INV["r_low"])
-    q_low: float = _f(_INV["q_low"])
-    r_high: float = _f(_INV["r_high"])
-    q_high: float = _f(_INV["q_high"])
 
-    @model_validator(mode="after")
-    def _check(self) -> InversionIn:
-        self.to_afmcore()  # e.g. "r_low, q_low: both zero makes R + G*QG = 0"
-        return self
+NotchIn = _float_part(
+    "NotchIn",
+    _NOTCH,
+    NotchParams,
+    doc="D(s) = gain·(s − 2πz)(s − 2πz*)/((s + 2π·pole1)(s + 2π·pole2)), z = −damping + j·freq.",
+)
+PidIn = _float_part(
+    "PidIn",
+    _PID,
+    PidParams,
+    checked=True,
+    doc="C₀(s) = K_P + K_I/(s + 2πp_i) + K_D·s·(2πσ)²/(s + 2πσ)² (Eq. 6, without K_C).",
+    **_pid_floors(),
+)
+InversionIn = _float_part(
+    "InversionIn",
+    _INV,
+    InversionWeights,
+    checked=True,
+    doc="Weights of the optimal inverse (Eq. 8): (R, Q) = (r_low, q_low) below ``cutoff_hz``\n"
+    "and (r_high, q_high) above. The paper: R = 0, Q = 1 up to 650 Hz, R = 1, Q = 0 above.",
+)
 
-    def to_afmcore(self) -> InversionWeights:
-        return InversionWeights(**self.model_dump())
 
-
-class IlcIn(StrictModel):
+class IlcIn(_Section):
     """Settings of the learning feedforward of mode "ilc" (:class:`afmcore.ilc.IlcSettings`,
     the same fields and bounds): u_{k+1} = u_k + ρ·P̂⁻¹·e_k on the learned band, seeded
     with u_opt (Eq. 9)."""
@@ -180,8 +203,7 @@ class IlcIn(StrictModel):
         description="remove the model-predicted transient of a drive change before the update",
     )
 
-    def to_afmcore(self) -> IlcSettings:
-        return IlcSettings(**self.model_dump())
+    AFMCORE = IlcSettings
 
 
 class ControllerConfig(StrictModel):
@@ -213,32 +235,9 @@ class ControllerConfig(StrictModel):
         return self.ilc.to_afmcore()
 
 
-class NotchPatch(StrictModel):
-    gain: float | None = _f(_NOTCH["gain"], False)
-    zero_freq_hz: float | None = _f(_NOTCH["zero_freq_hz"], False)
-    zero_damping_hz: float | None = _f(_NOTCH["zero_damping_hz"], False)
-    pole1_hz: float | None = _f(_NOTCH["pole1_hz"], False)
-    pole2_hz: float | None = _f(_NOTCH["pole2_hz"], False)
-
-
-class PidPatch(StrictModel):
-    kp: float | None = _f(_PID["kp"], False)
-    ki: float | None = _f(_PID["ki"], False)
-    kd: float | None = _f(_PID["kd"], False)
-    pi_hz: float | None = _f(_PID["pi_hz"], False)
-    sigma_hz: float | None = _f(_PID["sigma_hz"], False)
-
-    _floor = field_validator("kp", "ki", "kd")(_gain_floor)
-    _pi_floor = field_validator("pi_hz")(_pole_floor)
-
-
-class InversionPatch(StrictModel):
-    cutoff_hz: float | None = _f(_INV["cutoff_hz"], False)
-    transition_hz: float | None = _f(_INV["transition_hz"], False)
-    r_low: float | None = _f(_INV["r_low"], False)
-    q_low: float | None = _f(_INV["q_low"], False)
-    r_high: float | None = _f(_INV["r_high"], False)
-    q_high: float | None = _f(_INV["q_high"], False)
+NotchPatch = _float_part("NotchPatch", _NOTCH)
+PidPatch = _float_part("PidPatch", _PID, **_pid_floors())
+InversionPatch = _float_part("InversionPatch", _INV)
 
 
 class IlcPatch(StrictModel):
