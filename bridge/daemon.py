@@ -543,27 +543,10 @@ class BridgeDaemon:
             )
 
 
-def run_daemon(
-    driver: DaqDriver,
-    host: str,
-    port: int,
-    heartbeat_timeout_s: float = 0.5,
-    ramp_s: float = 0.05,
-    token: str | None = None,
-    max_output_v: float | None = None,
-    max_slew_v_per_s: float | None = None,
-) -> None:
-    """Blocking entry point used by ``afmtune bridge`` (raises ValueError on bad settings)."""
-    d = BridgeDaemon(
-        driver,
-        host,
-        port,
-        heartbeat_timeout_s,
-        ramp_s,
-        token=token,
-        max_output_v=max_output_v,
-        max_slew_v_per_s=max_slew_v_per_s,
-    )
+def run_daemon(driver: DaqDriver, host: str, port: int, **options) -> None:
+    """Blocking entry point used by ``afmtune bridge``: a :class:`BridgeDaemon` with the
+    keyword arguments ``options`` (raises ValueError on bad settings)."""
+    d = BridgeDaemon(driver, host, port, **options)
 
     async def main():
         await d.start()

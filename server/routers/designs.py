@@ -126,18 +126,15 @@ def _stored_snapshot(store, design_id: int) -> IlcSnapshot | None:
         raise Refused(f"design {design_id}: its stored ILC drive is unreadable: {exc}") from None
 
 
+#: what a design shows of its kept drive: the learner's progress, and the scan it was
+#: learned on (from the snapshot's key); not the arrays
+_SNAPSHOT_META = ("lines", "state", "lines_to_converge", "best_e_rms_pct")
+_KEY_META = ("sample_rate_hz", "samples_per_line", "line_rate_hz", "scan_size_um")
+
+
 def _snapshot_meta(snap: IlcSnapshot) -> dict:
-    k = snap.key
-    return {
-        "lines": snap.lines,
-        "state": snap.state,
-        "lines_to_converge": snap.lines_to_converge,
-        "best_e_rms_pct": snap.best_e_rms_pct,
-        "sample_rate_hz": k.sample_rate_hz,
-        "samples_per_line": k.samples_per_line,
-        "line_rate_hz": k.line_rate_hz,
-        "scan_size_um": k.scan_size_um,
-    }
+    meta = {name: getattr(snap, name) for name in _SNAPSHOT_META}
+    return meta | {name: getattr(snap.key, name) for name in _KEY_META}
 
 
 @router.post(
