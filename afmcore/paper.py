@@ -24,67 +24,51 @@ SECTION_3_1 = {
 }
 
 # Table 1 (2.4 µm): per scan rate, DC and INV columns.
-TABLE1 = [
-    {
-        "scan_rate_hz": 5.0,
-        "f_n_hz": 485.0,
-        "dc": {"e_max_pct": 2.01, "e_rms_pct": 1.07, "e_s_db": -29.66, "e_n_db": -66.44},
-        "inv": {"e_max_pct": 0.95, "e_rms_pct": 0.26, "e_s_db": -48.17, "e_n_db": -83.8},
-    },
-    {
-        "scan_rate_hz": 30.0,
-        "f_n_hz": 450.0,
-        "dc": {"e_max_pct": 5.65, "e_rms_pct": 3.41, "e_s_db": -20.12, "e_n_db": -33.42},
-        "inv": {"e_max_pct": 1.00, "e_rms_pct": 0.31, "e_s_db": -43.92, "e_n_db": -57.91},
-    },
-    {
-        "scan_rate_hz": 50.0,
-        "f_n_hz": 450.0,
-        "dc": {"e_max_pct": 9.20, "e_rms_pct": 5.60, "e_s_db": -15.96, "e_n_db": -24.40},
-        "inv": {"e_max_pct": 1.14, "e_rms_pct": 0.35, "e_s_db": -42.79, "e_n_db": -52.52},
-    },
-    {
-        "scan_rate_hz": 90.0,
-        "f_n_hz": 450.0,
-        "dc": {"e_max_pct": 18.7, "e_rms_pct": 11.2, "e_s_db": -10.94, "e_n_db": -13.28},
-        "inv": {"e_max_pct": 1.45, "e_rms_pct": 0.56, "e_s_db": -39.64, "e_n_db": -40.38},
-    },
-    {
-        "scan_rate_hz": 150.0,
-        "f_n_hz": 450.0,
-        "dc": {"e_max_pct": 33.0, "e_rms_pct": 18.7, "e_s_db": -6.76, "e_n_db": -7.74},
-        "inv": {"e_max_pct": 2.64, "e_rms_pct": 0.98, "e_s_db": -33.41, "e_n_db": -35.77},
-    },
-]
+_TABLE1_COLUMNS = ("e_max_pct", "e_rms_pct", "e_s_db", "e_n_db")
+_TABLE1_ROWS = (
+    # scan_rate_hz, f_n_hz, DC (e_max %, e_rms %, E_s dB, E_n dB), INV (same)
+    (5.0, 485.0, (2.01, 1.07, -29.66, -66.44), (0.95, 0.26, -48.17, -83.8)),
+    (30.0, 450.0, (5.65, 3.41, -20.12, -33.42), (1.00, 0.31, -43.92, -57.91)),
+    (50.0, 450.0, (9.20, 5.60, -15.96, -24.40), (1.14, 0.35, -42.79, -52.52)),
+    (90.0, 450.0, (18.7, 11.2, -10.94, -13.28), (1.45, 0.56, -39.64, -40.38)),
+    (150.0, 450.0, (33.0, 18.7, -6.76, -7.74), (2.64, 0.98, -33.41, -35.77)),
+)
 
 # Table 2 (32 µm).
+_TABLE2_COLUMNS = ("e_max_pct", "e_rms_pct")
+_TABLE2_ROWS = (
+    # scan_rate_hz, DC (e_max %, e_rms %), INV (same)
+    (5.0, (5.9, 4.25), (1.12, 0.60)),
+    (30.0, (9.0, 6.20), (1.14, 0.64)),
+    (50.0, (13.1, 8.30), (1.46, 0.73)),
+    (90.0, (25.5, 15.2), (3.51, 1.73)),
+    (150.0, (43.1, 23.8), (3.36, 1.67)),
+)
+
+
+def _columns(names: tuple[str, ...], values: tuple[float, ...]) -> dict[str, float]:
+    return dict(zip(names, values, strict=True))
+
+
+TABLE1 = [
+    {
+        "scan_rate_hz": rate,
+        "f_n_hz": f_n,
+        "dc": _columns(_TABLE1_COLUMNS, dc),
+        "inv": _columns(_TABLE1_COLUMNS, inv),
+    }
+    for rate, f_n, dc, inv in _TABLE1_ROWS
+]
+
 TABLE2 = [
     {
-        "scan_rate_hz": 5.0,
-        "dc": {"e_max_pct": 5.9, "e_rms_pct": 4.25},
-        "inv": {"e_max_pct": 1.12, "e_rms_pct": 0.60},
-    },
-    {
-        "scan_rate_hz": 30.0,
-        "dc": {"e_max_pct": 9.0, "e_rms_pct": 6.20},
-        "inv": {"e_max_pct": 1.14, "e_rms_pct": 0.64},
-    },
-    {
-        "scan_rate_hz": 50.0,
-        "dc": {"e_max_pct": 13.1, "e_rms_pct": 8.30},
-        "inv": {"e_max_pct": 1.46, "e_rms_pct": 0.73},
-    },
-    {
-        "scan_rate_hz": 90.0,
-        "dc": {"e_max_pct": 25.5, "e_rms_pct": 15.2},
-        "inv": {"e_max_pct": 3.51, "e_rms_pct": 1.73},
-    },
-    {
-        "scan_rate_hz": 150.0,
-        "dc": {"e_max_pct": 43.1, "e_rms_pct": 23.8},
-        "inv": {"e_max_pct": 3.36, "e_rms_pct": 1.67},
-    },
+        "scan_rate_hz": rate,
+        "dc": _columns(_TABLE2_COLUMNS, dc),
+        "inv": _columns(_TABLE2_COLUMNS, inv),
+    }
+    for rate, dc, inv in _TABLE2_ROWS
 ]
+
 
 SCAN_SIZE_TABLE1_UM = 2.4
 SCAN_SIZE_TABLE2_UM = 32.0

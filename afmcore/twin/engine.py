@@ -42,6 +42,16 @@ __all__ = [
 #: segment starts at a fresh random offset drawn from the engine's Generator).
 NOISE_TABLE_SIZE = 1 << 18
 
+#: The blocks of the packed ``coefs`` and ``states`` vectors, in packing order, by the
+#: engine attribute that holds each; block ``h_r``'s offset goes to slot ``I_O_HR``.
+_COEF_BLOCKS = ("psec", "csec", "h_r", "h_w", "c_a", "c_b")
+_STATE_BLOCKS = ("pst", "cst", "h_y", "c_z", "dbuf", "fstate", "acc")
+
+
+def _block_slot(attr: str) -> int:
+    """The ``int_params`` slot of the offset of block ``attr`` (``"h_r"`` → ``I_O_HR``)."""
+    return L.INT_SLOTS["o_" + attr.replace("_", "")]
+
 
 @dataclass(slots=True)
 class Segment:
@@ -185,49 +195,27 @@ class TwinEngine:
         engine's named arrays (``psec``, ``pst``, ``cst``, ``h_y``, ``counts`` …) at views
         into them, so that both sides always see the same memory."""
         ip = self.int_params
-        coef_blocks = [
-            ("psec", self.psec, L.I_O_PSEC),
-            ("csec", self.csec, L.I_O_CSEC),
-            ("hr", self.h_r, L.I_O_HR),
-            ("hw", self.h_w, L.I_O_HW),
-            ("ca", self.c_a, L.I_O_CA),
-            ("cb", self.c_b, L.I_O_CB),
-        ]
-        state_blocks = [
-            ("pst", self.pst, L.I_O_PST),
-            ("cst", self.cst, L.I_O_CST),
-            ("hy", self.h_y, L.I_O_HY),
-            ("cz", self.c_z, L.I_O_CZ),
-            ("dbuf", self.dbuf, L.I_O_DBUF),
-            ("fstate", self.fstate, L.I_O_FSTATE),
-            ("acc", self.acc, L.I_O_ACC),
-        ]
         counts = self.counts.copy()
         widx = int(self.istate[0])
 
-        def build(blocks):
-            total = sum(b.size for _, b, _ in blocks)
-            vec = np.zeros(max(total, 1))
+        def build(attrs):
+            blocks = [getattr(self, a) for a in attrs]
+            vec = np.zeros(max(sum(b.size for b in blocks), 1))
             off = 0
-            views = {}
-            for name, b, slot in blocks:
-                ip[slot] = off
+            for attr, b in zip(attrs, blocks, strict=True):
+                ip[_block_slot(attr)] = off
                 vec[off : off + b.size] = b.ravel()
-                views[name] = vec[off : off + b.size].reshape(b.shape)
+                setattr(self, attr, vec[off : off + b.size].reshape(b.shape))
                 off += b.size
-            return vec, views
+            return vec
 
-        self.coefs, cv = build(coef_blocks)
-        self.states, sv = build(state_blocks)
+        self.coefs = build(_COEF_BLOCKS)
+        self.states = build(_STATE_BLOCKS)
         ip[L.I_NPS] = self.psec.shape[0]
         ip[L.I_NCS] = self.csec.shape[0]
         ip[L.I_NH] = len(self.h_r)
         ip[L.I_NCR] = len(self.c_a)
         ip[L.I_NBUF] = len(self.dbuf)
-        self.psec, self.csec = cv["psec"], cv["csec"]
-        self.h_r, self.h_w, self.c_a, self.c_b = cv["hr"], cv["hw"], cv["ca"], cv["cb"]
-        self.pst, self.cst, self.h_y, self.c_z = sv["pst"], sv["cst"], sv["hy"], sv["cz"]
-        self.dbuf, self.fstate, self.acc = sv["dbuf"], sv["fstate"], sv["acc"]
         self.istate = ip[L.I_WIDX : L.I_WIDX + 1]
         self.counts = ip[L.I_CNT_DRIVE : L.I_CNT_DRIVE + L.N_COUNTS]
         self.istate[0] = widx
@@ -426,10 +414,7 @@ class TwinEngine:
         after = counts.tolist()
         acc = self.acc
         return Segment(
-            out[0],
-            out[1],
-            out[2],
-            out[3],
+            *out,  # x_um, error_um, u_v, sensor_v
             row if n_img > 0 else None,
             float(acc[0]),
             float(acc[1]),
@@ -481,10 +466,7 @@ class TwinEngine:
         )
         self.samples += k * n
         return Lines(
-            out[0],
-            out[1],
-            out[2],
-            out[3],
+            *out,  # x_um, error_um, u_v, sensor_v
             rows if n_img > 0 else None,
             acc,
             sat,
