@@ -13,7 +13,7 @@ import numpy as np
 from afmcore.errors import ParameterError
 from afmcore.models import ZpkModel
 from afmcore.units import TWO_PI
-from afmcore.validation import check_finite_scalar, check_range
+from afmcore.validation import CheckedFields, check_finite_scalar, check_range, checked
 
 __all__ = [
     "NotchParams",
@@ -29,7 +29,7 @@ MAX_FREQ_HZ = 1e6
 
 
 @dataclass(frozen=True)
-class NotchParams:
+class NotchParams(CheckedFields):
     """D(s) = k_D (s − 2πz₁)(s − 2πz₂) / ((s − 2πp₁)(s − 2πp₂))   (Eq. 5).
 
     The zeros are the conjugate pair ``-zero_damping_hz ± j·zero_freq_hz``; the poles are
@@ -37,18 +37,13 @@ class NotchParams:
     z = −5 ± 475j Hz, p₁ = −100 Hz, p₂ = −5000 Hz.
     """
 
-    gain: float = 2.22
-    zero_freq_hz: float = 475.0
-    zero_damping_hz: float = 5.0
-    pole1_hz: float = 100.0
-    pole2_hz: float = 5000.0
+    _check_prefix = "notch"  # errors name the fields "notch.<field>"
 
-    def __post_init__(self) -> None:
-        check_range(self.gain, "notch.gain", 1e-6, 1e6)
-        check_range(self.zero_freq_hz, "notch.zero_freq_hz", 1e-3, MAX_FREQ_HZ)
-        check_range(self.zero_damping_hz, "notch.zero_damping_hz", 0.0, MAX_FREQ_HZ)
-        check_range(self.pole1_hz, "notch.pole1_hz", 1e-3, MAX_FREQ_HZ)
-        check_range(self.pole2_hz, "notch.pole2_hz", 1e-3, MAX_FREQ_HZ)
+    gain: float = checked(2.22, check_range, 1e-6, 1e6)
+    zero_freq_hz: float = checked(475.0, check_range, 1e-3, MAX_FREQ_HZ)
+    zero_damping_hz: float = checked(5.0, check_range, 0.0, MAX_FREQ_HZ)
+    pole1_hz: float = checked(100.0, check_range, 1e-3, MAX_FREQ_HZ)
+    pole2_hz: float = checked(5000.0, check_range, 1e-3, MAX_FREQ_HZ)
 
     def model(self) -> ZpkModel:
         z = complex(-self.zero_damping_hz, self.zero_freq_hz)
@@ -56,24 +51,22 @@ class NotchParams:
 
 
 @dataclass(frozen=True)
-class PidParams:
+class PidParams(CheckedFields):
     """C₀(s) = K_P + K_I/(s + 2πp_i) + K_D·s·(2πσ)²/(s + 2πσ)²   (Eq. 6, without K_C).
 
     The paper: K_P = 20, K_I = 1000, p_i = 0.1 Hz, K_D = 6.56e−3, σ = 5000 Hz.
     """
 
-    kp: float = 20.0
-    ki: float = 1000.0
-    kd: float = 6.56e-3
-    pi_hz: float = 0.1
-    sigma_hz: float = 5000.0
+    _check_prefix = "pid"  # errors name the fields "pid.<field>"
+
+    kp: float = checked(20.0, check_range, 0.0, 1e6)
+    ki: float = checked(1000.0, check_range, 0.0, 1e9)
+    kd: float = checked(6.56e-3, check_range, 0.0, 1e3)
+    pi_hz: float = checked(0.1, check_range, 0.0, MAX_FREQ_HZ)
+    sigma_hz: float = checked(5000.0, check_range, 1e-3, MAX_FREQ_HZ)
 
     def __post_init__(self) -> None:
-        check_range(self.kp, "pid.kp", 0.0, 1e6)
-        check_range(self.ki, "pid.ki", 0.0, 1e9)
-        check_range(self.kd, "pid.kd", 0.0, 1e3)
-        check_range(self.pi_hz, "pid.pi_hz", 0.0, MAX_FREQ_HZ)
-        check_range(self.sigma_hz, "pid.sigma_hz", 1e-3, MAX_FREQ_HZ)
+        super().__post_init__()
         if self.kp == 0 and self.ki == 0 and self.kd == 0:
             raise ParameterError("pid", "kp, ki and kd are all zero")
 

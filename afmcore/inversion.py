@@ -20,9 +20,11 @@ import numpy as np
 from afmcore.errors import ParameterError
 from afmcore.models import PAPER_REFERENCE_SCALE, ZpkModel
 from afmcore.validation import (
+    CheckedFields,
     check_finite_array,
     check_nonnegative,
     check_positive,
+    checked,
 )
 
 __all__ = [
@@ -35,8 +37,14 @@ __all__ = [
 ]
 
 
+def _check_cutoff_hz(value, name: str) -> None:
+    """A cutoff frequency: > 0 Hz, ``inf`` allowed (inversion at every frequency)."""
+    if not (isinstance(value, int | float) and (value > 0)) or value != value:
+        raise ParameterError(name, f"must be > 0 (inf allowed), got {value}")
+
+
 @dataclass(frozen=True)
-class InversionWeights:
+class InversionWeights(CheckedFields):
     """Frequency-dependent weights R(ω) (input energy) and Q(ω) (tracking error), Eq. 8.
 
     Below ``cutoff_hz`` the weights are (R, Q) = (``r_low``, ``q_low``), above it
@@ -45,20 +53,15 @@ class InversionWeights:
     ``cutoff_hz = inf`` inverts at every frequency (exact inversion when r_low = 0, Eq. 7).
     """
 
-    cutoff_hz: float = 650.0
-    transition_hz: float = 0.0
-    r_low: float = 0.0
-    q_low: float = 1.0
-    r_high: float = 1.0
-    q_high: float = 0.0
+    cutoff_hz: float = checked(650.0, _check_cutoff_hz)
+    transition_hz: float = checked(0.0, check_nonnegative)
+    r_low: float = checked(0.0, check_nonnegative)
+    q_low: float = checked(1.0, check_nonnegative)
+    r_high: float = checked(1.0, check_nonnegative)
+    q_high: float = checked(0.0, check_nonnegative)
 
     def __post_init__(self) -> None:
-        c = self.cutoff_hz
-        if not (isinstance(c, int | float) and (c > 0)) or c != c:
-            raise ParameterError("cutoff_hz", f"must be > 0 (inf allowed), got {c}")
-        check_nonnegative(self.transition_hz, "transition_hz")
-        for name in ("r_low", "q_low", "r_high", "q_high"):
-            check_nonnegative(getattr(self, name), name)
+        super().__post_init__()
         if self.q_low == 0 and self.r_low == 0:
             raise ParameterError("r_low", "r_low and q_low both zero make R + G*QG = 0")
         if self.q_high == 0 and self.r_high == 0:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from afmcore.errors import ParameterError
-from afmcore.validation import check_int, check_positive
+from afmcore.validation import CheckedFields, check_int, check_positive, checked
 
 __all__ = ["RasterScan", "triangle_wave"]
 
@@ -28,19 +28,16 @@ def triangle_wave(n_samples: int, amplitude_pp: float) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class RasterScan:
+class RasterScan(CheckedFields):
     """A square raster of ``pixels`` lines of ``pixels`` pixels over ``scan_size_um``."""
 
-    scan_size_um: float = 2.4
-    scan_rate_hz: float = 30.0
-    pixels: int = 256
-    sample_rate_hz: float = 100_000.0
+    scan_size_um: float = checked(2.4, check_positive)
+    scan_rate_hz: float = checked(30.0, check_positive)
+    pixels: int = checked(256, check_int, 2, 8192)
+    sample_rate_hz: float = checked(100_000.0, check_positive)
 
     def __post_init__(self) -> None:
-        check_positive(self.scan_size_um, "scan_size_um")
-        check_positive(self.scan_rate_hz, "scan_rate_hz")
-        check_int(self.pixels, "pixels", 2, 8192)
-        check_positive(self.sample_rate_hz, "sample_rate_hz")
+        super().__post_init__()
         n = self.samples_per_line
         if n < 2 * self.pixels:
             raise ParameterError(

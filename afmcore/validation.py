@@ -2,12 +2,18 @@
 
 Every check is written as ``if not (lo <= v <= hi)`` so that NaN fails it, and every
 error is a :class:`~afmcore.errors.ParameterError` naming the argument.
+
+A parameter dataclass declares each field's check beside its default with :func:`checked`;
+deriving from :class:`CheckedFields` runs them all after ``__init__``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Callable
 from numbers import Real
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -66,3 +72,37 @@ def check_finite_array(arr, name: str, ndim: int | None = None, min_len: int = 0
         bad = int(np.flatnonzero(~np.isfinite(a.ravel()))[0])
         raise ParameterError(name, f"non-finite value at index {bad}")
     return a
+
+
+_CHECK = "afmcore.check"  # the dataclass field metadata key of :func:`checked`
+
+
+def checked(default: Any, check: Callable[..., Any], *bounds: Any) -> Any:
+    """A dataclass field defaulting to ``default`` whose value :func:`check_fields` checks
+    with ``check(value, name, *bounds)`` (one of this module's ``check_*``, or any function
+    of that form), e.g. ``gain: float = checked(2.22, check_range, 1e-6, 1e6)``."""
+    return dataclasses.field(default=default, metadata={_CHECK: (check, bounds)})
+
+
+def check_fields(obj: Any, prefix: str = "") -> None:
+    """Check every :func:`checked` field of dataclass ``obj``, in declaration order; the
+    error names the field ``"<prefix>.<name>"`` (just ``name`` when ``prefix`` is empty).
+    The values are left as they are."""
+    for f in dataclasses.fields(obj):
+        spec = f.metadata.get(_CHECK)
+        if spec is not None:
+            check, bounds = spec
+            check(getattr(obj, f.name), f"{prefix}.{f.name}" if prefix else f.name, *bounds)
+
+
+class CheckedFields:
+    """Base of a parameter dataclass whose :func:`checked` fields are checked after
+    ``__init__`` (and so after ``dataclasses.replace``), errors naming the field
+    ``"<_check_prefix>.<field>"`` (just ``field`` when the class sets no prefix). A subclass
+    with checks that involve several fields overrides ``__post_init__``, calling
+    ``super().__post_init__()`` first."""
+
+    _check_prefix: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        check_fields(self, self._check_prefix)

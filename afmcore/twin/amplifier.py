@@ -19,7 +19,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from afmcore.twin.provenance import ParameterProvenance as _P
-from afmcore.validation import check_finite_scalar, check_int, check_nonnegative, check_positive
+from afmcore.validation import (
+    CheckedFields,
+    check_finite_scalar,
+    check_int,
+    check_nonnegative,
+    check_positive,
+    checked,
+)
 
 __all__ = [
     "AmplifierParams",
@@ -93,7 +100,7 @@ AMPLIFIER_PROVENANCE = (
 
 
 @dataclass(frozen=True)
-class SensorParams:
+class SensorParams(CheckedFields):
     """The x position sensor: white noise of ``noise_nm`` rms (position-equivalent, over the
     loop's Nyquist band: 4 nm at 100 kHz ≈ 18 pm/√Hz), an ADC, and ``gain_ratio`` = true
     static gain / nominal (1/18.9 V/µm).
@@ -101,16 +108,12 @@ class SensorParams:
     The default noise is of the size the paper's INV errors imply: 0.26 % rms of 2.4 µm at
     5 Hz (Table 1) is ≈ 6 nm, measured through this kind of sensor."""
 
-    noise_nm: float = 4.0
-    adc_bits: int = 16
-    adc_range_v: float = 10.0
-    gain_ratio: float = 1.0
+    _check_prefix = "sensor"  # errors name the fields "sensor.<field>"
 
-    def __post_init__(self) -> None:
-        check_nonnegative(self.noise_nm, "sensor.noise_nm")
-        check_int(self.adc_bits, "sensor.adc_bits", 0, 32)
-        check_positive(self.adc_range_v, "sensor.adc_range_v")
-        check_positive(self.gain_ratio, "sensor.gain_ratio")
+    noise_nm: float = checked(4.0, check_nonnegative)
+    adc_bits: int = checked(16, check_int, 0, 32)
+    adc_range_v: float = checked(10.0, check_positive)
+    gain_ratio: float = checked(1.0, check_positive)
 
     @property
     def adc_lsb_v(self) -> float:

@@ -33,7 +33,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from afmcore.models import ScannerProfile, ZpkModel
-from afmcore.validation import check_nonnegative, check_positive, check_range
+from afmcore.validation import (
+    CheckedFields,
+    check_nonnegative,
+    check_positive,
+    check_range,
+    checked,
+)
 
 __all__ = [
     "MismatchParams",
@@ -45,7 +51,7 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class MismatchParams:
+class MismatchParams(CheckedFields):
     """How the true scanner differs from ``ScannerProfile.g_position``.
 
     Shifts apply to the lowest-frequency complex pole pair (``first``) and the next one
@@ -55,26 +61,17 @@ class MismatchParams:
     time domain by the loop).
     """
 
-    resonance_shift_hz: float = -2.0
-    damping_scale: float = 1.05
-    second_mode_shift_frac: float = 0.02
-    extra_mode_hz: float = 2900.0
-    extra_mode_damping: float = 0.02
-    extra_mode_strength: float = 0.04
-    delay_s: float = 10e-6
-    amplifier_bandwidth_hz: float = 5000.0
-    dc_gain_ratio: float = 1.0
+    _check_prefix = "mismatch"  # errors name the fields "mismatch.<field>"
 
-    def __post_init__(self) -> None:
-        check_range(self.resonance_shift_hz, "mismatch.resonance_shift_hz", -1e4, 1e4)
-        check_positive(self.damping_scale, "mismatch.damping_scale")
-        check_range(self.second_mode_shift_frac, "mismatch.second_mode_shift_frac", -0.9, 10)
-        check_nonnegative(self.extra_mode_hz, "mismatch.extra_mode_hz")
-        check_positive(self.extra_mode_damping, "mismatch.extra_mode_damping")
-        check_nonnegative(self.extra_mode_strength, "mismatch.extra_mode_strength")
-        check_range(self.delay_s, "mismatch.delay_s", 0.0, 0.01)
-        check_nonnegative(self.amplifier_bandwidth_hz, "mismatch.amplifier_bandwidth_hz")
-        check_positive(self.dc_gain_ratio, "mismatch.dc_gain_ratio")
+    resonance_shift_hz: float = checked(-2.0, check_range, -1e4, 1e4)
+    damping_scale: float = checked(1.05, check_positive)
+    second_mode_shift_frac: float = checked(0.02, check_range, -0.9, 10)
+    extra_mode_hz: float = checked(2900.0, check_nonnegative)
+    extra_mode_damping: float = checked(0.02, check_positive)
+    extra_mode_strength: float = checked(0.04, check_nonnegative)
+    delay_s: float = checked(10e-6, check_range, 0.0, 0.01)
+    amplifier_bandwidth_hz: float = checked(5000.0, check_nonnegative)
+    dc_gain_ratio: float = checked(1.0, check_positive)
 
     @classmethod
     def none(cls) -> MismatchParams:

@@ -34,28 +34,26 @@ import numpy as np
 from numba import njit
 
 from afmcore.twin.provenance import ParameterProvenance as _P
-from afmcore.validation import check_int, check_nonnegative, check_positive
+from afmcore.validation import CheckedFields, check_int, check_nonnegative, check_positive, checked
 
 __all__ = ["HysteresisParams", "pi_operators", "apply_hysteresis", "midstroke_error_fraction"]
 
 
 @dataclass(frozen=True)
-class HysteresisParams:
+class HysteresisParams(CheckedFields):
     """Prandtl–Ishlinskii hysteresis on the drive voltage (see module docstring)."""
 
+    _check_prefix = "hysteresis"  # errors name the fields "hysteresis.<field>"
+
     enabled: bool = True
-    density_per_v: float = 0.12
-    linear_weight: float = 1.0
-    n_operators: int = 16
-    r_min_v: float = 2e-3
-    r_max_v: float = 4.0
+    density_per_v: float = checked(0.12, check_nonnegative)
+    linear_weight: float = checked(1.0, check_positive)
+    n_operators: int = checked(16, check_int, 1, 512)
+    r_min_v: float = checked(2e-3, check_positive)
+    r_max_v: float = checked(4.0, check_positive)
 
     def __post_init__(self) -> None:
-        check_nonnegative(self.density_per_v, "hysteresis.density_per_v")
-        check_positive(self.linear_weight, "hysteresis.linear_weight")
-        check_int(self.n_operators, "hysteresis.n_operators", 1, 512)
-        check_positive(self.r_min_v, "hysteresis.r_min_v")
-        check_positive(self.r_max_v, "hysteresis.r_max_v")
+        super().__post_init__()
         if not self.r_max_v > self.r_min_v:
             raise ValueError("hysteresis.r_max_v: must exceed r_min_v")
 

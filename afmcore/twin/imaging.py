@@ -23,7 +23,7 @@ import numpy as np
 from afmcore.trajectory import RasterScan
 from afmcore.twin.amplifier import quantum
 from afmcore.twin.sample import CollagenSample
-from afmcore.validation import check_int, check_nonnegative, check_positive
+from afmcore.validation import CheckedFields, check_int, check_nonnegative, check_positive, checked
 
 __all__ = [
     "ImagingParams",
@@ -36,21 +36,19 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class ImagingParams:
-    tip_radius_nm: float = 10.0
-    deflection_v_per_nm: float = 0.02
-    setpoint_nm: float = 5.0
-    noise_nm: float = 0.15
-    adc_bits: int = 16
-    adc_range_v: float = 10.0
+class ImagingParams(CheckedFields):
+    """The imaging channel: a paraboloid tip of ``tip_radius_nm``; the deflection signal
+    V_z = ``deflection_v_per_nm``·(h + ``setpoint_nm``) plus white noise of ``noise_nm`` rms
+    (height-equivalent), read by an ADC of ``adc_bits`` over ±``adc_range_v``."""
 
-    def __post_init__(self) -> None:
-        check_nonnegative(self.tip_radius_nm, "imaging.tip_radius_nm")
-        check_positive(self.deflection_v_per_nm, "imaging.deflection_v_per_nm")
-        check_nonnegative(self.setpoint_nm, "imaging.setpoint_nm")
-        check_nonnegative(self.noise_nm, "imaging.noise_nm")
-        check_int(self.adc_bits, "imaging.adc_bits", 0, 32)
-        check_positive(self.adc_range_v, "imaging.adc_range_v")
+    _check_prefix = "imaging"  # errors name the fields "imaging.<field>"
+
+    tip_radius_nm: float = checked(10.0, check_nonnegative)
+    deflection_v_per_nm: float = checked(0.02, check_positive)
+    setpoint_nm: float = checked(5.0, check_nonnegative)
+    noise_nm: float = checked(0.15, check_nonnegative)
+    adc_bits: int = checked(16, check_int, 0, 32)
+    adc_range_v: float = checked(10.0, check_positive)
 
     @property
     def adc_lsb_v(self) -> float:

@@ -25,14 +25,16 @@ import numpy as np
 from numba import njit
 
 from afmcore.twin.provenance import ParameterProvenance as _P
-from afmcore.validation import check_positive, check_range
+from afmcore.validation import CheckedFields, check_positive, check_range, checked
 
 __all__ = ["CollagenParams", "CollagenSample", "generate_collagen", "dilate_paraboloid"]
 
 
 @dataclass(frozen=True)
-class CollagenParams:
-    density_per_um2: float = 1.5
+class CollagenParams(CheckedFields):
+    _check_prefix = "sample"  # errors name the fields "sample.<field>"
+
+    density_per_um2: float = checked(1.5, check_range, 0.0, 100.0)
     width_nm: tuple[float, float] = (50.0, 300.0)
     aspect: tuple[float, float] = (0.15, 0.35)
     height_nm: tuple[float, float] = (8.0, 90.0)
@@ -40,22 +42,19 @@ class CollagenParams:
     curvature_radius_um: tuple[float, float] = (2.0, 20.0)
     orientation_deg: float | None = 30.0
     orientation_spread_deg: float = 40.0
-    d_period_nm: float = 67.0
+    d_period_nm: float = checked(67.0, check_positive)
     d_band_depth_frac: float = 0.08
     d_band_depth_nm: tuple[float, float] = (1.5, 6.0)
     drape: float = 0.7
     substrate_rms_nm: float = 0.4
     substrate_corr_nm: float = 25.0
-    grid_spacing_nm: float = 3.0
-    margin_frac: float = 0.35
+    grid_spacing_nm: float = checked(3.0, check_positive)
+    margin_frac: float = checked(0.35, check_range, 0.0, 5.0)
     max_grid: int = 2048
     max_fibrils: int = 3000
 
     def __post_init__(self) -> None:
-        check_range(self.density_per_um2, "sample.density_per_um2", 0.0, 100.0)
-        check_positive(self.d_period_nm, "sample.d_period_nm")
-        check_positive(self.grid_spacing_nm, "sample.grid_spacing_nm")
-        check_range(self.margin_frac, "sample.margin_frac", 0.0, 5.0)
+        super().__post_init__()
         for name in (
             "width_nm",
             "aspect",
