@@ -9,11 +9,12 @@ converts its data before encoding.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import orjson
 
-__all__ = ["dumps", "dumps_text", "jsonable", "OPTIONS"]
+__all__ = ["dumps", "dumps_text", "jsonable", "fields_dict", "OPTIONS"]
 
 #: NumPy arrays/scalars natively; non-string dict keys (ints, enums) as strings
 OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
@@ -66,3 +67,11 @@ def jsonable(obj: Any) -> Any:
     """``obj`` as the plain JSON value it encodes to (decoded again): for the few places
     that must hand a JSON-ready value to code that encodes with another library."""
     return orjson.loads(dumps(obj))
+
+
+def fields_dict(obj: Any, **values: Any) -> dict:
+    """Dataclass ``obj``'s fields as a dict in declaration order, each value as it is (not
+    copied or recursed into, unlike :func:`dataclasses.asdict`): what a ``to_dict`` returns
+    before encoding. ``values`` replace some (e.g. a nested object by its ``to_dict()``)
+    and add keys after the fields."""
+    return {**{f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}, **values}

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from afmcore.errors import ParameterError
+from afmcore.jsonout import fields_dict
 from afmcore.units import TWO_PI
 from afmcore.validation import check_finite_array, check_finite_scalar, check_positive
 
@@ -219,12 +220,7 @@ class ScannerProfile:
         return self.g_sensor.scaled(self.sensor_um_per_v)
 
     def to_dict(self) -> dict:
-        return {
-            "name": self.name,
-            "g_sensor": self.g_sensor.to_dict(),
-            "sensor_um_per_v": self.sensor_um_per_v,
-            "reference_scale": self.reference_scale,
-        }
+        return fields_dict(self, g_sensor=self.g_sensor.to_dict())
 
     @classmethod
     def from_dict(cls, d: dict) -> ScannerProfile:

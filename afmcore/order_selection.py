@@ -31,6 +31,7 @@ import numpy as np
 from afmcore.errors import ParameterError
 from afmcore.frf_io import Frf
 from afmcore.identify import FitResult, fit_errors, fit_model
+from afmcore.jsonout import fields_dict
 
 __all__ = ["CandidateScore", "OrderSelection", "default_candidates", "select_order"]
 
@@ -60,15 +61,12 @@ class CandidateScore:
         return (self.n_poles, self.n_zeros)
 
     def to_dict(self) -> dict:
-        return {
-            "n_poles": self.n_poles,
-            "n_zeros": self.n_zeros,
-            "n_params": self.n_params,
-            "score": _finite_or_none(self.score),
-            "e_mag_median": _finite_or_none(self.e_mag_median),
-            "fold_scores": [_finite_or_none(s) for s in self.fold_scores],
-            "note": self.note,
-        }
+        return fields_dict(
+            self,
+            score=_finite_or_none(self.score),
+            e_mag_median=_finite_or_none(self.e_mag_median),
+            fold_scores=[_finite_or_none(s) for s in self.fold_scores],
+        )
 
 
 @dataclass(frozen=True)
@@ -105,18 +103,12 @@ class OrderSelection:
         raise KeyError((n_poles, n_zeros))
 
     def to_dict(self) -> dict:
-        return {
-            "n_poles": self.n_poles,
-            "n_zeros": self.n_zeros,
-            "method": self.method,
-            "rule": self.rule,
-            "tolerance": self.tolerance,
-            "best": list(self.best),
-            "best_score": self.best_score,
-            "threshold": self.threshold,
-            "candidates": [c.to_dict() for c in self.candidates],
-            "fit": self.fit.to_dict(),
-        }
+        return fields_dict(
+            self,
+            best=list(self.best),
+            candidates=[c.to_dict() for c in self.candidates],
+            fit=self.fit.to_dict(),
+        )
 
 
 def _finite_or_none(x: float) -> float | None:

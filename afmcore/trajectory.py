@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from afmcore.errors import ParameterError
+from afmcore.jsonout import fields_dict
 from afmcore.validation import CheckedFields, check_int, check_positive, checked
 
 __all__ = ["RasterScan", "triangle_wave"]
@@ -97,11 +98,6 @@ class RasterScan(CheckedFields):
         return y
 
     def to_dict(self) -> dict:
-        return {
-            "scan_size_um": self.scan_size_um,
-            "scan_rate_hz": self.scan_rate_hz,
-            "pixels": self.pixels,
-            "sample_rate_hz": self.sample_rate_hz,
-            "samples_per_line": self.samples_per_line,
-            "line_rate_hz": self.line_rate_hz,
-        }
+        return fields_dict(
+            self, samples_per_line=self.samples_per_line, line_rate_hz=self.line_rate_hz
+        )

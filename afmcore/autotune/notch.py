@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from afmcore.feedback import NotchParams
+from afmcore.jsonout import fields_dict
 from afmcore.models import ZpkModel
 
 __all__ = [
@@ -49,12 +50,7 @@ class Resonance:
     peak_db: float
 
     def to_dict(self) -> dict:
-        return {
-            "freq_hz": self.freq_hz,
-            "damping_hz": self.damping_hz,
-            "damping_ratio": self.damping_ratio,
-            "peak_db": self.peak_db,
-        }
+        return fields_dict(self)
 
 
 def lightly_damped_pairs(model: ZpkModel, max_damping_ratio: float = MAX_DAMPING_RATIO):
