@@ -114,71 +114,34 @@ def _close(a, b, rel: float, abs_: float) -> bool:
     return a is not None and b is not None and abs(a - b) <= max(abs_, rel * abs(b))
 
 
+def _section_3_1_checks(report: dict) -> tuple:
+    """The §3.1 figures :func:`compare_with_paper` checks: (sentence, group, key, relative
+    tolerance, absolute tolerance), the value being ``report[group][key]`` beside the
+    paper's; each closed loop (without and with the notch) is checked on the same four."""
+
+    def loop(group: str, notch: str, loop_gain: str) -> tuple:
+        kc = f"K_C = {report[group]['kc']:g}"
+        return (
+            (f"K_C limit {notch}", group, "kc_max", 0.05, 0),
+            (f"gain margin of {loop_gain} (dB)", group, "gain_margin_db", 0, 0.5),
+            (f"closed-loop DC gain at {kc} {notch}", group, "closed_loop_dc_gain", 0.01, 0),
+            (f"bandwidth at {kc} {notch} (Hz)", group, "bandwidth_hz", 0.05, 0),
+        )
+
+    return (
+        ("scanner gain margin (dB)", "scanner", "gain_margin_db", 0, 0.5),
+        ("notch-only gain margin (dB)", "notch_only", "gain_margin_db", 0, 0.5),
+        *loop("pid_only", "without notch", "C0·G"),
+        *loop("pid_notch", "with notch", "C0·D·G"),
+    )
+
+
 def compare_with_paper(report: dict) -> list[str]:
     """Sentences naming where the computed values and the paper's disagree."""
     p = paper.SECTION_3_1
     out: list[str] = []
-    checks = [
-        (
-            "scanner gain margin (dB)",
-            report["scanner"]["gain_margin_db"],
-            p["scanner"]["gain_margin_db"],
-            0,
-            0.5,
-        ),
-        (
-            "notch-only gain margin (dB)",
-            report["notch_only"]["gain_margin_db"],
-            p["notch_only"]["gain_margin_db"],
-            0,
-            0.5,
-        ),
-        ("K_C limit without notch", report["pid_only"]["kc_max"], p["pid_only"]["kc_max"], 0.05, 0),
-        (
-            "gain margin of C0·G (dB)",
-            report["pid_only"]["gain_margin_db"],
-            p["pid_only"]["gain_margin_db"],
-            0,
-            0.5,
-        ),
-        (
-            "closed-loop DC gain at K_C = 0.00685 without notch",
-            report["pid_only"]["closed_loop_dc_gain"],
-            p["pid_only"]["closed_loop_dc_gain"],
-            0.01,
-            0,
-        ),
-        (
-            "bandwidth at K_C = 0.00685 without notch (Hz)",
-            report["pid_only"]["bandwidth_hz"],
-            p["pid_only"]["bandwidth_hz"],
-            0.05,
-            0,
-        ),
-        ("K_C limit with notch", report["pid_notch"]["kc_max"], p["pid_notch"]["kc_max"], 0.05, 0),
-        (
-            "gain margin of C0·D·G (dB)",
-            report["pid_notch"]["gain_margin_db"],
-            p["pid_notch"]["gain_margin_db"],
-            0,
-            0.5,
-        ),
-        (
-            "closed-loop DC gain at K_C = 1 with notch",
-            report["pid_notch"]["closed_loop_dc_gain"],
-            p["pid_notch"]["closed_loop_dc_gain"],
-            0.01,
-            0,
-        ),
-        (
-            "bandwidth at K_C = 1 with notch (Hz)",
-            report["pid_notch"]["bandwidth_hz"],
-            p["pid_notch"]["bandwidth_hz"],
-            0.05,
-            0,
-        ),
-    ]
-    for name, mine, theirs, rel, ab in checks:
+    for name, group, key, rel, ab in _section_3_1_checks(report):
+        mine, theirs = report[group][key], p[group][key]
         if not _close(mine, theirs, rel, ab):
             out.append(
                 f"{name}: the published model gives {mine:.4g}, the paper prints {theirs:.4g}."
@@ -214,6 +177,31 @@ def _fmt(v, spec=".2f"):
     return "—" if v is None else format(v, spec)
 
 
+def _section_3_1_rows(r: dict) -> tuple:
+    """The rows of :func:`format_report`'s §3.1 table: (quantity, group, key), the computed
+    ``r[group][key]`` beside the paper's (— where the paper prints none); each closed loop
+    has the same four rows."""
+
+    def loop(group: str, notch: str, loop_gain: str) -> tuple:
+        kc = f"K_C={r[group]['kc']:g}"
+        return (
+            (f"{notch}: gain margin of {loop_gain} (dB)", group, "gain_margin_db"),
+            (f"{notch}: K_C limit", group, "kc_max"),
+            (f"{notch}, {kc}: closed-loop DC gain", group, "closed_loop_dc_gain"),
+            (f"{notch}, {kc}: bandwidth (Hz)", group, "bandwidth_hz"),
+        )
+
+    return (
+        ("scanner G_x̂ gain margin (dB)", "scanner", "gain_margin_db"),
+        ("scanner resonance (Hz)", "scanner", "resonance_hz"),
+        ("scanner resonant peak above DC (dB)", "scanner", "peak_db"),
+        ("scanner DC gain (V/V)", "scanner", "dc_gain"),
+        ("notch-only D·G_x̂ gain margin (dB)", "notch_only", "gain_margin_db"),
+        *loop("pid_only", "no notch", "C0·G"),
+        *loop("pid_notch", "notch", "C0·D·G"),
+    )
+
+
 def format_report(r: dict) -> str:
     """Human-readable report: computed values beside the paper's."""
     p = r["paper"]["section_3_1"]
@@ -222,54 +210,8 @@ def format_report(r: dict) -> str:
         "",
     ]
     lines.append(f"{'quantity':52s} {'computed':>12s} {'paper':>10s}")
-    rows = [
-        (
-            "scanner G_x̂ gain margin (dB)",
-            r["scanner"]["gain_margin_db"],
-            p["scanner"]["gain_margin_db"],
-        ),
-        ("scanner resonance (Hz)", r["scanner"]["resonance_hz"], p["scanner"]["resonance_hz"]),
-        ("scanner resonant peak above DC (dB)", r["scanner"]["peak_db"], p["scanner"]["peak_db"]),
-        ("scanner DC gain (V/V)", r["scanner"]["dc_gain"], None),
-        (
-            "notch-only D·G_x̂ gain margin (dB)",
-            r["notch_only"]["gain_margin_db"],
-            p["notch_only"]["gain_margin_db"],
-        ),
-        (
-            "no notch: gain margin of C0·G (dB)",
-            r["pid_only"]["gain_margin_db"],
-            p["pid_only"]["gain_margin_db"],
-        ),
-        ("no notch: K_C limit", r["pid_only"]["kc_max"], p["pid_only"]["kc_max"]),
-        (
-            "no notch, K_C=0.00685: closed-loop DC gain",
-            r["pid_only"]["closed_loop_dc_gain"],
-            p["pid_only"]["closed_loop_dc_gain"],
-        ),
-        (
-            "no notch, K_C=0.00685: bandwidth (Hz)",
-            r["pid_only"]["bandwidth_hz"],
-            p["pid_only"]["bandwidth_hz"],
-        ),
-        (
-            "notch: gain margin of C0·D·G (dB)",
-            r["pid_notch"]["gain_margin_db"],
-            p["pid_notch"]["gain_margin_db"],
-        ),
-        ("notch: K_C limit", r["pid_notch"]["kc_max"], p["pid_notch"]["kc_max"]),
-        (
-            "notch, K_C=1: closed-loop DC gain",
-            r["pid_notch"]["closed_loop_dc_gain"],
-            p["pid_notch"]["closed_loop_dc_gain"],
-        ),
-        (
-            "notch, K_C=1: bandwidth (Hz)",
-            r["pid_notch"]["bandwidth_hz"],
-            p["pid_notch"]["bandwidth_hz"],
-        ),
-    ]
-    for name, mine, theirs in rows:
+    for name, group, key in _section_3_1_rows(r):
+        mine, theirs = r[group][key], p[group].get(key)
         lines.append(f"{name:52s} {_fmt(mine, '.4g'):>12s} {_fmt(theirs, '.4g'):>10s}")
     lines.append("")
     lines.append(f"Table 1 ({r['scan_size_um']} µm), computed / paper")

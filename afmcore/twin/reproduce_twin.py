@@ -77,18 +77,19 @@ ILC_EXTRA_LINES = 5
 BEYOND_PAPER_RATES_HZ = (200.0, 300.0, 400.0, 500.0)
 
 
-def _table_scanner(profile, design, mode, scan_size_um, scan_rate_hz, cutoff_hz, seed, **kw):
-    """The scanner the tables measure on: 64 pixels, no imaging (one steady-state line)."""
+def _scanner(profile, design, mode, scan_size_um, scan_rate_hz, cutoff_hz, seed, **kw):
+    """A scanner of the reproduction: the tables measure on 64 pixels without imaging (one
+    steady-state line); ``kw`` adds or overrides settings (the figures image at their own
+    pixel count)."""
+    kw = {"pixels": 64, "imaging": False, **kw}
     return TwinScanner(
         profile,
         design,
         mode=mode,
         scan_size_um=scan_size_um,
         scan_rate_hz=scan_rate_hz,
-        pixels=64,
         cutoff_hz=cutoff_hz,
         seed=seed,
-        imaging=False,
         **kw,
     )
 
@@ -104,7 +105,7 @@ def ilc_steady_state(
 ):
     """Mode "ilc" on one steady-state period: settle as the tables do, learn line by line
     until converged (+ ILC_EXTRA_LINES) or ``max_lines``; the last line and its status."""
-    sc = _table_scanner(
+    sc = _scanner(
         profile, paper_design(), "ilc", scan_size_um, scan_rate_hz, cutoff_hz, seed, ilc=settings
     )
     lr = sc.steady_state_line()
@@ -153,7 +154,7 @@ def twin_table(
     for rate in scan_rates_hz:
         row: dict = {"scan_rate_hz": float(rate)}
         for mode in ("dc", "inv"):
-            sc = _table_scanner(profile, design, mode, scan_size_um, rate, cutoff_hz, seed)
+            sc = _scanner(profile, design, mode, scan_size_um, rate, cutoff_hz, seed)
             lr = sc.steady_state_line()
             row[mode] = _metrics(lr)
             row[mode + "_saturation"] = lr.saturation
@@ -171,7 +172,7 @@ def beyond_paper(
     """Faster than the paper: INV (cutoff ILC_CUTOFF_HZ) and ILC at 200–500 Hz."""
     rows = []
     for rate in BEYOND_PAPER_RATES_HZ:
-        sc = _table_scanner(profile, paper_design(), "inv", scan_size_um, rate, ILC_CUTOFF_HZ, seed)
+        sc = _scanner(profile, paper_design(), "inv", scan_size_um, rate, ILC_CUTOFF_HZ, seed)
         lr = sc.steady_state_line()
         base = {"scan_rate_hz": float(rate), "scan_size_um": scan_size_um}
         base["cutoff_hz"] = ILC_CUTOFF_HZ
@@ -304,19 +305,12 @@ def _images(profile: TwinProfile, fast: bool, seed: int = 7):
     pixels = 64 if fast else 256
     size = paper.SCAN_SIZE_TABLE1_UM
     sample = generate_collagen(size, np.random.default_rng(seed), profile.sample)
+    figure = {"pixels": pixels, "imaging": True, "sample": sample}
+    cutoff_hz = paper.INVERSION_CUTOFF_HZ
     frames = []
     for mode in ("dc", "inv"):
         for rate in paper.SCAN_RATES_HZ:
-            sc = TwinScanner(
-                profile,
-                paper_design(),
-                mode=mode,
-                scan_size_um=size,
-                scan_rate_hz=rate,
-                pixels=pixels,
-                sample=sample,
-                seed=seed,
-            )
+            sc = _scanner(profile, paper_design(), mode, size, rate, cutoff_hz, seed, **figure)
             frames.append((mode, float(rate), sc.acquire_frame()))
     return frames
 
@@ -529,6 +523,18 @@ def _f(v, spec=".2f") -> str:
     return "—" if v is None else format(v, spec)
 
 
+def _dc_inv(row: dict, prow: dict, key: str, width: int = 6, fmt=None) -> str:
+    """Column ``key`` of a Table 1/2 row: the DC and the INV cell, each twin/paper, both
+    ``width`` wide with 2 decimals; ``fmt`` (if given) turns the twin's value into text
+    first (e.g. :func:`_f`, for values that may be missing)."""
+    cells = []
+    for mode in ("dc", "inv"):
+        v = row[mode][key]
+        mine = f"{v:{width}.2f}" if fmt is None else f"{fmt(v):>{width}s}"
+        cells.append(f"{mine}/{prow[mode][key]:<{width}.2f}")
+    return " ".join(cells)
+
+
 def format_twin_report(d: dict) -> str:
     """Human-readable report: the twin's values beside the paper's."""
     sc = d["scanner"]
@@ -553,15 +559,10 @@ def format_twin_report(d: dict) -> str:
         f"{'E_n DC dB':>15s} {'E_n INV dB':>15s}",
     ]
     for row, p in zip(d["table1"], d["paper"]["table1"], strict=True):
-        a, b, pa, pb = row["dc"], row["inv"], p["dc"], p["inv"]
-        lines.append(
-            f"{row['scan_rate_hz']:5.0f} | {a['e_max_pct']:6.2f}/{pa['e_max_pct']:<6.2f} "
-            f"{b['e_max_pct']:6.2f}/{pb['e_max_pct']:<6.2f} | {a['e_rms_pct']:6.2f}/"
-            f"{pa['e_rms_pct']:<6.2f} {b['e_rms_pct']:6.2f}/{pb['e_rms_pct']:<6.2f} | "
-            f"{_f(a['e_s_db']):>7s}/{pa['e_s_db']:<7.2f} {_f(b['e_s_db']):>7s}/{pb['e_s_db']:<7.2f} | "
-            f"{a['f_n_hz']:4.0f}/{p['f_n_hz']:<4.0f} | {_f(a['e_n_db']):>7s}/{pa['e_n_db']:<7.2f} "
-            f"{_f(b['e_n_db']):>7s}/{pb['e_n_db']:<7.2f}"
-        )
+        f_n = f"{row['dc']['f_n_hz']:4.0f}/{p['f_n_hz']:<4.0f}"
+        cells = [_dc_inv(row, p, "e_max_pct"), _dc_inv(row, p, "e_rms_pct")]
+        cells += [_dc_inv(row, p, "e_s_db", 7, _f), f_n, _dc_inv(row, p, "e_n_db", 7, _f)]
+        lines.append(" | ".join([f"{row['scan_rate_hz']:5.0f}", *cells]))
     lines += [
         "",
         f"Table 2 ({d['scan_size_table2_um']} µm), twin / paper",
@@ -569,12 +570,8 @@ def format_twin_report(d: dict) -> str:
         f"{'e_rms INV':>13s}",
     ]
     for row, p in zip(d["table2"], d["paper"]["table2"], strict=True):
-        a, b, pa, pb = row["dc"], row["inv"], p["dc"], p["inv"]
-        lines.append(
-            f"{row['scan_rate_hz']:5.0f} | {a['e_max_pct']:6.2f}/{pa['e_max_pct']:<6.2f} "
-            f"{b['e_max_pct']:6.2f}/{pb['e_max_pct']:<6.2f} | {a['e_rms_pct']:6.2f}/"
-            f"{pa['e_rms_pct']:<6.2f} {b['e_rms_pct']:6.2f}/{pb['e_rms_pct']:<6.2f}"
-        )
+        cells = [_dc_inv(row, p, "e_max_pct"), _dc_inv(row, p, "e_rms_pct")]
+        lines.append(" | ".join([f"{row['scan_rate_hz']:5.0f}", *cells]))
     for name, size in (("table1", d["scan_size_um"]), ("table2", d["scan_size_table2_um"])):
         if d[name] and "ilc" in d[name][0]:
             lines += [
