@@ -5,22 +5,9 @@ optimal-inverse feedforward (Eqs. 8–10), raster trajectories, the paper's erro
 (Eqs. 14–16) and a digital-twin scanner. Pure numerics: no web or UI imports.
 """
 
-from afmcore.models import (
-    PAPER_REFERENCE_SCALE,
-    PAPER_SENSOR_UM_PER_V,
-    ScannerProfile,
-    ZpkModel,
-    paper_scanner_model,
-    paper_scanner_profile,
-)
+from afmcore import models
+from afmcore.models import *  # noqa: F403  (the package exports the models' public names)
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "ZpkModel",
-    "ScannerProfile",
-    "paper_scanner_model",
-    "paper_scanner_profile",
-    "PAPER_SENSOR_UM_PER_V",
-    "PAPER_REFERENCE_SCALE",
-]
+__all__ = list(models.__all__)

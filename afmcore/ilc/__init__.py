@@ -84,34 +84,10 @@ under 1 ms at n ≤ 1000. ``prepare`` with a new key builds the lifted model (a 
 ``prepare`` validates the key; ``reset()`` goes back to u_opt.
 """
 
-from afmcore.ilc.learner import PAPER_UNCERTAINTY, IlcLearner
-from afmcore.ilc.lifted import LiftedLoop, nominal_lifted_loop
-from afmcore.ilc.types import (
-    GAIN_MAX,
-    MAX_UNCERTAINTY,
-    SETTINGS_BOUNDS,
-    STATES,
-    DriveLimits,
-    IlcKey,
-    IlcSettings,
-    IlcSnapshot,
-    IlcStatus,
-    ModelUncertainty,
-)
+from afmcore.ilc import learner, lifted, types
+from afmcore.ilc.learner import *  # noqa: F403
+from afmcore.ilc.lifted import *  # noqa: F403
+from afmcore.ilc.types import *  # noqa: F403
 
-__all__ = [
-    "GAIN_MAX",
-    "MAX_UNCERTAINTY",
-    "PAPER_UNCERTAINTY",
-    "SETTINGS_BOUNDS",
-    "STATES",
-    "DriveLimits",
-    "IlcKey",
-    "IlcLearner",
-    "IlcSettings",
-    "IlcSnapshot",
-    "IlcStatus",
-    "LiftedLoop",
-    "ModelUncertainty",
-    "nominal_lifted_loop",
-]
+#: The package's names: each module's public names.
+__all__ = [*types.__all__, *learner.__all__, *lifted.__all__]
