@@ -123,6 +123,12 @@ class SensorParams(CheckedFields):
         return dict(self.__dict__)
 
 
+#: The converter defaults of every channel the loop reads (the position sensor here, the
+#: deflection in :data:`afmcore.twin.profile.IMAGING_PROVENANCE`): one DAQ card's ADC.
+ADC_PROVENANCE = (
+    _P("adc_bits", "bit", "physical", "16-bit ADC, typical of a data-acquisition card."),
+    _P("adc_range_v", "V", "physical", "ADC range ±10 V."),
+)
 #: Where each :class:`SensorParams` default comes from (:mod:`afmcore.twin.provenance`).
 SENSOR_PROVENANCE = (
     _P(
@@ -132,8 +138,7 @@ SENSOR_PROVENANCE = (
         "Table 1, inversion-based e_rms 0.26 % of 2.4 µm at 5 Hz (≈ 6 nm): the noise floor "
         "those errors imply for a sensor-measured error.",
     ),
-    _P("adc_bits", "bit", "physical", "16-bit ADC, typical of a data-acquisition card."),
-    _P("adc_range_v", "V", "physical", "ADC range ±10 V."),
+    *ADC_PROVENANCE,
     _P(
         "gain_ratio",
         "",

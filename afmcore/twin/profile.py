@@ -31,7 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from afmcore.models import ScannerProfile, paper_scanner_profile
-from afmcore.twin.amplifier import AmplifierParams, SensorParams
+from afmcore.twin.amplifier import ADC_PROVENANCE, AmplifierParams, SensorParams
 from afmcore.twin.creep import CreepParams
 from afmcore.twin.dynamics import MismatchParams
 from afmcore.twin.hysteresis import HysteresisParams
@@ -212,8 +212,7 @@ IMAGING_PROVENANCE = (
     _P("deflection_v_per_nm", "V/nm", "physical", "Typical optical-lever deflection sensitivity."),
     _P("setpoint_nm", "nm", "choice", "Setpoint deflection of the constant-height image."),
     _P("noise_nm", "nm", "physical", "Deflection noise floor of an optical lever, 0.15 nm rms."),
-    _P("adc_bits", "bit", "physical", "16-bit ADC, typical of a data-acquisition card."),
-    _P("adc_range_v", "V", "physical", "ADC range ±10 V."),
+    *ADC_PROVENANCE,
 )
 
 
