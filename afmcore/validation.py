@@ -10,6 +10,7 @@ deriving from :class:`CheckedFields` runs them all after ``__init__``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from numbers import Real
@@ -84,15 +85,23 @@ def checked(default: Any, check: Callable[..., Any], *bounds: Any) -> Any:
     return dataclasses.field(default=default, metadata={_CHECK: (check, bounds)})
 
 
+@functools.cache
+def _field_checks(cls: type, prefix: str) -> tuple:
+    """(field, error name, check, bounds) of each :func:`checked` field of dataclass ``cls``
+    in order; computed once per class (``dataclasses.fields`` is slow per instance)."""
+    return tuple(
+        (f.name, f"{prefix}.{f.name}" if prefix else f.name, *f.metadata[_CHECK])
+        for f in dataclasses.fields(cls)
+        if _CHECK in f.metadata
+    )
+
+
 def check_fields(obj: Any, prefix: str = "") -> None:
     """Check every :func:`checked` field of dataclass ``obj``, in declaration order; the
     error names the field ``"<prefix>.<name>"`` (just ``name`` when ``prefix`` is empty).
     The values are left as they are."""
-    for f in dataclasses.fields(obj):
-        spec = f.metadata.get(_CHECK)
-        if spec is not None:
-            check, bounds = spec
-            check(getattr(obj, f.name), f"{prefix}.{f.name}" if prefix else f.name, *bounds)
+    for field, name, check, bounds in _field_checks(type(obj), prefix):
+        check(getattr(obj, field), name, *bounds)
 
 
 class CheckedFields:
