@@ -37,6 +37,7 @@ from bridge import protocol as P
 from bridge.client import BridgeClient, BridgeError
 from bridge.daemon import BridgeDaemon
 from bridge.drivers.base import BlockResult, DaqDriver
+from tests.helpers import serving_daemon
 
 TOKEN = "hardening-test-token-0123456789abcdef"
 FS_HZ = 10_000.0
@@ -99,25 +100,8 @@ def running_daemon(**kw):
         "max_slew_v_per_s": MAX_SLEW,
         **kw,
     }
-    d = BridgeDaemon(driver, "127.0.0.1", 0, **kw)
-    loop = asyncio.new_event_loop()
-    ready = threading.Event()
-
-    def run():
-        asyncio.set_event_loop(loop)
-        loop.run_until_complete(d.start())
-        ready.set()
-        loop.run_forever()
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    assert ready.wait(10)
-    try:
+    with serving_daemon(BridgeDaemon(driver, "127.0.0.1", 0, **kw)) as d:
         yield d, driver
-    finally:
-        asyncio.run_coroutine_threadsafe(d.stop(), loop).result(10)
-        loop.call_soon_threadsafe(loop.stop)
-        t.join(10)
 
 
 @pytest.fixture

@@ -1,9 +1,7 @@
 """Bridge protocol framing and the daemon's fail-safe, with an in-test recording driver."""
 
-import asyncio
 import socket
 import struct
-import threading
 import time
 
 import numpy as np
@@ -13,6 +11,7 @@ from bridge import protocol as P
 from bridge.client import BridgeClient, BridgeError, BridgeUnavailable, parse_bridge_url
 from bridge.daemon import BridgeDaemon
 from bridge.drivers.base import BlockResult, DaqDriver
+from tests.helpers import serving_daemon
 
 
 class RecordingDriver(DaqDriver):
@@ -58,23 +57,9 @@ class RecordingDriver(DaqDriver):
 @pytest.fixture
 def daemon():
     driver = RecordingDriver()
-    loop = asyncio.new_event_loop()
     d = BridgeDaemon(driver, "127.0.0.1", 0, heartbeat_timeout_s=0.3, ramp_s=0.02)
-    ready = threading.Event()
-
-    def run():
-        asyncio.set_event_loop(loop)
-        loop.run_until_complete(d.start())
-        ready.set()
-        loop.run_forever()
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    assert ready.wait(5)
-    yield d, driver
-    asyncio.run_coroutine_threadsafe(d.stop(), loop).result(5)
-    loop.call_soon_threadsafe(loop.stop)
-    t.join(5)
+    with serving_daemon(d):
+        yield d, driver
 
 
 def test_frame_round_trip():

@@ -225,29 +225,29 @@ def test_guard_head_deadline_is_total_not_idle(tiny_server):
     s.close()
 
 
-def test_guard_keep_alive_request_gets_its_own_head_deadline(tiny_server):
-    port, _ = tiny_server
+def _served_then_stalled(port: int, served: tuple[bytes, ...], stalled: bytes) -> None:
+    """On one connection: ``served`` (its parts 0.6 s apart, within the 1 s idle timeout)
+    is answered 200, then ``stalled`` (never finished) gets a 408 well before 3 s."""
     s = socket.create_connection(("127.0.0.1", port), timeout=5)
-    s.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n")
-    assert s.recv(4096).startswith(b"HTTP/1.1 200 ")
-    s.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nX-Half: ")
-    data, dt = _read_until_closed(s, 5)
-    assert data.startswith(b"HTTP/1.1 408 ") and dt < 3.0
-    s.close()
-
-
-def test_guard_body_idle_timeout_and_progress(tiny_server):
-    port, _ = tiny_server
-    s = socket.create_connection(("127.0.0.1", port), timeout=5)
-    s.sendall(b"POST / HTTP/1.1\r\nHost: x\r\nContent-Length: 6\r\n\r\nab")
-    for chunk in (b"cd", b"ef"):  # progress within the idle timeout is fine
+    s.sendall(served[0])
+    for chunk in served[1:]:  # progress within the idle timeout is fine
         time.sleep(0.6)
         s.sendall(chunk)
     assert s.recv(4096).startswith(b"HTTP/1.1 200 ")
-    s.sendall(b"POST / HTTP/1.1\r\nHost: x\r\nContent-Length: 6\r\n\r\nab")
+    s.sendall(stalled)
     data, dt = _read_until_closed(s, 5)
     assert data.startswith(b"HTTP/1.1 408 ") and dt < 3.0
     s.close()
+
+
+def test_guard_keep_alive_request_gets_its_own_head_deadline(tiny_server):
+    get = b"GET / HTTP/1.1\r\nHost: x\r\n"
+    _served_then_stalled(tiny_server[0], (get + b"\r\n",), get + b"X-Half: ")
+
+
+def test_guard_body_idle_timeout_and_progress(tiny_server):
+    post = b"POST / HTTP/1.1\r\nHost: x\r\nContent-Length: 6\r\n\r\nab"
+    _served_then_stalled(tiny_server[0], (post, b"cd", b"ef"), post)
 
 
 def test_guard_head_size_limit(tiny_server):

@@ -12,6 +12,20 @@ from afmcore.twin.reproduce_twin import ilc_steady_state
 from afmcore.twin.scanner import TwinScanner
 
 
+def _ilc_scanner(scan_rate_hz: float, seed: int, **kw) -> TwinScanner:
+    """A 2.4 µm, 32-pixel twin in mode "ilc" (no imaging, inversion cutoff 950 Hz)."""
+    return TwinScanner(
+        mode="ilc",
+        scan_size_um=2.4,
+        scan_rate_hz=scan_rate_hz,
+        pixels=32,
+        imaging=False,
+        seed=seed,
+        cutoff_hz=950.0,
+        **kw,
+    )
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(("size_um", "goal_pct"), [(2.4, 1.0), (32.0, 0.5)])
 def test_150hz_meets_the_goal_within_20_lines(size_um, goal_pct):
@@ -23,15 +37,7 @@ def test_150hz_meets_the_goal_within_20_lines(size_um, goal_pct):
 
 
 def test_scan_frame_learns_line_by_line_and_reseeds_on_a_rate_change():
-    sc = TwinScanner(
-        mode="ilc",
-        scan_size_um=2.4,
-        scan_rate_hz=150.0,
-        pixels=32,
-        imaging=False,
-        seed=3,
-        cutoff_hz=950.0,
-    )
+    sc = _ilc_scanner(150.0, seed=3)
     seen = []
     for lr in sc.scan_frame(max_lines=8):
         assert lr.mode == "ilc" and lr.ilc is not None
@@ -48,16 +54,7 @@ def test_scan_frame_learns_line_by_line_and_reseeds_on_a_rate_change():
 
 
 def test_over_eager_gain_never_saturates_the_twin():
-    sc = TwinScanner(
-        mode="ilc",
-        scan_size_um=2.4,
-        scan_rate_hz=300.0,
-        pixels=32,
-        imaging=False,
-        seed=2,
-        cutoff_hz=950.0,
-        ilc=IlcSettings(gain=1.0),
-    )
+    sc = _ilc_scanner(300.0, seed=2, ilc=IlcSettings(gain=1.0))
     worst = 0.0
     for _ in range(40):
         lr = sc.steady_state_line()

@@ -4,7 +4,7 @@ runs and images."""
 from __future__ import annotations
 
 import io
-import time
+from functools import partial
 
 import numpy as np
 import pytest
@@ -13,18 +13,13 @@ from fastapi.testclient import TestClient
 from server.gsf import read_gsf
 from server.scanner.linear import LinearBackend
 from server.testing import make_app
+from tests.helpers import wait_until
 
 API = "/api/v1"
 SMALL = {"scan_rate_hz": 150.0, "scan_size_um": 2.4, "pixels": 16, "seed": 3}
 
 
-def _wait(pred, timeout=10.0):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False
+_wait = partial(wait_until, timeout_s=10.0)
 
 
 @pytest.fixture()
@@ -121,47 +116,51 @@ def test_continuous_scan_stops_on_request(client):
     assert client.post(API + "/scan/stop").status_code == 409
 
 
-def test_changes_apply_from_the_next_line(tmp_path):
+@pytest.fixture()
+def linear_scan(tmp_path):
+    """A 64-pixel, 40 Hz scan on a LinearBackend at speed ×20, past its first 3 lines:
+    (client, backend)."""
     backend = LinearBackend(compute_delay_s=0.002)
     with TestClient(make_app(tmp_path, backend=backend, speed_factor=20.0)) as c:
         c.put(API + "/scan", json=dict(SMALL, pixels=64, scan_rate_hz=40.0))
         c.post(API + "/scan/start")
         assert _wait(lambda: len(backend.seen_commands) > 3)
-        r = c.patch(API + "/controller", json={"kc": 0.5})
-        assert r.status_code == 200
-        n0 = len(backend.seen_commands)
-        r = c.patch(API + "/scan", json={"scan_rate_hz": 45.0})
-        n1 = len(backend.seen_commands)
-        assert _wait(lambda: len(backend.seen_commands) > n1 + 3)
-        c.post(API + "/scan/stop")
-        cmds = list(backend.seen_commands)
-        assert all(cmd.controller.kc == 1.0 for cmd in cmds[:3])
-        assert all(cmd.controller.kc == 0.5 for cmd in cmds[n0 + 1 :])
-        assert all(cmd.scan.scan_rate_hz == 45.0 for cmd in cmds[n1 + 1 :])
-        # the rate change did not restart the frame; the lines continue
-        frame_ids = {cmd.frame.frame_id for cmd in cmds}
-        assert len(frame_ids) == 1
-        lines = [cmd.line for cmd in cmds]
-        assert lines == list(range(len(lines)))
+        yield c, backend
 
 
-def test_geometry_change_starts_a_new_frame(tmp_path):
-    backend = LinearBackend(compute_delay_s=0.002)
-    with TestClient(make_app(tmp_path, backend=backend, speed_factor=20.0)) as c:
-        c.put(API + "/scan", json=dict(SMALL, pixels=64, scan_rate_hz=40.0))
-        c.post(API + "/scan/start")
-        assert _wait(lambda: len(backend.seen_commands) > 3)
-        c.patch(API + "/scan", json={"pixels": 32})
-        n0 = len(backend.seen_commands)
-        assert _wait(lambda: len(backend.seen_commands) > n0 + 3)
-        c.post(API + "/scan/stop")
-        cmds = list(backend.seen_commands)
-        assert all(cmd.frame.pixels == 32 for cmd in cmds[n0 + 1 :])
-        first = next(i for i, cmd in enumerate(cmds) if cmd.frame.pixels == 32)
-        assert first <= n0 + 1
-        assert cmds[first].line == 0
-        assert cmds[first].frame.frame_id > cmds[0].frame.frame_id
-        assert c.get(API + "/runs").json()["total"] == 0  # the partial frame is not a run
+def test_changes_apply_from_the_next_line(linear_scan):
+    c, backend = linear_scan
+    r = c.patch(API + "/controller", json={"kc": 0.5})
+    assert r.status_code == 200
+    n0 = len(backend.seen_commands)
+    r = c.patch(API + "/scan", json={"scan_rate_hz": 45.0})
+    n1 = len(backend.seen_commands)
+    assert _wait(lambda: len(backend.seen_commands) > n1 + 3)
+    c.post(API + "/scan/stop")
+    cmds = list(backend.seen_commands)
+    assert all(cmd.controller.kc == 1.0 for cmd in cmds[:3])
+    assert all(cmd.controller.kc == 0.5 for cmd in cmds[n0 + 1 :])
+    assert all(cmd.scan.scan_rate_hz == 45.0 for cmd in cmds[n1 + 1 :])
+    # the rate change did not restart the frame; the lines continue
+    frame_ids = {cmd.frame.frame_id for cmd in cmds}
+    assert len(frame_ids) == 1
+    lines = [cmd.line for cmd in cmds]
+    assert lines == list(range(len(lines)))
+
+
+def test_geometry_change_starts_a_new_frame(linear_scan):
+    c, backend = linear_scan
+    c.patch(API + "/scan", json={"pixels": 32})
+    n0 = len(backend.seen_commands)
+    assert _wait(lambda: len(backend.seen_commands) > n0 + 3)
+    c.post(API + "/scan/stop")
+    cmds = list(backend.seen_commands)
+    assert all(cmd.frame.pixels == 32 for cmd in cmds[n0 + 1 :])
+    first = next(i for i, cmd in enumerate(cmds) if cmd.frame.pixels == 32)
+    assert first <= n0 + 1
+    assert cmds[first].line == 0
+    assert cmds[first].frame.frame_id > cmds[0].frame.frame_id
+    assert c.get(API + "/runs").json()["total"] == 0  # the partial frame is not a run
 
 
 def test_backend_failure_is_a_reported_fault(tmp_path):

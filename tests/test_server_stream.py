@@ -10,6 +10,7 @@ from fastapi.testclient import TestClient
 
 from server.broadcast import Hub
 from server.testing import make_app, recv
+from tests.helpers import frame_lines
 
 API = "/api/v1"
 SMALL = {"scan_rate_hz": 150.0, "scan_size_um": 2.4, "pixels": 16, "seed": 3}
@@ -39,14 +40,7 @@ def test_snapshot_then_lines_and_frame(client):
         client.post(API + "/scan/start", json={"frames": 1})
         state = _until(ws, "scan")
         assert state["scan"]["state"] == "running"
-        lines = []
-        while True:
-            m = recv(ws)
-            if m["type"] == "line":
-                lines.append(m)
-            if m["type"] == "frame":
-                frame = m
-                break
+        lines, frame = frame_lines(ws)
         assert [m["line"] for m in lines] == list(range(16))
         first = lines[0]
         assert len(first["deflection"]) == 16

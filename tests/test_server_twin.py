@@ -2,23 +2,18 @@
 
 from __future__ import annotations
 
-import time
+from functools import partial
 
 import pytest
 from fastapi.testclient import TestClient
 
 from server.testing import make_app, recv
+from tests.helpers import frame_lines, wait_until
 
 API = "/api/v1"
 
 
-def _wait(pred, timeout=60.0):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
+_wait = partial(wait_until, timeout_s=60.0, step_s=0.02)
 
 
 @pytest.fixture(scope="module")
@@ -38,13 +33,7 @@ def test_twin_scan_streams_and_stores_a_run(client):
     with client.websocket_connect(API + "/stream") as ws:
         assert ws.receive_json()["type"] == "snapshot"
         client.post(API + "/scan/start", json={"frames": 1})
-        lines = []
-        while True:
-            m = recv(ws)
-            if m["type"] == "line":
-                lines.append(m)
-            elif m["type"] == "frame":
-                break
+        lines, _ = frame_lines(ws)
     assert len(lines) == 32
     last = lines[-1]
     assert 0 < last["metrics"]["e_max_pct"] < 10  # inversion at 150 Hz stays small

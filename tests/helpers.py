@@ -1,0 +1,74 @@
+"""Helpers shared by several test modules (``from tests.helpers import …``).
+
+* :func:`wait_until` — poll a condition with a deadline;
+* :func:`frame_lines` — the ``line`` messages of one frame from a ``/stream`` WebSocket;
+* :func:`serving_daemon` — a :class:`bridge.daemon.BridgeDaemon` served on its own event
+  loop thread;
+* :func:`screenshot` — a browser test's screenshot under ``test-artifacts/``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import threading
+import time
+from pathlib import Path
+
+from frontend.testing import ARTIFACTS_DIR
+
+
+def wait_until(pred, timeout_s: float, step_s: float = 0.01) -> bool:
+    """True as soon as ``pred()`` is true, False when ``timeout_s`` passed first."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        if pred():
+            return True
+        time.sleep(step_s)
+    return False
+
+
+def frame_lines(ws) -> tuple[list[dict], dict]:
+    """Read ``ws`` (a ``/stream`` WebSocket) up to the next ``frame`` message: the ``line``
+    messages before it, in order, and the frame message. A scanner fault fails the test
+    (:func:`server.testing.recv`)."""
+    from server.testing import recv
+
+    lines: list[dict] = []
+    while True:
+        m = recv(ws)
+        if m["type"] == "line":
+            lines.append(m)
+        elif m["type"] == "frame":
+            return lines, m
+
+
+@contextlib.contextmanager
+def serving_daemon(daemon, timeout_s: float = 10.0):
+    """Serve ``daemon`` (a :class:`bridge.daemon.BridgeDaemon`) on a fresh event loop in a
+    daemon thread; stop it and the loop on exit (each step within ``timeout_s``)."""
+    loop = asyncio.new_event_loop()
+    ready = threading.Event()
+
+    def run():
+        asyncio.set_event_loop(loop)
+        loop.run_until_complete(daemon.start())
+        ready.set()
+        loop.run_forever()
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    assert ready.wait(timeout_s)
+    try:
+        yield daemon
+    finally:
+        asyncio.run_coroutine_threadsafe(daemon.stop(), loop).result(timeout_s)
+        loop.call_soon_threadsafe(loop.stop)
+        t.join(timeout_s)
+
+
+def screenshot(page, name: str, *, full_page: bool = True) -> Path:
+    """Save ``page`` as ``test-artifacts/<name>.png``; the path."""
+    path = ARTIFACTS_DIR / f"{name}.png"
+    page.screenshot(path=str(path), full_page=full_page)
+    return path
