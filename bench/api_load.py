@@ -25,11 +25,7 @@ import json
 import multiprocessing as mp
 import os
 import re
-import signal
-import socket
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -37,25 +33,11 @@ import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench._server import served_api  # noqa: E402
+
 _LINE_SEQ = re.compile(r'"line_seq":(\d+)')
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_up(url: str, timeout: float = 60.0) -> None:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        try:
-            if httpx.get(url + "/health", timeout=1.0).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    raise RuntimeError("server did not come up")
 
 
 # --- stream clients (own process) -------------------------------------------------------------
@@ -164,19 +146,8 @@ def main(argv=None) -> int:
     )
     args = ap.parse_args(argv)
 
-    port = _free_port()
-    base = f"http://127.0.0.1:{port}/api/v1"
-    data = tempfile.mkdtemp(prefix="afmtune-bench-")
-    env = dict(os.environ, PYTHONPATH=str(ROOT), AFM_SPEED_FACTOR=str(args.speed_factor))
-    env.pop("AFM_API_TOKEN", None)
-    server = subprocess.Popen(
-        [sys.executable, "-m", "afmtune", "serve", "--no-ui", "--port", str(port),
-         "--data-dir", data, "--log-level", "warning"],
-        env=env,
-        stdout=sys.stderr,  # keep our stdout pure JSON
-    )  # fmt: skip
-    try:
-        _wait_up(base)
+    with served_api(args.speed_factor, "afmtune-bench-") as api:
+        base, port, server = api.base, api.port, api.process
         scan = {"scan_rate_hz": args.scan_rate, "scan_size_um": 2.4, "pixels": args.pixels,
                 "seed": 1}  # fmt: skip
         r = httpx.put(base + "/scan", json=scan)
@@ -206,12 +177,6 @@ def main(argv=None) -> int:
         p_ws.join()
         stats = httpx.get(base + "/stream/stats").json()
         status = httpx.get(base + "/scan").json()
-    finally:
-        server.send_signal(signal.SIGINT)
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
 
     all_lat = lat["GET /analysis"] + lat["PUT /controller"]
     clients = []

@@ -21,13 +21,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import signal
-import socket
 import statistics
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -39,6 +34,7 @@ sys.path.insert(0, str(ROOT))
 
 from afmcore import frf_io  # noqa: E402
 from afmcore.frf_io import FrfFormatError, parse_frf_csv  # noqa: E402
+from bench._server import served_api  # noqa: E402
 
 SIZES = (1000, 10000, 40000)
 
@@ -66,70 +62,56 @@ def _time_parse(text: str, repeat: int) -> tuple[float, str]:
     return statistics.median(ts), outcome
 
 
+def _timed_rows(cases, repeat: int, outcome_chars: int) -> list[dict]:
+    """One row per ``(fields, csv text)`` case: the fields, the median parse time, its
+    ratio to the previous case's and the outcome (cut to ``outcome_chars``)."""
+    rows: list[dict] = []
+    prev = None
+    for fields, text in cases:
+        med, outcome = _time_parse(text, repeat)
+        ratio = None if prev is None else med / prev
+        rows.append(
+            {
+                **fields,
+                "median_s": med,
+                "ratio_to_previous": ratio,
+                "outcome": outcome[:outcome_chars],
+            }
+        )
+        prev = med
+    return rows
+
+
+def _columns_case(n: int, duplicate: bool = False, with_bytes: bool = True):
+    text = wide_csv(n, duplicate)
+    return ({"columns": n, "bytes": len(text)} if with_bytes else {"columns": n}), text
+
+
+def _rows_case(n: int):
+    text = "freq_hz,re,im\n" + "".join(f"{i + 1},1.0,-0.5\n" for i in range(n))
+    return {"rows": n, "bytes": len(text)}, text
+
+
 def parse_scaling(repeat: int, max_cols: int | None) -> dict:
     caps = {
         k: getattr(frf_io, k, None)
         for k in ("MAX_COLUMNS", "MAX_LINE_CHARS", "MAX_ROWS", "MAX_LINES")
     }
-    out: dict = {"caps": caps, "sizes": {}}
+    sizes: dict = {}
     for dup in (False, True):
-        prev = None
-        rows = []
-        for n in SIZES:
-            text = wide_csv(n, dup)
-            med, outcome = _time_parse(text, repeat)
-            rows.append(
-                {
-                    "columns": n,
-                    "bytes": len(text),
-                    "median_s": med,
-                    "ratio_to_previous": None if prev is None else med / prev,
-                    "outcome": outcome[:160],
-                }
-            )
-            prev = med
-        out["sizes"]["duplicate" if dup else "distinct"] = rows
+        cases = (_columns_case(n, dup) for n in SIZES)
+        sizes["duplicate" if dup else "distinct"] = _timed_rows(cases, repeat, 160)
     if max_cols:  # the parser's own linear growth below the cap (no refusal)
-        prev = None
-        rows = []
-        for n in (max_cols // 16, max_cols // 4, max_cols):
-            med, outcome = _time_parse(wide_csv(n), repeat)
-            rows.append(
-                {
-                    "columns": n,
-                    "median_s": med,
-                    "ratio_to_previous": None if prev is None else med / prev,
-                    "outcome": outcome[:80],
-                }
-            )
-            prev = med
-        out["sizes"]["below_cap"] = rows
-    prev = None
-    rows = []
-    for n in (1000, 10000, 100000):  # rows: the dimension that may legitimately be large
-        text = "freq_hz,re,im\n" + "".join(f"{i + 1},1.0,-0.5\n" for i in range(n))
-        med, outcome = _time_parse(text, repeat)
-        rows.append(
-            {
-                "rows": n,
-                "bytes": len(text),
-                "median_s": med,
-                "ratio_to_previous": None if prev is None else med / prev,
-                "outcome": outcome[:80],
-            }
+        ns = (max_cols // 16, max_cols // 4, max_cols)
+        sizes["below_cap"] = _timed_rows(
+            (_columns_case(n, with_bytes=False) for n in ns), repeat, 80
         )
-        prev = med
-    out["sizes"]["rows"] = rows
-    return out
+    # rows: the dimension that may legitimately be large
+    sizes["rows"] = _timed_rows((_rows_case(n) for n in (1000, 10000, 100000)), repeat, 80)
+    return {"caps": caps, "sizes": sizes}
 
 
 # --- live --------------------------------------------------------------------------------------
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _heavy_fit_csv() -> bytes:
     from afmcore.frf_io import Frf, write_frf_csv
     from afmcore.models import paper_scanner_model
@@ -143,26 +125,8 @@ def _heavy_fit_csv() -> bytes:
 def live(scan_rate_hz: float, pixels: int) -> dict:
     import httpx
 
-    port = _free_port()
-    base = f"http://127.0.0.1:{port}/api/v1"
-    data = tempfile.mkdtemp(prefix="afm-csvbench-")
-    env = dict(os.environ, PYTHONPATH=str(ROOT), AFM_SPEED_FACTOR="1")
-    env.pop("AFM_API_TOKEN", None)
-    server = subprocess.Popen(
-        [sys.executable, "-m", "afmtune", "serve", "--no-ui", "--port", str(port),
-         "--data-dir", data, "--log-level", "warning"],
-        env=env,
-        stdout=sys.stderr,
-    )  # fmt: skip
-    try:
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 60:
-            try:
-                if httpx.get(base + "/health", timeout=1.0).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
+    with served_api(1, "afm-csvbench-") as api:
+        base = api.base
         scan = {"scan_rate_hz": scan_rate_hz, "scan_size_um": 2.4, "pixels": pixels, "seed": 1}
         httpx.put(base + "/scan", json=scan).raise_for_status()
         httpx.post(base + "/scan/start").raise_for_status()
@@ -205,12 +169,6 @@ def live(scan_rate_hz: float, pixels: int) -> dict:
             t.join()
         s1 = httpx.get(base + "/scan").json()
         httpx.post(base + "/scan/stop", timeout=30)
-    finally:
-        server.send_signal(signal.SIGINT)
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
     return {
         "scan": scan,
         "requests": results,

@@ -77,6 +77,16 @@ def _bench_rate(profile, rate: float, runs: int) -> dict:
     }
 
 
+def _summary(r: dict) -> str:
+    """One rate's row in words (the default, non-JSON output)."""
+    return (
+        f"{r['scan_rate_hz']:5.0f} Hz: {r['lines_to_converge']} lines to converge "
+        f"({r['state']}, e_max {r['e_max_pct']:.2f} %); update {r['update_ms']:.3f} ms, "
+        f"prepare {r['prepare_ms']:.3f} ms, seed {r['seed_ms']:.1f} ms; line "
+        f"{r['line_period_ms']:.2f} ms"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--json", action="store_true")
@@ -90,16 +100,7 @@ def main() -> None:
         "update_ok": all(r["update_ms"] <= 1.0 for r in rows),
         "load_average_1min": os.getloadavg()[0],
     }
-    if a.json:
-        print(json.dumps(out, indent=2))
-    else:
-        for r in rows:
-            print(
-                f"{r['scan_rate_hz']:5.0f} Hz: {r['lines_to_converge']} lines to converge "
-                f"({r['state']}, e_max {r['e_max_pct']:.2f} %); update {r['update_ms']:.3f} ms, "
-                f"prepare {r['prepare_ms']:.3f} ms, seed {r['seed_ms']:.1f} ms; line "
-                f"{r['line_period_ms']:.2f} ms"
-            )
+    print(json.dumps(out, indent=2) if a.json else "\n".join(map(_summary, rows)))
 
 
 if __name__ == "__main__":
