@@ -1,5 +1,6 @@
 """AFM image colour maps, one module for every picture AFMTune makes: the dashboard's live
-image and 3-D surface, the server's PNG of a frame, the CLI's reproduction images (Figs. 5–6).
+image and 3-D surface, the server's PNG of a frame, the CLI's reproduction images (Figs. 5–6);
+and what their annotations share: the scale bar's 1-2-5 length and its label, and the font.
 
 The tables are matplotlib's (a dependency of python-control, hence of afmcore): "afmhot"
 (black → red → yellow → white, r = 2t, g = 2t − ½, b = 2t − 1), "viridis", "gray" and the
@@ -9,11 +10,24 @@ drawn. Numbers are mapped linearly from [lo, hi]; NaN (not scanned) gets its own
 
 from __future__ import annotations
 
+import math
+from functools import lru_cache
+
 import numpy as np
 
 from afmcore.errors import ParameterError
 
-__all__ = ["COLORMAPS", "NAN_RGB", "lut", "to_rgb", "colorbar", "value_range"]
+__all__ = [
+    "COLORMAPS",
+    "NAN_RGB",
+    "colorbar",
+    "label_font",
+    "length_text",
+    "lut",
+    "nice_length_um",
+    "to_rgb",
+    "value_range",
+]
 
 COLORMAPS = ("afmhot", "viridis", "gray", "coolwarm")
 #: colour of pixels without a value (lines not yet scanned)
@@ -80,3 +94,44 @@ def colorbar(height: int, width: int = 16, name: str = "afmhot") -> np.ndarray:
     """A vertical colour bar (H, W, 3), high values at the top."""
     t = np.linspace(1.0, 0.0, max(2, height))[:, None]
     return to_rgb(np.repeat(t, width, axis=1), 0.0, 1.0, name)
+
+
+# --- annotations: the scale bar and its text -------------------------------------------------
+
+
+def nice_length_um(size_um: float, fraction: float = 0.25, slack: float = 1.0) -> float:
+    """The largest 1-2-5 length (µm: 1, 2, 5 or 10 × a power of ten) not above
+    ``slack`` × ``fraction`` of ``size_um`` (for a scale bar)."""
+    target = max(float(size_um) * fraction, 1e-9)
+    e = math.floor(math.log10(target))
+    best = 10.0**e
+    for m in (1.0, 2.0, 5.0, 10.0):
+        if m * 10.0**e <= target * slack * (1 + 1e-9):
+            best = m * 10.0**e
+    return best
+
+
+def length_text(um: float) -> str:
+    """A scale-bar label: "0.5 µm", or "200 nm" below 1 µm."""
+    return f"{um:g} µm" if um >= 1 else f"{um * 1000:g} nm"
+
+
+@lru_cache(maxsize=8)
+def label_font(size: int):
+    """A Pillow font of ``size`` px for image labels: DejaVu Sans (or Liberation Sans) where
+    installed, else Pillow's own default font."""
+    from PIL import ImageFont
+
+    for path in (
+        "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+        "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+        "/usr/share/fonts/truetype/dejavu/DejaVuSans-Bold.ttf",
+    ):
+        try:
+            return ImageFont.truetype(path, size)
+        except OSError:
+            continue
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1
+        return ImageFont.load_default()

@@ -6,11 +6,10 @@ comparisons."""
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 
 import numpy as np
 
-from afmcore.colormap import colorbar, to_rgb
+from afmcore.colormap import colorbar, label_font, length_text, nice_length_um, to_rgb
 
 __all__ = [
     "ZScale",
@@ -84,39 +83,9 @@ def normalize_deflection(v: np.ndarray, mean: float | None = None, peak: float |
 
 
 def nice_length(size_um: float, fraction: float = 0.25) -> float:
-    """A 1-2-5 length close to ``fraction`` of ``size_um`` (for the scale bar)."""
-    target = max(size_um * fraction, 1e-9)
-    exp = math.floor(math.log10(target))
-    best = 10.0**exp
-    for m in (1.0, 2.0, 5.0, 10.0):
-        v = m * 10.0**exp
-        if v <= target * 1.5:
-            best = v
-    return best
-
-
-def _fmt_len(um: float) -> str:
-    if um >= 1:
-        return f"{um:g} µm"
-    return f"{um * 1000:g} nm"
-
-
-@lru_cache(maxsize=4)
-def _font(size: int):
-    from PIL import ImageFont
-
-    for path in (
-        "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-        "/usr/share/fonts/truetype/dejavu/DejaVuSans-Bold.ttf",
-    ):
-        try:
-            return ImageFont.truetype(path, size)
-        except OSError:
-            continue
-    try:
-        return ImageFont.load_default(size=size)
-    except TypeError:
-        return ImageFont.load_default()
+    """A 1-2-5 length close to ``fraction`` of ``size_um`` (the dashboard's scale bar: up
+    to 1.5 × the fraction, so that it is never much shorter)."""
+    return nice_length_um(size_um, fraction, slack=1.5)
 
 
 def upscale(rgb: np.ndarray, target: int = 480) -> np.ndarray:
@@ -167,7 +136,7 @@ def render_frame(
     canvas = Image.new("RGB", (w + pad_r + 6, h + pad_t + pad_b), (255, 255, 255))
     canvas.paste(Image.fromarray(img), (6, pad_t))
     d = ImageDraw.Draw(canvas)
-    font = _font(13)
+    font = label_font(13)
     if title:
         d.text((6, 4), title, fill=(20, 20, 20), font=font)
     # scale bar under the image, left aligned
@@ -175,7 +144,7 @@ def render_frame(
     bar_px = max(2, int(round(bar_um / size_um * w)))
     y0 = pad_t + h + 8
     d.rectangle([6, y0, 6 + bar_px, y0 + 5], fill=(0, 0, 0))
-    bar_label = _fmt_len(bar_um)
+    bar_label = length_text(bar_um)
     d.text((12 + bar_px, y0 - 5), bar_label, fill=(0, 0, 0), font=font)
     size_label = f"{size_um:g} × {size_um:g} µm"
     x_size = 6 + w - font.getlength(size_label)
@@ -191,7 +160,7 @@ def render_frame(
         yy = pad_t + int(frac * (cb_h - 1))
         d.line([x_cb + 14, yy, x_cb + 18, yy], fill=(0, 0, 0))
         d.text((x_cb + 20, yy - 7), tick_text(val), fill=(0, 0, 0), font=font)
-    d.text((x_cb - 4, pad_t + cb_h + 8), z_label, fill=(60, 60, 60), font=_font(11))
+    d.text((x_cb - 4, pad_t + cb_h + 8), z_label, fill=(60, 60, 60), font=label_font(11))
     return np.asarray(canvas)
 
 
@@ -202,7 +171,7 @@ def colorbar_image(
     three ticks and ``label`` on top (for the 3-D view, where there is no 2-D image)."""
     from PIL import Image, ImageDraw
 
-    font = _font(13)
+    font = label_font(13)
     bar_w, top, left = 18, 24, 6
     canvas = Image.new("RGB", (118, height + top + 10), (255, 255, 255))
     canvas.paste(Image.fromarray(colorbar(height, bar_w, colormap)), (left, top))

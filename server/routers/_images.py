@@ -24,7 +24,7 @@ from typing import Literal
 import numpy as np
 from fastapi.responses import Response
 
-from afmcore.colormap import to_rgb, value_range
+from afmcore.colormap import label_font, length_text, nice_length_um, to_rgb, value_range
 from server.gsf import write_gsf
 from server.store import encode_npy
 
@@ -104,43 +104,11 @@ def frame_metadata(
     }
 
 
-def nice_length_um(size_um: float, fraction: float = 0.25) -> float:
-    """The largest 1-2-5 length (µm) not above ``fraction`` of ``size_um``."""
-    target = max(float(size_um) * fraction, 1e-9)
-    e = math.floor(math.log10(target))
-    best = 10.0**e
-    for m in (1.0, 2.0, 5.0):
-        if m * 10.0**e <= target * (1 + 1e-9):
-            best = m * 10.0**e
-    return best
-
-
-def _len_text(um: float) -> str:
-    return f"{um:g} µm" if um >= 1 else f"{um * 1000:g} nm"
-
-
 def png_scale_bar(size_um: float, width_px: int) -> tuple[float, int]:
     """(bar length in µm, bar length in pixels) for an image ``width_px`` wide showing
     ``size_um``: the pixel length is bar_um / size_um · width_px, rounded."""
     bar_um = nice_length_um(size_um)
     return bar_um, max(1, int(round(bar_um / size_um * width_px)))
-
-
-def _font(size: int):
-    from PIL import ImageFont
-
-    for path in (
-        "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-        "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
-    ):
-        try:
-            return ImageFont.truetype(path, size)
-        except OSError:
-            continue
-    try:
-        return ImageFont.load_default(size=size)
-    except TypeError:  # Pillow < 10.1
-        return ImageFont.load_default()
 
 
 def _text_value(v) -> str:
@@ -182,11 +150,11 @@ def png_bytes(
         canvas = Image.new("RGB", (w, h + STRIP_PX), (255, 255, 255))
         canvas.paste(Image.fromarray(rgb), (0, 0))
         d = ImageDraw.Draw(canvas)
-        font = _font(12)
+        font = label_font(12)
         bar_um, bar_px = png_scale_bar(float(size_um), w)
         y0 = h + BAR_TOP_PX
         d.rectangle([BAR_X0_PX, y0, BAR_X0_PX + bar_px - 1, y0 + BAR_HEIGHT_PX - 1], fill=(0, 0, 0))
-        label = _len_text(bar_um)
+        label = length_text(bar_um)
         d.text((BAR_X0_PX + bar_px + 6, y0 - 4), label, fill=(0, 0, 0), font=font)
         v_per_nm = meta.get("deflection_v_per_nm")
         if isinstance(v_per_nm, int | float) and v_per_nm > 0:
