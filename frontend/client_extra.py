@@ -20,6 +20,7 @@ __all__ = [
     "image_meta",
     "patch_run",
     "refusal_hints",
+    "with_hints",
     "runs_page",
 ]
 
@@ -74,3 +75,8 @@ def refusal_hints(exc: BaseException) -> list[str]:
             if isinstance(h, str) and h and h not in out:
                 out.append(h)
     return out
+
+
+def with_hints(message: str, exc: BaseException) -> str:
+    """``message`` and, for a 409 refusal, the server's next step(s) (``hint``)."""
+    return message + "".join(f" Next step: {h}." for h in refusal_hints(exc))

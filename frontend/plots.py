@@ -151,6 +151,11 @@ def bode_spec(freq_hz, curves: Sequence[Curve], *, title: str, phase: bool = Fal
     )
 
 
+def time_spec(t_ms, curves: Sequence[Curve], *, title: str, y_label: str) -> UplotSpec:
+    """An :func:`xy_spec` against time in ms (the feedforward and trace plots)."""
+    return xy_spec(t_ms, curves, title=title, x_label="t (ms)", y_label=y_label)
+
+
 def apply_spec(handle, spec: UplotSpec, *, full: bool = False) -> None:
     """Push ``spec`` into an existing uPlot handle.
 
@@ -486,16 +491,13 @@ def feedforward_spec(ff: dict) -> dict[str, UplotSpec]:
         pos.append(Curve("x_d (µm), desired triangle", x_d, "#222222", (5, 5), 1.2))
     specs = {}
     if pos:
-        specs["position"] = xy_spec(
-            t_ms, pos, title="Reference over one period", x_label="t (ms)", y_label="x (µm)"
+        specs["position"] = time_spec(
+            t_ms, pos, title="Reference over one period", y_label="x (µm)"
         )
     if u_ff is not None:
-        specs["u_ff"] = xy_spec(
-            t_ms,
-            [Curve("u_ff (V), Eq. 9/12", u_ff, RED)],
-            title="Feedforward input over one period",
-            x_label="t (ms)",
-            y_label="u_ff (V)",
+        u_curves = [Curve("u_ff (V), Eq. 9/12", u_ff, RED)]
+        specs["u_ff"] = time_spec(
+            t_ms, u_curves, title="Feedforward input over one period", y_label="u_ff (V)"
         )
     return specs
 
@@ -506,23 +508,17 @@ def feedforward_spec(ff: dict) -> dict[str, UplotSpec]:
 def trace_specs(t_s, x_um, x_opt_um, error_um, *, title_suffix: str = "") -> dict[str, UplotSpec]:
     """x (solid) against x_opt (dashed), and e_x = x_opt − x, against t in ms."""
     t_ms = finite(t_s) * 1e3
+    position = [
+        Curve("x (µm), measured", x_um, BLUE, width=2.0),
+        Curve("x_opt (µm), desired", x_opt_um, ORANGE, (6, 4)),
+    ]
+    error = [Curve("e_x = x_opt − x (µm)", error_um, RED)]
     return {
-        "position": xy_spec(
-            t_ms,
-            [
-                Curve("x (µm), measured", x_um, BLUE, width=2.0),
-                Curve("x_opt (µm), desired", x_opt_um, ORANGE, (6, 4)),
-            ],
-            title=f"Position x vs x_opt{title_suffix}",
-            x_label="t (ms)",
-            y_label="x (µm)",
+        "position": time_spec(
+            t_ms, position, title=f"Position x vs x_opt{title_suffix}", y_label="x (µm)"
         ),
-        "error": xy_spec(
-            t_ms,
-            [Curve("e_x = x_opt − x (µm)", error_um, RED)],
-            title=f"Tracking error e_x{title_suffix}",
-            x_label="t (ms)",
-            y_label="e_x (µm)",
+        "error": time_spec(
+            t_ms, error, title=f"Tracking error e_x{title_suffix}", y_label="e_x (µm)"
         ),
     }
 

@@ -39,6 +39,18 @@ POLL_S = 0.4
 _MODE_NAMES = {"dc": "DC (feedforward only)", "fb": "feedback only", "inv": "feedback + inversion"}
 #: the HTML blocks' style (viser's HTML element has no padding of its own)
 BOX = "padding:0 12px;font-size:0.9em;line-height:1.4;overflow-wrap:anywhere"
+#: the spec form's numbers (gain margin, phase margin, e_max goal, scan size):
+#: label, initial value, min, max, step, hint
+SPEC_NUMBERS = (
+    ("Gain margin (dB)", 6.0, 0.0, 40.0, 0.5,
+     "Gain margin the design must prove on the model (dB)."),
+    ("Phase margin (deg)", 30.0, 0.0, 89.0, 1.0,
+     "Phase margin the design must prove (degrees)."),
+    ("Max error e_max (%)", 2.64, 0.001, 100.0, 0.01,
+     "Tracking goal of the scan-rate planner (Eq. 14, %): the paper's INV at 150 Hz is 2.64 %."),
+    ("Scan size (µm)", 2.4, 0.001, 1000.0, 0.1,
+     "Scan size the line rates are planned for (µm)."),
+)  # fmt: skip
 _REQ_DB = re.compile(r"required\s+([\d.]+)\s*dB")
 _REQ_DEG = re.compile(r"required\s+([\d.]+)\s*°")
 
@@ -214,22 +226,10 @@ class AutotunePanel(Panel):
             "rate per mode). The result is a **proposal**: *Apply* sends it through the "
             "safety gate like any controller."
         )
-        self.gm = gui.add_number(
-            "Gain margin (dB)", 6.0, min=0.0, max=40.0, step=0.5,
-            hint="Gain margin the design must prove on the model (dB).",
-        )  # fmt: skip
-        self.pm = gui.add_number(
-            "Phase margin (deg)", 30.0, min=0.0, max=89.0, step=1.0,
-            hint="Phase margin the design must prove (degrees).",
-        )  # fmt: skip
-        self.emax = gui.add_number(
-            "Max error e_max (%)", 2.64, min=0.001, max=100.0, step=0.01,
-            hint="Tracking goal of the scan-rate planner (Eq. 14, %): the paper's INV at 150 Hz is 2.64 %.",
-        )  # fmt: skip
-        self.size = gui.add_number(
-            "Scan size (µm)", 2.4, min=0.001, max=1000.0, step=0.1,
-            hint="Scan size the line rates are planned for (µm).",
-        )  # fmt: skip
+        self.gm, self.pm, self.emax, self.size = (
+            gui.add_number(label, value, min=lo, max=hi, step=step, hint=hint)
+            for label, value, lo, hi, step, hint in SPEC_NUMBERS
+        )
         self.source = gui.add_dropdown(
             "Plant", SOURCES, initial_value=SOURCES[0],
             hint="Tune the server's active model, or fit the shipped example FRF (9/9, 5–1250 Hz).",
@@ -288,6 +288,16 @@ class AutotunePanel(Panel):
             self.source.value, self.rates.value, self.grid.value,
         )  # fmt: skip
 
+    def _no_proposal(self, running: bool) -> None:
+        """Empty result and verdict, nothing to apply; while a tune is ``running`` only
+        *Discard* (which cancels it) is enabled, else only *Run auto-tune*."""
+        self.result.content = _box("afm-autotune-result", {"state": "none"})
+        self.verdict.content = _box("afm-autotune-verdict", {"applied": "0"})
+        self.suggest_btn.visible = False
+        self.apply_btn.disabled = True
+        self.discard_btn.disabled = not running
+        self.run_btn.disabled = running
+
     # --- actions (worker threads) ----------------------------------------------------------
     def _toast(self, title: str, body: str, client=None, color: str | None = None) -> None:
         self.app.notify(title, body, client=client, color=color)
@@ -309,12 +319,7 @@ class AutotunePanel(Panel):
             return
         with self._lock:
             self.job, self.state, self.cert = st["job"], "running", None
-        self.result.content = _box("afm-autotune-result", {"state": "none"})
-        self.verdict.content = _box("afm-autotune-verdict", {"applied": "0"})
-        self.suggest_btn.visible = False
-        self.apply_btn.disabled = True
-        self.discard_btn.disabled = False
-        self.run_btn.disabled = True
+        self._no_proposal(running=True)
         self._show_progress(st)
         t = threading.Thread(target=self._follow, args=(st["job"],), daemon=True)
         self._follow_thread = t
@@ -414,12 +419,7 @@ class AutotunePanel(Panel):
         self.progress.value = 0.0
         self.progress.animated = False
         self.status.content = self._status_html("idle", "proposal discarded")
-        self.result.content = _box("afm-autotune-result", {"state": "none"})
-        self.verdict.content = _box("afm-autotune-verdict", {"applied": "0"})
-        self.apply_btn.disabled = True
-        self.discard_btn.disabled = True
-        self.suggest_btn.visible = False
-        self.run_btn.disabled = False
+        self._no_proposal(running=False)
 
     # --- the hook for every gate refusal ---------------------------------------------------
     def suggest_safe_design(self, refusal: Any = None, client=None) -> None:

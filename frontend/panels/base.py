@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
+
+from frontend.client import ApiError
+from frontend.client_extra import with_hints
 
 if TYPE_CHECKING:
     from frontend.app import Dashboard
@@ -45,6 +49,29 @@ class Panel:
 
     def tick(self, now: float) -> None:
         pass
+
+    def attempt(
+        self,
+        call: Callable[[], Any],
+        failed: str,
+        *,
+        refused: str | None = None,
+        hints: bool = False,
+        client=None,
+        client_id: int | None = None,
+    ) -> tuple[bool, Any]:
+        """``(True, call())``, or ``(False, None)`` after a red toast to the browser that
+        asked: "<refused> (<HTTP status>)" with the API's message for an API error (plus
+        the refusal's next steps with ``hints``), "<failed>" with the error otherwise."""
+        try:
+            return True, call()
+        except ApiError as exc:
+            body = with_hints(exc.message, exc) if hints else exc.message
+            title = f"{refused or failed} ({exc.status})"
+            self.app.notify(title, body, color="red", client=client, client_id=client_id)
+        except Exception as exc:
+            self.app.notify(failed, str(exc), color="red", client=client, client_id=client_id)
+        return False, None
 
 
 def user_event(event) -> bool:

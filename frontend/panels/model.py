@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from frontend import fmt
 from frontend.client import ApiError
-from frontend.client_extra import example_frf, refusal_hints
+from frontend.client_extra import example_frf, with_hints
 from frontend.limits import Limits, apply_bounds, paper_hint
 from frontend.modelinfo import model_figures
 from frontend.panels.base import Panel, client_id
@@ -13,13 +13,14 @@ from frontend.plots import apply_spec, fig2_from_fit, fig2_from_model, fig2_spec
 
 POLES_HINT = "Model order: number of poles of G_x̂ (Eq. 1)."
 ZEROS_HINT = "Number of zeros of G_x̂ (Eq. 1)."
+FMIN_HINT = "Lowest frequency used in the fit (Hz); 0 = from the file's first point."
+FMAX_HINT = "Highest frequency used in the fit (Hz); 0 = up to the file's last point."
 EXAMPLE_ORDERS = (4, 2)  # poles, zeros for the example FRF (its four main modes)
 
 
-def with_hints(message: str, exc) -> str:
-    """``message`` and, for a 409 refusal, the server's next step(s) (``hint``)."""
-    hints = refusal_hints(exc)
-    return message + ("".join(f" Next step: {h}." for h in hints) if hints else "")
+def _fit_band_edge(gui, label: str, step: float, hint: str):
+    """A number for one edge of the fit band: 0 … 100 kHz, 0 = the file's own end."""
+    return gui.add_number(label, 0.0, min=0.0, max=1e5, step=step, hint=hint)
 
 
 def _roots_text(roots) -> str:
@@ -100,22 +101,8 @@ class ModelPanel(Panel):
             # bounds, defaults and the paper's orders arrive with GET /limits
             self.n_poles = gui.add_number("Poles (count)", 1, step=1, hint=POLES_HINT)
             self.n_zeros = gui.add_number("Zeros (count)", 0, step=1, hint=ZEROS_HINT)
-            self.fmin = gui.add_number(
-                "Fit f_min (Hz)",
-                0.0,
-                min=0.0,
-                max=1e5,
-                step=0.01,
-                hint="Lowest frequency used in the fit (Hz); 0 = from the file's first point.",
-            )
-            self.fmax = gui.add_number(
-                "Fit f_max (Hz)",
-                0.0,
-                min=0.0,
-                max=1e5,
-                step=1.0,
-                hint="Highest frequency used in the fit (Hz); 0 = up to the file's last point.",
-            )
+            self.fmin = _fit_band_edge(gui, "Fit f_min (Hz)", 0.01, FMIN_HINT)
+            self.fmax = _fit_band_edge(gui, "Fit f_max (Hz)", 1.0, FMAX_HINT)
             self.activate = gui.add_checkbox(
                 "Make active",
                 False,

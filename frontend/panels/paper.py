@@ -18,65 +18,38 @@ def _pair(ours, paper, spec: str = ".3g") -> str:
     return f"{fmt.num(ours, spec)} / {fmt.num(paper, spec)}"
 
 
+def _both(ours: dict, paper: dict, key: str, spec: str) -> tuple[str, str]:
+    return fmt.num(ours.get(key), spec), fmt.num(paper.get(key), spec)
+
+
+def _kc_loop_rows(name: str, gm: str, ours: dict, paper: dict, dc_spec: str, bw_spec: str):
+    """The four rows of one K_C loop (C₀G or C₀DG, §3.1): its gain margin, its largest
+    stable K_C, and the DC gain and bandwidth at the paper's K_C for that loop."""
+    kc = fmt.num(paper.get("kc"), ".3g")
+    dc_gain = "closed_loop_dc_gain"
+    return [
+        (f"{name} gain margin, {gm} (dB)", *_both(ours, paper, "gain_margin_db", ".2f")),
+        (f"{name} max K_C", *_both(ours, paper, "kc_max", ".3g")),
+        (
+            f"DC gain, K_C = {kc}",
+            fmt.num(ours.get(dc_gain), dc_spec),
+            fmt.num(paper.get(dc_gain), ".3f"),
+        ),
+        (f"Bandwidth, K_C = {kc} (Hz)", *_both(ours, paper, "bandwidth_hz", bw_spec)),
+    ]
+
+
 def section31_rows(rep: dict) -> list[tuple[str, str, str]]:
     p = (rep.get("paper") or {}).get("section_3_1") or {}
     sc, no, po, pn = (rep.get(k) or {} for k in ("scanner", "notch_only", "pid_only", "pid_notch"))
     ps, pno, ppo, ppn = (p.get(k) or {} for k in ("scanner", "notch_only", "pid_only", "pid_notch"))
-    kc0 = fmt.num(ppo.get("kc"), ".3g")  # the paper's K_C without the notch (§3.1)
-    kc1 = fmt.num(ppn.get("kc"), ".3g")  # … and with it
     return [
-        (
-            "G_x̂ gain margin (dB)",
-            fmt.num(sc.get("gain_margin_db"), ".2f"),
-            fmt.num(ps.get("gain_margin_db"), ".2f"),
-        ),
-        (
-            "Resonance (Hz)",
-            fmt.num(sc.get("resonance_hz"), ".1f"),
-            fmt.num(ps.get("resonance_hz"), ".1f"),
-        ),
-        (
-            "Resonant peak (dB)",
-            fmt.num(sc.get("peak_db"), ".1f"),
-            fmt.num(ps.get("peak_db"), ".1f"),
-        ),
-        (
-            "D·G_x̂ gain margin (dB)",
-            fmt.num(no.get("gain_margin_db"), ".2f"),
-            fmt.num(pno.get("gain_margin_db"), ".2f"),
-        ),
-        (
-            "C₀G gain margin, G_m,1 (dB)",
-            fmt.num(po.get("gain_margin_db"), ".2f"),
-            fmt.num(ppo.get("gain_margin_db"), ".2f"),
-        ),
-        ("C₀G max K_C", fmt.num(po.get("kc_max"), ".3g"), fmt.num(ppo.get("kc_max"), ".3g")),
-        (
-            f"DC gain, K_C = {kc0}",
-            fmt.num(po.get("closed_loop_dc_gain"), ".3f"),
-            fmt.num(ppo.get("closed_loop_dc_gain"), ".3f"),
-        ),
-        (
-            f"Bandwidth, K_C = {kc0} (Hz)",
-            fmt.num(po.get("bandwidth_hz"), ".3g"),
-            fmt.num(ppo.get("bandwidth_hz"), ".3g"),
-        ),
-        (
-            "C₀DG gain margin, G_m,2 (dB)",
-            fmt.num(pn.get("gain_margin_db"), ".2f"),
-            fmt.num(ppn.get("gain_margin_db"), ".2f"),
-        ),
-        ("C₀DG max K_C", fmt.num(pn.get("kc_max"), ".3g"), fmt.num(ppn.get("kc_max"), ".3g")),
-        (
-            f"DC gain, K_C = {kc1}",
-            fmt.num(pn.get("closed_loop_dc_gain"), ".4f"),
-            fmt.num(ppn.get("closed_loop_dc_gain"), ".3f"),
-        ),
-        (
-            f"Bandwidth, K_C = {kc1} (Hz)",
-            fmt.num(pn.get("bandwidth_hz"), ".4g"),
-            fmt.num(ppn.get("bandwidth_hz"), ".4g"),
-        ),
+        ("G_x̂ gain margin (dB)", *_both(sc, ps, "gain_margin_db", ".2f")),
+        ("Resonance (Hz)", *_both(sc, ps, "resonance_hz", ".1f")),
+        ("Resonant peak (dB)", *_both(sc, ps, "peak_db", ".1f")),
+        ("D·G_x̂ gain margin (dB)", *_both(no, pno, "gain_margin_db", ".2f")),
+        *_kc_loop_rows("C₀G", "G_m,1", po, ppo, ".3f", ".3g"),  # without the notch
+        *_kc_loop_rows("C₀DG", "G_m,2", pn, ppn, ".4f", ".4g"),  # … and with it
     ]
 
 
@@ -253,35 +226,26 @@ class PaperPanel(Panel):
     # --- exports --------------------------------------------------------------------------
 
     def _export(self, what: str, client) -> None:
-        try:
-            if what == "controller":
-                ctrl = self.api.get_controller()
-                name, data = (
-                    "afmtune-controller.json",
-                    controller_json(ctrl, self.api.get_analysis()),
-                )
-            elif what == "sos":
-                prewarp = None if self.prewarp.value else 0.0
-                fs = float(self.fs.value)
-                sos = self.api.export_sos(fs, prewarp)
-                name, data = f"afmtune-controller-sos-{fs:g}Hz.json", sos_json(sos)
-            elif what in ("png", "gsf"):
-                name, data = f"afmtune-image.{what}", self.api.get_image(what)
-            elif what == "csv":
-                with self.app.live.lock:
-                    lines = list(self.app.live.history)
-                if not lines:
-                    raise ValueError("no scan lines received yet: start a scan")
-                name, data = "afmtune-traces.csv", traces_csv(lines)
-            else:
-                return
-        except ApiError as exc:
-            self.app.notify(
-                f"Export failed ({exc.status})", exc.message, color="red", client=client
-            )
-            return
-        except Exception as exc:
-            self.app.notify("Export failed", str(exc), color="red", client=client)
-            return
-        if client is not None:
-            client.send_file_download(name, data, save_immediately=True)
+        ok, out = self.attempt(lambda: self._export_file(what), "Export failed", client=client)
+        if ok and out is not None and client is not None:
+            client.send_file_download(*out, save_immediately=True)
+
+    def _export_file(self, what: str) -> tuple[str, bytes] | None:
+        """(file name, content) of an export, None for an unknown one."""
+        if what == "controller":
+            ctrl = self.api.get_controller()
+            return "afmtune-controller.json", controller_json(ctrl, self.api.get_analysis())
+        if what == "sos":
+            prewarp = None if self.prewarp.value else 0.0
+            fs = float(self.fs.value)
+            sos = self.api.export_sos(fs, prewarp)
+            return f"afmtune-controller-sos-{fs:g}Hz.json", sos_json(sos)
+        if what in ("png", "gsf"):
+            return f"afmtune-image.{what}", self.api.get_image(what)
+        if what == "csv":
+            with self.app.live.lock:
+                lines = list(self.app.live.history)
+            if not lines:
+                raise ValueError("no scan lines received yet: start a scan")
+            return "afmtune-traces.csv", traces_csv(lines)
+        return None

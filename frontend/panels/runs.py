@@ -5,6 +5,7 @@ run exported as PNG (colour-mapped, µm scale bar, metadata), raw .npy or Gwyddi
 from __future__ import annotations
 
 import datetime as dt
+from functools import partial
 
 from frontend import fmt
 from frontend.client import ApiError
@@ -178,15 +179,9 @@ class RunsPanel(Panel):
                 "No run selected", "Finish a frame first.", color="yellow", client=client
             )
             return
-        try:
-            data = get_image(self.api, what, run_id=int(run["id"]))
-        except ApiError as exc:
-            self.app.notify(
-                f"Export failed ({exc.status})", exc.message, color="red", client=client
-            )
-            return
-        except Exception as exc:
-            self.app.notify("Export failed", str(exc), color="red", client=client)
+        fetch = partial(get_image, self.api, what, run_id=int(run["id"]))
+        ok, data = self.attempt(fetch, "Export failed", client=client)
+        if not ok:
             return
         self.status.content = f"Exported run #{run['id']} as .{what} ({len(data)} bytes)."
         if client is not None:

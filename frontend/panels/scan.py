@@ -12,7 +12,7 @@ import numpy as np
 
 from frontend import fmt
 from frontend.client import ApiError
-from frontend.client_extra import refusal_hints
+from frontend.client_extra import with_hints
 from frontend.coalesce import Coalescer
 from frontend.limits import Limits, apply_bounds, set_marks
 from frontend.panels.base import Panel, client_id, user_event
@@ -261,10 +261,9 @@ class ScanPanel(Panel):
         try:
             status = self.api.put_scan(settings)
         except ApiError as exc:
-            hints = "".join(f" Next step: {h}." for h in refusal_hints(exc))
             self.app.notify(
                 f"Scan settings refused ({exc.status})",
-                exc.message + hints,
+                with_hints(exc.message, exc),
                 color="red",
                 client_id=cid,
             )
@@ -282,29 +281,19 @@ class ScanPanel(Panel):
             pass
 
     def _transition(self, what: str, cid) -> None:
-        try:
-            status = self.api.start_scan() if what == "start" else self.api.stop_scan()
-        except ApiError as exc:
-            hints = "".join(f" Next step: {h}." for h in refusal_hints(exc))
-            self.app.notify(
-                f"Cannot {what} ({exc.status})", exc.message + hints, color="red", client_id=cid
-            )
-            return
-        except Exception as exc:
-            self.app.notify(f"Cannot {what}", str(exc), color="red", client_id=cid)
-            return
-        self.app.set_scan_status(status)
+        call = self.api.start_scan if what == "start" else self.api.stop_scan
+        ok, status = self.attempt(call, f"Cannot {what}", hints=True, client_id=cid)
+        if ok:
+            self.app.set_scan_status(status)
 
     def _reset_ilc(self, cid) -> None:
-        try:
-            out = self.api.reset_ilc()
-        except ApiError as exc:
-            self.app.notify(
-                f"Reset learning refused ({exc.status})", exc.message, color="red", client_id=cid
-            )
-            return
-        except Exception as exc:
-            self.app.notify("Reset learning failed", str(exc), color="red", client_id=cid)
+        ok, out = self.attempt(
+            self.api.reset_ilc,
+            "Reset learning failed",
+            refused="Reset learning refused",
+            client_id=cid,
+        )
+        if not ok:
             return
         self._ilc_pts.clear()
         st = out.get("status") or {}
