@@ -1,9 +1,10 @@
 """Shared module fixtures of the browser tests (tests/test_browser_*.py).
 
 ``stack`` (one API + dashboard; speed factor from the module's ``STACK_SPEED_FACTOR``,
-default 4), ``browser`` (one headless Chromium) and ``page`` (a dashboard page, live once
-the readout shows a margin) are module-scoped; a module may override any of them. Without
-Chromium they skip, unless ``CI`` is set (:func:`frontend.testing.require_browser`).
+default 4), ``browser`` (one headless Chromium) and ``page`` (a dashboard page 1400 px wide
+and ``PAGE_HEIGHT_PX`` high, default 900, live once the readout shows a margin) are
+module-scoped; a module may override any of them. Without Chromium they skip, unless ``CI``
+is set (:func:`frontend.testing.require_browser`).
 """
 
 from __future__ import annotations
@@ -26,7 +27,10 @@ def browser(stack):
 
 
 @pytest.fixture(scope="module")
-def page(browser, stack):
+def page(request, browser, stack):
     pg = open_dashboard(browser, stack.ui_url)
+    height_px = getattr(request.module, "PAGE_HEIGHT_PX", None)
+    if height_px is not None:
+        pg.set_viewport_size({"width": 1400, "height": height_px})
     yield pg
     pg.close()

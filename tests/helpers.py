@@ -72,3 +72,30 @@ def screenshot(page, name: str, *, full_page: bool = True) -> Path:
     path = ARTIFACTS_DIR / f"{name}.png"
     page.screenshot(path=str(path), full_page=full_page)
     return path
+
+
+def put_scan(stack, scan_rate_hz: float, pixels: int, seed: int) -> None:
+    """``PUT /scan`` (2.4 µm) on a browser test's stack (:func:`frontend.testing.start_stack`);
+    asserts that the API took it."""
+    import httpx
+
+    settings = {"scan_rate_hz": scan_rate_hz, "scan_size_um": 2.4, "pixels": pixels, "seed": seed}
+    r = httpx.put(stack.api("/scan"), json=settings, timeout=20)
+    assert r.status_code == 200, r.text
+
+
+def fit_example_frf_in_the_page(page, poles: str = "4"):
+    """In the Model tab: upload the packaged CubeSpec FRF, set the poles, press Fit and wait
+    (60 s at most) for "Fit done"; the FRF file (an importlib resource)."""
+    from importlib.resources import files
+
+    from frontend.testing import open_tab
+
+    csv = files("afmcore") / "data" / "cubespec-fsm-g11-frf.csv"
+    open_tab(page, "Model")
+    page.locator("input[type=file]").first.set_input_files(str(csv))
+    page.get_by_text("Uploaded cubespec", exact=False).wait_for()
+    page.get_by_label("Poles (count)", exact=True).fill(poles)
+    page.get_by_role("button", name="Fit", exact=True).click()
+    page.get_by_text("Fit done", exact=False).wait_for(timeout=60_000)
+    return csv

@@ -14,27 +14,12 @@ import httpx
 import pytest
 
 from frontend.panels.autotune import DEFAULT_RATES
-from frontend.testing import ARTIFACTS_DIR, launch_chromium, open_tab
+from frontend.testing import open_tab
+from tests.helpers import screenshot
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
-
-@pytest.fixture(scope="module")
-def page(stack):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = launch_chromium(p)
-        pg = b.new_page(viewport={"width": 1400, "height": 1000})
-        pg.set_default_timeout(20_000)
-        pg.goto(stack.ui_url)
-        pg.wait_for_function(
-            "() => { const e = document.getElementById('afm-readout');"
-            " return e && e.dataset.gm !== '—'; }",
-            timeout=60_000,
-        )
-        yield pg
-        b.close()
+PAGE_HEIGHT_PX = 1000  # the page fixture (tests/conftest.py)
 
 
 def _data(page, elem_id: str) -> dict:
@@ -83,7 +68,7 @@ def test_tune_from_the_panel_and_apply(page, stack):
     assert "checked on the digital twin" in text
     assert "positive" in text  # polarity statement
     page.get_by_text("Fastest line rate", exact=True).scroll_into_view_if_needed()
-    page.screenshot(path=str(ARTIFACTS_DIR / "autotune-panel-result.png"))
+    screenshot(page, "autotune-panel-result", full_page=False)
     # nothing applied yet
     assert httpx.get(stack.api("/controller"), timeout=10).json() == before
 
@@ -97,4 +82,4 @@ def test_tune_from_the_panel_and_apply(page, stack):
     assert after == cert["controller"] and after != before
     assert "Applied" in _data(page, "afm-autotune-verdict")["text"]
     page.locator("#afm-autotune-verdict").scroll_into_view_if_needed()
-    page.screenshot(path=str(ARTIFACTS_DIR / "autotune-panel-applied.png"))
+    screenshot(page, "autotune-panel-applied", full_page=False)

@@ -21,17 +21,11 @@ import httpx
 import numpy as np
 import pytest
 
-from frontend.testing import (
-    ARTIFACTS_DIR,
-    open_dashboard,
-    open_tab,
-    slider_root,
-    text_box,
-)
+from frontend.testing import open_dashboard, open_tab, slider_root, text_box
+from tests.helpers import fit_example_frf_in_the_page, screenshot
 
 pytestmark = pytest.mark.browser
 
-ARTIFACTS = ARTIFACTS_DIR
 GM_RE = re.compile(r"Gain margin\s+(-?[\d.]+) dB")
 
 
@@ -57,12 +51,6 @@ def _set_kc(page, value: str) -> None:
     )
 
 
-def _shot(page, name: str) -> Path:
-    path = ARTIFACTS / f"{name}.png"
-    page.screenshot(path=str(path), full_page=True)
-    return path
-
-
 def _controller(stack) -> dict:
     return httpx.get(stack.api("/controller"), timeout=10).json()
 
@@ -76,7 +64,7 @@ def test_default_view_shows_kc_and_gain_margin(page):
         assert page.get_by_role("tab", name=tab, exact=True).count() == 1
     gm = _gain_margin(page)
     assert 0 < gm < 20  # the paper's loop: 8.62 dB (the model gives ≈ 9.6 dB)
-    _shot(page, "01-default-view")
+    screenshot(page, "01-default-view")
 
 
 def test_changing_kc_changes_the_margin_readout(page, stack):
@@ -92,7 +80,7 @@ def test_changing_kc_changes_the_margin_readout(page, stack):
     # the Fig. 4 plots follow: the open-loop chart holds the K_C = 0.5 curve
     page.get_by_text("Fig. 4 — open and closed loop").scroll_into_view_if_needed()
     page.wait_for_timeout(500)
-    _shot(page, "02-kc-0.5-fig4-bode")
+    screenshot(page, "02-kc-0.5-fig4-bode")
 
 
 def test_unstable_gain_shows_the_server_warning(page, stack):
@@ -111,7 +99,7 @@ def test_unstable_gain_shows_the_server_warning(page, stack):
     # a refused request never changes the active controller
     assert _controller(stack)["kc"] == pytest.approx(0.5)
     page.wait_for_timeout(300)
-    _shot(page, "03-unstable-warning")
+    screenshot(page, "03-unstable-warning")
     # back to a stable gain clears the warning
     _set_kc(page, "1")
     warning.wait_for(state="hidden")
@@ -188,7 +176,7 @@ def test_scan_builds_the_image_row_by_row(page, stack):
     assert "e_max (Eq. 14)" in page.inner_text("body")
     page.get_by_text("Tracking error e_x", exact=False).first.scroll_into_view_if_needed()
     page.wait_for_timeout(500)
-    _shot(page, "04-scan-traces-metrics")
+    screenshot(page, "04-scan-traces-metrics")
     open_tab(page, "Image")
     page.wait_for_function(
         "() => /Frame \\d+: [1-9]\\d* of \\d+ lines/.test(document.body.innerText)"
@@ -212,7 +200,7 @@ def test_scan_builds_the_image_row_by_row(page, stack):
         timeout=60_000,
         polling=100,
     )
-    _shot(page, "05-image-building")
+    screenshot(page, "05-image-building")
     status = httpx.get(stack.api("/scan"), timeout=10).json()
     assert status["state"] == "running" and status["line"] >= 0
 
@@ -268,7 +256,7 @@ def test_compare_dc_gain_against_inversion_at_90_hz(page, stack):
     page.get_by_text("Compare two runs").scroll_into_view_if_needed()
     page.get_by_text("Distortion figures").scroll_into_view_if_needed()
     page.wait_for_timeout(500)
-    _shot(page, "08-compare-dc-vs-inversion-90hz")
+    screenshot(page, "08-compare-dc-vs-inversion-90hz")
 
 
 def test_two_browsers_and_rest_stay_in_sync(browser, page, stack):
@@ -288,27 +276,19 @@ def test_two_browsers_and_rest_stay_in_sync(browser, page, stack):
                 "() => document.getElementById('afm-readout').dataset.kc === '0.6'"
             )
             assert text_box(pg, "K_C (V/V)").input_value() == "0.6"
-        _shot(other, "09-second-browser-synced")
+        screenshot(other, "09-second-browser-synced")
     finally:
         other.close()
 
 
 def test_model_fit_from_an_uploaded_csv(page, stack):
-    from importlib.resources import files
-
-    csv = files("afmcore") / "data" / "cubespec-fsm-g11-frf.csv"
-    open_tab(page, "Model")
-    page.locator("input[type=file]").first.set_input_files(str(csv))
-    page.get_by_text("Uploaded cubespec", exact=False).wait_for()
-    page.get_by_label("Poles (count)", exact=True).fill("4")
-    page.get_by_role("button", name="Fit", exact=True).click()
-    page.get_by_text("Fit done", exact=False).wait_for(timeout=60_000)
+    fit_example_frf_in_the_page(page)
     body = page.inner_text("body")
     assert "Fig. 2 — L(E_mag) (dB)" in body and "G_mea (measured)" in body
     assert "fit:cubespec" in body
     page.get_by_text("Fig. 2 — ∠G").scroll_into_view_if_needed()
     page.wait_for_timeout(500)
-    _shot(page, "06-model-fit-fig2")
+    screenshot(page, "06-model-fit-fig2")
 
 
 def test_feedforward_tab_shows_one_period(page, stack):
@@ -317,7 +297,7 @@ def test_feedforward_tab_shows_one_period(page, stack):
     page.get_by_text("Peak u_ff", exact=False).wait_for()
     page.get_by_text("Feedforward input over one period").scroll_into_view_if_needed()
     page.wait_for_timeout(500)
-    _shot(page, "07-feedforward")
+    screenshot(page, "07-feedforward")
 
 
 def test_paper_tab_and_exports(page, stack):
@@ -333,5 +313,5 @@ def test_paper_tab_and_exports(page, stack):
 
     doc = json.loads(Path(path).read_text())
     assert doc["format"] == "afmtune-sos/1" and len(doc["sos"]) >= 3
-    _shot(page, "10-paper-and-export")
+    screenshot(page, "10-paper-and-export")
     httpx.post(stack.api("/scan/stop"), timeout=20)

@@ -19,17 +19,11 @@ import time
 import httpx
 import pytest
 
-from frontend.testing import (
-    ARTIFACTS_DIR,
-    open_dashboard,
-    open_tab,
-    slider_root,
-    text_box,
-)
+from frontend.testing import open_dashboard, open_tab, slider_root, text_box
+from tests.helpers import fit_example_frf_in_the_page, screenshot
 
 pytestmark = pytest.mark.browser
 
-ARTIFACTS = ARTIFACTS_DIR
 KC_BOX = "K_C (V/V)"
 #: a remote change must reach the screen within this (the issue's bound)
 LIVENESS_S = 2.0
@@ -63,7 +57,7 @@ def _fmt4(v: float) -> str:
 
 
 def _shot(page, name: str) -> None:
-    page.screenshot(path=str(ARTIFACTS / f"tuning-{name}.png"))
+    screenshot(page, f"tuning-{name}", full_page=False)
 
 
 def _type_kc(page, text: str) -> None:
@@ -138,17 +132,9 @@ def test_model_changed_elsewhere_refreshes_the_readouts(page, stack):
 
 
 def test_a_fit_that_is_not_active_is_not_shown_as_active(page, stack):
-    from importlib.resources import files
-
     from afmcore.models import ZpkModel
 
-    csv = files("afmcore") / "data" / "cubespec-fsm-g11-frf.csv"
-    open_tab(page, "Model")
-    page.locator("input[type=file]").first.set_input_files(str(csv))
-    page.get_by_text("Uploaded cubespec", exact=False).wait_for()
-    page.get_by_label("Poles (count)", exact=True).fill("4")
-    page.get_by_role("button", name="Fit", exact=True).click()
-    page.get_by_text("Fit done", exact=False).wait_for(timeout=60_000)
+    csv = fit_example_frf_in_the_page(page)
     summary = page.locator("#afm-model").inner_text()
     assert "Last fit (NOT active)" in summary and "fit:cubespec" in summary
     assert "Active model" not in summary

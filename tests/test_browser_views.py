@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from frontend.testing import ARTIFACTS_DIR, open_tab
+from tests.helpers import put_scan
 
 pytestmark = pytest.mark.browser
 
@@ -83,12 +84,7 @@ def test_try_the_example_frf_refusal_names_the_next_step(page, stack):
 
 
 def test_runs_paging_name_pin_and_export(page, stack):
-    r = httpx.put(
-        stack.api("/scan"),
-        json={"scan_rate_hz": 100.0, "scan_size_um": 2.4, "pixels": 32, "seed": 0},
-        timeout=20,
-    )
-    assert r.status_code == 200, r.text
+    put_scan(stack, 100.0, pixels=32, seed=0)
     assert httpx.post(stack.api("/scan/start"), json={"frames": 12}, timeout=20).status_code == 200
     deadline = time.monotonic() + 60
     while httpx.get(stack.api("/runs"), timeout=10).json()["total"] < 12:  # bounded: 60 s
