@@ -762,6 +762,71 @@ def _refine_race(problems, refine):
     return k, x, cost, notes
 
 
+#: Huber's threshold in units of the robust residual scale σ̂ (1.345 is the textbook
+#: 95 %-efficiency value for Gaussian errors; a lower one trusts the bulk of the points
+#: more, see :class:`_HuberLogFit`)
+_HUBER_K = 0.7
+#: σ of a zero-mean normal variable per median absolute value (1 / Φ⁻¹(3/4))
+_MAD_SIGMA = 1.4826
+#: LM iterations of the robust stage
+_HUBER_MAX_ITER = 40
+
+
+class _HuberLogFit:
+    """The robust final stage: Σ ρ(r_i/σ̂) with Huber's ρ(u) = u²/2 for |u| ≤ k and
+    k|u| − k²/2 beyond (k = :data:`_HUBER_K`), over the real-valued rows r_i of a
+    :class:`_LogFit` residual, from its least-squares solution.
+
+    A measured FRF has heavy-tailed errors (noise spikes, low-coherence points, a mode
+    the order cannot hold) that a least-squares fit chases at the expense of the typical
+    point, which the median of Eq. 2 judges; Huber's loss lets those points count like
+    |r| instead of r². σ̂ is fixed per half (log-magnitude rows, phase rows) at
+    1.4826·median|r| of the starting solution (the MAD scale). The problem is solved by
+    the same Levenberg–Marquardt (:meth:`_LogFit.run`) on the pseudo-residuals
+    ũ = sign(u)·sqrt(2ρ(u)), u = r/σ̂, whose sum of squares is 2·Σρ (ũ = u inside the
+    threshold, dũ/du = k/|ũ| outside)."""
+
+    run = _LogFit.run
+    cost = staticmethod(_LogFit.cost)
+
+    def __init__(self, base: _LogFit, x0: np.ndarray):
+        self.base = base
+        r0, _ = base.residual(x0)
+        m = r0.size // 2
+        sigma = _MAD_SIGMA * np.median(np.abs(r0).reshape(2, m), axis=1)
+        self.ok = bool(np.all(sigma > 0) and np.all(np.isfinite(sigma)))
+        self.inv = np.repeat(1.0 / sigma, m) if self.ok else np.ones(2 * m)
+
+    def residual(self, x, need_jac=False):
+        r, j = self.base.residual(x, need_jac)
+        u = self.inv * r
+        k = _HUBER_K
+        au = np.abs(u)
+        out = au > k
+        ut = u.copy()
+        ut[out] = np.sign(u[out]) * np.sqrt(2.0 * k * au[out] - k * k)
+        if not need_jac:
+            return ut, None
+        d = self.inv.copy()
+        d[out] *= k / np.abs(ut[out])
+        return ut, j * d[:, None]
+
+
+def _huber_refine(prob: _LogFit, x: np.ndarray):
+    """Refine ``x`` on Huber's loss (:class:`_HuberLogFit`); returns (x, cost) with
+    ``cost`` the plain weighted sum of squares of ``prob`` at the result. ``x`` is kept
+    if the robust scale is degenerate (an exact fit) or the stage does not give a finite
+    result."""
+    r0, _ = prob.residual(x)
+    hub = _HuberLogFit(prob, x)
+    if hub.ok:
+        x_new, c_new, _, _ = hub.run(x, _HUBER_MAX_ITER, ftol=1e-8, xtol=1e-8)
+        r, _ = prob.residual(x_new)
+        if np.isfinite(c_new) and np.all(np.isfinite(r)):
+            return x_new, prob.cost(r)
+    return x, prob.cost(r0)
+
+
 def _check_frf(frf) -> Frf:
     if not isinstance(frf, Frf):
         raise ParameterError("frf", f"expected an afmcore.frf_io.Frf, got {type(frf).__name__}")
@@ -777,6 +842,7 @@ def _fit_model_impl(
     weight=None,
     n_sk_iter: int = 30,
     refine: bool = True,
+    robust: bool = True,
 ) -> FitResult:
     """Fit G(s) = k·∏(s − 2πz)/∏(s − 2πp) (Eq. 1 form) with ``n_poles`` poles and
     ``n_zeros`` zeros to ``frf`` over [``fmin_hz``, ``fmax_hz``] (default: all data).
@@ -812,6 +878,10 @@ def _fit_model_impl(
        free (right-half-plane zeros are allowed and noted). Every start gets a few LM
        iterations, then the one with the lowest cost is refined to convergence;
        ``notes`` names the start that was used.
+    5. ``robust`` (with ``refine``): the least-squares solution is refined once more on
+       Huber's loss of the same residual (:class:`_HuberLogFit`), so that a handful of
+       noisy points do not pull the fit away from the bulk of the data; ``cost`` stays
+       the plain (weighted) sum of squares of the log-complex error at the result.
 
     All least-squares problems are solved in real-valued form ([Re; Im] rows) by
     :func:`_lstsq` (Gram/Cholesky with refinement when well conditioned, else SVD).
@@ -829,8 +899,9 @@ def _fit_model_impl(
     n_poles = check_int(n_poles, "n_poles", 1, 60)
     n_zeros = check_int(n_zeros, "n_zeros", 0, n_poles)
     n_sk_iter = check_int(n_sk_iter, "n_sk_iter", 1, 1000)
-    if not isinstance(refine, bool | np.bool_):
-        raise ParameterError("refine", f"expected a bool, got {type(refine).__name__}")
+    for name, flag in (("refine", refine), ("robust", robust)):
+        if not isinstance(flag, bool | np.bool_):
+            raise ParameterError(name, f"expected a bool, got {type(flag).__name__}")
     f_all = frf.freq_hz
     lo_data, hi_data = float(f_all[0]), float(f_all[-1])
     tol = 1e-9 * hi_data
@@ -933,6 +1004,9 @@ def _fit_model_impl(
     # 4. nonlinear refinement: a short race of all starts, the best one to convergence
     k, x, cost, r_notes = _refine_race([p[:3] for p in problems], refine)
     chosen, prob, _, sign, c_notes = problems[k]
+    if refine and robust:
+        # 5. robust final stage (Huber loss), from the least-squares solution
+        x, cost = _huber_refine(prob, x)
     notes += c_notes + r_notes
     notes.append(f"initial model from {chosen}")
     logk, cz, cp = x[0], x[1 : 1 + prob.nzp], np.exp(x[1 + prob.nzp :])
