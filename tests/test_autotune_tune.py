@@ -73,21 +73,7 @@ def _scanner(seed: int):
     return m, float(f1), Frf(f, m.freqresp(f) * (1 + noise))
 
 
-@pytest.mark.parametrize(
-    "seed",
-    [
-        1,
-        2,
-        pytest.param(
-            3,
-            marks=pytest.mark.xfail(
-                reason="bandwidth 26 Hz (small grid) / 149 Hz (default grid) < f1/2 = 176 Hz: "
-                "limited by the phase margin; margins on the true plant still hold",
-                strict=True,
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("seed", [1, 2, 3])
 def test_generated_scanner_true_plant(seed):
     true, f1, frf = _scanner(seed)
     cert = tune(_fast(frf=frf, n_poles=6, n_zeros=2, scan_rates_hz=(30.0,), modes=("inv",)))

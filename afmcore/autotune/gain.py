@@ -6,7 +6,9 @@ shape is written relative to the notched resonance f_r and the plant's low-frequ
 point of it (a = 0.21, f_d = f_r, f_i = 0.0164 f_r, σ = 10.3 f_r):
 
 * notch (Eq. 5) on one of the model's lightly damped pairs (the two highest peaks), with
-  p₁ = a·f_r and zero damping ratio ζ_z (the pair's own, i.e. exact cancellation, or a
+  p₁ = a·f_r, p₂ = b·f_r (the paper's b = 10.5, or b = 1: the notch's poles then also
+  roll the loop off above f_r and gain-stabilize a higher mode the single notch does not
+  reach) and zero damping ratio ζ_z (the pair's own, i.e. exact cancellation, or a
   broader notch, ζ_z = 0.03 or 0.1, that tolerates a drifting resonance), or no notch;
 * K_P = 20·0.274/|G(j2π·0.01f_r)| (the paper's K_P·|G_x̂(0)|), K_I = K_P·2π·f_i (integral
   corner f_i), K_D = K_P/(2π·f_d) (derivative corner f_d, or K_D = 0), p_i = 2.06e−4·f_r
@@ -39,7 +41,7 @@ import math
 import numpy as np
 
 from afmcore.autotune.frd_margins import frd_margins
-from afmcore.autotune.notch import PAPER_POLE1_RATIO, Resonance, place_notch
+from afmcore.autotune.notch import PAPER_POLE1_RATIO, PAPER_POLE2_RATIO, Resonance, place_notch
 from afmcore.autotune.robust import max_wt
 from afmcore.feedback import ControllerDesign, NotchParams, PidParams
 from afmcore.loop_analysis import analyze_open_loop
@@ -66,48 +68,59 @@ _SPAN_DB = 60.0
 _BISECT = 5
 _PM_SLACK_DEG = 0.5  # the sampled phase margin may be this much below the exact one
 
+#: p₂/f_r tried besides the paper's 10.5 (see the module docstring)
+LOWPASS_POLE2_RATIO = 1.0
+
 _GRIDS = {
     "default": {
         "pole1_ratio": (0.1, PAPER_POLE1_RATIO, 0.4),
+        "pole2_ratio": (PAPER_POLE2_RATIO, LOWPASS_POLE2_RATIO),
         "zeta_z": (None, 0.03, 0.1),
         "fd_ratio": (0.7, 1.0, 1.4, 2.0, 3.0, None),
         "fi_ratio": (1000.0 / (TWO_PI * 20.0) / 486.0,),
         "sigma_ratio": (5.0, 5000.0 / 486.0, 20.0),
         "targets": 2,
     },
-    "small": {  # for tests: 4 notched shapes and 1 without
-        "pole1_ratio": (PAPER_POLE1_RATIO, 0.4),
+    "small": {  # for tests: 12 notched shapes and 2 without
+        "pole1_ratio": (0.1, PAPER_POLE1_RATIO, 0.4),
+        "pole2_ratio": (PAPER_POLE2_RATIO, LOWPASS_POLE2_RATIO),
         "zeta_z": (0.03,),
-        "fd_ratio": (1.4,),
+        "fd_ratio": (1.4, None),
         "fi_ratio": (1000.0 / (TWO_PI * 20.0) / 486.0,),
-        "sigma_ratio": (5000.0 / 486.0, 20.0),
+        "sigma_ratio": (20.0,),
         "targets": 1,
     },
 }
 
 
 def candidate_grid(n_resonances: int, grid: str = "default") -> list[dict]:
-    """The shapes to try: notched on each of the first ``targets`` resonances, then none."""
+    """The shapes to try: notched on each of the first ``targets`` resonances, then none.
+    σ (the derivative's filter) is varied only for shapes with a derivative term."""
     g = _GRIDS[grid]
     out = []
     targets = list(range(min(n_resonances, g["targets"]))) + [None]
     for t in targets:
-        ratios = g["pole1_ratio"] if t is not None else (None,)
-        zetas = g["zeta_z"] if t is not None else (None,)
-        for a, zz, fd, fi, sg in itertools.product(
-            ratios, zetas, g["fd_ratio"], g["fi_ratio"], g["sigma_ratio"]
+        notched = t is not None
+        for a, b, zz, fd, fi in itertools.product(
+            g["pole1_ratio"] if notched else (None,),
+            g["pole2_ratio"] if notched else (None,),
+            g["zeta_z"] if notched else (None,),
+            g["fd_ratio"],
+            g["fi_ratio"],
         ):
-            out.append(
-                {
-                    "id": len(out),
-                    "target": t,
-                    "pole1_ratio": a,
-                    "zeta_z": zz,
-                    "fd_ratio": fd,
-                    "fi_ratio": fi,
-                    "sigma_ratio": sg,
-                }
-            )
+            for sg in g["sigma_ratio"] if fd is not None else g["sigma_ratio"][:1]:
+                out.append(
+                    {
+                        "id": len(out),
+                        "target": t,
+                        "pole1_ratio": a,
+                        "pole2_ratio": b,
+                        "zeta_z": zz,
+                        "fd_ratio": fd,
+                        "fi_ratio": fi,
+                        "sigma_ratio": sg,
+                    }
+                )
     return out
 
 
@@ -116,7 +129,12 @@ def build_design(cand: dict, resonances: list[Resonance], model: ZpkModel, kc: f
     t = cand["target"]
     if t is not None:
         res = resonances[t]
-        notch = place_notch(res, cand["pole1_ratio"], zero_damping_ratio=cand.get("zeta_z"))
+        notch = place_notch(
+            res,
+            cand["pole1_ratio"],
+            cand.get("pole2_ratio") or PAPER_POLE2_RATIO,
+            zero_damping_ratio=cand.get("zeta_z"),
+        )
         fr = res.freq_hz
         enabled = True
     else:

@@ -12,7 +12,7 @@ from afmcore.autotune.cutoff import choose_cutoff
 from afmcore.autotune.executor import make_executor
 from afmcore.autotune.frd_margins import frd_margins
 from afmcore.autotune.gain import build_design, candidate_grid, evaluate_candidates
-from afmcore.autotune.notch import lightly_damped_pairs
+from afmcore.autotune.notch import PAPER_POLE2_RATIO, lightly_damped_pairs
 from afmcore.autotune.plant import prepare_plant
 from afmcore.autotune.rates import max_line_rates, rate_task, rate_tasks
 from afmcore.autotune.robust import (
@@ -294,7 +294,8 @@ def tune(spec: TuneSpec, progress=None) -> dict:
                     if cand.get("zeta_z") is None
                     else f"damping ratio {cand['zeta_z']:g}: a broader notch"
                 )
-                + f"), real poles at {cand['pole1_ratio']:.3g}× and 10.5× its frequency, "
+                + f"), real poles at {cand['pole1_ratio']:.3g}× and "
+                + f"{cand.get('pole2_ratio') or PAPER_POLE2_RATIO:.3g}× its frequency, "
                 "unit DC gain (Eq. 5)"
                 if target is not None
                 else "no notch (D = 1)"
