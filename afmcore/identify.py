@@ -450,6 +450,9 @@ def _wrap(x: np.ndarray) -> np.ndarray:
 
 #: relative pole change below which the SK and vector-fitting iterations count as converged
 _POLE_TOL = 1e-5
+#: the same for vector fitting's relocations: a start for the LM refinement, which moves
+#: the poles on anyway, needs no more
+_VF_POLE_TOL = 1e-3
 #: SK stops after this many iterations without a new best iterate (1e-6 relative)
 _SK_PATIENCE = 5
 #: cond(column-scaled matrix) up to which the Gram (semi-normal equations) solver is used
@@ -583,7 +586,7 @@ def _vf_start_poles(sn, n_poles):
     return real, upper
 
 
-def _vf_poles(sn, g, w, n_poles, with_d, n_iter, tol=_POLE_TOL):
+def _vf_poles(sn, g, w, n_poles, with_d, n_iter, tol=_VF_POLE_TOL):
     """Relaxed vector fitting (Gustavsen & Semlyen 1999; Gustavsen 2006), relative-error
     weights w/|G|.
 
@@ -768,8 +771,12 @@ def _refine_race(problems, refine):
 _HUBER_K = 0.7
 #: σ of a zero-mean normal variable per median absolute value (1 / Φ⁻¹(3/4))
 _MAD_SIGMA = 1.4826
-#: LM iterations of the robust stage
+#: RMS / MAD-scale of the least-squares residuals above which they count as heavy-tailed
+#: (Gaussian residuals give ≈ 1, ± a few % for a few hundred points)
+_HEAVY_TAIL_RATIO = 1.25
+#: LM iterations of the robust stage, and its relative stopping tolerance (cost, step)
 _HUBER_MAX_ITER = 40
+_HUBER_TOL = 1e-6
 
 
 class _HuberLogFit:
@@ -812,15 +819,29 @@ class _HuberLogFit:
         return ut, j * d[:, None]
 
 
+def _heavy_tailed(r: np.ndarray) -> bool:
+    """Whether the least-squares residual rows [log-magnitude; phase] are heavier-tailed
+    than Gaussian: RMS / (1.4826·median|r|) above :data:`_HEAVY_TAIL_RATIO` in either
+    half (the ratio is 1 for Gaussian errors, where least squares is already the
+    efficient estimator)."""
+    a = np.abs(r).reshape(2, -1)
+    scale = _MAD_SIGMA * np.median(a, axis=1)
+    rms = np.sqrt(np.mean(a * a, axis=1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return bool(np.any(rms > _HEAVY_TAIL_RATIO * scale))
+
+
 def _huber_refine(prob: _LogFit, x: np.ndarray):
-    """Refine ``x`` on Huber's loss (:class:`_HuberLogFit`); returns (x, cost) with
-    ``cost`` the plain weighted sum of squares of ``prob`` at the result. ``x`` is kept
-    if the robust scale is degenerate (an exact fit) or the stage does not give a finite
-    result."""
+    """Refine ``x`` on Huber's loss (:class:`_HuberLogFit`) if its residuals are heavy-
+    tailed (:func:`_heavy_tailed`); returns (x, cost) with ``cost`` the plain weighted
+    sum of squares of ``prob`` at the result. ``x`` is kept for Gaussian-looking
+    residuals, a degenerate robust scale (an exact fit) or a non-finite result."""
     r0, _ = prob.residual(x)
+    if not _heavy_tailed(r0):
+        return x, prob.cost(r0)
     hub = _HuberLogFit(prob, x)
     if hub.ok:
-        x_new, c_new, _, _ = hub.run(x, _HUBER_MAX_ITER, ftol=1e-8, xtol=1e-8)
+        x_new, c_new, _, _ = hub.run(x, _HUBER_MAX_ITER, ftol=_HUBER_TOL, xtol=_HUBER_TOL)
         r, _ = prob.residual(x_new)
         if np.isfinite(c_new) and np.all(np.isfinite(r)):
             return x_new, prob.cost(r)
@@ -859,7 +880,8 @@ def _fit_model_impl(
          previous step (the best iterate is kept; stops early once the poles move by
          less than 1e-5, relative);
        * relaxed vector fitting (Gustavsen & Semlyen 1999, Gustavsen 2006): at most
-         ``n_sk_iter`` pole relocations on a partial-fraction basis (same stopping test),
+         ``n_sk_iter`` pole relocations on a partial-fraction basis (stops once the poles
+         move by less than 1e-3, relative: the LM refinement moves them on anyway),
          then N of degree ``n_zeros`` fitted to the VF poles;
        * if ``n_zeros < n_poles − 1``: SK iterations started from the VF poles.
 
@@ -878,10 +900,13 @@ def _fit_model_impl(
        free (right-half-plane zeros are allowed and noted). Every start gets a few LM
        iterations, then the one with the lowest cost is refined to convergence;
        ``notes`` names the start that was used.
-    5. ``robust`` (with ``refine``): the least-squares solution is refined once more on
-       Huber's loss of the same residual (:class:`_HuberLogFit`), so that a handful of
-       noisy points do not pull the fit away from the bulk of the data; ``cost`` stays
-       the plain (weighted) sum of squares of the log-complex error at the result.
+    5. ``robust`` (with ``refine``): if the least-squares residuals are heavier-tailed
+       than Gaussian (RMS > 1.25× their MAD scale in magnitude or phase), the solution is
+       refined once more on Huber's loss of the same residual (:class:`_HuberLogFit`),
+       so that a handful of noisy points or an unmodelled feature do not pull the fit
+       away from the bulk of the data (the median of Eq. 2 improves; the worst points
+       may get worse). Gaussian-looking residuals keep the least-squares fit. ``cost``
+       stays the plain (weighted) sum of squares of the log-complex error at the result.
 
     All least-squares problems are solved in real-valued form ([Re; Im] rows) by
     :func:`_lstsq` (Gram/Cholesky with refinement when well conditioned, else SVD).

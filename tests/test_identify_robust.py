@@ -70,3 +70,16 @@ def test_robust_flag_must_be_a_bool():
     _, frf, _ = _spiky_frf()
     with pytest.raises(ValueError, match="robust"):
         fit_model(frf, 3, 2, robust="yes")
+
+
+def test_gaussian_noise_keeps_the_least_squares_fit():
+    """1 % complex Gaussian noise: residuals are not heavy-tailed, the robust stage does
+    not run, the result is the least-squares fit exactly."""
+    true = _plant()
+    rng = np.random.default_rng(11)
+    f = np.linspace(10.0, 1500.0, 400)
+    n = rng.standard_normal(f.size) + 1j * rng.standard_normal(f.size)
+    frf = Frf(f, true.freqresp(f) * (1 + 0.01 * n / np.sqrt(2)))
+    a, b = fit_model(frf, 3, 2), fit_model(frf, 3, 2, robust=False)
+    np.testing.assert_array_equal(a.model.poles_hz, b.model.poles_hz)
+    assert a.cost == b.cost
