@@ -55,7 +55,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from afmcore.errors import ParameterError
-from afmcore.feedback import ControllerDesign
+from afmcore.feedback import ControllerDesign, PidParams
 from afmcore.models import ZpkModel
 from afmcore.units import TWO_PI, db
 from afmcore.validation import check_finite_array, check_int, check_positive
@@ -214,13 +214,20 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 # --- polynomial helpers (scaled variable σ = s/ω₀, ν = ω/ω₀, u = ν²) -----------------------
 
 
+def _poly_from_roots(roots: list[complex]) -> np.ndarray:
+    """Real coefficients (highest power first) of ∏(σ − r) for conjugate-closed roots —
+    ``np.real(np.poly(roots))``, multiplied out in Python (a few dozen complex products)."""
+    c = [1.0 + 0j]
+    for r in roots:
+        c = [a - r * b for a, b in zip([*c, 0.0], [0.0, *c], strict=True)]
+    return np.array([x.real for x in c])
+
+
 def _scaled_polys_uncached(gain: float, zeros_rad, poles_rad) -> tuple[np.ndarray, np.ndarray]:
-    z = zeros_rad / _W0
-    p = poles_rad / _W0
+    z = (zeros_rad / _W0).tolist()
+    p = (poles_rad / _W0).tolist()
     c = gain * _W0 ** (len(z) - len(p))
-    num = c * np.real(np.poly(z)) if len(z) else np.array([c])
-    den = np.real(np.poly(p)) if len(p) else np.array([1.0])
-    return np.atleast_1d(num), np.atleast_1d(den)
+    return c * _poly_from_roots(z), _poly_from_roots(p)
 
 
 def _pmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -256,13 +263,26 @@ def _trim(p: np.ndarray) -> np.ndarray:
     return p[nz[0] :] if len(nz) else p[-1:]
 
 
+def _roots(p: np.ndarray) -> np.ndarray:
+    """``np.roots(p)``, the same numbers (eigenvalues of the same companion matrix), without
+    its per-call overhead in the regular case (a nonzero first and last coefficient)."""
+    n = len(p)
+    if n < 3 or p[0] == 0 or p[-1] == 0:
+        return np.roots(p)
+    m = n - 1
+    a = np.zeros((m, m))
+    a[0, :] = -p[1:] / p[0]
+    a.flat[m :: m + 1] = 1.0  # the subdiagonal, as np.diag(np.ones(m - 1), -1)
+    return np.linalg.eigvals(a)
+
+
 def _positive_real_roots_nu(poly_u: np.ndarray, tol: float) -> np.ndarray:
     """ν > 0 with poly_u(ν²) = 0: the roots u of poly_u mapped to ν = √u and kept when
     |Im ν| < tol·max(1, |ν|) and Re ν > 0 (the criterion on the roots in ν)."""
     p = _trim(poly_u)
     if len(p) < 2:
         return np.zeros(0)
-    nu = np.sqrt(np.roots(p).astype(complex))
+    nu = np.sqrt(_roots(p).astype(complex))
     keep = (np.abs(nu.imag) < tol * np.maximum(1.0, np.abs(nu))) & (nu.real > 0)
     return nu[keep].real
 
@@ -362,13 +382,20 @@ class _Shape:
             np.subtract(s, p, out=tmp)
             d *= tmp
         out = n / d
-        if not np.all(np.isfinite(out)):  # n or d overflowed: interleave (the slow way)
-            out = np.full(s.shape, self.gain, dtype=complex)
+        bad = ~np.isfinite(out)
+        if bad.any():  # n or d overflowed there: interleave (the slow way) at those points
+            sb = s[bad]
+            v = np.full(sb.shape, self.gain, dtype=complex)
             for z in self.zl:
-                out *= s - z
+                v *= sb - z
             for p in self.pl:
-                out /= s - p
+                v /= sb - p
+            out[bad] = v
         return out
+
+    def at_many(self, w: np.ndarray) -> np.ndarray:
+        """:meth:`at` at a few frequencies (cheaper than :meth:`response` for a handful)."""
+        return np.array([self.at(x) for x in w.tolist()], dtype=complex)
 
     def _im_rel(self, w: float) -> float:
         v = self.at(w)
@@ -505,7 +532,7 @@ def _stable_set(sd: _Shape, grid_w: np.ndarray | None, grid_resp):
     """(intervals, crossover frequencies in Hz, crossover gains) — see stable_gain_intervals."""
     w_pc = _phase_crossings(sd, grid_w, grid_resp)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        vals = sd.response(w_pc)
+        vals = sd.at_many(w_pc)
         k_cand = -1.0 / vals.real
     positive = np.isfinite(k_cand) & (k_cand > 0)
     # reported crossovers: the loop really is real there; boundaries: every candidate that
@@ -557,7 +584,7 @@ def stable_gain_intervals(shape: ZpkModel, grid_w: np.ndarray | None = None):
 def closed_loop_poles_hz(shape: ZpkModel, k: float) -> np.ndarray:
     """Poles of k·shape/(1 + k·shape), in Hz (s/2π)."""
     sd = _shape_data(shape)
-    return np.roots(_char_poly(sd.num, sd.den, k)) * _W0 / TWO_PI
+    return _roots(_char_poly(sd.num, sd.den, k)) * _W0 / TWO_PI
 
 
 class _Grid:
@@ -566,21 +593,33 @@ class _Grid:
     __slots__ = ("sd", "resp", "intervals", "pc_f", "pc_k", "bp", "log_bp", "bw_f", "bw_resp")
 
     def __init__(self, sd: _Shape, freq_hz: np.ndarray):
+        # freq_hz is positive and strictly increasing (_check_freq, or the default grid)
         self.sd = sd
         grid_w = TWO_PI * np.asarray(freq_hz, dtype=float)
+        ext = sd.w_extrema
+        self.bw_f = _bandwidth_grid_hz(float(freq_hz[-1]))
+        n, m = len(grid_w), len(ext)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            self.resp = _readonly(sd.response(grid_w))
+            # one pass over the Bode grid, the magnitude extrema and the bandwidth grid
+            resp = sd.response(np.concatenate([grid_w, ext, TWO_PI * self.bw_f]))
+            self.resp = _readonly(resp[:n])
+            self.bw_resp = _readonly(resp[n + m :])
             self.intervals, pc_f, pc_k = _stable_set(sd, grid_w, self.resp)
             self.pc_f, self.pc_k = _readonly(pc_f), _readonly(pc_k)
-            # gain-crossover breakpoints: the magnitude extrema and the grid
-            w_all = np.concatenate([grid_w, sd.w_extrema])
-            mag = np.concatenate([np.abs(self.resp), np.abs(sd.response(sd.w_extrema))])
-            bp, first = np.unique(w_all, return_index=True)
-            keep = bp > 0
-            self.bp = _readonly(bp[keep])
-            self.log_bp = _readonly(np.log(np.clip(mag[first][keep], 1e-300, 1e300)))
-            self.bw_f = _readonly(np.logspace(-4, np.log10(float(freq_hz[-1]) * 10), 600))
-            self.bw_resp = _readonly(sd.response(TWO_PI * self.bw_f))
+            # gain-crossover breakpoints: the grid with the magnitude extrema merged in (an
+            # extremum on a grid point is that point)
+            pos = np.searchsorted(grid_w, ext)
+            new = grid_w[np.minimum(pos, n - 1)] != ext
+            self.bp = _readonly(np.insert(grid_w, pos[new], ext[new]))
+            mag = np.insert(np.abs(self.resp), pos[new], np.abs(resp[n : n + m][new]))
+            self.log_bp = _readonly(np.log(np.clip(mag, 1e-300, 1e300)))
+
+
+@functools.lru_cache(maxsize=8)
+def _bandwidth_grid_hz(fmax_hz: float) -> np.ndarray:
+    """The grid the −3 dB search scans: 600 log-spaced points, 1e-4 Hz to 10× the top of the
+    Bode grid."""
+    return _readonly(np.logspace(-4, np.log10(fmax_hz * 10), 600))
 
 
 def _grid_data(mkey: tuple, freq_hz: np.ndarray) -> _Grid:
@@ -700,7 +739,7 @@ def _analyze(gd: _Grid, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
     cl = ol / (1 + ol)
     intervals = list(gd.intervals)
     pc_f, pc_k = gd.pc_f, gd.pc_k
-    poles = np.roots(_char_poly(sd.num, sd.den, kc)) * _W0 / TWO_PI
+    poles = _roots(_char_poly(sd.num, sd.den, kc)) * _W0 / TWO_PI
     stable = any(lo < kc < hi for lo, hi in intervals)
     # interval containing kc, or the nearest one
     kc_range = None
@@ -784,6 +823,42 @@ def _analyze(gd: _Grid, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
     )
 
 
+def _pid_zpk(pid: PidParams) -> tuple[float, np.ndarray, np.ndarray]:
+    """Gain, zeros and poles (Hz) of C₀ (Eq. 6): the very numbers of ``pid.model()``, the
+    same operations on the same coefficients (:meth:`PidParams.tf_coefficients`, with
+    ``np.convolve``/elementwise sums in place of ``np.polymul``/``np.polyadd``, bit for
+    bit), without building the intermediate polynomial and model objects."""
+    a = TWO_PI * pid.pi_hz
+    w = TWO_PI * pid.sigma_hz
+    i_den = np.array([1.0, a])
+    d_den = np.convolve([1.0, w], [1.0, w])
+    den = np.convolve(i_den, d_den)
+    num = pid.kp * den
+    num[1:] += pid.ki * d_den
+    kdw2 = pid.kd * w * w
+    d_term = np.convolve([kdw2, 0.0] if kdw2 != 0 else [0.0], i_den)  # polymul trims
+    num[4 - len(d_term) :] += d_term
+    num = np.trim_zeros(num, "f")
+    zeros_hz = _roots(num) / TWO_PI if len(num) > 1 else np.zeros(0)
+    poles_hz = np.array([-pid.pi_hz, -pid.sigma_hz, -pid.sigma_hz], dtype=complex)
+    return float(num[0] / den[0]), zeros_hz.astype(complex), poles_hz
+
+
+def _controller_zpk(design: ControllerDesign) -> tuple[float, np.ndarray, np.ndarray]:
+    """(gain, zeros_hz, poles_hz) of C₀·D (or C₀ alone): the numbers of
+    ``design.shape_model()``, with D's model cached by value (read-only arrays)."""
+    gain, zeros_hz, poles_hz = _pid_zpk(design.pid)
+    if not (np.all(np.isfinite(zeros_hz)) and math.isfinite(gain) and gain != 0):
+        m = design.shape_model()  # the models' own checks and errors
+        return m.gain, _readonly(m.zeros_hz), _readonly(m.poles_hz)
+    if design.notch_enabled:
+        d = _cached(("notch", design.notch), design.notch.model)
+        gain = gain * d.gain
+        zeros_hz = np.concatenate([zeros_hz, d.zeros_hz])
+        poles_hz = np.concatenate([poles_hz, d.poles_hz])
+    return gain, _readonly(zeros_hz), _readonly(poles_hz)
+
+
 def analyze_loop(
     plant_sensor: ZpkModel,
     design: ControllerDesign,
@@ -804,14 +879,17 @@ def analyze_loop(
         freq_hz = _check_freq(freq_hz)
     # C₀·D once per value of (PID, notch); the loop shape C₀·D·G is keyed by its value
     # (exactly the roots and gain of design.shape_model() * plant_sensor, not rebuilt)
-    ctrl = _cached(("ctrl", design.pid, design.notch, design.notch_enabled), design.shape_model)
-    gain = ctrl.gain * plant_sensor.gain
+    c_gain, c_zeros, c_poles = _cached(
+        ("ctrl", design.pid, design.notch, design.notch_enabled),
+        lambda: _controller_zpk(design),
+    )
+    gain = c_gain * plant_sensor.gain
     if not (math.isfinite(gain) and gain != 0):
         design.shape_model() * plant_sensor  # raises the model's own error for the gain
     mkey = (
         gain,
-        np.concatenate([ctrl.zeros_hz, plant_sensor.zeros_hz]).tobytes(),
-        np.concatenate([ctrl.poles_hz, plant_sensor.poles_hz]).tobytes(),
+        np.concatenate([c_zeros, plant_sensor.zeros_hz]).tobytes(),
+        np.concatenate([c_poles, plant_sensor.poles_hz]).tobytes(),
     )
     if design.kc == 0:
         raise ParameterError("kc", "must be > 0 for loop analysis")
