@@ -82,11 +82,11 @@ class PidParams:
         a = TWO_PI * self.pi_hz
         w = TWO_PI * self.sigma_hz
         i_den = np.array([1.0, a])
-        d_den = np.polymul([1.0, w], [1.0, w])
-        den = np.polymul(i_den, d_den)
+        d_den = np.convolve([1.0, w], [1.0, w])  # np.convolve: np.polymul without poly1d
+        den = np.convolve(i_den, d_den)
         num = self.kp * den
         num = np.polyadd(num, self.ki * d_den)
-        num = np.polyadd(num, np.polymul([self.kd * w * w, 0.0], i_den))
+        num = np.polyadd(num, np.convolve([self.kd * w * w, 0.0], i_den))
         return num, den
 
     def model(self) -> ZpkModel:

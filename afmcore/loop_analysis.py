@@ -824,20 +824,9 @@ def _analyze(gd: _Grid, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
 
 
 def _pid_zpk(pid: PidParams) -> tuple[float, np.ndarray, np.ndarray]:
-    """Gain, zeros and poles (Hz) of C₀ (Eq. 6): the very numbers of ``pid.model()``, the
-    same operations on the same coefficients (:meth:`PidParams.tf_coefficients`, with
-    ``np.convolve``/elementwise sums in place of ``np.polymul``/``np.polyadd``, bit for
-    bit), without building the intermediate polynomial and model objects."""
-    a = TWO_PI * pid.pi_hz
-    w = TWO_PI * pid.sigma_hz
-    i_den = np.array([1.0, a])
-    d_den = np.convolve([1.0, w], [1.0, w])
-    den = np.convolve(i_den, d_den)
-    num = pid.kp * den
-    num[1:] += pid.ki * d_den
-    kdw2 = pid.kd * w * w
-    d_term = np.convolve([kdw2, 0.0] if kdw2 != 0 else [0.0], i_den)  # polymul trims
-    num[4 - len(d_term) :] += d_term
+    """Gain, zeros and poles (Hz) of C₀ (Eq. 6): the very numbers of ``pid.model()`` (the
+    same coefficients, roots and closed-form poles) without building the model object."""
+    num, den = pid.tf_coefficients()
     num = np.trim_zeros(num, "f")
     zeros_hz = _roots(num) / TWO_PI if len(num) > 1 else np.zeros(0)
     poles_hz = np.array([-pid.pi_hz, -pid.sigma_hz, -pid.sigma_hz], dtype=complex)
