@@ -258,6 +258,42 @@ def _even_odd(coeffs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e[::-1], (o[::-1] if len(o) else np.zeros(1))
 
 
+def _bracketed_root(f, a: float, b: float, fa: float, fb: float, xtol: float) -> float:
+    """A root of f in [a, b] to within xtol, given fa = f(a) and fb = f(b) of opposite signs
+    (or one of them zero): regula falsi with the Anderson–Björck step, which keeps the
+    bracket and converges superlinearly for a smooth f; it stops when the bracket or the last
+    step is below xtol. The known end values save the two evaluations ``brentq`` spends on
+    them (it remains the fallback should the iteration not settle)."""
+    if fa == 0.0:
+        return a
+    if fb == 0.0:
+        return b
+    a0, b0 = a, b
+    for _ in range(40):
+        c = b - fb * (b - a) / (fb - fa)
+        lo, hi = (a, b) if a < b else (b, a)
+        if abs(c - b) <= 0.5 * xtol or hi - lo <= xtol:
+            return c if lo <= c <= hi else b
+        if not lo < c < hi:  # rounding at an end of the bracket: bisect
+            c = 0.5 * (a + b)
+        fc = f(c)
+        if fc == 0.0:
+            return c
+        if (fc < 0.0) != (fb < 0.0):  # the root lies between c and b: b becomes the far end
+            a, fa = b, fb
+        else:  # a stays the far end; Anderson–Björck scaling of its value
+            m = 1.0 - fc / fb
+            fa *= m if m > 0.0 else 0.5
+        b, fb = c, fc
+    lo, hi = (a0, b0) if a0 < b0 else (b0, a0)
+    return brentq(f, lo, hi, xtol=xtol, maxiter=200)
+
+
+def _sorted_unique(values: list[float]) -> np.ndarray:
+    """``np.unique`` of a handful of finite floats (as a float array)."""
+    return np.array(sorted(set(values)), dtype=float)
+
+
 def _trim(p: np.ndarray) -> np.ndarray:
     nz = np.flatnonzero(p)
     return p[nz[0] :] if len(nz) else p[-1:]
@@ -341,20 +377,20 @@ class _Shape:
             ext = _positive_real_roots_nu(dq, 0.05)  # generous: extra breakpoints are harmless
         except np.linalg.LinAlgError:  # absurd scaling: fall back to the grid breakpoints
             ext = np.zeros(0)
-        self.w_extrema = _readonly(np.unique(np.append(ext, 1.0)) * _W0)
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            self.l0 = complex(self.response(np.zeros(1))[0])
+        self.w_extrema = _readonly(_sorted_unique([*ext.tolist(), 1.0]) * _W0)
+        self.l0 = self.at(0.0)  # not finite with an integrator
         self.abs_inf = abs(num[0] / den[0]) if len(num) == len(den) else 0.0
         # lim_{ω→0} |shape(jω)|: ∞ with an integrator, 0 with a zero at the origin
-        z0 = sum(1 for z in self.zl if z == 0)
-        p0 = sum(1 for p in self.pl if p == 0)
+        z_nz = [abs(z) for z in self.zl if z != 0]
+        p_nz = [abs(p) for p in self.pl if p != 0]
+        z0, p0 = len(self.zl) - len(z_nz), len(self.pl) - len(p_nz)
         if p0 > z0:
             self.abs_0 = math.inf
         elif z0 > p0:
             self.abs_0 = 0.0
         else:
-            lg = math.log(abs(gain)) + sum(math.log(abs(z)) for z in self.zl if z != 0)
-            lg -= sum(math.log(abs(p)) for p in self.pl if p != 0)
+            lg = math.log(abs(gain)) + math.fsum(map(math.log, z_nz))
+            lg -= math.fsum(map(math.log, p_nz))
             self.abs_0 = math.exp(min(lg, 700.0))
 
     # evaluation in the well-conditioned product form (ω in rad/s)
@@ -411,10 +447,7 @@ class _Shape:
             lo, hi = w * (1 - 1e-4), w * (1 + 1e-4)
             flo, fhi = f(lo), f(hi)
             if flo * fhi < 0:
-                try:
-                    w = brentq(f, lo, hi, xtol=1e-12 * w, maxiter=60)
-                except (ValueError, RuntimeError):
-                    pass
+                w = _bracketed_root(f, lo, hi, flo, fhi, 1e-12 * w)
             out.append(w)
         return np.asarray(out, dtype=float)
 
@@ -509,7 +542,7 @@ def _phase_crossings(sd: _Shape, grid_w: np.ndarray | None, grid_resp) -> np.nda
                     pass
             if extra:
                 polished = np.concatenate([polished, extra])
-    return np.unique(polished)
+    return _sorted_unique(polished.tolist())
 
 
 def _phase_crossover_freqs_rad(shape: ZpkModel, grid_w: np.ndarray | None = None) -> np.ndarray:
@@ -547,7 +580,7 @@ def _stable_set(sd: _Shape, grid_w: np.ndarray | None, grid_resp):
         k_bounds.append([sd.k_inf])
     order = np.argsort(k_rep, kind="stable")
     w_rep, k_rep = w_rep[order], k_rep[order]
-    bounds = np.unique(np.concatenate(k_bounds))
+    bounds = _sorted_unique(np.concatenate(k_bounds).tolist())
     edges = np.concatenate([[0.0], bounds, [np.inf]])
     lows, highs = edges[:-1], edges[1:]
     tests = np.array([_interior_gain(lo, hi) for lo, hi in zip(lows, highs, strict=True)])
@@ -610,8 +643,14 @@ class _Grid:
             # extremum on a grid point is that point)
             pos = np.searchsorted(grid_w, ext)
             new = grid_w[np.minimum(pos, n - 1)] != ext
-            self.bp = _readonly(np.insert(grid_w, pos[new], ext[new]))
-            mag = np.insert(np.abs(self.resp), pos[new], np.abs(resp[n : n + m][new]))
+            at = pos[new] + np.arange(np.count_nonzero(new))  # their places in the merge
+            on_grid = np.ones(n + len(at), dtype=bool)
+            on_grid[at] = False
+            bp = np.empty(len(on_grid))
+            bp[on_grid], bp[at] = grid_w, ext[new]
+            mag = np.empty(len(on_grid))
+            mag[on_grid], mag[at] = np.abs(self.resp), np.abs(resp[n : n + m][new])
+            self.bp = _readonly(bp)
             self.log_bp = _readonly(np.log(np.clip(mag, 1e-300, 1e300)))
 
 
@@ -655,7 +694,17 @@ def _gain_crossings(gd: _Grid, k: float) -> np.ndarray:
     sg = np.sign(v)
     idx = np.flatnonzero(sg[:-1] * sg[1:] < 0)
     bp = gd.bp
-    out = [brentq(g, a, b, xtol=1e-12 * b) for a, b in zip(bp[idx], bp[idx + 1], strict=True)]
+    # the grid's values of log|k·shape| start each bracket (the same numbers up to rounding)
+    out = [
+        _bracketed_root(g, a, b, fa, fb, 1e-12 * b)
+        for a, b, fa, fb in zip(
+            bp[idx].tolist(),
+            bp[idx + 1].tolist(),
+            v[idx].tolist(),
+            v[idx + 1].tolist(),
+            strict=True,
+        )
+    ]
     # below the first breakpoint, towards |shape(0)| (∞ with an integrator)
     s0 = _limit_sign(sd.abs_0, k)
     if s0 != 0 and sg[0] != 0 and s0 != sg[0]:
@@ -663,7 +712,7 @@ def _gain_crossings(gd: _Grid, k: float) -> np.ndarray:
         for _ in range(100):
             a /= 8.0
             if np.sign(g(a)) == s0:
-                out.append(brentq(g, a, hi, xtol=1e-12 * hi))
+                out.append(_bracketed_root(g, a, hi, g(a), g(hi), 1e-12 * hi))
                 break
             hi = a
     # above the last breakpoint, towards |shape(∞)|
@@ -673,10 +722,10 @@ def _gain_crossings(gd: _Grid, k: float) -> np.ndarray:
         for _ in range(100):
             b *= 8.0
             if np.sign(g(b)) == s_inf:
-                out.append(brentq(g, lo, b, xtol=1e-12 * b))
+                out.append(_bracketed_root(g, lo, b, g(lo), g(b), 1e-12 * b))
                 break
             lo = b
-    return np.unique(np.asarray(out, dtype=float))
+    return _sorted_unique(out)
 
 
 def _bandwidth_hz(gd: _Grid, k: float, t0: complex) -> float | None:
@@ -701,7 +750,10 @@ def _bandwidth_hz(gd: _Grid, k: float, t0: complex) -> float | None:
         at = abs(t)
         return (abs(20.0 * math.log10(at) - ref) if at > 0 else math.inf) - 3.0
 
-    return float(brentq(dev, grid[i - 1], grid[i], xtol=1e-9 * grid[i]))
+    b = float(grid[i])
+    return float(
+        _bracketed_root(dev, float(grid[i - 1]), b, float(d[i - 1]), float(d[i]), 1e-9 * b)
+    )
 
 
 def _check_freq(freq_hz) -> np.ndarray:
@@ -827,7 +879,8 @@ def _pid_zpk(pid: PidParams) -> tuple[float, np.ndarray, np.ndarray]:
     """Gain, zeros and poles (Hz) of C₀ (Eq. 6): the very numbers of ``pid.model()`` (the
     same coefficients, roots and closed-form poles) without building the model object."""
     num, den = pid.tf_coefficients()
-    num = np.trim_zeros(num, "f")
+    if num[0] == 0:  # K_P = 0
+        num = np.trim_zeros(num, "f")
     zeros_hz = _roots(num) / TWO_PI if len(num) > 1 else np.zeros(0)
     poles_hz = np.array([-pid.pi_hz, -pid.sigma_hz, -pid.sigma_hz], dtype=complex)
     return float(num[0] / den[0]), zeros_hz.astype(complex), poles_hz
@@ -840,11 +893,12 @@ def _controller_zpk(design: ControllerDesign) -> tuple[float, np.ndarray, np.nda
     if not (np.all(np.isfinite(zeros_hz)) and math.isfinite(gain) and gain != 0):
         m = design.shape_model()  # the models' own checks and errors
         return m.gain, _readonly(m.zeros_hz), _readonly(m.poles_hz)
-    if design.notch_enabled:
-        d = _cached(("notch", design.notch), design.notch.model)
-        gain = gain * d.gain
-        zeros_hz = np.concatenate([zeros_hz, d.zeros_hz])
-        poles_hz = np.concatenate([poles_hz, d.poles_hz])
+    if design.notch_enabled:  # D (Eq. 5), as NotchParams.model() writes it
+        n = design.notch
+        z = complex(-n.zero_damping_hz, n.zero_freq_hz)
+        gain = gain * float(n.gain)
+        zeros_hz = np.concatenate([zeros_hz, [z, z.conjugate()]])
+        poles_hz = np.concatenate([poles_hz, [-n.pole1_hz, -n.pole2_hz]])
     return gain, _readonly(zeros_hz), _readonly(poles_hz)
 
 
