@@ -52,6 +52,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg.lapack import dgeev as _dgeev
 from scipy.optimize import brentq
 
 from afmcore.errors import ParameterError
@@ -312,13 +313,29 @@ def _roots(p: np.ndarray) -> np.ndarray:
     return np.linalg.eigvals(a)
 
 
+def _poly_roots(p: np.ndarray) -> np.ndarray:
+    """Roots of p (highest power first; nonzero first and last coefficients) as complex
+    eigenvalues of its companion matrix, by LAPACK's dgeev directly (no wrapper checks; the
+    numbers of ``np.roots`` up to rounding)."""
+    if not np.isfinite(p).all():
+        raise np.linalg.LinAlgError("the polynomial has non-finite coefficients")
+    m = len(p) - 1
+    at = np.zeros((m, m))  # the companion matrix's transpose, so that at.T is Fortran-ordered
+    at[:, 0] = -p[1:] / p[0]
+    at.flat[1 :: m + 1] = 1.0
+    wr, wi, _, _, info = _dgeev(at.T, compute_vl=0, compute_vr=0)
+    if info != 0:
+        raise np.linalg.LinAlgError("eigenvalues did not converge")
+    return wr + 1j * wi
+
+
 def _positive_real_roots_nu(poly_u: np.ndarray, tol: float) -> np.ndarray:
     """ν > 0 with poly_u(ν²) = 0: the roots u of poly_u mapped to ν = √u and kept when
     |Im ν| < tol·max(1, |ν|) and Re ν > 0 (the criterion on the roots in ν)."""
     p = _trim(poly_u)
     if len(p) < 2:
         return np.zeros(0)
-    nu = np.sqrt(_roots(p).astype(complex))
+    nu = np.sqrt(_poly_roots(p) if p[-1] != 0 else _roots(p).astype(complex))
     keep = (np.abs(nu.imag) < tol * np.maximum(1.0, np.abs(nu))) & (nu.real > 0)
     return nu[keep].real
 
@@ -345,7 +362,7 @@ class _Shape:
         self.zl = zeros_rad.tolist()
         self.pl = poles_rad.tolist()
         num, den = _scaled_polys_uncached(gain, zeros_rad, poles_rad)
-        if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
+        if not (np.isfinite(num).all() and np.isfinite(den).all()):
             raise ParameterError(
                 "plant_sensor",
                 "the loop's polynomial form is not finite (gain or roots out of range)",
@@ -358,12 +375,12 @@ class _Shape:
                 self.k_inf = float(k_inf)
         # |N|², |D|² and N·D must be representable (as the polynomial forms were before they
         # were normalised): beyond that the loop is numerically absurd (a clear error)
-        mn, md = float(np.max(np.abs(num))), float(np.max(np.abs(den)))
+        mn, md = float(np.abs(num).max()), float(np.abs(den).max())
         if not (math.isfinite(mn * mn) and math.isfinite(md * md) and math.isfinite(mn * md)):
             raise np.linalg.LinAlgError("the loop's polynomial products overflow")
         # root-finding polynomials, normalised (their roots do not depend on the scale)
-        ne, no = _even_odd(num / np.max(np.abs(num)))
-        de, do = _even_odd(den / np.max(np.abs(den)))
+        ne, no = _even_odd(num / mn)
+        de, do = _even_odd(den / md)
         # Im{D(jν)·N*(jν)} = ν·(Do·Ne − De·No)(ν²): phase crossovers (plus ν = 0)
         q = _padd(_pmul(do, ne), -_pmul(de, no))
         self.w_poly = _readonly(self._polish_phase(_positive_real_roots_nu(q, 1e-6) * _W0))
@@ -371,7 +388,7 @@ class _Shape:
         # consecutive extrema |shape(jω)| is monotonic, so each gain crossover is bracketed.
         a_ = _padd(_pmul(ne, ne), np.append(_pmul(no, no), 0.0))  # Ne² + u·No²
         b_ = _padd(_pmul(de, de), np.append(_pmul(do, do), 0.0))
-        a_, b_ = a_ / np.max(np.abs(a_)), b_ / np.max(np.abs(b_))
+        a_, b_ = a_ / np.abs(a_).max(), b_ / np.abs(b_).max()
         dq = _padd(_pmul(_pder(a_), b_), -_pmul(a_, _pder(b_)))
         try:
             ext = _positive_real_roots_nu(dq, 0.05)  # generous: extra breakpoints are harmless
@@ -487,7 +504,7 @@ def _roots_rows(c: np.ndarray) -> list[np.ndarray]:
     m_, n1 = c.shape
     n = n1 - 1
     out: list = [None] * m_
-    regular = np.flatnonzero((c[:, 0] != 0) & (c[:, -1] != 0) & np.all(np.isfinite(c), axis=1))
+    regular = np.flatnonzero((c[:, 0] != 0) & (c[:, -1] != 0) & np.isfinite(c).all(axis=1))
     if n >= 1 and len(regular):
         cr = c[regular]
         comp = np.zeros((len(regular), n, n))
@@ -512,8 +529,8 @@ def _stable_rows(num: np.ndarray, den: np.ndarray, ks: np.ndarray) -> np.ndarray
         if len(r) == 0:
             res[i] = True
             continue
-        scale = max(1.0, float(np.max(np.abs(r))))
-        res[i] = bool(np.max(r.real) < -_STABILITY_TOL * scale)
+        scale = max(1.0, float(np.abs(r).max()))
+        res[i] = bool(r.real.max() < -_STABILITY_TOL * scale)
     return res
 
 
@@ -555,8 +572,8 @@ def _phase_crossover_freqs_rad(shape: ZpkModel, grid_w: np.ndarray | None = None
 def _interior_gain(lo: float, hi: float) -> float:
     """A gain strictly inside (lo, hi), far from both ends on a log scale."""
     if lo == 0.0:
-        return hi / 2 if np.isfinite(hi) else 1.0
-    if not np.isfinite(hi):
+        return hi / 2 if math.isfinite(hi) else 1.0
+    if not math.isfinite(hi):
         return lo * 2
     return float(np.sqrt(lo) * np.sqrt(hi))  # no overflow for huge ends
 
@@ -730,7 +747,7 @@ def _gain_crossings(gd: _Grid, k: float) -> np.ndarray:
 
 def _bandwidth_hz(gd: _Grid, k: float, t0: complex) -> float | None:
     """First frequency where |T| differs from |T(0)| by 3 dB (Fig. 4's ω_b)."""
-    if not np.isfinite(t0) or t0 == 0:
+    if not cmath.isfinite(t0) or t0 == 0:
         return None
     ref = 20.0 * math.log10(abs(t0))
     l_ = k * gd.bw_resp
@@ -791,7 +808,9 @@ def _analyze(gd: _Grid, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
     cl = ol / (1 + ol)
     intervals = list(gd.intervals)
     pc_f, pc_k = gd.pc_f, gd.pc_k
-    poles = _roots(_char_poly(sd.num, sd.den, kc)) * _W0 / TWO_PI
+    char = _char_poly(sd.num, sd.den, kc)
+    regular = len(char) > 1 and char[0] != 0 and char[-1] != 0
+    poles = (_poly_roots(char) if regular else _roots(char)) * (_W0 / TWO_PI)
     stable = any(lo < kc < hi for lo, hi in intervals)
     # interval containing kc, or the nearest one
     kc_range = None
@@ -807,8 +826,8 @@ def _analyze(gd: _Grid, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
     if kc_range:
         lo, hi = kc_range
         if stable:
-            gm_db = db(hi / kc) if np.isfinite(hi) else np.inf
-            lgm_db = db(lo / kc) if lo > 0 else None
+            gm_db = 20.0 * math.log10(hi / kc) if math.isfinite(hi) else math.inf
+            lgm_db = 20.0 * math.log10(lo / kc) if lo > 0 else None
             edge = hi
         else:
             # the factor K_C must change by to reach the nearest stable interval
@@ -821,7 +840,7 @@ def _analyze(gd: _Grid, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
             if (k == edge if math.isinf(edge) else abs(k - edge) <= 1e-8 + 1e-9 * abs(edge))
         ]
         gm_f = float(pc_f[j[0]]) if j else None
-        if gm_f is not None and not np.isfinite(gm_f):
+        if gm_f is not None and not math.isfinite(gm_f):
             gm_f = None
             notes.append(
                 "the nearest K_C limit is where a closed-loop pole passes through s = ∞ "
@@ -890,7 +909,7 @@ def _controller_zpk(design: ControllerDesign) -> tuple[float, np.ndarray, np.nda
     """(gain, zeros_hz, poles_hz) of C₀·D (or C₀ alone): the numbers of
     ``design.shape_model()``, with D's model cached by value (read-only arrays)."""
     gain, zeros_hz, poles_hz = _pid_zpk(design.pid)
-    if not (np.all(np.isfinite(zeros_hz)) and math.isfinite(gain) and gain != 0):
+    if not (np.isfinite(zeros_hz).all() and math.isfinite(gain) and gain != 0):
         m = design.shape_model()  # the models' own checks and errors
         return m.gain, _readonly(m.zeros_hz), _readonly(m.poles_hz)
     if design.notch_enabled:  # D (Eq. 5), as NotchParams.model() writes it
@@ -938,8 +957,7 @@ def analyze_loop(
         raise ParameterError("kc", "must be > 0 for loop analysis")
     check_positive(design.kc, "kc")
     try:
-        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            return _open_loop(mkey, float(design.kc), freq_hz)
+        return _open_loop(mkey, float(design.kc), freq_hz)  # (sets its own errstate)
     except np.linalg.LinAlgError as exc:
         raise ParameterError(
             "plant_sensor", f"loop analysis is numerically singular ({exc})"
