@@ -39,7 +39,12 @@ Speed (issue 13 item 7): everything above except the K-dependent parts (closed-l
 gain crossovers, bandwidth, the responses scaled by K) depends only on the loop shape and
 the grid, and is cached keyed by *value* (gain and root bytes, grid bytes), so a K_C slider
 move, the safety gate and the tuner's K_C sweeps reuse it; a changed plant or controller
-is a different key.
+is a different key. A new loop shape (a PID slider, the tuner's next candidate) is built
+without model objects (C₀·D's roots straight from Eq. 5/6, the numbers of
+``design.shape_model()``), with one response pass over the Bode, extremum and bandwidth
+points, polynomial roots by LAPACK ``dgeev`` on the companion matrices (still five
+eigenvalue problems: the phase and extremum polynomials, the interval midpoints batched, the
+poles at K_C, and C₀'s zeros), and bracketed root solves that start from the grid's values.
 """
 
 from __future__ import annotations
