@@ -44,8 +44,8 @@ without model objects (C₀·D's roots straight from Eq. 5/6, the numbers of
 ``design.shape_model()``), with one response pass over the Bode, extremum and bandwidth
 points, polynomial roots by LAPACK ``dgeev`` on the companion matrices (still five
 eigenvalue problems: the phase and extremum polynomials, one interior gain per K_C interval
-(batched), the
-poles at K_C, and C₀'s zeros), and bracketed root solves that start from the grid's values.
+(batched), the poles at K_C, and C₀'s zeros), and bracketed root solves that start from the
+grid's values.
 """
 
 from __future__ import annotations
