@@ -39,7 +39,13 @@ Speed (issue 13 item 7): everything above except the K-dependent parts (closed-l
 gain crossovers, bandwidth, the responses scaled by K) depends only on the loop shape and
 the grid, and is cached keyed by *value* (gain and root bytes, grid bytes), so a K_C slider
 move, the safety gate and the tuner's K_C sweeps reuse it; a changed plant or controller
-is a different key.
+is a different key. A new loop shape (a PID slider, the tuner's next candidate) is built
+without model objects (C₀·D's roots straight from Eq. 5/6, the numbers of
+``design.shape_model()``), with one response pass over the Bode, extremum and bandwidth
+points, polynomial roots by LAPACK ``dgeev`` on the companion matrices (still five
+eigenvalue problems: the phase and extremum polynomials, one interior gain per K_C interval
+(batched), the poles at K_C, and C₀'s zeros), and bracketed root solves that start from the
+grid's values.
 """
 
 from __future__ import annotations
@@ -52,10 +58,11 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg.lapack import dgeev as _dgeev
 from scipy.optimize import brentq
 
 from afmcore.errors import ParameterError
-from afmcore.feedback import ControllerDesign
+from afmcore.feedback import ControllerDesign, PidParams
 from afmcore.models import ZpkModel
 from afmcore.units import TWO_PI, db
 from afmcore.validation import check_finite_array, check_int, check_positive
@@ -214,13 +221,20 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 # --- polynomial helpers (scaled variable σ = s/ω₀, ν = ω/ω₀, u = ν²) -----------------------
 
 
+def _poly_from_roots(roots: list[complex]) -> np.ndarray:
+    """Real coefficients (highest power first) of ∏(σ − r) for conjugate-closed roots —
+    ``np.real(np.poly(roots))``, multiplied out in Python (a few dozen complex products)."""
+    c = [1.0 + 0j]
+    for r in roots:
+        c = [a - r * b for a, b in zip([*c, 0.0], [0.0, *c], strict=True)]
+    return np.array([x.real for x in c])
+
+
 def _scaled_polys_uncached(gain: float, zeros_rad, poles_rad) -> tuple[np.ndarray, np.ndarray]:
-    z = zeros_rad / _W0
-    p = poles_rad / _W0
+    z = (zeros_rad / _W0).tolist()
+    p = (poles_rad / _W0).tolist()
     c = gain * _W0 ** (len(z) - len(p))
-    num = c * np.real(np.poly(z)) if len(z) else np.array([c])
-    den = np.real(np.poly(p)) if len(p) else np.array([1.0])
-    return np.atleast_1d(num), np.atleast_1d(den)
+    return c * _poly_from_roots(z), _poly_from_roots(p)
 
 
 def _pmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -251,9 +265,74 @@ def _even_odd(coeffs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e[::-1], (o[::-1] if len(o) else np.zeros(1))
 
 
+def _bracketed_root(f, a: float, b: float, fa: float, fb: float, xtol: float) -> float:
+    """A root of f in [a, b] to within xtol, given fa = f(a) and fb = f(b) of opposite signs
+    (or one of them zero): regula falsi with the Anderson–Björck step, which keeps the
+    bracket and converges superlinearly for a smooth f; it stops when the bracket or the last
+    step is below xtol. The known end values save the two evaluations ``brentq`` spends on
+    them (it remains the fallback should the iteration not settle)."""
+    if fa == 0.0:
+        return a
+    if fb == 0.0:
+        return b
+    a0, b0 = a, b
+    for _ in range(40):
+        c = b - fb * (b - a) / (fb - fa)
+        lo, hi = (a, b) if a < b else (b, a)
+        if abs(c - b) <= 0.5 * xtol or hi - lo <= xtol:
+            return c if lo <= c <= hi else b
+        if not lo < c < hi:  # rounding at an end of the bracket: bisect
+            c = 0.5 * (a + b)
+        fc = f(c)
+        if fc == 0.0:
+            return c
+        if (fc < 0.0) != (fb < 0.0):  # the root lies between c and b: b becomes the far end
+            a, fa = b, fb
+        else:  # a stays the far end; Anderson–Björck scaling of its value
+            m = 1.0 - fc / fb
+            fa *= m if m > 0.0 else 0.5
+        b, fb = c, fc
+    lo, hi = (a0, b0) if a0 < b0 else (b0, a0)
+    return brentq(f, lo, hi, xtol=xtol, maxiter=200)
+
+
+def _sorted_unique(values: list[float]) -> np.ndarray:
+    """``np.unique`` of a handful of finite floats (as a float array)."""
+    return np.array(sorted(set(values)), dtype=float)
+
+
 def _trim(p: np.ndarray) -> np.ndarray:
     nz = np.flatnonzero(p)
     return p[nz[0] :] if len(nz) else p[-1:]
+
+
+def _roots(p: np.ndarray) -> np.ndarray:
+    """``np.roots(p)``, the same numbers (eigenvalues of the same companion matrix), without
+    its per-call overhead in the regular case (a nonzero first and last coefficient)."""
+    n = len(p)
+    if n < 3 or p[0] == 0 or p[-1] == 0:
+        return np.roots(p)
+    m = n - 1
+    a = np.zeros((m, m))
+    a[0, :] = -p[1:] / p[0]
+    a.flat[m :: m + 1] = 1.0  # the subdiagonal, as np.diag(np.ones(m - 1), -1)
+    return np.linalg.eigvals(a)
+
+
+def _poly_roots(p: np.ndarray) -> np.ndarray:
+    """Roots of p (highest power first; nonzero first and last coefficients) as complex
+    eigenvalues of its companion matrix, by LAPACK's dgeev directly (no wrapper checks; the
+    numbers of ``np.roots`` up to rounding)."""
+    if not np.isfinite(p).all():
+        raise np.linalg.LinAlgError("the polynomial has non-finite coefficients")
+    m = len(p) - 1
+    at = np.zeros((m, m))  # the companion matrix's transpose, so that at.T is Fortran-ordered
+    at[:, 0] = -p[1:] / p[0]
+    at.flat[1 :: m + 1] = 1.0
+    wr, wi, _, _, info = _dgeev(at.T, compute_vl=0, compute_vr=0)
+    if info != 0:
+        raise np.linalg.LinAlgError("eigenvalues did not converge")
+    return wr + 1j * wi
 
 
 def _positive_real_roots_nu(poly_u: np.ndarray, tol: float) -> np.ndarray:
@@ -262,7 +341,7 @@ def _positive_real_roots_nu(poly_u: np.ndarray, tol: float) -> np.ndarray:
     p = _trim(poly_u)
     if len(p) < 2:
         return np.zeros(0)
-    nu = np.sqrt(np.roots(p).astype(complex))
+    nu = np.sqrt(_poly_roots(p) if p[-1] != 0 else _roots(p).astype(complex))
     keep = (np.abs(nu.imag) < tol * np.maximum(1.0, np.abs(nu))) & (nu.real > 0)
     return nu[keep].real
 
@@ -289,7 +368,7 @@ class _Shape:
         self.zl = zeros_rad.tolist()
         self.pl = poles_rad.tolist()
         num, den = _scaled_polys_uncached(gain, zeros_rad, poles_rad)
-        if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
+        if not (np.isfinite(num).all() and np.isfinite(den).all()):
             raise ParameterError(
                 "plant_sensor",
                 "the loop's polynomial form is not finite (gain or roots out of range)",
@@ -302,12 +381,12 @@ class _Shape:
                 self.k_inf = float(k_inf)
         # |N|², |D|² and N·D must be representable (as the polynomial forms were before they
         # were normalised): beyond that the loop is numerically absurd (a clear error)
-        mn, md = float(np.max(np.abs(num))), float(np.max(np.abs(den)))
+        mn, md = float(np.abs(num).max()), float(np.abs(den).max())
         if not (math.isfinite(mn * mn) and math.isfinite(md * md) and math.isfinite(mn * md)):
             raise np.linalg.LinAlgError("the loop's polynomial products overflow")
         # root-finding polynomials, normalised (their roots do not depend on the scale)
-        ne, no = _even_odd(num / np.max(np.abs(num)))
-        de, do = _even_odd(den / np.max(np.abs(den)))
+        ne, no = _even_odd(num / mn)
+        de, do = _even_odd(den / md)
         # Im{D(jν)·N*(jν)} = ν·(Do·Ne − De·No)(ν²): phase crossovers (plus ν = 0)
         q = _padd(_pmul(do, ne), -_pmul(de, no))
         self.w_poly = _readonly(self._polish_phase(_positive_real_roots_nu(q, 1e-6) * _W0))
@@ -315,26 +394,26 @@ class _Shape:
         # consecutive extrema |shape(jω)| is monotonic, so each gain crossover is bracketed.
         a_ = _padd(_pmul(ne, ne), np.append(_pmul(no, no), 0.0))  # Ne² + u·No²
         b_ = _padd(_pmul(de, de), np.append(_pmul(do, do), 0.0))
-        a_, b_ = a_ / np.max(np.abs(a_)), b_ / np.max(np.abs(b_))
+        a_, b_ = a_ / np.abs(a_).max(), b_ / np.abs(b_).max()
         dq = _padd(_pmul(_pder(a_), b_), -_pmul(a_, _pder(b_)))
         try:
             ext = _positive_real_roots_nu(dq, 0.05)  # generous: extra breakpoints are harmless
         except np.linalg.LinAlgError:  # absurd scaling: fall back to the grid breakpoints
             ext = np.zeros(0)
-        self.w_extrema = _readonly(np.unique(np.append(ext, 1.0)) * _W0)
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            self.l0 = complex(self.response(np.zeros(1))[0])
+        self.w_extrema = _readonly(_sorted_unique([*ext.tolist(), 1.0]) * _W0)
+        self.l0 = self.at(0.0)  # not finite with an integrator
         self.abs_inf = abs(num[0] / den[0]) if len(num) == len(den) else 0.0
         # lim_{ω→0} |shape(jω)|: ∞ with an integrator, 0 with a zero at the origin
-        z0 = sum(1 for z in self.zl if z == 0)
-        p0 = sum(1 for p in self.pl if p == 0)
+        z_nz = [abs(z) for z in self.zl if z != 0]
+        p_nz = [abs(p) for p in self.pl if p != 0]
+        z0, p0 = len(self.zl) - len(z_nz), len(self.pl) - len(p_nz)
         if p0 > z0:
             self.abs_0 = math.inf
         elif z0 > p0:
             self.abs_0 = 0.0
         else:
-            lg = math.log(abs(gain)) + sum(math.log(abs(z)) for z in self.zl if z != 0)
-            lg -= sum(math.log(abs(p)) for p in self.pl if p != 0)
+            lg = math.log(abs(gain)) + math.fsum(map(math.log, z_nz))
+            lg -= math.fsum(map(math.log, p_nz))
             self.abs_0 = math.exp(min(lg, 700.0))
 
     # evaluation in the well-conditioned product form (ω in rad/s)
@@ -362,13 +441,20 @@ class _Shape:
             np.subtract(s, p, out=tmp)
             d *= tmp
         out = n / d
-        if not np.all(np.isfinite(out)):  # n or d overflowed: interleave (the slow way)
-            out = np.full(s.shape, self.gain, dtype=complex)
+        bad = ~np.isfinite(out)
+        if bad.any():  # n or d overflowed there: interleave (the slow way) at those points
+            sb = s[bad]
+            v = np.full(sb.shape, self.gain, dtype=complex)
             for z in self.zl:
-                out *= s - z
+                v *= sb - z
             for p in self.pl:
-                out /= s - p
+                v /= sb - p
+            out[bad] = v
         return out
+
+    def at_many(self, w: np.ndarray) -> np.ndarray:
+        """:meth:`at` at a few frequencies (cheaper than :meth:`response` for a handful)."""
+        return np.array([self.at(x) for x in w.tolist()], dtype=complex)
 
     def _im_rel(self, w: float) -> float:
         v = self.at(w)
@@ -384,10 +470,7 @@ class _Shape:
             lo, hi = w * (1 - 1e-4), w * (1 + 1e-4)
             flo, fhi = f(lo), f(hi)
             if flo * fhi < 0:
-                try:
-                    w = brentq(f, lo, hi, xtol=1e-12 * w, maxiter=60)
-                except (ValueError, RuntimeError):
-                    pass
+                w = _bracketed_root(f, lo, hi, flo, fhi, 1e-12 * w)
             out.append(w)
         return np.asarray(out, dtype=float)
 
@@ -427,7 +510,7 @@ def _roots_rows(c: np.ndarray) -> list[np.ndarray]:
     m_, n1 = c.shape
     n = n1 - 1
     out: list = [None] * m_
-    regular = np.flatnonzero((c[:, 0] != 0) & (c[:, -1] != 0) & np.all(np.isfinite(c), axis=1))
+    regular = np.flatnonzero((c[:, 0] != 0) & (c[:, -1] != 0) & np.isfinite(c).all(axis=1))
     if n >= 1 and len(regular):
         cr = c[regular]
         comp = np.zeros((len(regular), n, n))
@@ -452,8 +535,8 @@ def _stable_rows(num: np.ndarray, den: np.ndarray, ks: np.ndarray) -> np.ndarray
         if len(r) == 0:
             res[i] = True
             continue
-        scale = max(1.0, float(np.max(np.abs(r))))
-        res[i] = bool(np.max(r.real) < -_STABILITY_TOL * scale)
+        scale = max(1.0, float(np.abs(r).max()))
+        res[i] = bool(r.real.max() < -_STABILITY_TOL * scale)
     return res
 
 
@@ -482,7 +565,7 @@ def _phase_crossings(sd: _Shape, grid_w: np.ndarray | None, grid_resp) -> np.nda
                     pass
             if extra:
                 polished = np.concatenate([polished, extra])
-    return np.unique(polished)
+    return _sorted_unique(polished.tolist())
 
 
 def _phase_crossover_freqs_rad(shape: ZpkModel, grid_w: np.ndarray | None = None) -> np.ndarray:
@@ -495,8 +578,8 @@ def _phase_crossover_freqs_rad(shape: ZpkModel, grid_w: np.ndarray | None = None
 def _interior_gain(lo: float, hi: float) -> float:
     """A gain strictly inside (lo, hi), far from both ends on a log scale."""
     if lo == 0.0:
-        return hi / 2 if np.isfinite(hi) else 1.0
-    if not np.isfinite(hi):
+        return hi / 2 if math.isfinite(hi) else 1.0
+    if not math.isfinite(hi):
         return lo * 2
     return float(np.sqrt(lo) * np.sqrt(hi))  # no overflow for huge ends
 
@@ -505,7 +588,7 @@ def _stable_set(sd: _Shape, grid_w: np.ndarray | None, grid_resp):
     """(intervals, crossover frequencies in Hz, crossover gains) — see stable_gain_intervals."""
     w_pc = _phase_crossings(sd, grid_w, grid_resp)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        vals = sd.response(w_pc)
+        vals = sd.at_many(w_pc)
         k_cand = -1.0 / vals.real
     positive = np.isfinite(k_cand) & (k_cand > 0)
     # reported crossovers: the loop really is real there; boundaries: every candidate that
@@ -520,7 +603,7 @@ def _stable_set(sd: _Shape, grid_w: np.ndarray | None, grid_resp):
         k_bounds.append([sd.k_inf])
     order = np.argsort(k_rep, kind="stable")
     w_rep, k_rep = w_rep[order], k_rep[order]
-    bounds = np.unique(np.concatenate(k_bounds))
+    bounds = _sorted_unique(np.concatenate(k_bounds).tolist())
     edges = np.concatenate([[0.0], bounds, [np.inf]])
     lows, highs = edges[:-1], edges[1:]
     tests = np.array([_interior_gain(lo, hi) for lo, hi in zip(lows, highs, strict=True)])
@@ -557,7 +640,7 @@ def stable_gain_intervals(shape: ZpkModel, grid_w: np.ndarray | None = None):
 def closed_loop_poles_hz(shape: ZpkModel, k: float) -> np.ndarray:
     """Poles of k·shape/(1 + k·shape), in Hz (s/2π)."""
     sd = _shape_data(shape)
-    return np.roots(_char_poly(sd.num, sd.den, k)) * _W0 / TWO_PI
+    return _roots(_char_poly(sd.num, sd.den, k)) * _W0 / TWO_PI
 
 
 class _Grid:
@@ -566,21 +649,39 @@ class _Grid:
     __slots__ = ("sd", "resp", "intervals", "pc_f", "pc_k", "bp", "log_bp", "bw_f", "bw_resp")
 
     def __init__(self, sd: _Shape, freq_hz: np.ndarray):
+        # freq_hz is positive and strictly increasing (_check_freq, or the default grid)
         self.sd = sd
         grid_w = TWO_PI * np.asarray(freq_hz, dtype=float)
+        ext = sd.w_extrema
+        self.bw_f = _bandwidth_grid_hz(float(freq_hz[-1]))
+        n, m = len(grid_w), len(ext)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            self.resp = _readonly(sd.response(grid_w))
+            # one pass over the Bode grid, the magnitude extrema and the bandwidth grid
+            resp = sd.response(np.concatenate([grid_w, ext, TWO_PI * self.bw_f]))
+            self.resp = _readonly(resp[:n])
+            self.bw_resp = _readonly(resp[n + m :])
             self.intervals, pc_f, pc_k = _stable_set(sd, grid_w, self.resp)
             self.pc_f, self.pc_k = _readonly(pc_f), _readonly(pc_k)
-            # gain-crossover breakpoints: the magnitude extrema and the grid
-            w_all = np.concatenate([grid_w, sd.w_extrema])
-            mag = np.concatenate([np.abs(self.resp), np.abs(sd.response(sd.w_extrema))])
-            bp, first = np.unique(w_all, return_index=True)
-            keep = bp > 0
-            self.bp = _readonly(bp[keep])
-            self.log_bp = _readonly(np.log(np.clip(mag[first][keep], 1e-300, 1e300)))
-            self.bw_f = _readonly(np.logspace(-4, np.log10(float(freq_hz[-1]) * 10), 600))
-            self.bw_resp = _readonly(sd.response(TWO_PI * self.bw_f))
+            # gain-crossover breakpoints: the grid with the magnitude extrema merged in (an
+            # extremum on a grid point is that point)
+            pos = np.searchsorted(grid_w, ext)
+            new = grid_w[np.minimum(pos, n - 1)] != ext
+            at = pos[new] + np.arange(np.count_nonzero(new))  # their places in the merge
+            on_grid = np.ones(n + len(at), dtype=bool)
+            on_grid[at] = False
+            bp = np.empty(len(on_grid))
+            bp[on_grid], bp[at] = grid_w, ext[new]
+            mag = np.empty(len(on_grid))
+            mag[on_grid], mag[at] = np.abs(self.resp), np.abs(resp[n : n + m][new])
+            self.bp = _readonly(bp)
+            self.log_bp = _readonly(np.log(np.clip(mag, 1e-300, 1e300)))
+
+
+@functools.lru_cache(maxsize=8)
+def _bandwidth_grid_hz(fmax_hz: float) -> np.ndarray:
+    """The grid the −3 dB search scans: 600 log-spaced points, 1e-4 Hz to 10× the top of the
+    Bode grid."""
+    return _readonly(np.logspace(-4, np.log10(fmax_hz * 10), 600))
 
 
 def _grid_data(mkey: tuple, freq_hz: np.ndarray) -> _Grid:
@@ -616,7 +717,17 @@ def _gain_crossings(gd: _Grid, k: float) -> np.ndarray:
     sg = np.sign(v)
     idx = np.flatnonzero(sg[:-1] * sg[1:] < 0)
     bp = gd.bp
-    out = [brentq(g, a, b, xtol=1e-12 * b) for a, b in zip(bp[idx], bp[idx + 1], strict=True)]
+    # the grid's values of log|k·shape| start each bracket (the same numbers up to rounding)
+    out = [
+        _bracketed_root(g, a, b, fa, fb, 1e-12 * b)
+        for a, b, fa, fb in zip(
+            bp[idx].tolist(),
+            bp[idx + 1].tolist(),
+            v[idx].tolist(),
+            v[idx + 1].tolist(),
+            strict=True,
+        )
+    ]
     # below the first breakpoint, towards |shape(0)| (∞ with an integrator)
     s0 = _limit_sign(sd.abs_0, k)
     if s0 != 0 and sg[0] != 0 and s0 != sg[0]:
@@ -624,7 +735,7 @@ def _gain_crossings(gd: _Grid, k: float) -> np.ndarray:
         for _ in range(100):
             a /= 8.0
             if np.sign(g(a)) == s0:
-                out.append(brentq(g, a, hi, xtol=1e-12 * hi))
+                out.append(_bracketed_root(g, a, hi, g(a), g(hi), 1e-12 * hi))
                 break
             hi = a
     # above the last breakpoint, towards |shape(∞)|
@@ -634,15 +745,15 @@ def _gain_crossings(gd: _Grid, k: float) -> np.ndarray:
         for _ in range(100):
             b *= 8.0
             if np.sign(g(b)) == s_inf:
-                out.append(brentq(g, lo, b, xtol=1e-12 * b))
+                out.append(_bracketed_root(g, lo, b, g(lo), g(b), 1e-12 * b))
                 break
             lo = b
-    return np.unique(np.asarray(out, dtype=float))
+    return _sorted_unique(out)
 
 
 def _bandwidth_hz(gd: _Grid, k: float, t0: complex) -> float | None:
     """First frequency where |T| differs from |T(0)| by 3 dB (Fig. 4's ω_b)."""
-    if not np.isfinite(t0) or t0 == 0:
+    if not cmath.isfinite(t0) or t0 == 0:
         return None
     ref = 20.0 * math.log10(abs(t0))
     l_ = k * gd.bw_resp
@@ -662,7 +773,10 @@ def _bandwidth_hz(gd: _Grid, k: float, t0: complex) -> float | None:
         at = abs(t)
         return (abs(20.0 * math.log10(at) - ref) if at > 0 else math.inf) - 3.0
 
-    return float(brentq(dev, grid[i - 1], grid[i], xtol=1e-9 * grid[i]))
+    b = float(grid[i])
+    return float(
+        _bracketed_root(dev, float(grid[i - 1]), b, float(d[i - 1]), float(d[i]), 1e-9 * b)
+    )
 
 
 def _check_freq(freq_hz) -> np.ndarray:
@@ -700,7 +814,9 @@ def _analyze(gd: _Grid, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
     cl = ol / (1 + ol)
     intervals = list(gd.intervals)
     pc_f, pc_k = gd.pc_f, gd.pc_k
-    poles = np.roots(_char_poly(sd.num, sd.den, kc)) * _W0 / TWO_PI
+    char = _char_poly(sd.num, sd.den, kc)
+    regular = len(char) > 1 and char[0] != 0 and char[-1] != 0
+    poles = (_poly_roots(char) if regular else _roots(char)) * (_W0 / TWO_PI)
     stable = any(lo < kc < hi for lo, hi in intervals)
     # interval containing kc, or the nearest one
     kc_range = None
@@ -716,8 +832,8 @@ def _analyze(gd: _Grid, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
     if kc_range:
         lo, hi = kc_range
         if stable:
-            gm_db = db(hi / kc) if np.isfinite(hi) else np.inf
-            lgm_db = db(lo / kc) if lo > 0 else None
+            gm_db = 20.0 * math.log10(hi / kc) if math.isfinite(hi) else math.inf
+            lgm_db = 20.0 * math.log10(lo / kc) if lo > 0 else None
             edge = hi
         else:
             # the factor K_C must change by to reach the nearest stable interval
@@ -730,7 +846,7 @@ def _analyze(gd: _Grid, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
             if (k == edge if math.isinf(edge) else abs(k - edge) <= 1e-8 + 1e-9 * abs(edge))
         ]
         gm_f = float(pc_f[j[0]]) if j else None
-        if gm_f is not None and not np.isfinite(gm_f):
+        if gm_f is not None and not math.isfinite(gm_f):
             gm_f = None
             notes.append(
                 "the nearest K_C limit is where a closed-loop pole passes through s = ∞ "
@@ -784,6 +900,33 @@ def _analyze(gd: _Grid, kc: float, freq_hz: np.ndarray) -> LoopAnalysis:
     )
 
 
+def _pid_zpk(pid: PidParams) -> tuple[float, np.ndarray, np.ndarray]:
+    """Gain, zeros and poles (Hz) of C₀ (Eq. 6): the very numbers of ``pid.model()`` (the
+    same coefficients, roots and closed-form poles) without building the model object."""
+    num, den = pid.tf_coefficients()
+    if num[0] == 0:  # K_P = 0
+        num = np.trim_zeros(num, "f")
+    zeros_hz = _roots(num) / TWO_PI if len(num) > 1 else np.zeros(0)
+    poles_hz = np.array([-pid.pi_hz, -pid.sigma_hz, -pid.sigma_hz], dtype=complex)
+    return float(num[0] / den[0]), zeros_hz.astype(complex), poles_hz
+
+
+def _controller_zpk(design: ControllerDesign) -> tuple[float, np.ndarray, np.ndarray]:
+    """(gain, zeros_hz, poles_hz) of C₀·D (or C₀ alone): the numbers of
+    ``design.shape_model()``, with D's model cached by value (read-only arrays)."""
+    gain, zeros_hz, poles_hz = _pid_zpk(design.pid)
+    if not (np.isfinite(zeros_hz).all() and math.isfinite(gain) and gain != 0):
+        m = design.shape_model()  # the models' own checks and errors
+        return m.gain, _readonly(m.zeros_hz), _readonly(m.poles_hz)
+    if design.notch_enabled:  # D (Eq. 5), as NotchParams.model() writes it
+        n = design.notch
+        z = complex(-n.zero_damping_hz, n.zero_freq_hz)
+        gain = gain * float(n.gain)
+        zeros_hz = np.concatenate([zeros_hz, [z, z.conjugate()]])
+        poles_hz = np.concatenate([poles_hz, [-n.pole1_hz, -n.pole2_hz]])
+    return gain, _readonly(zeros_hz), _readonly(poles_hz)
+
+
 def analyze_loop(
     plant_sensor: ZpkModel,
     design: ControllerDesign,
@@ -804,21 +947,23 @@ def analyze_loop(
         freq_hz = _check_freq(freq_hz)
     # C₀·D once per value of (PID, notch); the loop shape C₀·D·G is keyed by its value
     # (exactly the roots and gain of design.shape_model() * plant_sensor, not rebuilt)
-    ctrl = _cached(("ctrl", design.pid, design.notch, design.notch_enabled), design.shape_model)
-    gain = ctrl.gain * plant_sensor.gain
+    c_gain, c_zeros, c_poles = _cached(
+        ("ctrl", design.pid, design.notch, design.notch_enabled),
+        lambda: _controller_zpk(design),
+    )
+    gain = c_gain * plant_sensor.gain
     if not (math.isfinite(gain) and gain != 0):
         design.shape_model() * plant_sensor  # raises the model's own error for the gain
     mkey = (
         gain,
-        np.concatenate([ctrl.zeros_hz, plant_sensor.zeros_hz]).tobytes(),
-        np.concatenate([ctrl.poles_hz, plant_sensor.poles_hz]).tobytes(),
+        np.concatenate([c_zeros, plant_sensor.zeros_hz]).tobytes(),
+        np.concatenate([c_poles, plant_sensor.poles_hz]).tobytes(),
     )
     if design.kc == 0:
         raise ParameterError("kc", "must be > 0 for loop analysis")
     check_positive(design.kc, "kc")
     try:
-        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            return _open_loop(mkey, float(design.kc), freq_hz)
+        return _open_loop(mkey, float(design.kc), freq_hz)  # (sets its own errstate)
     except np.linalg.LinAlgError as exc:
         raise ParameterError(
             "plant_sensor", f"loop analysis is numerically singular ({exc})"
