@@ -225,10 +225,15 @@ def main(argv: list[str] | None = None) -> int:
             "cpus": os.cpu_count(),
         }
     )
+    return emit(result, args.out)
+
+
+def emit(result: dict, out: str | None) -> int:
+    """Print ``result`` as JSON (and write it to ``out`` when given); exit code 0."""
     text = json.dumps(result, indent=2)
     print(text)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
+    if out:
+        Path(out).write_text(text + "\n")
     return 0
 
 

@@ -46,8 +46,13 @@ __all__ = ["Dashboard", "run_dashboard"]
 log = logging.getLogger("frontend")
 
 TICK_S = 0.05
-PANEL_WIDTH = 560  # the main panel (tabs), docked left
-TUNING_WIDTH = 540  # the tuning panel (K_C, readouts, loop plots), docked right
+PANEL_WIDTH = 540  # the main panel (sections), docked left
+TUNING_WIDTH = 520  # the tuning panel (K_C, readouts, loop plots), docked right
+#: viser's toasts (e.g. "Software WebGL rendering detected", refusals) stack 20 em wide at
+#: 1 em right of the left panel. With less than this gap between the two docked panels
+#: they cover the tuning panel's left edge (its labels read "_C (log₁₀)"): at a 1400 px
+#: window the two widths above leave 340 px.
+TOAST_GAP_PX = 330
 #: while a controller edit is on its way to the browser, the live views (traces, image,
 #: 3-D surface) wait — at most this long — so that the Bode update is not queued behind them
 PRIORITY_MAX_S = 0.4
@@ -142,11 +147,34 @@ class Dashboard:
             PaperPanel(self),
             AutotunePanel(self),
         ]
-        self.tabs = gui.add_tab_group()
+        # The sections: a button group the server sees (viser's tab group keeps the chosen
+        # tab in the browser), each section a folder that only the chosen one shows. A
+        # hidden folder is not in the page, and its live views get no updates at all
+        # (Panel.shown); the section shown next is brought up to date on its first tick.
+        titles = tuple(p.title for p in self.panels)
+        self.section = gui.add_button_group("Section", titles)
+        self._folders: dict[str, Any] = {}
         for p in self.panels:
-            with self.tabs.add_tab(p.title):
+            with gui.add_folder(p.title, visible=p.title == titles[0]) as folder:
                 p.build()
-        self.panels.append(self.guide)  # events only: it sits above the tabs
+            self._folders[p.title] = folder
+        self.section.on_click(lambda e: self.show_section(self.section.value))
+        self.panels.append(self.guide)  # events only: it sits above the sections
+
+    @property
+    def shown_section(self) -> str:
+        """The title of the section the dashboard shows (the same in every browser)."""
+        return self.section.value
+
+    def show_section(self, title: str) -> None:
+        """Show the section ``title`` and hide the others (one atomic GUI update)."""
+        if title not in self._folders:
+            raise ValueError(f"section: unknown {title!r} (one of {', '.join(self._folders)})")
+        with self.server.atomic():
+            if self.section.value != title:
+                self.section.value = title
+            for name, folder in self._folders.items():
+                folder.visible = name == title
 
     def _conn_html(self) -> str:
         color = "#2b8a3e" if self._connected else "#b00020"
@@ -158,7 +186,9 @@ class Dashboard:
         )
 
     def _refresh_conn(self) -> None:
-        self.conn.content = self._conn_html()
+        html = self._conn_html()
+        if html != self.conn.content:  # every scan status passes here: send changes only
+            self.conn.content = html
 
     # --- helpers for panels ---------------------------------------------------------------
 
@@ -229,6 +259,11 @@ class Dashboard:
         """The interactive update is flushed; let the browser draw it, then resume."""
         if self._prio_owner is owner:
             self._prio_until = min(self._prio_until, time.monotonic() + PRIORITY_GRACE_S)
+
+    @property
+    def user_tuning(self) -> bool:
+        """True while the user tunes (a controller edit within :data:`TUNING_WINDOW_S`)."""
+        return time.monotonic() < self._tuning_until
 
     def log_timing(self, name: str, seconds: float) -> None:
         self.timings[name].append(seconds * 1e3)
@@ -367,6 +402,8 @@ class Dashboard:
             for p in self.panels:
                 if prio is not None and p is not prio:
                     continue
+                if not (p.shown or getattr(p, "tick_when_hidden", False)):
+                    continue  # a hidden section: no updates (brought up to date when shown)
                 if tuning and p is not self._prio_owner:
                     if now - self._last_tick.get(id(p), 0.0) < TUNING_TICK_S:
                         continue

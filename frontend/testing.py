@@ -15,6 +15,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -125,8 +126,11 @@ def start_stack(
     ui: bool = True,
     extra_env: dict | None = None,
     log_dir: Path | None = None,
+    prepare: Callable[[Path], None] | None = None,
 ) -> Stack:
-    """Start ``afmtune serve --no-ui`` (temp data dir, ``speed_factor``) and ``afmtune ui``."""
+    """Start ``afmtune serve --no-ui`` (temp data dir, ``speed_factor``) and ``afmtune ui``.
+
+    ``prepare(data_dir)`` runs before the API starts (e.g. to store runs in it)."""
     tmp = tempfile.TemporaryDirectory(prefix="afmtune-e2e-")
     data_dir = Path(tmp.name) / "data"
     logs = Path(log_dir) if log_dir else Path(tmp.name)
@@ -152,6 +156,9 @@ def start_stack(
         data_dir=data_dir,
         _tmp=tmp,
     )
+    if prepare is not None:
+        data_dir.mkdir(parents=True, exist_ok=True)
+        prepare(data_dir)
     api_log = logs / f"api-{api_port}.log"
     stack.logs.append(api_log)
     api_proc = subprocess.Popen(
@@ -270,8 +277,73 @@ def set_number(page, label: str, value: str) -> None:
     box.press("Enter")
 
 
+def section_button(page, name: str):
+    """The button of section ``name`` in the dashboard's "Section" button group."""
+    group = page.locator(
+        "xpath=//label[normalize-space()='Section']"
+        "/ancestor::div[contains(@class,'mantine-Flex-root')][1]"
+    ).first
+    return group.get_by_role("button", name=name, exact=True)
+
+
 def open_tab(page, name: str) -> None:
-    page.get_by_role("tab", name=name, exact=True).click()
+    """Show the dashboard section ``name`` (its button in "Section"); returns once its
+    folder is on the page."""
+    section_button(page, name).click()
+    page.locator(".mantine-Paper-root", has_text=name).first.wait_for()
+
+
+class MessageLog:
+    """Every message a viser server queues for its browsers while :attr:`on`: a list of
+    ``(type name, uuid or scene node name, sorted update keys, approx. bytes)``.
+
+    It wraps the server's ``queue_message`` (an in-process dashboard: tests, profiling);
+    :meth:`close` unwraps it."""
+
+    def __init__(self, server) -> None:
+        self._ws = server._websock_server
+        self._orig = self._ws.queue_message
+        self.on = False
+        self.entries: list[tuple[str, str, tuple[str, ...], int]] = []
+        self._ws.queue_message = self._record
+
+    def _record(self, msg) -> None:
+        if self.on:
+            updates = getattr(msg, "updates", None)
+            if isinstance(updates, dict):
+                key, keys, nb = msg.uuid, tuple(sorted(updates)), approx_bytes(updates)
+            else:
+                key, keys = str(getattr(msg, "name", "")), ()
+                nb = approx_bytes(vars(msg)) if hasattr(msg, "__dict__") else 0
+            self.entries.append((type(msg).__name__, key, keys, nb))
+        self._orig(msg)
+
+    def updates_of(self, *handles) -> list:
+        """The GUI updates of these handles recorded so far."""
+        uuids = {h._impl.uuid for h in handles}
+        return [e for e in self.entries if e[0] == "GuiUpdateMessage" and e[1] in uuids]
+
+    def close(self) -> None:
+        self._ws.queue_message = self._orig
+
+
+def approx_bytes(v) -> int:
+    """Payload size of a message's fields: array and byte sizes, string lengths."""
+    if hasattr(v, "nbytes"):
+        return int(v.nbytes)
+    if isinstance(v, bytes | str):
+        return len(v)
+    if isinstance(v, dict):
+        return sum(approx_bytes(x) + len(str(k)) for k, x in v.items())
+    if isinstance(v, list | tuple):
+        return sum(approx_bytes(x) for x in v) + 1
+    return 8
+
+
+def pick_option(page, label: str, option_text: str) -> None:
+    """Choose the option containing ``option_text`` in viser's dropdown ``label``."""
+    page.get_by_label(label, exact=True).click()
+    page.get_by_role("option").filter(has_text=option_text).first.click()
 
 
 def have_chromium() -> bool:

@@ -25,6 +25,7 @@ from frontend.testing import (
     ARTIFACTS_DIR,
     open_dashboard,
     open_tab,
+    section_button,
     slider_root,
     text_box,
 )
@@ -73,7 +74,7 @@ def test_default_view_shows_kc_and_gain_margin(page):
     assert "Gain margin" in body
     assert "stream live" in body.replace("\n", " ")
     for tab in ("Model", "Feedback", "Feedforward", "Scan", "Image", "Paper & export"):
-        assert page.get_by_role("tab", name=tab, exact=True).count() == 1
+        assert section_button(page, tab).count() == 1
     gm = _gain_margin(page)
     assert 0 < gm < 20  # the paper's loop: 8.62 dB (the model gives ≈ 9.6 dB)
     _shot(page, "01-default-view")

@@ -31,6 +31,11 @@ class Panel:
         self.gui = app.server.gui
         self.api = app.api
 
+    @property
+    def shown(self) -> bool:
+        """True while this panel's section is the one the dashboard shows."""
+        return getattr(self.app, "shown_section", self.title) == self.title
+
     def build(self) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
 

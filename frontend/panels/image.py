@@ -17,7 +17,7 @@ import numpy as np
 from afmcore.colormap import COLORMAPS, value_range
 from frontend import fmt
 from frontend.client import ApiError
-from frontend.client_extra import get_image, image_meta
+from frontend.client_extra import get_image, image_meta, runs_page
 from frontend.panels.base import Panel, client_id
 from frontend.render import (
     ZScale,
@@ -30,9 +30,15 @@ from frontend.render import (
 from frontend.surface import height_mesh
 
 IMAGE_HZ = 5.0  # live image refresh cap (JPEG: small and quick to decode)
-SURFACE_PERIOD_S = 4.0  # 3-D surface refresh period while scanning (and at each new frame)
+#: 3-D surface refresh period while scanning. Each refresh makes the browser render the
+#: scene for a moment (tens of ms per frame with software WebGL), so it is slow on purpose;
+#: the 2-D image and the traces carry the live view.
+SURFACE_PERIOD_S = 4.0
+#: while the user tunes (K_C moving), the surface waits, at most this long
+SURFACE_MAX_DEFER_S = 12.0
 SCENE_SIDE = 2.0  # the surface spans this many scene units
 SURFACE_SIDE = 64  # vertices per side of the 3-D surface (block-averaged)
+COMPARE_PAGE = 50  # runs listed per page in the comparison's dropdowns (GET /runs limit)
 Z_PHYSICAL = "height (nm) / deflection (V)"
 Z_EQ13 = "V̂_z, normalised (Eq. 13)"
 
@@ -82,6 +88,7 @@ def composite(snap: dict) -> tuple[np.ndarray, int | None]:
 
 class ImagePanel(Panel):
     title = "Image"
+    tick_when_hidden = True  # the 3-D surface is in the scene, in view whatever the section
 
     def __init__(self, app) -> None:
         super().__init__(app)
@@ -90,7 +97,11 @@ class ImagePanel(Panel):
         self._last_surface = 0.0
         self._surface_version = -1
         self._runs: list[dict] = []
+        self._older: list[dict] = []  # runs beyond the newest page, listed on demand
+        self._next_before: int | None = None  # GET /runs cursor of the next older page
+        self._total: int | None = None  # runs stored (GET /runs total)
         self._surface = None
+        self._cbar_key: tuple | None = None  # what the colour bar in the scene shows
         self.scale = ZScale()  # from GET /image/meta at start-up
         self.still: dict | None = None  # the last stored frame or the sample preview
         self._still_drawn = False
@@ -150,6 +161,13 @@ class ImagePanel(Panel):
             refresh = gui.add_button(
                 "Refresh runs", hint="Reload the list of stored runs (GET /runs)."
             )
+            self.older_btn = gui.add_button(
+                f"List {COMPARE_PAGE} older runs",
+                disabled=True,
+                hint="Add the next older runs to both lists (GET /runs?before_id=…), so that "
+                "any stored run can be compared.",
+            )
+            self.runs_note = gui.add_markdown("")
             compare = gui.add_button(
                 "Compare",
                 hint="Show both images on one z-scale (Eq. 13) with their distortion figures.",
@@ -160,6 +178,7 @@ class ImagePanel(Panel):
             self.cmp_table = gui.add_html("")
 
         refresh.on_click(lambda e: self.app.pool.submit(self.refresh_runs))
+        self.older_btn.on_click(lambda e: self.app.pool.submit(self.list_older_runs))
         compare.on_click(lambda e: self.app.pool.submit(self._compare, client_id(e)))
 
         scene = self.server.scene
@@ -192,6 +211,7 @@ class ImagePanel(Panel):
 
     def _force_redraw(self) -> None:
         self._drawn_version = -1
+        self._cbar_key = None
         self._surface_version = -1
         self._last_surface = 0.0
         self._still_drawn = False
@@ -287,14 +307,18 @@ class ImagePanel(Panel):
             if self.still is not None and not self._still_drawn:
                 self._draw_still()
             return
-        if live.version != self._drawn_version and now - self._last_image >= 1.0 / IMAGE_HZ:
-            self._draw_live(now)
         if (
-            self.show3d.value
-            and live.version != self._surface_version
-            and now - self._last_surface >= SURFACE_PERIOD_S
+            self.shown  # the 2-D image only while the Image section is shown
+            and live.version != self._drawn_version
+            and now - self._last_image >= 1.0 / IMAGE_HZ
         ):
-            self._draw_surface(now)
+            self._draw_live(now)
+        if self.show3d.value and live.version != self._surface_version:
+            wait = now - self._last_surface
+            if wait >= SURFACE_PERIOD_S and (
+                not getattr(self.app, "user_tuning", False) or wait >= SURFACE_MAX_DEFER_S
+            ):
+                self._draw_surface(now)
 
     def _draw_live(self, now: float) -> None:
         snap = self.app.live.snapshot()
@@ -354,20 +378,32 @@ class ImagePanel(Panel):
             )
         except ValueError:  # fewer than two scanned rows after block-averaging
             return
-        scene = self.server.scene
-        self._surface = scene.add_mesh_trimesh(
-            "/afm/surface",
-            mesh,
-            scale=SCENE_SIDE / size,
-            visible=bool(self.show3d.value),
-            cast_shadow=False,
-            receive_shadow=False,
-        )
-        zr = f"z {lo:.3g}…{hi:.3g} {unit}".rstrip()
-        if unit == "nm" and hi > lo:
-            zr += f" (height ×{relief * size * 1e3 / (hi - lo):.2g})"
-        self._label.text = f"{what} · {size:g} µm × {size:g} µm · {zr}"
+        with self.server.atomic():  # one batch: the browser renders the change once
+            self._surface = self.server.scene.add_mesh_trimesh(
+                "/afm/surface",
+                mesh,
+                scale=SCENE_SIDE / size,
+                visible=bool(self.show3d.value),
+                cast_shadow=False,
+                receive_shadow=False,
+            )
+            zr = f"z {lo:.3g}…{hi:.3g} {unit}".rstrip()
+            if unit == "nm" and hi > lo:
+                zr += f" (height ×{relief * size * 1e3 / (hi - lo):.2g})"
+            text = f"{what} · {size:g} µm × {size:g} µm · {zr}"
+            if self._label.text != text:
+                self._label.text = text
+            self._put_colorbar(lo, hi, unit)
+
+    def _put_colorbar(self, lo: float, hi: float, unit: str) -> None:
+        """The colour bar beside the surface, re-sent only when what it shows changes (its
+        range at the 3 digits it prints, the unit, the colour map)."""
         label = {"nm": "height (nm)", "V": "deflection (V)"}.get(unit, "V̂_z (Eq. 13)")
+        key = (f"{lo:.3g}", f"{hi:.3g}", label, self.cmap.value, bool(self.show3d.value))
+        if key == self._cbar_key and self._cbar is not None:
+            return
+        self._cbar_key = key
+        scene = self.server.scene
         cb = colorbar_image(lo, hi, label, self.cmap.value)
         h_scene = SCENE_SIDE * 0.55
         self._cbar = scene.add_image(
@@ -388,28 +424,52 @@ class ImagePanel(Panel):
         if kind == "initial" and self.still is None:
             self.app.pool.submit(self.load_still)
         if kind == "runs" and isinstance(payload, list):
-            self._set_runs(payload)
+            self.app.pool.submit(self.refresh_runs)  # with the cursor to older pages
         elif kind == "frame":
-            self._last_surface = 0.0  # a frame completed: redraw the 3-D surface now
             self.app.pool.submit(self.refresh_runs)
 
     def refresh_runs(self) -> None:
+        """The newest page of runs (and the older pages listed so far) in both lists."""
         try:
-            runs = self.api.list_runs(limit=50)
+            page = runs_page(self.api, COMPARE_PAGE)
         except Exception:
             return
-        self._set_runs(runs)
+        if not self._older:
+            self._next_before = page.get("next_before_id")
+        self._total = page.get("total")
+        self._set_runs(page.get("runs") or [])
+
+    def list_older_runs(self) -> None:
+        """Add the next older page of runs (``before_id`` cursor) to both lists."""
+        if self._next_before is None:
+            return
+        try:
+            page = runs_page(self.api, COMPARE_PAGE, self._next_before)
+        except Exception as exc:
+            self.runs_note.content = f"**Cannot list older runs:** {fmt.esc(exc)}"
+            return
+        self._older.extend(page.get("runs") or [])
+        self._next_before = page.get("next_before_id")
+        self._total = page.get("total")
+        newest = [r for r in self._runs if r not in self._older]
+        self._set_runs(newest)
 
     def _set_runs(self, runs: list[dict]) -> None:
-        self._runs = runs
-        labels = tuple(run_label(r) for r in runs) or ("—",)
-        for dd, default_idx in ((self.run_a, 1), (self.run_b, 0)):
-            cur = dd.value
-            dd.options = labels
-            if cur in labels:
-                dd.value = cur
-            else:
-                dd.value = labels[min(default_idx, len(labels) - 1)]
+        """``runs`` (newest first) followed by the older pages listed so far."""
+        ids = {r.get("id") for r in runs}
+        self._older = [r for r in self._older if r.get("id") not in ids]
+        self._runs = list(runs) + self._older
+        labels = tuple(run_label(r) for r in self._runs) or ("—",)
+        total = self._total
+        note = f"{len(self._runs)} runs listed" + (f" of {total}" if total is not None else "")
+        with self.server.atomic():
+            for dd, default_idx in ((self.run_a, 1), (self.run_b, 0)):
+                cur = dd.value
+                if dd.options != labels:
+                    dd.options = labels
+                dd.value = cur if cur in labels else labels[min(default_idx, len(labels) - 1)]
+            self.older_btn.disabled = self._next_before is None
+            self.runs_note.content = note + "."
 
     def _run_for(self, label: str) -> dict | None:
         for r in self._runs:
