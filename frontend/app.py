@@ -152,7 +152,9 @@ class Dashboard:
         # hidden folder is not in the page, and its live views get no updates at all
         # (Panel.shown); the section shown next is brought up to date on its first tick.
         titles = tuple(p.title for p in self.panels)
-        self.section = gui.add_button_group("Section", titles)
+        self.section = gui.add_button_group(
+            "Section", titles, hint="The part of the dashboard shown below."
+        )
         self._folders: dict[str, Any] = {}
         for p in self.panels:
             with gui.add_folder(p.title, visible=p.title == titles[0]) as folder:
