@@ -19,8 +19,10 @@ PUT /controller + GET /analysis → GUI update queued). Goal: plot p95 ≤ 100 m
                                          [--no-3d] [--out FILE]
 
 ``--scan`` runs a scan meanwhile (traces, metrics, image and 3-D surface stream to the
-same browser), ``--no-3d`` hides the 3-D canvas (software WebGL is most of the browser's
-cost here; a GPU makes it negligible).
+same browser; the dashboard sends live views to the shown section only, here Feedback, and
+holds the 3-D surface while K_C moves, ≤ 12 s), ``--no-3d`` hides the 3-D canvas (software
+WebGL is most of the browser's cost here; a GPU makes it negligible).
+``bench/ui_profile.py`` shows where the browser's main thread goes during a scan.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """The AFMTune dashboard: a viser app that talks to the server only through its API.
 
 :func:`run_dashboard` starts it; :class:`Dashboard` holds the viser server, the API client,
-the shared state and the six panels (Model, Feedback, Feedforward, Scan, Image, Paper &
-export) in the main panel (docked left); the K_C control, the loop readout ("Gain
+the shared state and the panels (Model, Feedback, Feedforward, Scan, Image, Runs, Paper &
+export, Auto-tune) as sections of the main panel (docked left; the "Section" buttons show
+one, and only the shown one gets live updates); the K_C control, the loop readout ("Gain
 margin", stable and accepted K_C ranges, the active model) and the loop plots sit in a
 second panel, "Tuning" (docked right), so they are always in view together.
 
@@ -13,7 +14,8 @@ change); a refused proposal is shown beside it as a marked preview (ControllerSy
 Threads: viser runs its own event loop; GUI callbacks only queue work. API calls run on a
 worker pool (:attr:`Dashboard.pool`) behind coalescers (latest value wins), the stream
 runs on its own thread, and a render ticker pushes live data (traces, image, 3-D
-surface) at bounded rates. Nothing CPU-heavy runs on viser's loop.
+surface) at bounded rates, to the shown section only (the 3-D surface, always in view,
+every 4 s, held while K_C moves). Nothing CPU-heavy runs on viser's loop.
 """
 
 from __future__ import annotations
