@@ -21,7 +21,7 @@ import httpx
 import numpy as np
 import pytest
 
-from frontend.testing import open_dashboard, open_tab, slider_root, text_box
+from frontend.testing import open_dashboard, open_tab, section_button, slider_root, text_box
 from tests.helpers import fit_example_frf_in_the_page, screenshot
 
 pytestmark = pytest.mark.browser
@@ -61,7 +61,7 @@ def test_default_view_shows_kc_and_gain_margin(page):
     assert "Gain margin" in body
     assert "stream live" in body.replace("\n", " ")
     for tab in ("Model", "Feedback", "Feedforward", "Scan", "Image", "Paper & export"):
-        assert page.get_by_role("tab", name=tab, exact=True).count() == 1
+        assert section_button(page, tab).count() == 1
     gm = _gain_margin(page)
     assert 0 < gm < 20  # the paper's loop: 8.62 dB (the model gives ≈ 9.6 dB)
     screenshot(page, "01-default-view")
