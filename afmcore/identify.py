@@ -863,7 +863,7 @@ def _fit_model_impl(
     weight=None,
     n_sk_iter: int = 30,
     refine: bool = True,
-    robust: bool = True,
+    robust: bool = False,
 ) -> FitResult:
     """Fit G(s) = k·∏(s − 2πz)/∏(s − 2πp) (Eq. 1 form) with ``n_poles`` poles and
     ``n_zeros`` zeros to ``frf`` over [``fmin_hz``, ``fmax_hz``] (default: all data).
@@ -907,6 +907,12 @@ def _fit_model_impl(
        away from the bulk of the data (the median of Eq. 2 improves; the worst points
        may get worse). Gaussian-looking residuals keep the least-squares fit. ``cost``
        stays the plain (weighted) sum of squares of the log-complex error at the result.
+       Off by default: where the residuals are heavy-tailed because the order is too low
+       (the twin identified with 6 poles / 2 zeros), Huber's loss gives up accuracy at
+       the high-frequency points that set the loop's phase crossover — there it moved the
+       identified model's stable K_C limit from within 5 % of the twin's to 15 % above
+       it (1.96 vs 1.70) — so the gate's model stays the least-squares fit unless the
+       user asks for the robust one (``afmtune fit --robust``).
 
     All least-squares problems are solved in real-valued form ([Re; Im] rows) by
     :func:`_lstsq` (Gram/Cholesky with refinement when well conditioned, else SVD).

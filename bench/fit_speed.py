@@ -5,9 +5,11 @@ Case: the shipped CubeSpec FRF (``afmcore/data/cubespec-fsm-g11-frf.csv``), 9 po
 on a one-port ``skrf.Network`` built from the same points, with 1 real + 4 complex pole
 pairs and a constant term (9 poles, 9 zeros); its model response is evaluated at the FRF
 frequencies and judged with the same relative magnitude error (Eq. 2,
-:func:`afmcore.identify.fit_errors`). Both fits run alternately in one process,
-``--repeat`` times each; the times printed are medians (ms), ``ratio`` is
-afmtune_ms / scikit_rf_ms.
+:func:`afmcore.identify.fit_errors`). Ours runs twice: ``afmtune`` is the default
+(least-squares) fit, ``afmtune_robust`` the same with ``robust=True`` (the Huber final
+stage, ``afmtune fit --robust``). All fits run alternately in one process, ``--repeat``
+times each; the times printed are medians (ms), ``ratio`` is afmtune_ms / scikit_rf_ms
+and ``robust_ratio`` afmtune_robust_ms / scikit_rf_ms.
 
 BLAS threads: on a busy box, OpenBLAS's threaded LAPACK routines on tall-skinny
 matrices can be 10–100× slower than single-threaded. ``--blas-threads N`` sets
@@ -63,9 +65,12 @@ def main() -> dict:
     f, g = frf.freq_hz[band], frf.response[band]
     net = skrf.Network(frequency=skrf.Frequency.from_f(f, unit="hz"), s=g.reshape(-1, 1, 1))
 
-    def run_afmtune():
-        res = fit_model(frf, n_poles=N_POLES, n_zeros=N_ZEROS, fmin_hz=FMIN_HZ, fmax_hz=FMAX_HZ)
-        return res.model_response, res
+    def afmtune_fit(robust: bool):
+        def run():
+            res = fit_model(frf, N_POLES, N_ZEROS, fmin_hz=FMIN_HZ, fmax_hz=FMAX_HZ, robust=robust)
+            return res.model_response, res
+
+        return run
 
     def run_skrf():
         vf = skrf.vectorFitting.VectorFitting(net)
@@ -80,7 +85,11 @@ def main() -> dict:
             )
         return vf.get_model_response(0, 0, f), vf
 
-    runners = {"afmtune": run_afmtune, "scikit_rf": run_skrf}
+    runners = {
+        "afmtune": afmtune_fit(False),
+        "afmtune_robust": afmtune_fit(True),
+        "scikit_rf": run_skrf,
+    }
     times: dict[str, list[float]] = {k: [] for k in runners}
     last = {}
     for k, fn in runners.items():  # warm-up (imports, caches), not timed
@@ -109,18 +118,22 @@ def main() -> dict:
         out[f"{k}_e_mag_median"] = round(float(np.nanmedian(e_mag)), 5)
         out[f"{k}_e_mag_p90"] = round(float(np.nanpercentile(e_mag, 90)), 5)
     out["ratio"] = round(out["afmtune_ms"] / out["scikit_rf_ms"], 3)
-    stable = bool(np.all(last["afmtune"][1].model.poles_hz.real < 0))
-    out["afmtune_stable"] = stable
+    out["robust_ratio"] = round(out["afmtune_robust_ms"] / out["scikit_rf_ms"], 3)
+    for k in ("afmtune", "afmtune_robust"):
+        out[f"{k}_stable"] = bool(np.all(last[k][1].model.poles_hz.real < 0))
     if args.json:
         print(json.dumps(out, indent=2))
     else:
         for k in runners:
             print(
-                f"{k:10s} {out[f'{k}_ms']:9.1f} ms (min {out[f'{k}_ms_min']:.1f})  "
+                f"{k:14s} {out[f'{k}_ms']:9.1f} ms (min {out[f'{k}_ms_min']:.1f})  "
                 f"E_mag median {100 * out[f'{k}_e_mag_median']:.2f} %  "
                 f"p90 {100 * out[f'{k}_e_mag_p90']:.2f} %"
             )
-        print(f"ratio afmtune/scikit-rf: {out['ratio']:.2f}  (BLAS threads {out['blas_threads']})")
+        print(
+            f"ratio afmtune/scikit-rf: {out['ratio']:.2f}, robust {out['robust_ratio']:.2f}  "
+            f"(BLAS threads {out['blas_threads']})"
+        )
     return out
 
 

@@ -130,7 +130,7 @@ class Dashboard:
         self.guide.build()
         self.feedback = FeedbackPanel(self)
         # K_C, the readouts and the loop plots in a panel of their own, so that they stay in
-        # view together whatever tab the main panel shows and however far it is scrolled
+        # view together whatever section the main panel shows and however far it is scrolled
         self.tuning = gui.add_panel()
         with self.tuning.add_tab("Tuning"):
             self.feedback.build_summary()

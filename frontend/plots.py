@@ -146,7 +146,7 @@ def bode_spec(freq_hz, curves: Sequence[Curve], *, title: str, phase: bool = Fal
         curves,
         title=title,
         x_label="f (Hz)",
-        y_label="phase (°)" if phase else "magnitude (dB)",
+        y_label="phase (°)" if phase else "gain (dB)",
         log_x=True,
     )
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -290,7 +291,10 @@ def open_tab(page, name: str) -> None:
     """Show the dashboard section ``name`` (its button in "Section"); returns once its
     folder is on the page."""
     section_button(page, name).click()
-    page.locator(".mantine-Paper-root", has_text=name).first.wait_for()
+    # the folder's title bar: a Paper whose whole text is the title (a mention of the name
+    # elsewhere, e.g. in a banner, must not count)
+    title = re.compile(r"^\s*" + re.escape(name) + r"\s*$")
+    page.locator(".mantine-Paper-root", has_text=title).first.wait_for()
 
 
 class MessageLog:

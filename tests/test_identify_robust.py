@@ -35,7 +35,7 @@ def _pair(m: ZpkModel, f_hz: float) -> complex:
 def test_outliers_pull_the_least_squares_fit_more_than_the_robust_one():
     true, frf, idx = _spiky_frf()
     ls = fit_model(frf, 3, 2, robust=False)
-    rb = fit_model(frf, 3, 2)
+    rb = fit_model(frf, 3, 2, robust=True)
     keep = np.ones(frf.freq_hz.size, bool)
     keep[idx] = False
     # judged on the clean points against the true plant (independent of either fit)
@@ -52,7 +52,7 @@ def test_outliers_pull_the_least_squares_fit_more_than_the_robust_one():
 
 def test_robust_cost_is_the_plain_sum_of_squares():
     _, frf, _ = _spiky_frf()
-    res = fit_model(frf, 3, 2)
+    res = fit_model(frf, 3, 2, robust=True)
     r = np.log(res.model_response / res.response)
     r_im = (r.imag + np.pi) % (2 * np.pi) - np.pi
     assert res.cost == pytest.approx(float(np.sum(r.real**2 + r_im**2)), rel=1e-9)
@@ -61,7 +61,7 @@ def test_robust_cost_is_the_plain_sum_of_squares():
 def test_noise_free_data_is_fitted_exactly_either_way():
     true = _plant()
     f = np.linspace(10.0, 1500.0, 300)
-    res = fit_model(Frf(f, true.freqresp(f)), 3, 2)
+    res = fit_model(Frf(f, true.freqresp(f)), 3, 2, robust=True)
     assert res.e_mag_max < 1e-6
     assert abs(_pair(res.model, 480) - (-5 + 480j)) < 1e-4
 
@@ -80,6 +80,6 @@ def test_gaussian_noise_keeps_the_least_squares_fit():
     f = np.linspace(10.0, 1500.0, 400)
     n = rng.standard_normal(f.size) + 1j * rng.standard_normal(f.size)
     frf = Frf(f, true.freqresp(f) * (1 + 0.01 * n / np.sqrt(2)))
-    a, b = fit_model(frf, 3, 2), fit_model(frf, 3, 2, robust=False)
+    a, b = fit_model(frf, 3, 2, robust=True), fit_model(frf, 3, 2)
     np.testing.assert_array_equal(a.model.poles_hz, b.model.poles_hz)
     assert a.cost == b.cost

@@ -28,6 +28,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="none",
         help="per-point weight (coherence needs a 'coherence' column)",
     )
+    parser.add_argument(
+        "--robust",
+        action="store_true",
+        help="refine on Huber's loss when the residuals are heavy-tailed (better median "
+        "E_mag on outlier-ridden data; off by default, see fit_model)",
+    )
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
@@ -76,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
             fmin_hz=args.fmin,
             fmax_hz=args.fmax,
             weight=None if args.weight == "none" else args.weight,
+            robust=args.robust,
         )
     except ValueError as exc:
         print(f"afmtune fit: {exc}", file=sys.stderr)

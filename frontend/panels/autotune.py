@@ -9,7 +9,7 @@ them: :meth:`AutotunePanel.on_event`), and posts ``/autotune/{job}/apply``. The 
 it (its reasons are shown, with *Suggest a safe design*).
 
 :meth:`AutotunePanel.suggest_safe_design` is the hook for every gate refusal in the
-dashboard (e.g. the Feedback tab's refusal banner): it starts a tune of the active model
+dashboard (e.g. the Feedback section's refusal banner): it starts a tune of the active model
 with margins at least those the refusal says the gate requires.
 """
 
@@ -435,7 +435,7 @@ class AutotunePanel(Panel):
         self._toast(
             "Auto-tune",
             f"Designing for the active model with gain margin ≥ {self.gm.value:g} dB and phase "
-            f"margin ≥ {self.pm.value:g}° — see the Auto-tune tab.",
+            f"margin ≥ {self.pm.value:g}° — see the Auto-tune section.",
             client,
         )
         self._start(self._form_spec, client)

@@ -16,7 +16,7 @@ log = logging.getLogger("frontend.panels")
 
 
 class Panel:
-    """One tab of the dashboard. Subclasses build their GUI in :meth:`build`.
+    """One section of the dashboard. Subclasses build their GUI in :meth:`build`.
 
     Hooks (all called on worker threads, never on viser's event loop):
 

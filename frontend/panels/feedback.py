@@ -293,7 +293,7 @@ class FeedbackPanel(Panel):
         self.suggest = gui.add_button(
             "Suggest a safe design",
             hint="Auto-tune the active model for the margins the gate requires (Auto-tune "
-            "tab); the result is a proposal you apply or discard.",
+            "section); the result is a proposal you apply or discard.",
             visible=False,
         )
         self.readout = gui.add_html(readout_html(None, None, "waiting for the API…", 0))
@@ -407,7 +407,7 @@ class FeedbackPanel(Panel):
                 or bool(self._last_ev is not None and self._last_ev.pending)
             )
 
-    # --- the tab ------------------------------------------------------------------------
+    # --- the section -------------------------------------------------------------------
 
     def build(self) -> None:
         gui = self.gui

@@ -1,4 +1,4 @@
-"""The first-run guide above the tabs: 1 Model → 2 Feedback → 3 Feedforward → 4 Scan, each
+"""The first-run guide above the sections: 1 Model → 2 Feedback → 3 Feedforward → 4 Scan, each
 step ticked from what the dashboard already knows (the active model's source, the last
 controller answer, the mode, the scanner's state and the stored runs)."""
 
@@ -36,7 +36,7 @@ def guide_html(state: dict) -> str:
             f"<span data-step='{key}' data-done='{int(done[key])}' style='color:{color};"
             f"font-weight:{weight}'>{mark} {i} {fmt.esc(title)}</span>"
         )
-    hint = texts[nxt][1] if nxt else "all steps done: compare runs on the *Image* tab"
+    hint = texts[nxt][1] if nxt else "all steps done: compare runs in the *Image* section"
     return (
         f"<div id='afm-guide' data-next='{nxt}' style='font-size:0.85em;padding:4px 6px;"
         "border:1px solid #d0d7e2;border-radius:4px;background:#f6f8fb'>"
@@ -45,7 +45,7 @@ def guide_html(state: dict) -> str:
 
 
 class GuidePanel(Panel):
-    """Not a tab: :meth:`build` puts the guide where it is called (above the tabs)."""
+    """Not a section: :meth:`build` puts the guide where it is called (above the sections)."""
 
     title = "Guide"
 
@@ -79,7 +79,7 @@ class GuidePanel(Panel):
         elif kind == "scan" and isinstance(payload, dict):
             state = payload.get("state")
             if state == "running":
-                self._update(scan_text="scanning: watch the image on the *Image* tab")
+                self._update(scan_text="scanning: watch the image in the *Image* section")
         elif kind in ("runs", "frame"):
             has = bool(payload) if kind == "runs" else True
             if has:

@@ -116,7 +116,7 @@ class ImagePanel(Panel):
         )
         blank = render_frame(np.full((8, 8), np.nan), 2.4, title="waiting for scan lines")
         self.live_img = gui.add_image(blank, label="Live image", format="jpeg", jpeg_quality=90)
-        self.caption = gui.add_markdown("No frame yet: start a scan on the *Scan* tab.")
+        self.caption = gui.add_markdown("No frame yet: start a scan in the *Scan* section.")
         self.zmode = gui.add_dropdown(
             "z-scale",
             (Z_PHYSICAL, Z_EQ13),
@@ -290,7 +290,7 @@ class ImagePanel(Panel):
         )
         self.caption.content = (
             f"Showing {st['what']}, {fmt.num(st['size_um'], 'g')} µm × "
-            f"{fmt.num(st['size_um'], 'g')} µm. Start a scan on the *Scan* tab."
+            f"{fmt.num(st['size_um'], 'g')} µm. Start a scan in the *Scan* section."
         )
         if self.show3d.value:
             self._put_surface(z, lo, hi, unit, st["size_um"], st["title"].split(" · ")[0])

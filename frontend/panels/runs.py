@@ -154,7 +154,7 @@ class RunsPanel(Panel):
     def _save(self, client) -> None:
         run = self._by_option.get(self.pick.value)
         if run is None:
-            self.status.content = "No run selected: finish a frame on the *Scan* tab first."
+            self.status.content = "No run selected: finish a frame in the *Scan* section first."
             return
         name = self.name.value.strip()
         try:
