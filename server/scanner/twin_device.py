@@ -12,6 +12,8 @@ The extras :class:`~server.scanner.device_backend.DeviceBackend` uses when prese
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 from cachetools import LRUCache
 
@@ -29,6 +31,9 @@ class SimTwinDevice(TwinDevice):
     def __init__(self, profile: TwinProfile, seed: int = 0) -> None:
         super().__init__(profile, np.random.default_rng(seed))
         self._samples: LRUCache = LRUCache(maxsize=8)
+        # the scan thread (begin_frame) and request threads (the sample preview) both read
+        # the cache; an LRUCache reorders itself on every get, so access is serialised
+        self._samples_lock = threading.Lock()
         self._traced: CollagenSample | None = None
 
     def open(self) -> None:
@@ -37,13 +42,16 @@ class SimTwinDevice(TwinDevice):
         self.run_block(z, z, z)
 
     def sample(self, scan_size_um: float, seed: int) -> CollagenSample:
-        """The tip-dilated sample of (scan size, seed)."""
+        """The tip-dilated sample of (scan size, seed), made once per key (thread-safe: a
+        second caller waits for the first one's sample instead of making its own)."""
         key = (float(scan_size_um), int(seed))
-        traced = self._samples.get(key)
-        if traced is None:
-            raw = generate_collagen(key[0], np.random.default_rng(key[1]), self.profile.sample)
-            traced = self._samples[key] = raw.dilated(self.profile.imaging.tip_radius_nm)
-        return traced
+        with self._samples_lock:
+            traced = self._samples.get(key)
+            if traced is None:
+                rng = np.random.default_rng(key[1])
+                raw = generate_collagen(key[0], rng, self.profile.sample)
+                traced = self._samples[key] = raw.dilated(self.profile.imaging.tip_radius_nm)
+            return traced
 
     def set_sample(self, scan_size_um: float, seed: int) -> None:
         traced = self.sample(scan_size_um, seed)
