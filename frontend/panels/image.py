@@ -499,28 +499,20 @@ class ImagePanel(Panel):
         za = normalize_deflection(ia, mean, peak)  # one z-scale for both (Eq. 13)
         zb = normalize_deflection(ib, mean, peak)
         lo, hi = value_range(np.concatenate([za[np.isfinite(za)], zb[np.isfinite(zb)]]))
-        size_a = float((ra.get("scan") or {}).get("scan_size_um", 1.0))
         size_b = float((rb.get("scan") or {}).get("scan_size_um", 1.0))
+        cmap = self.cmap.value
         img = side_by_side(
             [
                 render_frame(
-                    za,
-                    size_a,
+                    z,
+                    float((r.get("scan") or {}).get("scan_size_um", 1.0)),
                     lo=lo,
                     hi=hi,
-                    colormap=self.cmap.value,
-                    title=f"A: run #{ra['id']}",
+                    colormap=cmap,
+                    title=f"{tag}: run #{r['id']}",
                     target=220,
-                ),
-                render_frame(
-                    zb,
-                    size_b,
-                    lo=lo,
-                    hi=hi,
-                    colormap=self.cmap.value,
-                    title=f"B: run #{rb['id']}",
-                    target=220,
-                ),
+                )
+                for tag, z, r in (("A", za, ra), ("B", zb, rb))
             ]
         )
         sim = image_similarity(za, zb)
