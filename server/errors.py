@@ -22,6 +22,7 @@ from pydantic import ValidationError
 from afmcore.errors import ParameterError
 from afmcore.frf_io import FrfFormatError
 from afmcore.jsonout import dumps
+from server.persist import NotSaved
 
 __all__ = [
     "JsonOut",
@@ -150,6 +151,10 @@ async def _refused_handler(request: Request, exc: Refused):
     return JsonOut(status_code=409, content={"detail": exc.message, **exc.body})
 
 
+async def _not_saved_handler(request: Request, exc: Exception):
+    return JsonOut(status_code=503, content={"detail": str(exc)})
+
+
 def install_handlers(app) -> None:
     """The app's exception → response map (most specific type wins)."""
     from server.safety import Unanalysable
@@ -159,4 +164,5 @@ def install_handlers(app) -> None:
     app.add_exception_handler(ParameterError, _parameter_handler)
     app.add_exception_handler(FrfFormatError, _frf_format_handler)
     app.add_exception_handler(Refused, _refused_handler)
+    app.add_exception_handler(NotSaved, _not_saved_handler)
     app.add_exception_handler(Unanalysable, _unanalysable_handler)

@@ -1,13 +1,15 @@
 """The live configuration: active model, controller and scan settings, behind the safety gate.
 
-Every change goes through :meth:`Live.apply`, which evaluates the *resulting* combination
-(controller × scan × model) with :func:`server.safety.evaluate` under one lock, and
-either commits it (persisted, broadcast) or raises :class:`~server.errors.Refused` (409)
-leaving everything unchanged. The scanner worker reads a consistent snapshot per line.
+Every change goes through :meth:`Live.apply`, one at a time, which evaluates the *resulting*
+combination (controller × scan × model) with :func:`server.safety.evaluate`, and either
+commits it (persisted, broadcast) or raises :class:`~server.errors.Refused` (409) leaving
+everything unchanged. The scanner worker reads a consistent snapshot per line.
 
-A committed change is written to the store (:mod:`server.persist`, a committed SQLite
-transaction) before :meth:`Live.apply` returns, so a change acknowledged with 200 survives a
-SIGKILL right after; the write happens outside the lock the scanner worker takes every line.
+An accepted change is first written to the store (:mod:`server.persist`, a committed SQLite
+transaction) and only then committed in memory and broadcast: a change acknowledged with
+200 survives a SIGKILL right after, and a write that fails raises
+:class:`~server.persist.NotSaved` (503) with nothing changed. The write happens outside the
+lock the scanner worker takes every line.
 Verdicts are cached by configuration (:class:`VerdictCache`); the broadcast messages are
 the typed models of :mod:`server.schemas.stream`.
 """
@@ -124,6 +126,9 @@ class Live:
         self._version = 0
         self._cache = VerdictCache()
         self._writer = SettingsWriter(store, self._settings)
+        # one change at a time: a change is written to the store, then committed in memory
+        # (readers, e.g. the scanner worker, only ever take ``_lock``)
+        self._apply_lock = threading.Lock()
         self._model_info: tuple[int, dict] | None = None
         self._policy: cachetools.LRUCache = cachetools.LRUCache(maxsize=32)
         self._restore()
@@ -342,10 +347,16 @@ class Live:
     ) -> Verdict:
         """Commit the given parts if the resulting configuration is safe, else 409.
 
-        The resulting combination is evaluated outside the lock; it is committed only if
-        the state it was evaluated on is still the active one (otherwise it is evaluated
-        again), so a commit is always of a checked combination.
+        Changes are serialised (``_apply_lock``). The resulting combination is evaluated
+        outside ``_lock`` (readers never wait for it), written to the store, and only then
+        committed in memory and broadcast: a write that fails raises
+        :class:`~server.persist.NotSaved` (503) and changes nothing, and a change is on
+        disk before the caller can acknowledge it.
         """
+        with self._apply_lock:
+            return self._apply(controller, scan, profile, profile_source, fit)
+
+    def _apply(self, controller, scan, profile, profile_source, fit) -> Verdict:
         while True:
             with self._lock:
                 base = self._version
@@ -373,11 +384,26 @@ class Live:
                     version=base,
                 )
             with self._lock:
-                if self._version != base:
+                if self._version != base:  # (only apply changes it; kept as a guard)
                     continue  # changed meanwhile: check against the new state
-                changed = self._commit(controller, scan, profile, profile_source, fit, verdict)
-            if changed:
-                self.flush()  # committed to disk before the caller can acknowledge it
+                changes = (
+                    (controller is not None and controller != self._controller)
+                    or (scan is not None and scan != self._scan)
+                    or profile is not None
+                )
+                if not changes:
+                    return verdict
+                record = Settings(
+                    new_p,
+                    (profile_source or "custom") if profile is not None else self._profile_source,
+                    fit if profile is not None else self._fit,
+                    new_c,
+                    new_s,
+                )
+            # to disk first (outside _lock: the scanner worker never waits for the disk)
+            self._writer.write(base + 1, record)
+            with self._lock:
+                self._commit(controller, scan, profile, profile_source, fit, verdict)
             return verdict
 
     def _commit(self, controller, scan, profile, profile_source, fit, verdict) -> list[str]:

@@ -16,10 +16,14 @@ from afmcore.models import ScannerProfile
 from server.schemas.controller import ControllerConfig
 from server.schemas.scan import ScanSettings
 
-__all__ = ["Settings", "SettingsWriter", "read_settings", "KEY"]
+__all__ = ["KEY", "NotSaved", "Settings", "SettingsWriter", "read_settings"]
 
 #: the store key of the record
 KEY = "live"
+
+
+class NotSaved(Exception):
+    """A change could not be written to the store, so it was not applied (HTTP 503)."""
 
 
 @dataclass(frozen=True)
@@ -87,4 +91,22 @@ class SettingsWriter:
             if version <= self.saved_version:
                 return  # a concurrent writer already stored this state (or a newer one)
             self.store.put_kv(KEY, settings.record())
+            self.saved_version = version
+
+    def write(self, version: int, settings: Settings) -> None:
+        """Store ``settings`` as ``version`` *before* it is committed in memory; raises
+        :class:`NotSaved` (naming the store's error) if the write fails, so that the caller
+        can leave its state as it was."""
+        if self.store is None:
+            return
+        with self._lock:
+            if version <= self.saved_version:
+                return
+            try:
+                self.store.put_kv(KEY, settings.record())
+            except Exception as exc:  # noqa: BLE001 - any store failure: not saved
+                raise NotSaved(
+                    f"the change could not be saved ({type(exc).__name__}: {exc}); it was "
+                    "not applied: the previous settings stay active"
+                ) from exc
             self.saved_version = version
