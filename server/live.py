@@ -347,16 +347,13 @@ class Live:
     ) -> Verdict:
         """Commit the given parts if the resulting configuration is safe, else 409.
 
-        Changes are serialised (``_apply_lock``). The resulting combination is evaluated
-        outside ``_lock`` (readers never wait for it), written to the store, and only then
-        committed in memory and broadcast: a write that fails raises
-        :class:`~server.persist.NotSaved` (503) and changes nothing, and a change is on
-        disk before the caller can acknowledge it.
+        The resulting combination is evaluated outside the locks; an accepted one is
+        written to the store and only then committed in memory and broadcast, one change
+        at a time (``_apply_lock``) and only if the state it was evaluated on is still the
+        active one (otherwise it is evaluated again). A write that fails raises
+        :class:`~server.persist.NotSaved` (503) and changes nothing; a change is on disk
+        before the caller can acknowledge it.
         """
-        with self._apply_lock:
-            return self._apply(controller, scan, profile, profile_source, fit)
-
-    def _apply(self, controller, scan, profile, profile_source, fit) -> Verdict:
         while True:
             with self._lock:
                 base = self._version
@@ -383,28 +380,39 @@ class Live:
                     active_controller=active.model_dump(),
                     version=base,
                 )
+            if self._write_and_commit(
+                base, verdict, controller, scan, profile, profile_source, fit
+            ):
+                return verdict
+            # changed meanwhile: check against the new state
+
+    def _write_and_commit(self, base, verdict, controller, scan, profile, profile_source, fit):
+        """Write the change evaluated on state ``base`` to the store, then commit it in
+        memory (one change at a time); False if the state is no longer ``base``."""
+        with self._apply_lock:
             with self._lock:
-                if self._version != base:  # (only apply changes it; kept as a guard)
-                    continue  # changed meanwhile: check against the new state
+                if self._version != base:
+                    return False
                 changes = (
                     (controller is not None and controller != self._controller)
                     or (scan is not None and scan != self._scan)
                     or profile is not None
                 )
                 if not changes:
-                    return verdict
+                    return True
                 record = Settings(
-                    new_p,
+                    profile or self._profile,
                     (profile_source or "custom") if profile is not None else self._profile_source,
                     fit if profile is not None else self._fit,
-                    new_c,
-                    new_s,
+                    controller or self._controller,
+                    scan or self._scan,
                 )
-            # to disk first (outside _lock: the scanner worker never waits for the disk)
+            # to disk first (outside _lock: the scanner worker never waits for the disk;
+            # only this method changes the state, so it is still ``base`` afterwards)
             self._writer.write(base + 1, record)
             with self._lock:
                 self._commit(controller, scan, profile, profile_source, fit, verdict)
-            return verdict
+            return True
 
     def _commit(self, controller, scan, profile, profile_source, fit, verdict) -> list[str]:
         """Under ``_lock``: set the fields and broadcast, in commit order."""
