@@ -50,11 +50,10 @@ log = logging.getLogger("frontend")
 TICK_S = 0.05
 PANEL_WIDTH = 540  # the main panel (sections), docked left
 TUNING_WIDTH = 520  # the tuning panel (K_C, readouts, loop plots), docked right
-#: viser's toasts (e.g. "Software WebGL rendering detected", refusals) stack 20 em wide at
-#: 1 em right of the left panel. With less than this gap between the two docked panels
-#: they cover the tuning panel's left edge (its labels read "_C (log₁₀)"): at a 1400 px
-#: window the two widths above leave 340 px.
-TOAST_GAP_PX = 330
+# viser's toasts (e.g. "Software WebGL rendering detected", refusals) stack 20 em (≈ 330 px)
+# wide at 1 em right of the left panel: with a smaller gap between the two docked panels
+# they cover the tuning panel's left edge (its labels read "_C (log₁₀)"). At a 1400 px
+# window the two widths above leave 340 px (tests/test_browser_latency_views.py).
 #: while a controller edit is on its way to the browser, the live views (traces, image,
 #: 3-D surface) wait — at most this long — so that the Bode update is not queued behind them
 PRIORITY_MAX_S = 0.4
@@ -406,7 +405,7 @@ class Dashboard:
             for p in self.panels:
                 if prio is not None and p is not prio:
                     continue
-                if not (p.shown or getattr(p, "tick_when_hidden", False)):
+                if not (p.shown or p.tick_when_hidden):
                     continue  # a hidden section: no updates (brought up to date when shown)
                 if tuning and p is not self._prio_owner:
                     if now - self._last_tick.get(id(p), 0.0) < TUNING_TICK_S:

@@ -28,6 +28,9 @@ class Panel:
 
     title = "Panel"
     icon: Any = None
+    #: tick (live updates) even while another section is shown (e.g. the 3-D surface,
+    #: which is in the scene whatever the section)
+    tick_when_hidden = False
 
     def __init__(self, app: Dashboard) -> None:
         self.app = app

@@ -96,7 +96,8 @@ class ImagePanel(Panel):
         self._last_image = 0.0
         self._last_surface = 0.0
         self._surface_version = -1
-        self._runs: list[dict] = []
+        self._runs: list[dict] = []  # what both lists show: the newest page, then older
+        self._newest: list[dict] = []  # the newest page of runs (GET /runs)
         self._older: list[dict] = []  # runs beyond the newest page, listed on demand
         self._next_before: int | None = None  # GET /runs cursor of the next older page
         self._total: int | None = None  # runs stored (GET /runs total)
@@ -451,14 +452,14 @@ class ImagePanel(Panel):
         self._older.extend(page.get("runs") or [])
         self._next_before = page.get("next_before_id")
         self._total = page.get("total")
-        newest = [r for r in self._runs if r not in self._older]
-        self._set_runs(newest)
+        self._set_runs(self._newest)
 
     def _set_runs(self, runs: list[dict]) -> None:
         """``runs`` (newest first) followed by the older pages listed so far."""
+        self._newest = list(runs)
         ids = {r.get("id") for r in runs}
         self._older = [r for r in self._older if r.get("id") not in ids]
-        self._runs = list(runs) + self._older
+        self._runs = self._newest + self._older
         labels = tuple(run_label(r) for r in self._runs) or ("—",)
         total = self._total
         note = f"{len(self._runs)} runs listed" + (f" of {total}" if total is not None else "")
