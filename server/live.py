@@ -393,12 +393,8 @@ class Live:
             with self._lock:
                 if self._version != base:
                     return False
-                changes = (
-                    (controller is not None and controller != self._controller)
-                    or (scan is not None and scan != self._scan)
-                    or profile is not None
-                )
-                if not changes:
+                changed = self._changes(controller, scan, profile)
+                if not changed:
                     return True
                 record = Settings(
                     profile or self._profile,
@@ -411,26 +407,32 @@ class Live:
             # only this method changes the state, so it is still ``base`` afterwards)
             self._writer.write(base + 1, record)
             with self._lock:
-                self._commit(controller, scan, profile, profile_source, fit, verdict)
+                self._commit(changed, controller, scan, profile, profile_source, fit, verdict)
             return True
 
-    def _commit(self, controller, scan, profile, profile_source, fit, verdict) -> list[str]:
-        """Under ``_lock``: set the fields and broadcast, in commit order."""
+    def _changes(self, controller, scan, profile) -> list[str]:
+        """Under ``_lock``: the parts the given values change, in commit order."""
         changed = []
         if controller is not None and controller != self._controller:
-            self._controller = controller
             changed.append("controller")
         if scan is not None and scan != self._scan:
-            self._scan = scan
             changed.append("scan")
         if profile is not None:
+            changed.append("model")
+        return changed
+
+    def _commit(self, changed, controller, scan, profile, profile_source, fit, verdict) -> None:
+        """Under ``_lock``: set the ``changed`` parts (:meth:`_changes`, not empty) and
+        broadcast them, in commit order."""
+        if "controller" in changed:
+            self._controller = controller
+        if "scan" in changed:
+            self._scan = scan
+        if "model" in changed:
             self._profile = profile
             self._profile_version += 1
             self._profile_source = profile_source or "custom"
             self._fit = fit
-            changed.append("model")
-        if not changed:
-            return changed
         self._version += 1
         if "model" in changed:
             self._cache.clear()
@@ -461,7 +463,6 @@ class Live:
             )
         if "scan" in changed:
             self._publish(ScanSettingsMessage(scan=self._scan.model_dump(), state_version=sv))
-        return changed
 
 
 def _safety_summary(v: Verdict) -> dict:

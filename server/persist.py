@@ -69,13 +69,12 @@ def read_settings(store) -> Settings | None:
 
 
 class SettingsWriter:
-    """Writes the newest state; returns after the commit.
+    """Writes a state and returns after the commit (:meth:`write`: a change before it is
+    applied; :meth:`flush`: the current state, ``current()`` → ``(version, Settings)``).
 
-    ``current()`` returns ``(version, Settings)`` — the caller reads its fields under its
-    own lock only long enough to copy references (the models are immutable); the record
-    is built and committed outside it, so the scanner worker never waits for a disk
-    write. Writers take one lock, and each writes the *newest* state, so concurrent
-    changes can never leave an older one on disk."""
+    The record is built and committed outside the caller's lock, so the scanner worker
+    never waits for a disk write. Writers take one lock and skip a version not newer
+    than the stored one, so an older state can never be left over a newer one."""
 
     def __init__(self, store, current: Callable[[], tuple[int, Settings]]):
         self.store = store
@@ -84,14 +83,8 @@ class SettingsWriter:
         self.saved_version = 0  # the newest version known to be in the store
 
     def flush(self) -> None:
-        if self.store is None:
-            return
-        with self._lock:
-            version, settings = self._current()
-            if version <= self.saved_version:
-                return  # a concurrent writer already stored this state (or a newer one)
-            self.store.put_kv(KEY, settings.record())
-            self.saved_version = version
+        """Store the current state unless it (or a newer one) is already stored."""
+        self.write(*self._current())
 
     def write(self, version: int, settings: Settings) -> None:
         """Store ``settings`` as ``version`` *before* it is committed in memory; raises
@@ -101,7 +94,7 @@ class SettingsWriter:
             return
         with self._lock:
             if version <= self.saved_version:
-                return
+                return  # a concurrent writer already stored this state (or a newer one)
             try:
                 self.store.put_kv(KEY, settings.record())
             except Exception as exc:  # noqa: BLE001 - any store failure: not saved
