@@ -306,17 +306,23 @@ def _trim(p: np.ndarray) -> np.ndarray:
     return p[nz[0] :] if len(nz) else p[-1:]
 
 
+def _companions(c: np.ndarray) -> np.ndarray:
+    """The companion matrix of each row of ``c`` (highest power first, nonzero first
+    coefficient), as ``np.roots`` builds it: first row −c[1:]/c[0], ones on the
+    subdiagonal. Shape (rows, m, m) for degree m."""
+    k, m = c.shape[0], c.shape[1] - 1
+    flat = np.zeros((k, m * m))
+    flat[:, :m] = -c[:, 1:] / c[:, :1]
+    flat[:, m :: m + 1] = 1.0  # the subdiagonal, as np.diag(np.ones(m - 1), -1)
+    return flat.reshape(k, m, m)
+
+
 def _roots(p: np.ndarray) -> np.ndarray:
     """``np.roots(p)``, the same numbers (eigenvalues of the same companion matrix), without
     its per-call overhead in the regular case (a nonzero first and last coefficient)."""
-    n = len(p)
-    if n < 3 or p[0] == 0 or p[-1] == 0:
+    if len(p) < 3 or p[0] == 0 or p[-1] == 0:
         return np.roots(p)
-    m = n - 1
-    a = np.zeros((m, m))
-    a[0, :] = -p[1:] / p[0]
-    a.flat[m :: m + 1] = 1.0  # the subdiagonal, as np.diag(np.ones(m - 1), -1)
-    return np.linalg.eigvals(a)
+    return np.linalg.eigvals(_companions(p[None, :])[0])
 
 
 def _poly_roots(p: np.ndarray) -> np.ndarray:
@@ -325,11 +331,8 @@ def _poly_roots(p: np.ndarray) -> np.ndarray:
     numbers of ``np.roots`` up to rounding)."""
     if not np.isfinite(p).all():
         raise np.linalg.LinAlgError("the polynomial has non-finite coefficients")
-    m = len(p) - 1
-    at = np.zeros((m, m))  # the companion matrix's transpose, so that at.T is Fortran-ordered
-    at[:, 0] = -p[1:] / p[0]
-    at.flat[1 :: m + 1] = 1.0
-    wr, wi, _, _, info = _dgeev(at.T, compute_vl=0, compute_vr=0)
+    a = np.asfortranarray(_companions(p[None, :])[0])  # LAPACK's order: no copy inside
+    wr, wi, _, _, info = _dgeev(a, compute_vl=0, compute_vr=0)
     if info != 0:
         raise np.linalg.LinAlgError("eigenvalues did not converge")
     return wr + 1j * wi
@@ -508,16 +511,10 @@ def _roots_rows(c: np.ndarray) -> list[np.ndarray]:
     """Roots of each row of c (highest power first), exactly as ``np.roots`` computes them
     (companion-matrix eigenvalues), with one batched eigenvalue call for the regular rows."""
     m_, n1 = c.shape
-    n = n1 - 1
     out: list = [None] * m_
     regular = np.flatnonzero((c[:, 0] != 0) & (c[:, -1] != 0) & np.isfinite(c).all(axis=1))
-    if n >= 1 and len(regular):
-        cr = c[regular]
-        comp = np.zeros((len(regular), n, n))
-        comp[:, 0, :] = -cr[:, 1:] / cr[:, :1]
-        if n > 1:
-            comp[:, np.arange(1, n), np.arange(n - 1)] = 1.0
-        ev = np.linalg.eigvals(comp)
+    if n1 >= 2 and len(regular):
+        ev = np.linalg.eigvals(_companions(c[regular]))
         for i, r in zip(regular.tolist(), ev, strict=True):
             out[i] = r
     for i in range(m_):
