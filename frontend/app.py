@@ -69,6 +69,7 @@ from server.schemas.stream import (
     StreamMessage,
     TwinMessage,
 )
+from server.ws_cap import DEFAULT_MAX_WEBSOCKETS_PER_ADDRESS, WebSocketCap
 
 __all__ = ["Dashboard", "run_dashboard"]
 
@@ -110,13 +111,16 @@ class Dashboard:
         trusted_proxies: Iterable[str] = (),
         login_max_failures: int = DEFAULT_MAX_FAILURES,
         login_window_s: float = DEFAULT_WINDOW_S,
+        max_websockets_per_address: int = DEFAULT_MAX_WEBSOCKETS_PER_ADDRESS,
     ) -> None:
         """``extra_hosts`` / ``extra_origins``: Host names and Origins accepted besides
         loopback, the bind address and the page's own origin (AFM_ALLOWED_HOSTS,
         AFM_ALLOWED_ORIGINS); ``cookie_secure``, ``trusted_proxies``,
         ``login_max_failures``, ``login_window_s``: AFM_COOKIE_SECURE,
         AFM_TRUSTED_PROXIES, AFM_LOGIN_MAX_FAILURES, AFM_LOGIN_WINDOW_S
-        (:mod:`frontend.login`)."""
+        (:mod:`frontend.login`); ``max_websockets_per_address``:
+        AFM_MAX_WEBSOCKETS_PER_ADDRESS, the browsers' WebSockets one client address may
+        hold open on this port (:func:`frontend.viser_ext.capped_gate`)."""
         self.api_url = api_url
         self.api = ApiClient(api_url, token=token)
         # the login: None = not known yet (the API has not answered), treated as required
@@ -155,7 +159,10 @@ class Dashboard:
             cookie_secure=cookie_secure,
             trusted_proxies=trusted_proxies,
         )
-        with viser_ext.gated_server(self.gate.check):
+        self.ws_cap = WebSocketCap(max_websockets_per_address)
+        with viser_ext.gated_server(
+            self.gate.check, ws_cap=self.ws_cap, client_address=self.gate.client_address
+        ):
             self.server = viser.ViserServer(host=host, port=port, label="AFMTune", verbose=verbose)
         viser_ext.run_callbacks_as(self.server, ACTING, self.session_of)
         self.host, self.port = host, self.server.get_port()
@@ -632,7 +639,7 @@ def run_dashboard(
     With ``block`` (the default) it runs until interrupted and then stops; otherwise it
     returns the running :class:`Dashboard` (call ``.stop()`` when done).
     ``login_options``: :class:`Dashboard`'s ``cookie_secure``, ``trusted_proxies``,
-    ``login_max_failures`` and ``login_window_s``.
+    ``login_max_failures``, ``login_window_s`` and ``max_websockets_per_address``.
     """
     dash = Dashboard(
         api_url,

@@ -346,6 +346,12 @@ class LoginGate:
                 https = protos[-1].split(",")[-1].strip().lower() == "https"
         return peer, https
 
+    def client_address(self, connection, request) -> str:
+        """The client address a request counts against (the failed-login limit, the
+        dashboard's WebSockets per address): the peer's, or a trusted proxy's
+        ``X-Forwarded-For``."""
+        return self._client(connection, request.headers)[0]
+
     def _cookie_attrs(self, connection, headers) -> str:
         return cookie_attributes(self.cookie_secure, self._client(connection, headers)[1])
 

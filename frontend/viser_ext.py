@@ -15,12 +15,23 @@ front of the page and the WebSocket (viser hands its file server to ``websockets
 handshake headers (the session cookie) of a connected browser, and
 :func:`run_callbacks_as` runs each GUI callback with the acting user of the browser that
 fired it set (viser submits callbacks with their ``GuiEvent`` to its thread pool).
+
+The dashboard's port caps the WebSockets one client address holds open, as the API's
+stream does (:mod:`server.ws_cap`, ``AFM_MAX_WEBSOCKETS_PER_ADDRESS``): ``gated_server``'s
+``ws_cap`` counts each accepted handshake against its client's address (the peer, or a
+trusted proxy's ``X-Forwarded-For``: ``client_address``), refuses one more with HTTP 503
+naming the cap, before the gate runs, and gives the slot back when the connection ends —
+a close from either side, a reset, a handshake that fails after the gate — since it waits
+on the connection's own end (``websockets``' ``wait_closed``, which the lost transport
+resolves).
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import contextvars
+import http
 import threading
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -31,12 +42,14 @@ from viser._messages import GuiSliderMark, GuiUpdateMessage
 
 __all__ = [
     "MessageLog",
+    "capped_gate",
     "approx_bytes",
     "close_client",
     "connection_headers",
     "fire_as_client",
     "gated_server",
     "live_client_ids",
+    "peer_address",
     "run_callbacks_as",
     "set_slider_marks",
     "slider_marks",
@@ -139,14 +152,75 @@ def _install_serve_hook() -> None:
     wss.serve = serve
 
 
+def _is_websocket(request) -> bool:
+    return request.headers.get("Upgrade", "").lower() == "websocket"
+
+
+def _refusal(status: int, reason: str):
+    from websockets.datastructures import Headers
+    from websockets.http11 import Response
+
+    body = reason.encode("utf-8")
+    headers = Headers(
+        {
+            "Content-Type": "text/plain; charset=utf-8",
+            "Content-Length": str(len(body)),
+            "Cache-Control": "no-store",
+            "Retry-After": "5",
+        }
+    )
+    return Response(status, http.HTTPStatus(status).phrase, headers, body)
+
+
+def capped_gate(gate: Callable, ws_cap, client_address: Callable) -> Callable:
+    """``gate`` with the per-address WebSocket cap in front (module docstring).
+
+    ``ws_cap``: a :class:`server.ws_cap.WebSocketCap`; ``client_address(connection,
+    request)``: the address a handshake counts against. A handshake the gate refuses (it
+    returns a response) gives its slot back at once; one it lets through keeps it until
+    the connection is closed, however that happens."""
+    pending: set = set()  # the release tasks (a task nobody references may be collected)
+
+    async def release_when_closed(connection, address: str) -> None:
+        try:
+            await connection.wait_closed()
+        finally:
+            ws_cap.release(address)
+
+    async def check(connection, request, inner):
+        if not _is_websocket(request):
+            return await gate(connection, request, inner)
+        address = client_address(connection, request)
+        if not ws_cap.acquire(address):
+            return _refusal(503, "dashboard: " + ws_cap.refusal(address))
+        try:
+            response = await gate(connection, request, inner)
+        except BaseException:
+            ws_cap.release(address)
+            raise
+        if response is not None:  # refused (or answered) by the gate: not a WebSocket
+            ws_cap.release(address)
+            return response
+        task = asyncio.get_running_loop().create_task(release_when_closed(connection, address))
+        pending.add(task)
+        task.add_done_callback(pending.discard)
+        return None
+
+    return check
+
+
 @contextlib.contextmanager
-def gated_server(gate: Callable):
+def gated_server(gate: Callable, *, ws_cap=None, client_address: Callable | None = None):
     """Make the ``viser.ViserServer`` created inside this block call
     ``await gate(connection, request, inner)`` for every HTTP request and WebSocket
     handshake, where ``inner`` is viser's own file server (``inner(connection, request)``).
     (``ViserServer()`` returns only once its server listens, so the gate is in place
-    before the first request.)"""
+    before the first request.) With ``ws_cap`` (a :class:`server.ws_cap.WebSocketCap`),
+    the WebSockets of one ``client_address(connection, request)`` (default: the peer's)
+    are capped in front of the gate (:func:`capped_gate`)."""
     global _next_gate
+    if ws_cap is not None:
+        gate = capped_gate(gate, ws_cap, client_address or peer_address)
     with _gate_lock:
         _install_serve_hook()
         _next_gate = gate
@@ -154,6 +228,12 @@ def gated_server(gate: Callable):
             yield
         finally:
             _next_gate = None
+
+
+def peer_address(connection, request=None) -> str:
+    """The TCP peer's address of a ``websockets`` connection ("" when unknown)."""
+    remote = connection.remote_address
+    return str(remote[0]) if remote else ""
 
 
 def connection_headers(server, client_id: int):
@@ -172,8 +252,6 @@ def live_client_ids(server) -> list[int]:
 
 def close_client(server, client_id: int) -> None:
     """Close the WebSocket of browser ``client_id`` (from any thread)."""
-    import asyncio
-
     ws = server._websock_server
     conn, loop = ws._live_connections.get(client_id), ws._background_event_loop
     if conn is not None and loop is not None:

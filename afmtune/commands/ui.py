@@ -69,7 +69,8 @@ def run(args) -> int:
 
 def _login_options() -> dict:
     """The dashboard's login settings from the environment (the API's names):
-    AFM_COOKIE_SECURE, AFM_TRUSTED_PROXIES, AFM_LOGIN_MAX_FAILURES, AFM_LOGIN_WINDOW_S;
+    AFM_COOKIE_SECURE, AFM_TRUSTED_PROXIES, AFM_LOGIN_MAX_FAILURES, AFM_LOGIN_WINDOW_S,
+    AFM_MAX_WEBSOCKETS_PER_ADDRESS (the dashboard's port caps its WebSockets as the API does);
     ValueError naming the variable when one is bad."""
     import math
 
@@ -90,11 +91,17 @@ def _login_options() -> dict:
         window = math.nan
     if not (0.0 < window <= 86_400.0):
         raise ValueError(f"AFM_LOGIN_WINDOW_S: seconds in (0, 86400], got {wtext!r}")
+    wstext = os.environ.get("AFM_MAX_WEBSOCKETS_PER_ADDRESS", "32").strip()
+    if not (wstext.isdigit() and 1 <= int(wstext) <= 100_000):
+        raise ValueError(
+            f"AFM_MAX_WEBSOCKETS_PER_ADDRESS: a whole number in [1, 100000], got {wstext!r}"
+        )
     return {
         "cookie_secure": mode,
         "trusted_proxies": proxies,
         "login_max_failures": int(text),
         "login_window_s": window,
+        "max_websockets_per_address": int(wstext),
     }
 
 
