@@ -1,4 +1,7 @@
-# docker compose up — the dashboard (API + UI) driving the bridge's simulated scanner.
+# docker compose up — the dashboard (API + UI) driving the bridge's simulated scanner, behind
+# the `front` (nginx, deploy/nginx.conf.template: per-address limits, buffering; README §
+# "The front"), the only service with published ports: the API on http://127.0.0.1:8000 and
+# the dashboard on http://127.0.0.1:8080, through it.
 # Set AFM_API_TOKEN and AFM_BRIDGE_TOKEN (≥ 16 characters; the bridge refuses to listen on
 # 0.0.0.0 without it) in your shell or an .env file next to this file. Every other setting
 # below has its default written out; README.md § Settings says what each one means.
@@ -18,6 +21,7 @@ services:
       interval: 15s
       timeout: 3s
       retries: 3
+    networks: [afmtune]
     restart: unless-stopped
 
   dashboard:
@@ -58,16 +62,19 @@ services:
       # the dashboard's session cookie gets Secure: auto = when served over HTTPS (a trusted
       # proxy's X-Forwarded-Proto: https), on, off
       AFM_COOKIE_SECURE: ${AFM_COOKIE_SECURE:-auto}
-      # reverse proxies (addresses or networks) whose X-Forwarded-For/-Proto are believed;
-      # none by default (README § Deployment: what to put in front)
-      AFM_TRUSTED_PROXIES: ${AFM_TRUSTED_PROXIES:-}
+      # the one proxy whose X-Forwarded-For/-Proto are believed, and which the per-address
+      # caps spare (they count the client it names instead): the front, at its fixed address
+      # on the afmtune network below. Nothing else on that network is believed.
+      AFM_TRUSTED_PROXIES: ${AFM_FRONT_ADDRESS:-172.29.77.10}
       # the gate adds the piezo's large-signal gain to the margin it requires: for a bridge
       # scanner when the model states its hysteresis (PUT /model, profile.hysteresis), else
       # 0 dB and the gate says so; 0 turns it off
       AFM_GATE_LARGE_SIGNAL: ${AFM_GATE_LARGE_SIGNAL:-1}
-    ports:
-      - "127.0.0.1:8000:8000"
-      - "127.0.0.1:8080:8080"
+    # reached through the front only: no published ports (README § "The front" runs it bare)
+    expose:
+      - "8000"
+      - "8080"
+    networks: [afmtune]
     volumes:
       - afmtune-data:/data
     healthcheck:
@@ -85,6 +92,49 @@ services:
       bridge:
         condition: service_started
     restart: unless-stopped
+
+  front:
+    # the official nginx image, pinned; it renders /etc/nginx/templates/*.template with
+    # envsubst at start (only variables matching NGINX_ENVSUBST_FILTER, so nginx's own $host,
+    # $remote_addr … stay) into NGINX_ENVSUBST_OUTPUT_DIR: here the whole nginx.conf
+    image: nginx:1.27-alpine
+    environment:
+      NGINX_ENVSUBST_FILTER: AFM_FRONT_
+      NGINX_ENVSUBST_OUTPUT_DIR: /etc/nginx
+      AFM_FRONT_UI_LISTEN: "8080"
+      AFM_FRONT_API_LISTEN: "8000"
+      AFM_FRONT_UI_UPSTREAM: dashboard:8080
+      AFM_FRONT_API_UPSTREAM: dashboard:8000
+    volumes:
+      - ./deploy/nginx.conf.template:/etc/nginx/templates/nginx.conf.template:ro
+    ports:
+      - "127.0.0.1:8000:8000"
+      - "127.0.0.1:8080:8080"
+    networks:
+      afmtune:
+        # fixed: the dashboard trusts this address's forwarded headers (AFM_TRUSTED_PROXIES)
+        ipv4_address: ${AFM_FRONT_ADDRESS:-172.29.77.10}
+    healthcheck:
+      # liveness through the front (nginx answers and reaches the API); the scanner's
+      # readiness is the dashboard service's own check
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/api/v1/health"]
+      interval: 10s
+      timeout: 3s
+      retries: 3
+      start_period: 10s
+    depends_on:
+      dashboard:
+        # nginx starts once the dashboard's health check passed (its upstreams answer)
+        condition: service_healthy
+    restart: unless-stopped
+
+networks:
+  afmtune:
+    ipam:
+      config:
+        # a fixed subnet, so that the front's address is fixed; change both (AFM_FRONT_SUBNET,
+        # AFM_FRONT_ADDRESS) if it overlaps a network of this machine
+        - subnet: ${AFM_FRONT_SUBNET:-172.29.77.0/24}
 
 volumes:
   afmtune-data:

@@ -1,10 +1,13 @@
-"""The reverse proxy of ``deploy/nginx.conf``, run on loopback for a benchmark or a test.
+"""The reverse proxy of ``deploy/nginx.conf.template``, run on loopback for a benchmark or a test.
 
-:func:`loopback_config` turns the documented file into one nginx can serve here: its
-``listen 443 ssl`` / ``listen 8443 ssl`` become loopback ports, its TLS lines go, its
-upstreams point at the given ports, and its pid, logs and temporary files live under a
-prefix directory. Every limit stays as documented, so what is measured is what the README
-recommends (the asset cache lives under the prefix too). :func:`nginx_front` starts it (``daemon off``) and stops it.
+The template is what docker-compose.yml's ``front`` service serves: the official nginx
+image runs it through ``envsubst`` with the service's ``AFM_FRONT_*`` variables
+(:func:`envsubst` does the same here). :func:`compose_front_env` reads those variables from
+the compose file; :func:`loopback_config` renders the template with them, only the listen
+addresses and upstreams replaced by loopback ports, and its pid, logs, temporary files,
+asset cache and optional TLS include moved under a prefix directory. Every limit stays as
+shipped, so what is measured and tested is what compose runs. :func:`nginx_front` starts it
+(``daemon off``) and stops it.
 """
 
 from __future__ import annotations
@@ -20,21 +23,72 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-CONF = ROOT / "deploy" / "nginx.conf"
+CONF = ROOT / "deploy" / "nginx.conf.template"
+COMPOSE = ROOT / "docker-compose.yml"
+#: the variables the template takes (the image's NGINX_ENVSUBST_FILTER)
+FRONT_VARS = ("AFM_FRONT_UI_LISTEN", "AFM_FRONT_API_LISTEN", "AFM_FRONT_UI_UPSTREAM",
+              "AFM_FRONT_API_UPSTREAM")  # fmt: skip
+#: the optional TLS include of the template (README § "The front")
+TLS_INCLUDE = "/etc/nginx/afmtune-tls[.]conf"
+
+_PLACEHOLDER = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}|\$([A-Za-z_][A-Za-z0-9_]*)")
+_COMPOSE_VALUE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::?-([^}]*))?\}")
+
+
+def envsubst(text: str, env: dict[str, str], prefix: str = "AFM_FRONT_") -> str:
+    """``text`` with ``$NAME`` and ``${NAME}`` replaced for the names in ``env`` (what GNU
+    envsubst does with a list of variables, as the image passes it); ValueError naming any
+    ``prefix`` variable left without a value (nginx would refuse it as an unknown variable)."""
+
+    def sub(m: re.Match) -> str:
+        name = m.group(1) or m.group(2)
+        return env[name] if name in env else m.group(0)
+
+    out = _PLACEHOLDER.sub(sub, text)
+    left = sorted({m.group(1) or m.group(2) for m in _PLACEHOLDER.finditer(out)})
+    left = [n for n in left if n.startswith(prefix)]
+    if left:
+        raise ValueError(f"{CONF.name}: no value for {', '.join(left)}")
+    return out
+
+
+def compose_value(value) -> str:
+    """A compose environment value with ``${VAR:-default}`` taken at its default (what
+    ``docker compose`` uses when VAR is not set)."""
+    return _COMPOSE_VALUE.sub(lambda m: m.group(2) or "", str(value))
+
+
+def compose_front_env() -> dict[str, str]:
+    """The ``front`` service's template variables, as docker-compose.yml sets them."""
+    import yaml
+
+    env = yaml.safe_load(COMPOSE.read_text())["services"]["front"]["environment"]
+    return {k: compose_value(v) for k, v in env.items() if k.startswith("AFM_FRONT_")}
 
 
 def loopback_config(
-    text: str, *, api_port: int, ui_port: int, listen_api: int, listen_ui: int, prefix: Path
-) -> str:
-    """``deploy/nginx.conf``'s text made servable on loopback (module docstring)."""
-    out = re.sub(r"listen 443 ssl\b", f"listen 127.0.0.1:{listen_ui}", text)
-    out = re.sub(r"listen 8443 ssl\b", f"listen 127.0.0.1:{listen_api}", out)
-    out = re.sub(r"^\s*ssl_\w+ .*;\n", "", out, flags=re.M)
+    text: str, *, api_port: int, ui_port: int, listen_api: int, listen_ui: int, prefix: Path,
+    tls: bool = False,
+) -> str:  # fmt: skip
+    """The template's text rendered with compose's variables, made servable on loopback
+    (module docstring). ``tls``: the listen lines get ``ssl`` (the TLS include, under
+    ``prefix``, must then hold the certificate lines)."""
+    env = compose_front_env()
+    missing = [v for v in FRONT_VARS if v not in env]
+    if missing:
+        raise ValueError(f"{COMPOSE.name}: the front's environment lacks {', '.join(missing)}")
+    ssl = " ssl" if tls else ""
+    env.update(
+        AFM_FRONT_UI_LISTEN=f"127.0.0.1:{listen_ui}{ssl}",
+        AFM_FRONT_API_LISTEN=f"127.0.0.1:{listen_api}{ssl}",
+        AFM_FRONT_UI_UPSTREAM=f"127.0.0.1:{ui_port}",
+        AFM_FRONT_API_UPSTREAM=f"127.0.0.1:{api_port}",
+    )
+    out = envsubst(text, env)
+    if out.count(TLS_INCLUDE) != 2 or "/var/cache/nginx/afmtune" not in out:
+        raise ValueError(f"{CONF}: the TLS include or the cache path was not found")
+    out = out.replace(TLS_INCLUDE, str(prefix / "afmtune-tls[.]conf"))
     out = out.replace("/var/cache/nginx/afmtune", str(prefix / "cache"))
-    out = out.replace("server 127.0.0.1:8080;", f"server 127.0.0.1:{ui_port};")
-    out = out.replace("server 127.0.0.1:8000;", f"server 127.0.0.1:{api_port};")
-    if out.count(f"listen 127.0.0.1:{listen_api}") != 1 or out.count(f":{api_port};") != 1:
-        raise ValueError(f"{CONF}: the listen and upstream lines were not found")
     paths = "\n".join(
         f"    {k}_temp_path {prefix / k};"
         for k in ("client_body", "proxy", "fastcgi", "uwsgi", "scgi")
@@ -65,7 +119,7 @@ def _free_port() -> int:
 
 @contextlib.contextmanager
 def nginx_front(api_port: int, ui_port: int):
-    """Serve ``deploy/nginx.conf`` on loopback in front of ``api_port``/``ui_port``; yields
+    """Serve ``deploy/nginx.conf.template`` (as compose renders it) on loopback in front of ``api_port``/``ui_port``; yields
     (API front port, dashboard front port). Its files live in a fresh directory under the
     system's temporary directory (removed on exit): nginx's workers (``nobody`` when it is
     started as root) write temporary files and the cache there, so every directory above

@@ -4,7 +4,8 @@
 * :func:`frame_lines` — the ``line`` messages of one frame from a ``/stream`` WebSocket;
 * :func:`serving_daemon` — a :class:`bridge.daemon.BridgeDaemon` served on its own event
   loop thread;
-* :func:`screenshot` — a browser test's screenshot under ``test-artifacts/``.
+* :func:`screenshot` — a browser test's screenshot under ``test-artifacts/``;
+* :func:`ws_handshake` — a raw viser WebSocket handshake from a chosen source address.
 """
 
 from __future__ import annotations
@@ -156,3 +157,63 @@ def x_axis(controller: dict) -> dict:
     """A controller body without its ``z`` section: what an x auto-tune certifies (its
     ``controller`` has no z; applying it keeps the active z loop, issue 21)."""
     return {k: v for k, v in controller.items() if k != "z"}
+
+
+def ws_handshake(
+    port: int,
+    *,
+    source: str = "127.0.0.1",
+    host: str | None = None,
+    origin: str | None = None,
+    cookie: str | None = None,
+):
+    """A raw viser WebSocket opening handshake to the dashboard (or a proxy in front of it)
+    on loopback ``port``, from ``source``; returns (the socket, left open: close it, and
+    the response's status line, a newline and the start of its body). ``host`` defaults to
+    ``127.0.0.1:port`` and ``origin`` to that page's own."""
+    import base64
+    import os
+    import socket
+
+    import viser
+
+    host = host or f"127.0.0.1:{port}"
+    lines = [
+        "GET / HTTP/1.1",
+        f"Host: {host}",
+        "Upgrade: websocket",
+        "Connection: Upgrade",
+        f"Sec-WebSocket-Key: {base64.b64encode(os.urandom(16)).decode()}",
+        "Sec-WebSocket-Version: 13",
+        f"Sec-WebSocket-Protocol: viser-v{viser.__version__}",
+        f"Origin: {origin or 'http://' + host}",
+    ]
+    if cookie is not None:
+        lines.append(f"Cookie: {cookie}")
+    s = socket.socket()
+    s.bind((source, 0))
+    s.settimeout(10)
+    s.connect(("127.0.0.1", port))
+    s.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
+    data = b""
+    while b"\r\n\r\n" not in data:
+        chunk = s.recv(4096)
+        if not chunk:
+            break
+        data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    status = head.split(b"\r\n", 1)[0].decode()
+    if not status.startswith("HTTP/1.1 101"):  # a refusal: read its short body
+        length = 0
+        for line in head.split(b"\r\n")[1:]:
+            name, _, value = line.partition(b":")
+            if name.strip().lower() == b"content-length":
+                length = int(value)
+        for _ in range(20):  # bounded; a proxy may keep the connection open after it
+            if len(body) >= length:
+                break
+            chunk = s.recv(4096)
+            if not chunk:
+                break
+            body += chunk
+    return s, status + "\n" + body.decode(errors="replace")

@@ -10,8 +10,6 @@ frame).
 
 from __future__ import annotations
 
-import base64
-import os
 import socket
 import struct
 import time
@@ -19,47 +17,13 @@ import time
 import pytest
 
 from frontend.testing import free_port
+from tests.helpers import ws_handshake
 
 CAP = 3
 
 
-def _open(port: int, source: str, origin: str | None = None) -> tuple[socket.socket, str]:
-    """A raw viser WebSocket handshake from ``source``; (the socket, kept open, and the
-    response's status line and body)."""
-    import viser
-
-    key = base64.b64encode(os.urandom(16)).decode()
-    host = f"127.0.0.1:{port}"
-    lines = [
-        "GET / HTTP/1.1",
-        f"Host: {host}",
-        "Upgrade: websocket",
-        "Connection: Upgrade",
-        f"Sec-WebSocket-Key: {key}",
-        "Sec-WebSocket-Version: 13",
-        f"Sec-WebSocket-Protocol: viser-v{viser.__version__}",
-        f"Origin: {origin or 'http://' + host}",
-    ]
-    s = socket.socket()
-    s.bind((source, 0))
-    s.settimeout(10)
-    s.connect(("127.0.0.1", port))
-    s.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
-    data = b""
-    while b"\r\n\r\n" not in data:
-        chunk = s.recv(4096)
-        if not chunk:
-            break
-        data += chunk
-    head, _, body = data.partition(b"\r\n\r\n")
-    status = head.split(b"\r\n", 1)[0].decode()
-    if not status.startswith("HTTP/1.1 101"):  # a refusal: read its (short) body
-        for _ in range(20):  # bounded; the server closes after its response
-            chunk = s.recv(4096)
-            if not chunk:
-                break
-            body += chunk
-    return s, status + "\n" + body.decode(errors="replace")
+def _open(port: int, source: str, origin: str | None = None):
+    return ws_handshake(port, source=source, origin=origin)
 
 
 def _wait_open_count(dash, address: str, n: int) -> int:
