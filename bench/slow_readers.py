@@ -18,8 +18,10 @@ probe answered within 100 ms.
     .venv/bin/python bench/slow_readers.py [--readers 5000] [--addresses 20] [--after 15]
         [--front nginx]
 
-``--front nginx`` puts the reverse proxy of ``deploy/nginx.conf`` in front (its limits as
-documented, on loopback: :mod:`bench._front`); the readers and the probes then go through it.
+``--front nginx`` puts compose's front in front: ``deploy/nginx.conf.template`` rendered
+with docker-compose.yml's values, only its listen ports and upstreams moved to loopback
+(:mod:`bench._front`); the readers and the probes then go through it, and the server trusts
+it (``AFM_TRUSTED_PROXIES=127.0.0.1``, as compose sets the front's address).
 """
 
 from __future__ import annotations

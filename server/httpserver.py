@@ -42,8 +42,9 @@ uvicorn's ``http=`` setting) with:
   longest-waiting connection makes room, or, when none of its connections waits on it, the
   new one is refused (``503``). One machine cannot fill the server's cap. A trusted reverse
   proxy (``AFM_TRUSTED_PROXIES``) is exempt: every client behind it shares its address, and
-  it bounds them per client itself (``deploy/nginx.conf``); without the exemption the cap
-  resets the proxy's connections, a ``/health`` probe's among them. An upgraded
+  it bounds them per client itself (``deploy/nginx.conf.template``, compose's front);
+  without the exemption the cap resets the proxy's connections, a ``/health`` probe's among
+  them. An upgraded
   connection (a WebSocket) leaves this count; the stream caps those per address itself
   (:mod:`server.ws_cap`, 32).
 
