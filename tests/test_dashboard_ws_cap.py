@@ -140,3 +140,14 @@ def test_a_slot_is_freed_however_the_socket_ends(dash):
             s.close()
     # 3. the client closes: every slot comes back
     assert _wait_open_count(dash, "127.0.0.4", 0) == 0
+
+
+@pytest.mark.parametrize("bad", ["0", "100001", "abc", "1e3", "-3", "nan"])
+def test_a_bad_cap_is_refused_naming_the_setting(monkeypatch, bad):
+    from afmtune.commands.ui import _login_options
+
+    monkeypatch.setenv("AFM_MAX_WEBSOCKETS_PER_ADDRESS", bad)
+    with pytest.raises(ValueError, match=f"^AFM_MAX_WEBSOCKETS_PER_ADDRESS: .*{bad!r}"):
+        _login_options()
+    monkeypatch.setenv("AFM_MAX_WEBSOCKETS_PER_ADDRESS", "7")
+    assert _login_options()["max_websockets_per_address"] == 7
