@@ -124,8 +124,10 @@ services:
       start_period: 10s
     depends_on:
       dashboard:
-        # nginx starts once the dashboard's health check passed (its upstreams answer)
-        condition: service_healthy
+        # started, not healthy: the dashboard's check is readiness (the scanner), and a
+        # scanner fault must not take away the page that shows it (nginx answers 502
+        # until the dashboard's ports answer, then proxies)
+        condition: service_started
     restart: unless-stopped
 
 networks:

@@ -93,7 +93,9 @@ def test_the_front_is_the_only_published_service_on_loopback(compose):
     assert env["AFM_FRONT_API_UPSTREAM"] == f"dashboard:{args.port}"
     assert env["AFM_FRONT_UI_UPSTREAM"] == f"dashboard:{args.ui_port}"
     assert {str(p) for p in d["expose"]} == {str(args.port), str(args.ui_port)}
-    assert front["depends_on"]["dashboard"]["condition"] == "service_healthy"
+    # started, not healthy: the dashboard's health check is readiness, and a scanner that is
+    # not ready must still leave its page reachable
+    assert front["depends_on"]["dashboard"]["condition"] == "service_started"
     hc = front["healthcheck"]["test"]
     assert hc[0] == "CMD" and hc[-1] == (
         f"http://127.0.0.1:{env['AFM_FRONT_API_LISTEN']}/api/v1/health"
