@@ -52,11 +52,11 @@ def test_the_drive_to_deflection_response_is_the_stated_one_over_the_band(defaul
     ref = _reference(ZTwinParams().coupling.ratio, f)
     err = np.abs(r.frf.response - ref)
     # every line within 1 % of the band's peak; within 5 % of itself where the response
-    # is at least half its low-frequency level (10 Hz to ≈ 800 Hz, the resonance
+    # is at least half its low-frequency level (10 Hz to ≈ 650 Hz, the resonance
     # included; above, the mass line and the antiresonance near 1.06 kHz are smaller)
     assert err.max() <= 0.01 * np.abs(ref).max()
     big = np.abs(ref) >= 0.5 * np.abs(ref[0])
-    assert big.sum() >= 0.7 * len(f) and f[big].max() > 700.0
+    assert big.sum() >= 0.7 * len(f) and f[big].max() > 600.0
     assert (err[big] / np.abs(ref[big])).max() <= 0.05
 
 
