@@ -94,9 +94,10 @@ def z_analysis(z: ZIn, params=None):
 def z_limits(backend, store=None) -> dict:
     """``SafetyLimits`` fields of the scanner's z axis: its guard's force limit where it
     has one (the in-process twin), and the active identified z plant stored in ``store``
-    (:func:`server.zmodel.restore_plant`; none: the nominal twin)."""
+    (:func:`server.zmodel.restore_plant`; none: the nominal twin), whose identified x→z
+    coupling the z axis's feedforward is told (:func:`server.zmodel.push_coupling`)."""
     from server.capabilities import z_axis_device
-    from server.zmodel import restore_plant
+    from server.zmodel import KEY, push_coupling, restore_plant
 
     device = z_axis_device(backend)
     limit = device.z_force_limit_nn if device is not None else None
@@ -104,6 +105,8 @@ def z_limits(backend, store=None) -> dict:
     plant = restore_plant(store)
     if plant is not None:
         out["z_plant"] = plant
+        # the restored model's identified coupling is the one the z feedforward uses
+        push_coupling(backend, store.get_kv(KEY))
     return out
 
 

@@ -105,6 +105,33 @@ class TwinZAxis:
         self._frame_stopped = 0  # lines of this frame the guard stopped
         self._frame_trips = (0, 0)  # (force limit, crash guard) trips in this frame
         self._bins: tuple | None = None
+        #: the z twin the feedforward predicts from: ``params`` with the coupling ratio the
+        #: feedforward uses (:meth:`set_feedforward_coupling`; default the stated one)
+        self.ff_params: ZTwinParams = self.params
+        self._ff_pending: ZTwinParams | None = None
+
+    def set_feedforward_coupling(self, ratio: float | None) -> None:
+        """The x→z coupling ratio (nm/nm) the "coupling"/"both" feedforward predicts with:
+        an identified one (:mod:`afmcore.zaxis.coupling_id`), or None: the twin's stated
+        ratio. The true coupling the loop sees is unchanged. Takes effect at the next line
+        (the line's thread restarts the feedforward state there)."""
+        from dataclasses import replace
+
+        if ratio is None:
+            new = self.params
+        else:
+            if isinstance(ratio, bool) or not isinstance(ratio, int | float):
+                raise ParameterError("coupling.ratio", f"expected a number, got {ratio!r}")
+            cp = replace(self.params.coupling, enabled=True, ratio=float(ratio))  # checks it
+            new = replace(self.params, coupling=cp)
+        self._ff_pending = new
+
+    def _take_ff_params(self) -> None:
+        new, self._ff_pending = self._ff_pending, None
+        if new is not None and new != self.ff_params:
+            self.ff_params = new
+            if self.settings is not None:
+                self._ff = FeedforwardState(new, self.settings.feedforward)
 
     @property
     def enabled(self) -> bool:
@@ -124,7 +151,7 @@ class TwinZAxis:
         if self.settings is None:
             self._approach = True
         if self._ff is None or self._ff.mode != settings.feedforward:
-            self._ff = FeedforwardState(self.params, settings.feedforward)
+            self._ff = FeedforwardState(self.ff_params, settings.feedforward)
         self.engine.set_settings(settings)
         self.settings = settings
 
@@ -133,7 +160,7 @@ class TwinZAxis:
         line approaches again, and the guard is re-armed there."""
         self._approach = True
         if self.settings is not None:
-            self._ff = FeedforwardState(self.params, self.settings.feedforward)
+            self._ff = FeedforwardState(self.ff_params, self.settings.feedforward)
 
     def begin_frame(self) -> None:
         """A new frame: approach at its first line, frame metrics from zero."""
@@ -172,6 +199,8 @@ class TwinZAxis:
         None when the z loop is off."""
         if self.settings is None:
             return None
+        if self._ff_pending is not None:
+            self._take_ff_params()
         eng, ff = self.engine, self._ff
         before = eng.counts.copy()
         cp = self.params.coupling

@@ -4,15 +4,22 @@
 * ``POST /zaxis/identify``: a multisine on the z drive in contact
   (:func:`afmcore.zaxis.identify.identify_z_plant` on the live twin's z axis: its true z
   plant, hysteresis, creep, noise and converters); the fitted resonance, damping, static
-  gain and the fit's errors, the FRF, and the active z loop analysed on that plant. With
-  ``activate`` the plant becomes the z model (:mod:`server.zmodel`) the z gate, ``GET
-  /analysis/z`` and the z tuner analyse — through the gate: in constant-force imaging, an
-  active z loop the gate would refuse on the identified plant refuses the activation (409,
-  its reasons; nothing changes). Refused (409) while a scan runs or the scanner is busy,
-  and on a backend without a z channel (a bridged scanner: 409 naming the missing z
-  channel).
-* ``GET /zaxis/model``: the active z model; ``DELETE /zaxis/model``: back to the nominal
-  twin (through the gate likewise).
+  gain and the fit's errors, the FRF, and the active z loop analysed on that plant. Then,
+  unless ``coupling`` is false, the x→z coupling
+  (:func:`afmcore.zaxis.coupling_id.identify_coupling` on the live twin's x profile — its
+  true x plant — and z twin: an x multisine open loop, the z loop held in contact): its
+  ratio, the x resonance as it shows in z, the FRF; a test that lost contact or tripped the
+  z guard is refused (409, nothing changes). With ``activate`` the plant becomes the z model
+  (:mod:`server.zmodel`) the z gate, ``GET /analysis/z`` and the z tuner analyse, and the
+  identified coupling the one the "coupling"/"both" feedforward predicts with
+  (``coupling_source: "identified"`` in ``GET /zaxis/model``) — through the gate: in
+  constant-force imaging, an active z loop the gate would refuse on the identified plant
+  refuses the activation (409, its reasons; nothing changes). Refused (409) while a scan
+  runs or the scanner is busy, and on a backend without a z channel (a bridged scanner: 409
+  naming the missing z channel).
+* ``GET /zaxis/model``: the active z model and the coupling in use (``coupling_source``);
+  ``DELETE /zaxis/model``: back to the nominal twin and its stated coupling (through the
+  gate likewise).
 * ``POST /zaxis/tune``: :func:`afmcore.zaxis.certify.tune_and_certify` on the active z model
   for the live line rate (or ``line_rate_hz``) and the heights of the last constant-force
   frame (:mod:`server.zspectrum`), or a stated ``roughness_nm``; the certificate (margins, z
@@ -47,7 +54,13 @@ from server.schemas.zaxis_tune import (
     ZTuneRequest,
 )
 from server.zgate import plant_of, z_analysis_body, z_reasons
-from server.zmodel import identified_params, plant_body, plant_record, save_record
+from server.zmodel import (
+    identified_params,
+    plant_body,
+    plant_record,
+    push_coupling,
+    save_record,
+)
 
 __all__ = ["router", "z_in_of", "NO_Z_CHANNEL"]
 
@@ -65,10 +78,26 @@ FRF_POINTS = 400
 #: the request examples (Swagger's "Try it out"; tests/test_openapi_examples.py posts each)
 IDENTIFY_EXAMPLES = {
     "multisine": {
-        "summary": "Multisine 200 Hz – 20 kHz on z in contact at 50 nm; make it the z model",
-        "description": "409 while a scan runs, or on a scanner without a z channel.",
-        "value": {"fmin_hz": 200.0, "fmax_hz": 20000.0, "setpoint_nm": 50.0, "activate": True},
-    }
+        "summary": "The z plant (200 Hz – 20 kHz on z) and the x→z coupling (10 Hz – 1.5 kHz "
+        "on x, z held) at 50 nm; make both the z model",
+        "description": "409 while a scan runs, or on a scanner without a z channel. The "
+        '"coupling"/"both" z feedforward then uses the identified coupling '
+        '(GET /zaxis/model: coupling_source "identified").',
+        "value": {
+            "fmin_hz": 200.0,
+            "fmax_hz": 20000.0,
+            "setpoint_nm": 50.0,
+            "coupling": True,
+            "coupling_fmin_hz": 10.0,
+            "coupling_fmax_hz": 1500.0,
+            "coupling_amplitude_v": 0.1,
+            "activate": True,
+        },
+    },
+    "plant_only": {
+        "summary": "The z plant only (the coupling stays the nominal one)",
+        "value": {"coupling": False, "activate": False},
+    },
 }
 TUNE_EXAMPLES = {
     "roughness": {
@@ -83,6 +112,17 @@ TUNE_EXAMPLES = {
 }
 
 
+def _x_profile(scanner):
+    """The live twin's x profile (its true x plant included), or 409 naming the missing z
+    channel (a device with a z axis but no x twin profile)."""
+    from afmcore.twin.profile import TwinProfile
+
+    profile = getattr(z_axis_device(scanner.backend), "profile", None)
+    if not isinstance(profile, TwinProfile):
+        raise Refused(NO_Z_CHANNEL, field="z channel")
+    return profile
+
+
 def _z_engine_params(scanner):
     """The live twin's z parameters (its truth), or 409 naming the missing z channel."""
     device = z_axis_device(scanner.backend)
@@ -93,10 +133,11 @@ def _z_engine_params(scanner):
     return params, z_axis
 
 
-def _activate_plant(live, store, plant, record: dict | None) -> None:
+def _activate_plant(live, store, plant, record: dict | None, backend=None) -> None:
     """Make ``plant`` (None: the nominal twin) the gate's z model: refused (409) if the
     active z loop runs (constant force) and the gate would refuse it there; persisted,
-    then the limits change (the cached verdicts go)."""
+    then the limits change (the cached verdicts go) and ``backend``'s z axis is told the
+    coupling its feedforward uses (the record's identified one, else its stated one)."""
     new_limits = replace(live.limits, z_plant=plant)
     snap = live.snapshot()
     if snap.scan.imaging == "constant_force":
@@ -109,6 +150,8 @@ def _activate_plant(live, store, plant, record: dict | None) -> None:
             )
     save_record(store, record)
     live.set_limits(new_limits)
+    if backend is not None:
+        push_coupling(backend, record)
 
 
 def _frf_body(frf) -> dict:
@@ -142,6 +185,16 @@ def identify_z(
     nyq = params.sample_rate_hz / 2
     if not body.fmax_hz < nyq:
         raise unprocessable("fmax_hz", f"must be below the Nyquist frequency {nyq:g} Hz")
+    x_profile = _x_profile(scanner) if body.coupling else None
+    if body.coupling:
+        if not body.coupling_fmin_hz < body.coupling_fmax_hz:
+            raise unprocessable(
+                "coupling_fmax_hz", f"must be > coupling_fmin_hz ({body.coupling_fmin_hz:g})"
+            )
+        if not body.coupling_fmax_hz < nyq:
+            raise unprocessable(
+                "coupling_fmax_hz", f"must be below the Nyquist frequency {nyq:g} Hz"
+            )
     with scanner.idle_change("z identification", "stop the scan before identifying the z plant"):
         ident = identify_z_plant(
             params,
@@ -151,10 +204,15 @@ def identify_z(
             setpoint_nm=body.setpoint_nm,
             rng=np.random.default_rng(body.seed),
         )
-    record = plant_record(ident, body.seed, (body.fmin_hz, body.fmax_hz))
+        coupling = _identify_coupling(body, x_profile, params, scanner) if body.coupling else None
+    record = plant_record(ident, body.seed, (body.fmin_hz, body.fmax_hz), coupling)
     try:
         plant = identified_params(
-            plant_of(None), ident.resonance_hz, ident.damping_ratio, ident.dc_gain_v_per_v
+            plant_of(None),
+            ident.resonance_hz,
+            ident.damping_ratio,
+            ident.dc_gain_v_per_v,
+            None if coupling is None else coupling.ratio,
         )
     except ParameterError as exc:
         raise Refused(f"the identification is not a z plant: {exc}", field=exc.field) from None
@@ -166,9 +224,12 @@ def identify_z(
         imaging=snap.scan.imaging,
     )
     if body.activate:
-        _activate_plant(live, store, plant, record)
+        _activate_plant(live, store, plant, record, scanner.backend)
     return {
         **record,
+        "coupling": None
+        if coupling is None
+        else {**coupling.to_dict(), "frf": _frf_body(coupling.frf)},
         "contact_lost_samples": ident.contact_lost_samples,
         "delay_removed_s": ident.delay_removed_s,
         "frf": _frf_body(ident.frf),
@@ -176,6 +237,38 @@ def identify_z(
         "activated": bool(body.activate),
         "model": plant_body(live.limits, store),
     }
+
+
+def _identify_coupling(body: ZIdentifyRequest, x_profile, params, scanner):
+    """The x→z coupling test on the live twin (its x profile, its z twin and guard); 409
+    when the test was not valid (contact lost, the z guard tripped), naming the way out."""
+    from afmcore.zaxis.coupling_id import identify_coupling
+
+    _, z_axis = _z_engine_params(scanner)
+    try:
+        c = identify_coupling(
+            x_profile,
+            params,
+            fmin_hz=body.coupling_fmin_hz,
+            fmax_hz=body.coupling_fmax_hz,
+            amplitude_v=body.coupling_amplitude_v,
+            setpoint_nm=body.setpoint_nm,
+            seed=body.seed,
+            safety=getattr(z_axis, "safety", None),
+        )
+    except ParameterError as exc:
+        name = {"amplitude_v": "coupling_amplitude_v", "fmin_hz": "coupling_fmin_hz",
+                "fmax_hz": "coupling_fmax_hz"}.get(exc.field, exc.field)  # fmt: skip
+        raise unprocessable(name, exc.reason) from None
+    if not c.valid:
+        raise Refused(
+            f"the coupling test was not valid: {c.contact_lost_samples} samples lost contact, "
+            f"{c.stopped_samples} stopped by the z guard (deflection "
+            f"{c.deflection_range_nm[0]:.1f}…{c.deflection_range_nm[1]:.1f} nm); lower "
+            "coupling_amplitude_v or raise setpoint_nm; nothing was changed",
+            field="coupling_amplitude_v",
+        )
+    return c
 
 
 @router.get("/model", response_model=ZModelOut, summary="The z model the z gate analyses")
@@ -186,8 +279,8 @@ def get_z_model(live: LiveDep, store: StoreDep) -> dict:
 @router.delete(
     "/model", response_model=ZModelOut, responses=_409, summary="Back to the nominal z model"
 )
-def reset_z_model(live: LiveDep, store: StoreDep) -> dict:
-    _activate_plant(live, store, None, None)
+def reset_z_model(live: LiveDep, store: StoreDep, scanner: ScannerDep) -> dict:
+    _activate_plant(live, store, None, None, scanner.backend)
     return plant_body(live.limits, store)
 
 

@@ -21,7 +21,11 @@ __all__ = [
 
 
 class ZIdentifyRequest(StrictModel):
-    """A multisine on the z drive in contact (:func:`afmcore.zaxis.identify.identify_z_plant`)."""
+    """A multisine on the z drive in contact (:func:`afmcore.zaxis.identify.identify_z_plant`),
+    then (``coupling``, default on) the x→z coupling: a multisine on the x drive, open
+    loop, with the z loop held in contact (:func:`afmcore.zaxis.coupling_id.identify_coupling`).
+    With ``activate`` both become the z model; the "coupling" and "both" feedforward then
+    predict the coupling with the identified ratio (``coupling_source: "identified"``)."""
 
     fmin_hz: float = Field(200.0, gt=0, le=1e6, description="lowest excited line (Hz)")
     fmax_hz: float = Field(
@@ -33,7 +37,29 @@ class ZIdentifyRequest(StrictModel):
     activate: bool = Field(
         False,
         description="make the identified plant the z model the gate, GET /analysis/z and the "
-        "z tuner use (through the gate: refused if the active z loop would be refused on it)",
+        "z tuner use (through the gate: refused if the active z loop would be refused on it), "
+        "and the identified coupling the one the z feedforward uses",
+    )
+    coupling: bool = Field(
+        True,
+        description="also identify the x→z coupling (false: the z plant only; the coupling "
+        "stays the nominal one)",
+    )
+    coupling_fmin_hz: float = Field(
+        10.0, gt=0, le=1e6, description="the coupling test's lowest excited x line (Hz)"
+    )
+    coupling_fmax_hz: float = Field(
+        1500.0,
+        gt=0,
+        le=1e6,
+        description="the coupling test's highest x line (Hz): past the x resonance",
+    )
+    coupling_amplitude_v: float = Field(
+        0.1,
+        ge=1e-4,
+        le=2.0,
+        description="the x multisine's peak (V): 0.1 V moves the default twin's x ≈ ±0.55 µm; "
+        "a test that loses contact or trips the z guard is refused (409)",
     )
 
 
@@ -42,6 +68,14 @@ class ZModelOut(ResponseModel):
     resonance_hz: float
     damping_ratio: float
     dc_gain_v_per_v: float = Field(..., description="static gain, z drive V → deflection V")
+    coupling_source: str = Field(
+        ...,
+        description='the x→z coupling the "coupling"/"both" z feedforward uses: "identified" '
+        "(POST /zaxis/identify with activate) or \"nominal\" (the twin's stated ratio)",
+    )
+    coupling_ratio: float = Field(
+        ..., description="that coupling: nm of z per nm of x position (x→z)"
+    )
     nominal: dict = Field(..., description="the nominal twin's resonance, damping and gain")
     identification: dict | None = Field(None, description="the stored identification record")
 
@@ -63,6 +97,13 @@ class ZIdentifyOut(ResponseModel):
     )
     analysis: dict = Field(
         ..., description="the active z loop on the identified plant: margins, bandwidth, verdict"
+    )
+    coupling: dict | None = Field(
+        None,
+        description="the identified x→z coupling (null: not asked for): ratio (nm/nm), "
+        "phase_deg, ratio_spread, resonance_hz and peak_nm_per_v (the x resonance as it "
+        "shows in z), band_hz, amplitude_v, contact_lost_samples, stopped_samples, "
+        "fit_errors, and frf (x drive V → deflection nm, ≤ 400 points)",
     )
     activated: bool
     model: ZModelOut = Field(..., description="the active z model after this request")
