@@ -71,7 +71,7 @@ class ZModelOut(ResponseModel):
     coupling_source: str = Field(
         ...,
         description='the x→z coupling the "coupling"/"both" z feedforward uses: "identified" '
-        "(POST /zaxis/identify with activate) or \"nominal\" (the twin's stated ratio)",
+        '(POST /zaxis/identify with activate) or "nominal" (the twin\'s stated ratio)',
     )
     coupling_ratio: float = Field(
         ..., description="that coupling: nm of z per nm of x position (x→z)"
