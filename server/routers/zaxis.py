@@ -82,7 +82,8 @@ IDENTIFY_EXAMPLES = {
         "on x, z held) at 50 nm; make both the z model",
         "description": "409 while a scan runs, or on a scanner without a z channel. The "
         '"coupling"/"both" z feedforward then uses the identified coupling '
-        '(GET /zaxis/model: coupling_source "identified").',
+        '(GET /zaxis/model: coupling_source "identified"). `"coupling": false` identifies '
+        "the z plant only (the coupling stays the nominal one).",
         "value": {
             "fmin_hz": 200.0,
             "fmax_hz": 20000.0,
@@ -93,10 +94,6 @@ IDENTIFY_EXAMPLES = {
             "coupling_amplitude_v": 0.1,
             "activate": True,
         },
-    },
-    "plant_only": {
-        "summary": "The z plant only (the coupling stays the nominal one)",
-        "value": {"coupling": False, "activate": False},
     },
 }
 TUNE_EXAMPLES = {
