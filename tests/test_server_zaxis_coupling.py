@@ -164,3 +164,27 @@ def test_back_to_nominal_and_a_plant_only_identification(client):
     model = client.get(API + "/zaxis/model").json()
     assert model["source"] == "identified" and model["coupling_source"] == "nominal"
     assert model["coupling_ratio"] == 0.01
+
+
+def test_put_without_z_runs_the_z_gate_on_the_kept_z_loop(client):
+    """In constant force, a PUT without ``z`` keeps the active z loop and the gate checks
+    that one: with a policy between its gain margin and the default z loop's, the PUT is
+    refused for z (a reset to the default would have passed)."""
+    from server.schemas.zaxis import ZIn
+
+    r = client.patch(API + "/controller?bode=false", json={"z": {"ki": 4500.0}})
+    assert r.status_code == 200, r.text
+    kept = client.get(API + "/analysis/z?bode=false").json()["gain_margin_db"]
+    default = client.post(API + "/analysis/z?bode=false", json=ZIn().model_dump()).json()
+    assert kept + 1.0 < default["gain_margin_db"]
+    body = {k: v for k, v in client.get(API + "/controller").json().items() if k != "z"}
+    live = client.app.state.live
+    before = live.limits
+    live.set_limits(dataclasses.replace(before, min_gain_margin_db=kept + 0.5))
+    try:
+        r = client.put(API + "/controller?bode=false", json=body)
+    finally:
+        live.set_limits(before)
+    assert r.status_code == 409, r.text
+    assert "z_gain_margin" in {q["code"] for q in r.json()["reasons"]}
+    assert client.get(API + "/controller").json()["z"]["ki"] == 4500.0

@@ -28,9 +28,22 @@ def get_controller(live: LiveDep) -> ControllerConfig:
     return live.controller
 
 
+def keep_active_z(controller: ControllerConfig, live) -> ControllerConfig:
+    """``controller`` with the active z loop when it was given without ``z`` (a PUT body
+    or a stored design saved before z existed, or without it): the z loop is kept, not
+    reset to the default; the gate then checks the kept z with the rest."""
+    if "z" in controller.model_fields_set:
+        return controller
+    kept = controller.model_copy(update={"z": live.controller.z})
+    kept.model_fields_set.add("z")
+    return kept
+
+
 def _applied(live, controller: ControllerConfig, bode: bool, request: Request) -> ControllerApplied:
-    """Apply ``controller`` (in the thread pool) and answer it with its analysis; the
-    change's audit entry is committed here, in the same thread (one hop less)."""
+    """Apply ``controller`` (in the thread pool; without ``z``: the active z loop kept,
+    :func:`keep_active_z`) and answer it with its analysis; the change's audit entry is
+    committed here, in the same thread (one hop less)."""
+    controller = keep_active_z(controller, live)
     analysis = live.apply_controller(controller, bode)
     out = ControllerApplied.model_validate({**controller.model_dump(), "analysis": analysis})
     commit_from_route(request)
@@ -40,8 +53,8 @@ def _applied(live, controller: ControllerConfig, bode: bool, request: Request) -
 @router.put(
     "",
     responses=_REFUSED,
-    summary="Replace the active controller (applies from the next scan line); answers it "
-    "with its analysis",
+    summary="Replace the active controller (applies from the next scan line; a body without "
+    "z keeps the active z loop); answers it with its analysis",
 )
 async def put_controller(
     request: Request, body: ControllerConfig, live: LiveDep, bode: Bode = True

@@ -2,6 +2,11 @@
 learned ILC drive kept with a design (``/designs/{id}/ilc``), restored when the design is
 applied and the drive belongs to what it would learn (else 409 naming the differing field).
 
+A design keeps the controller's ``z`` section (the z loop) when it has one: saved from the
+active controller, it has; a ``controller`` given without ``z`` is stored without it, and
+applying a design without ``z`` (also one saved before z existed) keeps the active z loop
+instead of resetting it to the default (:func:`server.routers.controller.keep_active_z`).
+
 A design records the plant it was made for (``plant``: the active model when it was saved,
 :mod:`server.plants`). Applying it while another model is active is refused (409, code
 ``other_plant``, naming both); ``?activate_model=true`` makes the design's model active
@@ -22,6 +27,7 @@ from server.deps import LiveDep, ScannerDep, StoreDep
 from server.errors import Refused, found
 from server.plants import check_plant, plant_key, plant_of
 from server.routers import protected_router
+from server.routers.controller import keep_active_z
 from server.schemas.analysis import RefusalOut
 from server.schemas.controller import ControllerConfig
 from server.schemas.designs import DesignIn, DesignOut, DesignUpdate
@@ -32,6 +38,14 @@ router = protected_router("designs", "/designs")
 DesignId = Annotated[int, Path(ge=1, le=2**62)]
 _404 = {404: {"description": "No such design"}}
 _409 = {409: {"model": RefusalOut, "description": "Name taken, or the design is unsafe to apply"}}
+
+
+def _stored(controller: ControllerConfig) -> dict:
+    """The JSON a design stores: ``controller`` without ``z`` when it was given without
+    one (applying it then keeps the active z loop)."""
+    if "z" in controller.model_fields_set:
+        return controller.model_dump()
+    return controller.model_dump(exclude={"z"})
 
 
 def _get(store, design_id: int) -> dict:
@@ -53,9 +67,10 @@ def list_designs(store: StoreDep) -> list[dict]:
 )
 def create_design(body: DesignIn, store: StoreDep, live: LiveDep) -> dict:
     snap = live.snapshot()
-    controller = body.controller or snap.controller
+    # the active controller is saved whole (z included); a given one as it was given
+    stored = _stored(body.controller) if body.controller else snap.controller.model_dump()
     try:
-        d = store.create_design(body.name, controller.model_dump(), body.notes)
+        d = store.create_design(body.name, stored, body.notes)
     except DuplicateName as exc:
         raise Refused(str(exc)) from None
     # the active model itself is stored (once), so that it can be made active again
@@ -80,7 +95,7 @@ def update_design(design_id: DesignId, body: DesignUpdate, store: StoreDep) -> d
             design_id,
             name=body.name,
             notes=body.notes,
-            controller=body.controller.model_dump() if body.controller else None,
+            controller=_stored(body.controller) if body.controller else None,
         )
     except DuplicateName as exc:
         raise Refused(str(exc)) from None
@@ -114,6 +129,7 @@ def apply_design(
         controller = ControllerConfig.model_validate(d["controller"])
     except Exception as exc:  # noqa: BLE001 - stored under older bounds
         raise Refused(f"design {design_id} is no longer valid: {exc}") from None
+    controller = keep_active_z(controller, live)  # saved without z: the z loop stays
     what = f"design {design_id} ({d['name']!r})"
     profile = None
     if activate_model:

@@ -206,8 +206,10 @@ class ControllerConfig(StrictModel):
     ilc: IlcIn = Field(default_factory=IlcIn, description='learning settings (mode "ilc")')
     z: ZIn = Field(
         default_factory=ZIn,
-        description="the z loop of constant-force imaging (may be omitted: the server's "
-        "default z loop)",
+        description="the z loop of constant-force imaging. May be omitted: PUT /controller "
+        "without z keeps the active z loop (GET → PUT still round-trips, z included), and a "
+        "stored design saved without z (or before z existed) keeps the active z loop when "
+        "applied; a body WITH z sets it (through the z gate either way)",
     )
 
     def design(self) -> ControllerDesign:
