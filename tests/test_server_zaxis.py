@@ -48,14 +48,15 @@ def test_controller_with_z_round_trips(client):
     assert got == body
     assert client.put(API + "/controller?bode=false", json=got).status_code == 200
     assert client.get(API + "/controller").json() == got
-    # PATCH merges into z; a body without z keeps the server's default z loop
+    # PATCH merges into z; a body without z keeps the ACTIVE z loop (not the default)
     r = client.patch(API + "/controller?bode=false", json={"z": {"ki": 3000.0}})
     assert r.status_code == 200 and r.json()["z"]["ki"] == 3000.0
     assert r.json()["z"]["feedforward"] == "both"
+    active = r.json()["z"]
     limits = client.get(API + "/limits").json()
     no_z = {k: v for k, v in got.items() if k != "z"}
-    default = client.put(API + "/controller?bode=false", json=no_z).json()["z"]
-    assert default == {k: v["default"] for k, v in limits["z"].items()}
+    kept = client.put(API + "/controller?bode=false", json=no_z).json()["z"]
+    assert kept == active != {k: v["default"] for k, v in limits["z"].items()}
 
 
 def test_limits_z_block_is_what_the_schema_enforces(client):
