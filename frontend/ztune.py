@@ -56,8 +56,15 @@ def _attr(v) -> str:
 def identification_html(ident: Mapping | None, note: str | None = None) -> str:
     """The identification box (``note``: an error to show instead)."""
     if not isinstance(ident, Mapping):
-        text = fmt.esc(note) if note else "Not identified yet (the nominal z model is used)."
-        return f"<div id='afm-z-ident' data-have='0' style='font-size:0.8em'>{text}</div>"
+        text = (
+            fmt.esc(note)
+            if note
+            else "Not identified yet (the nominal z model and x→z coupling are used)."
+        )
+        return (
+            f"<div id='afm-z-ident' data-have='0' data-coupling-source='nominal' "
+            f"style='font-size:0.8em'>{text}</div>"
+        )
     model = ident.get("model") or {}
     nominal = model.get("nominal") or {}
     errs = ident.get("fit_errors") or {}
@@ -70,8 +77,13 @@ def identification_html(ident: Mapping | None, note: str | None = None) -> str:
         ("Static gain", f"{_n(ident.get('dc_gain_v_per_v'), '.4g')} V/V",
          f"{_n(nominal.get('dc_gain_v_per_v'), '.4g')} V/V"),
     ]  # fmt: skip
+    coupling = ident.get("coupling") or {}
+    if coupling:
+        rows.append(("x→z coupling", f"{_n(_pct(coupling.get('ratio')), '.5g')} %",
+                     f"{_n(_pct(nominal.get('coupling_ratio')), '.4g')} %"))  # fmt: skip
     table = fmt.html_table(("", "identified", "nominal"), rows)
     active = model.get("source") == "identified" and bool(ident.get("activated"))
+    source = "identified" if model.get("coupling_source") == "identified" else "nominal"
     status = (
         "<b style='color:#1b5e20'>the z model now</b> (the gate and the z tuner use it)"
         if active
@@ -81,14 +93,32 @@ def identification_html(ident: Mapping | None, note: str | None = None) -> str:
         f"<div id='afm-z-ident' data-have='1' data-active='{int(active)}' "
         f"data-resonance-hz='{_attr(ident.get('resonance_hz'))}' "
         f"data-damping-ratio='{_attr(ident.get('damping_ratio'))}' "
-        f"data-dc-gain='{_attr(ident.get('dc_gain_v_per_v'))}' style='font-size:0.8em'>"
+        f"data-dc-gain='{_attr(ident.get('dc_gain_v_per_v'))}' "
+        f"data-coupling-source='{source}' style='font-size:0.8em'>"
         f"{table}<div>Fit error |ΔG|/|G|: median {_n(errs.get('e_mag_median'), '.2g')}, "
         f"90 % {_n(errs.get('e_mag_p90'), '.2g')}, max {_n(errs.get('e_mag_max'), '.2g')}; "
         f"contact lost: {fmt.esc(ident.get('contact_lost_samples'))} samples.</div>"
         f"<div>Active z loop on it: gain margin {fmt.db(a.get('gain_margin_db'))}, phase "
         f"margin {_n(a.get('phase_margin_deg'), '.3g')}°, verdict "
-        f"{fmt.esc(a.get('verdict', '—'))}.</div><div>{status}</div></div>"
+        f"{fmt.esc(a.get('verdict', '—'))}.</div><div>{status}</div>"
+        f"<div id='afm-z-coupling-source'>{coupling_label(model, coupling)}</div></div>"
     )
+
+
+def _pct(ratio):
+    return ratio * 100.0 if isinstance(ratio, int | float) else None
+
+
+def coupling_label(model: Mapping, coupling: Mapping | None = None) -> str:
+    """Which x→z coupling the "coupling"/"both" z feedforward uses (``GET /zaxis/model``'s
+    ``coupling_source``), with the x resonance as the identification saw it in z."""
+    ratio = _n(_pct(model.get("coupling_ratio")), ".5g")
+    if model.get("coupling_source") == "identified":
+        seen = ""
+        if coupling and coupling.get("resonance_hz") is not None:
+            seen = f"; the x resonance shows in z at {_n(coupling['resonance_hz'], '.4g')} Hz"
+        return f"Coupling feedforward uses: <b>identified</b> coupling ({ratio} %{seen})."
+    return f"Coupling feedforward uses: <b>nominal</b> coupling ({ratio} %, the twin's stated)."
 
 
 def _rate_text(v) -> str:

@@ -64,3 +64,23 @@ def test_the_certificate_box_says_certified_or_names_what_fails():
     }
     html = certificate_html(bad)
     assert _data(html, "certified") == "0" and "NO — the frame&#x27;s pixels (75 nm)" in html
+
+
+def test_identification_box_says_which_coupling_the_feedforward_uses():
+    ident = {"resonance_hz": 7756.9, "damping_ratio": 0.0201, "dc_gain_v_per_v": 4.94,
+             "activated": True, "analysis": {},
+             "coupling": {"ratio": 0.0100028, "resonance_hz": 484.29},
+             "model": {"source": "identified", "coupling_source": "identified",
+                       "coupling_ratio": 0.0100028,
+                       "nominal": {"coupling_ratio": 0.01}}}  # fmt: skip
+    html = identification_html(ident)
+    assert _data(html, "coupling-source") == "identified"
+    assert "<b>identified</b> coupling (1.0003 %" in html and "484.3 Hz" in html
+    assert "x→z coupling" in html and "1 %" in html  # the nominal column
+    nominal = {**ident, "coupling": None,
+               "model": {"source": "identified", "coupling_source": "nominal",
+                         "coupling_ratio": 0.01}}  # fmt: skip
+    html = identification_html(nominal)
+    assert _data(html, "coupling-source") == "nominal" and "<b>nominal</b> coupling" in html
+    assert "x→z coupling" not in html  # not identified: no row
+    assert _data(identification_html(None), "coupling-source") == "nominal"
