@@ -165,10 +165,17 @@ def test_identify_then_tune_z_and_apply_the_certificate(page, stack):
     page.get_by_role("button", name="Identify z", exact=True).click()
     ident = _wait_data(page, "afm-z-ident", "have", "1")
     assert ident["active"] == "0" and float(ident["resonanceHz"]) == pytest.approx(7760, rel=0.01)
+    assert ident["couplingSource"] == "nominal"  # identified, not yet in use
     assert httpx.get(stack.api("/zaxis/model"), timeout=10).json()["source"] == "nominal"
     page.get_by_role("button", name="Use identified z model", exact=True).click()
-    _wait_data(page, "afm-z-ident", "active", "1")
-    assert httpx.get(stack.api("/zaxis/model"), timeout=10).json()["source"] == "identified"
+    ident = _wait_data(page, "afm-z-ident", "active", "1")
+    assert ident["couplingSource"] == "identified" and "identified</b> coupling" in (
+        page.inner_html("#afm-z-coupling-source")
+    )
+    model = httpx.get(stack.api("/zaxis/model"), timeout=10).json()
+    assert model["source"] == "identified" and model["coupling_source"] == "identified"
+    page.evaluate("() => document.getElementById('afm-z-ident').scrollIntoView({block: 'center'})")
+    screenshot(page, "zaxis-coupling-source", full_page=False)
 
     before = _z(stack)
     page.get_by_role("button", name="Tune z", exact=True).click()

@@ -131,6 +131,7 @@ def test_constant_force_table_beside_tables_1_2(rep):
     assert t["certificates"][0]["contact_kept"]
     assert t["setpoint_nN"] == pytest.approx(0.03 * t["setpoint_nm"])
     assert any(p["path"] == "z.piezo.resonance_hz" for p in t["parameters"]["z_provenance"])
+    assert t["parameters"]["coupling"].startswith("nominal")  # the stated ratio, said so
     csv_rows = (out / "constant_force.csv").read_text().splitlines()
     assert len(csv_rows) == 1 + 6 and csv_rows[0].startswith("scan_rate_hz,x_mode,feedforward")
     text = format_twin_report(r)

@@ -8,7 +8,8 @@ certified at 150 Hz (1.2 × its deflection-error bound) — so the rows compare 
 (the operator's set point, scanned faster). Each row is one constant-force frame
 (:class:`afmcore.zaxis.sim.ConstantForceScan`) on the same x twin seed and sample, with z
 feedforward "none" (feedback alone) or "both" (x→z coupling cancellation and the previous
-line's height): height error rms (nm, against the true traced sample), force error max
+line's height; the coupling predicted with the twin's stated ratio, ``COUPLING_SOURCE``):
+height error rms (nm, against the true traced sample), force error max
 and rms (nN), contact-lost samples, guard-stopped lines, and the certificate's bound at
 that rate and set point (for feedback alone; feedforward is outside it).
 
@@ -47,6 +48,13 @@ PIXELS = {150.0: 256, 300.0: 128, 500.0: 64}
 PIXELS_FAST = {150.0: 64, 300.0: 64, 500.0: 32}
 SEED = 1
 SCAN_SIZE_UM = 2.4
+#: which x→z coupling the "both" rows' feedforward predicts with (the provenance line)
+COUPLING_SOURCE = (
+    "nominal: the stated z.coupling.ratio (not an identified one; on the twin the stated "
+    "ratio is its truth, and afmcore.zaxis.coupling_id identifies it within 1 %, "
+    "tests/test_zaxis_coupling_id.py; the server's feedforward uses the identified one "
+    "after POST /zaxis/identify with activate)"
+)
 
 
 def _frame(params, certified, rate, x_mode, pixels, setpoint_nm, feedforward, traced):
@@ -140,6 +148,7 @@ def constant_force_table(fast: bool = False, params=None) -> dict:
             "to a whole nm; the same for every row",
             "x_modes": "150 Hz inversion (the paper's), 300 and 500 Hz ILC (issue 21's goal)",
             "sample": f"the twin's collagen sample, seed {SEED}, {SCAN_SIZE_UM} um",
+            "coupling": COUPLING_SOURCE,
             "z_provenance": z_parameter_provenance(params),
         },
     }
@@ -179,7 +188,8 @@ def format_constant_force(t: dict) -> list[str]:
     p = t["parameters"]
     lines.append(
         "  (bound: the certificate for feedback alone; parameters: z twin defaults with the "
-        f"provenance rows 'z.*' below; x: {p['x_modes']}; set point: {p['setpoint']})"
+        f"provenance rows 'z.*' below; x: {p['x_modes']}; set point: {p['setpoint']}; "
+        f"x→z coupling of the feedforward: {p['coupling']})"
     )
     return lines
 

@@ -53,6 +53,15 @@ def z_section_markdown() -> str:
         "resonance, damping, gain and model error, the lever's stiffness and optical-lever "
         "sensitivity, the coupling, the sample's density and fibril heights, the tip radius "
         "and the line rate within ranges stated there with their sources.",
+        "",
+        "The x→z coupling `z.coupling.ratio` is a stated choice; `afmcore.zaxis.coupling_id` "
+        "identifies it (an x multisine open loop with the z loop held in contact) within 1 % "
+        "of the stated ratio on the default twin and on generated ones "
+        "(`tests/test_zaxis_coupling_id.py`). The constant-force table of `afmtune reproduce "
+        "--twin` predicts the coupling with the stated ratio (nominal), not an identified "
+        "one; the server's z feedforward uses the identified one after `POST "
+        "/api/v1/zaxis/identify` with `activate` (`GET /api/v1/zaxis/model`: "
+        '`coupling_source` "identified" or "nominal").',
         END,
     ]
     return "\n".join(lines)
