@@ -188,3 +188,21 @@ def test_put_without_z_runs_the_z_gate_on_the_kept_z_loop(client):
     assert r.status_code == 409, r.text
     assert "z_gain_margin" in {q["code"] for q in r.json()["reasons"]}
     assert client.get(API + "/controller").json()["z"]["ki"] == 4500.0
+
+
+def test_the_record_parses_with_or_without_a_coupling():
+    from afmcore.errors import ParameterError
+    from server.zgate import z_params
+    from server.zmodel import coupling_ratio_of, identified_params
+
+    base = z_params()
+    p = identified_params(base, 7757.0, 0.02, 4.94, 0.0123)
+    assert p.coupling.ratio == 0.0123 and p.piezo.resonance_hz == 7757.0
+    assert identified_params(base, 7757.0, 0.02, 4.94).coupling == base.coupling
+    for bad in (float("nan"), float("inf"), True):
+        with pytest.raises(ParameterError) as e:
+            identified_params(base, 7757.0, 0.02, 4.94, bad)
+        assert e.value.field == "coupling.ratio"
+    assert coupling_ratio_of({"resonance_hz": 1.0}) is None  # a record from before
+    assert coupling_ratio_of({"coupling": None}) is None and coupling_ratio_of(None) is None
+    assert coupling_ratio_of({"coupling": {"ratio": 0.011}}) == 0.011

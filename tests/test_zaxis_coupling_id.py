@@ -123,3 +123,26 @@ def test_bad_input_names_the_field(kw, field):
     with pytest.raises(ParameterError) as e:
         measure_coupling(**kw)
     assert e.value.field == field
+
+
+def test_the_z_axis_feedforward_takes_an_identified_ratio_and_refuses_a_bad_one():
+    from afmcore.zaxis.device import TwinZAxis
+    from afmcore.zaxis.loop import ZLoopSettings, z_pi_design
+
+    z = TwinZAxis()
+    z.configure(ZLoopSettings(z_pi_design(ki=3000.0), feedforward="coupling"))
+    x = np.linspace(0.0, 2.4, 200)
+    flat = np.zeros(200)
+    z.run_line(flat, x, x, 100, 16)
+    u_stated = z._ff.drive_v(x)
+    z.set_feedforward_coupling(0.02)  # twice the stated 1 %
+    z.run_line(flat, x, x, 100, 16)  # the line's thread takes it
+    assert z.ff_params.coupling.ratio == 0.02 and z.params.coupling.ratio == 0.01
+    np.testing.assert_allclose(z._ff.drive_v(x), 2.0 * u_stated, rtol=1e-9, atol=1e-15)
+    for bad in (float("nan"), float("inf"), True, 5.0):
+        with pytest.raises(ParameterError) as e:
+            z.set_feedforward_coupling(bad)
+        assert "coupling" in e.value.field
+    z.set_feedforward_coupling(None)  # back to the stated coupling
+    z.run_line(flat, x, x, 100, 16)
+    assert z.ff_params is z.params

@@ -20,7 +20,9 @@
 * :mod:`afmcore.zaxis.generate` — generated z scanners, levers and samples, and the
   end-to-end check of one case (bench/zaxis_seeds.py);
 * :mod:`afmcore.zaxis.identify` — the z plant (drive → deflection, in contact) identified
-  by a multisine through :mod:`afmcore.identification`.
+  by a multisine through :mod:`afmcore.identification`;
+* :mod:`afmcore.zaxis.coupling_id` — the x→z coupling (nm of z per nm of x, the
+  feedforward's model) identified by an x multisine with the z loop held in contact.
 
 Typical use (what a server or CLI layer calls)::
 
