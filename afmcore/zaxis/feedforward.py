@@ -77,13 +77,31 @@ class FeedforwardState:
         self.mode = mode
         self._prev_nm: np.ndarray | None = None  # previous line's d̂ minus its coupling
         self._g: np.ndarray | None = None  # the inverse filter for the line length
+        self._neg_g: np.ndarray | None = None  # −G_opt (the product's first factor)
         self._coup_x = None
         self._coup_nm: np.ndarray | None = None
 
     def _inv(self, d: np.ndarray) -> np.ndarray:
-        if self._g is None or len(self._g) != len(d) // 2 + 1:
-            self._g = inverse_filter(len(d), self.params)
-        return inverse_drive_v(d, self.params, g_opt=self._g)
+        """:func:`inverse_drive_v` of ``d`` with the filter kept for its length (−G_opt
+        stored once; the product formed in the spectrum's own buffer: the same numbers)."""
+        n = len(d)
+        if self._g is None or len(self._g) != n // 2 + 1:
+            self._g = inverse_filter(n, self.params)
+            self._neg_g = -self._g
+        spec = sp_fft.rfft(d)
+        np.multiply(self._neg_g, spec, out=spec)
+        return sp_fft.irfft(spec, n=n)
+
+    def inverse(self, d: np.ndarray) -> np.ndarray:
+        """u_ff (V) for the disturbance ``d`` (nm) over one line (:func:`inverse_drive_v`
+        with this state's filter): the frame path's step after
+        :func:`afmcore.zaxis.kernel.frame_line` learnt the line."""
+        return self._inv(d)
+
+    def coupling(self, x_opt_um) -> np.ndarray:
+        """:func:`coupling_prediction_nm` of ``x_opt_um``, kept for the last planned x
+        (the same array while the plan is the same object)."""
+        return self._coupling(x_opt_um)
 
     def drive_v(self, x_opt_um) -> np.ndarray:
         """The feedforward drive (V) for the next line, whose planned x is ``x_opt_um``."""

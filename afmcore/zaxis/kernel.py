@@ -346,3 +346,80 @@ def bin_images(out, n_fwd, idx, inv_cnt, setpoint_nm, k_n, topo, err, force, row
         topo[row, j] *= c
         err[row, j] = err[row, j] * c
         force[row, j] = k_n * (force[row, j] * c - setpoint_nm)
+
+
+#: the engine's packed layout (:meth:`afmcore.zaxis.sim.ZEngine._pack`): block sizes, then
+#: the offsets of each block in ``coefs`` (fp, psec, csec, h_r, h_w, c_a, c_b) and in
+#: ``states`` (pst, cst, h_y, c_z, dbuf, st)
+LAYOUT_SLOTS = (
+    "nps", "ncs", "nh", "ncr", "nbuf",
+    "o_fp", "o_psec", "o_csec", "o_hr", "o_hw", "o_ca", "o_cb",
+    "o_pst", "o_cst", "o_hy", "o_cz", "o_dbuf", "o_st",
+)  # fmt: skip
+(
+    L_NPS, L_NCS, L_NH, L_NCR, L_NBUF,
+    L_FP, L_PSEC, L_CSEC, L_HR, L_HW, L_CA, L_CB,
+    L_PST, L_CST, L_HY, L_CZ, L_DBUF, L_ST,
+) = range(len(LAYOUT_SLOTS))  # fmt: skip
+#: rows of the frame path's per-line work block (:func:`frame_line`): the :func:`run_z`
+#: ``out`` rows, then the sampled surface and coupling, the coupling predicted from the
+#: planned x (feedforward), the previous-line estimate minus that coupling, and that
+#: estimate with the coupling added back (the next line's feedforward disturbance)
+W_SURF, W_COUP, W_COUP_PRED, W_PREV, W_NEXT = range(N_OUT, N_OUT + 5)
+N_WORK = N_OUT + 5
+
+
+@njit(cache=True, nogil=True)
+def frame_line(
+    lay, coefs, states, counts, noise, h, geo, x_um, y_um, u_ff, work, learn,
+    stats_all, counts_all, idx, inv_cnt, images, row,
+):  # fmt: skip  # pragma: no cover - compiled
+    """One line of a constant-force frame in one call (what
+    :meth:`afmcore.zaxis.sim.ConstantForceScan.scan_frame` did in five): the traced
+    surface and x→z coupling along ``x_um`` at ``y_um`` (:func:`surface_coupling_line`;
+    ``geo`` = x0, y0, dx, coupling ratio, sensor V/nm, set point nm, spring constant N/m),
+    :func:`run_z` on the engine's packed ``coefs``/``states`` (layout ``lay``,
+    :data:`LAYOUT_SLOTS`) with the noise draws ``noise`` and feedforward ``u_ff``, this
+    line's counters into ``counts_all[row]`` and sums into ``stats_all[row]``; when
+    ``learn``, the previous-line estimate (``work[W_PREV]`` = δ̂ − z − coupling predicted,
+    :meth:`afmcore.zaxis.feedforward.FeedforwardState.learn_arrays`' arithmetic, and
+    ``work[W_NEXT]`` = that + the same coupling); row ``row`` of the three images
+    (``images`` = topography, measured deflection V, force error; :func:`bin_images` over
+    the forward half). ``work`` is (N_WORK, n). Returns the first stopped sample (−1:
+    none)."""
+    n = x_um.shape[0]
+    nps, ncs, nh, ncr, nbuf = lay[L_NPS], lay[L_NCS], lay[L_NH], lay[L_NCR], lay[L_NBUF]
+    fp = coefs[lay[L_FP] : lay[L_FP] + len(F_SLOTS)]
+    psec = coefs[lay[L_PSEC] : lay[L_PSEC] + 9 * nps].reshape((nps, 9))
+    csec = coefs[lay[L_CSEC] : lay[L_CSEC] + 9 * ncs].reshape((ncs, 9))
+    h_r = coefs[lay[L_HR] : lay[L_HR] + nh]
+    h_w = coefs[lay[L_HW] : lay[L_HW] + nh]
+    c_a = coefs[lay[L_CA] : lay[L_CA] + ncr]
+    c_b = coefs[lay[L_CB] : lay[L_CB] + ncr]
+    pst = states[lay[L_PST] : lay[L_PST] + 2 * nps].reshape((nps, 2))
+    cst = states[lay[L_CST] : lay[L_CST] + 2 * ncs].reshape((ncs, 2))
+    h_y = states[lay[L_HY] : lay[L_HY] + nh]
+    c_z = states[lay[L_CZ] : lay[L_CZ] + ncr]
+    dbuf = states[lay[L_DBUF] : lay[L_DBUF] + nbuf]
+    st = states[lay[L_ST] : lay[L_ST] + len(S_SLOTS)]
+    surf = work[W_SURF, :n]
+    coup = work[W_COUP, :n]
+    surface_coupling_line(h, geo[0], geo[1], geo[2], x_um, y_um, geo[3], surf, coup)
+    line_counts = counts_all[row]
+    for j in range(counts.shape[0]):
+        line_counts[j] = counts[j]
+    out = work[:N_OUT, :n]
+    stop = run_z(
+        surf, coup, u_ff, noise, fp, psec, pst, csec, cst, h_r, h_w, h_y, c_a, c_b, c_z,
+        dbuf, st, counts, out, stats_all[row],
+    )  # fmt: skip
+    for j in range(counts.shape[0]):
+        line_counts[j] = counts[j] - line_counts[j]
+    if learn:
+        gd = geo[4]
+        for k in range(n):
+            prev = (out[2, k] / gd - out[0, k]) - work[W_COUP_PRED, k]
+            work[W_PREV, k] = prev
+            work[W_NEXT, k] = prev + work[W_COUP_PRED, k]
+    bin_images(out, n // 2, idx, inv_cnt, geo[5], geo[6], images[0], images[1], images[2], row)
+    return stop

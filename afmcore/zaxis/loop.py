@@ -12,6 +12,7 @@ margins and exact stable K_C set come from the same analysis as x
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -88,9 +89,19 @@ def analyze_z_loop(
     The default grid spans 1 Hz … the Nyquist frequency."""
     if not isinstance(design, ControllerDesign):
         raise ParameterError("design", "expected a ControllerDesign")
-    if freq_hz is None:
-        freq_hz = np.geomspace(1.0, params.sample_rate_hz / 2, 1500)
-    return analyze_loop(z_loop_plant(params, true=true), design, freq_hz=freq_hz)
+    plant, grid = _plant_and_grid(params, bool(true))
+    return analyze_loop(plant, design, freq_hz=grid if freq_hz is None else freq_hz)
+
+
+@lru_cache(maxsize=32)
+def _plant_and_grid(params: ZTwinParams, true: bool) -> tuple[ZpkModel, np.ndarray]:
+    """The z plant (:func:`z_loop_plant`) and the default grid (1 Hz … Nyquist, 1500
+    points, read-only) of ``params``, built once per value (a gain move re-analyses the
+    same plant: building it again cost the z analysis ~0.1 ms a call, the x axis's
+    callers pass theirs)."""
+    grid = np.geomspace(1.0, params.sample_rate_hz / 2, 1500)
+    grid.setflags(write=False)
+    return z_loop_plant(params, true=true), grid
 
 
 def sensitivity(params: ZTwinParams, design: ControllerDesign, freq_hz, true: bool = False):

@@ -225,6 +225,27 @@ class ZEngine:
         self._noise_table = self.rng.standard_normal(NOISE_TABLE_SIZE)
         self.set_settings(settings or ZLoopSettings(z_pi_design(ki=3000.0, notch_hz=8000.0)))
 
+    def _pack(self) -> None:
+        """Lay the coefficients and states out in two vectors (``self.coefs``,
+        ``self.states``, offsets in ``self.layout``: :data:`afmcore.zaxis.kernel.LAYOUT_SLOTS`)
+        and make every named array (``fp``, ``psec``, ``pst``, …) a view into them, so
+        :func:`~afmcore.zaxis.kernel.run_z` (named arrays) and the frame path's
+        :func:`~afmcore.zaxis.kernel.frame_line` (three packed arguments: a cheap call)
+        run on the same state. Called whenever an array is replaced (values are kept)."""
+        c_names = ("fp", "psec", "csec", "h_r", "h_w", "c_a", "c_b")
+        s_names = ("pst", "cst", "h_y", "c_z", "dbuf", "st")
+        lay = [len(self.psec), len(self.csec), len(self.h_r), len(self.c_a), len(self.dbuf)]
+        for names, attr in ((c_names, "coefs"), (s_names, "states")):
+            arrays = [np.asarray(getattr(self, k), float) for k in names]
+            sizes = [a.size for a in arrays]
+            offsets = np.concatenate(([0], np.cumsum(sizes)[:-1])).astype(int).tolist()
+            packed = np.concatenate([a.ravel() for a in arrays])
+            for k, a, o, m in zip(names, arrays, offsets, sizes, strict=True):
+                setattr(self, k, packed[o : o + m].reshape(a.shape))
+            setattr(self, attr, packed)
+            lay += offsets
+        self.layout = np.array(lay, np.int64)
+
     # --- settings -------------------------------------------------------------------
     def set_settings(self, settings: ZLoopSettings) -> None:
         """New loop settings; the controller state is kept when its shape is unchanged."""
@@ -258,6 +279,7 @@ class ZEngine:
         fp[K.F_PGAIN] = self.p_gain
         fp[K.F_SAFETY] = 1.0 if s.enabled else 0.0
         fp[K.F_KN] = k_n
+        self._pack()
 
     def approach(self, surface_nm: float, coupling_nm: float = 0.0) -> None:
         """Land at the set point: the base offset so that δ = δ_set at the present z."""
@@ -290,21 +312,6 @@ class ZEngine:
         c = np.zeros(n) if coupling_nm is None else self._arr(coupling_nm, "coupling_nm", n)
         ff = np.zeros(n) if u_ff_v is None else self._arr(u_ff_v, "u_ff_v", n)
         return self._run(s, c, ff)
-
-    def _step(self, s, c, ff, out, stats, counts_out) -> int:
-        """One line into caller-owned buffers: ``out`` (N_OUT × n), ``stats`` (6) and
-        ``counts_out`` (this line's counters); returns the first stopped sample (−1:
-        none). What :meth:`_run` does without building a :class:`ZLine`."""
-        n = len(s)
-        counts_out[:] = self.counts
-        stop = K.run_z(
-            s, c, ff, self._noise(n), self.fp, self.psec, self.pst, self.csec, self.cst,
-            self.h_r, self.h_w, self.h_y, self.c_a, self.c_b, self.c_z, self.dbuf,
-            self.st, self.counts, out, stats,
-        )  # fmt: skip
-        np.subtract(self.counts, counts_out, out=counts_out)
-        self.samples += n
-        return stop
 
     def _run(self, s: np.ndarray, c: np.ndarray, ff: np.ndarray) -> ZLine:
         """:meth:`run_line` on checked, float, contiguous arrays of one length."""
@@ -379,8 +386,18 @@ class ZFrame:
     feedforward: str
     line_rate_hz: float
     lines: list[ZLine] = field(default_factory=list, repr=False)
-    #: :func:`line_metrics` of each line (force error, contact lost, height error, …)
-    per_line: list[dict] = field(default_factory=list, repr=False)
+    #: the kernel's per-line sums and counters (rows of (lines × 6), (lines ×
+    #: len(COUNT_KEYS))) :attr:`per_line` is formed from, on first access
+    line_sums: tuple = field(default=(), repr=False)
+    _per_line: list | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def per_line(self) -> list[dict]:
+        """:func:`line_metrics` of each line (force error, contact lost, height error, …),
+        built from :attr:`line_sums` when first read (256 dicts cost a frame ~1 ms)."""
+        if self._per_line is None:
+            self._per_line = _per_line_metrics(*self.line_sums) if self.line_sums else []
+        return self._per_line
 
 
 @dataclass(frozen=True)
@@ -480,10 +497,12 @@ class ConstantForceScan:
         """One frame (``max_lines`` lines, default all); ``keep_lines`` keeps each
         :class:`ZLine` in the result (memory: ~10 arrays per line).
 
-        Without ``keep_lines`` each line runs into buffers reused from line to line
-        (:meth:`ZEngine._step`: no per-line ZLine, counters dict or temporaries; the
-        surface and coupling sampled in one compiled call) — the same arithmetic as
-        running :meth:`ZEngine.run_line` line by line."""
+        Without ``keep_lines`` each line is one compiled call
+        (:func:`afmcore.zaxis.kernel.frame_line`: surface and coupling sampling, the z
+        loop, the line's counters and sums, the previous-line estimate for the
+        feedforward, the image row) into buffers reused from line to line, and one
+        inverse-filter step (:meth:`FeedforwardState.inverse`) — the same arithmetic as
+        running :meth:`ZEngine.run_line` line by line (``keep_lines``), bit for bit."""
         from afmcore.zaxis.feedforward import FeedforwardState
 
         traced = self.traced if self.traced is not None else self.x.sample()
@@ -491,22 +510,27 @@ class ConstantForceScan:
         ratio = z.params.coupling.ratio if z.params.coupling.enabled else 0.0
         mode = z.settings.feedforward
         ff = FeedforwardState(z.params, mode)
+        learn = mode in ("previous_line", "both")
         lines = []
         first = True
         rate = float("nan")
         idx = inv_cnt = None
         pix = self.x.scan.pixels
         n_rows = pix if max_lines is None else min(pix, max_lines)
-        topo, err, force = (np.zeros((n_rows, pix)) for _ in range(3))
+        images = np.zeros((3, n_rows, pix))
+        topo, err, force = images
         cant = z.params.cantilever
         gd = cant.deflection_v_per_nm
         sp = z.settings.setpoint_nm
-        n_keys = len(K.COUNT_KEYS)
+        k_n = cant.spring_constant_n_per_m
         stats_all = np.zeros((n_rows, 6))
-        counts_all = np.zeros((n_rows, n_keys), np.int64)
+        counts_all = np.zeros((n_rows, len(K.COUNT_KEYS)), np.int64)
         h = traced.height_nm
         geo = (float(traced.x0_um), float(traced.y0_um), float(traced.dx_um))
-        surf = coup = out = None
+        geo_v = np.array([*geo, ratio, gd, sp, k_n])
+        work = zeros = None
+        have_prev = False  # work holds the last line's previous-line estimate
+        x_opt_last = u_coupling = None
         row = 0
         x_lines = (
             _x_lines_ahead(self.x, max_lines)
@@ -517,35 +541,58 @@ class ConstantForceScan:
             x_um = np.ascontiguousarray(xl.x_um, dtype=float)
             n = len(x_um)
             rate = xl.scan_rate_hz
-            if keep_lines or surf is None or len(surf) != n:
-                surf, coup = np.empty(n), np.empty(n)
-            K.surface_coupling_line(h, *geo, x_um, float(xl.y_um), ratio, surf, coup)
-            if first:
-                z.approach(float(surf[0]), float(coup[0]))
-                for _ in range(self.settle_lines):
-                    u = ff.drive_v(xl.x_opt_um)
-                    ff.learn(z.run_line(surf, coup, u), xl.x_opt_um)
-                first = False
-            u = ff.drive_v(xl.x_opt_um)
+            x_opt = xl.x_opt_um
+            if idx is None or len(idx) != n // 2:
+                idx = pixel_bins(n // 2, pix)
+                inv_cnt = 1.0 / np.bincount(idx, None, pix)
             if keep_lines:
+                surf, coup = np.empty(n), np.empty(n)
+                K.surface_coupling_line(h, *geo, x_um, float(xl.y_um), ratio, surf, coup)
+                if first:
+                    self._settle(ff, surf, coup, x_opt)
+                    first = False
+                u = ff.drive_v(x_opt)
                 zl = z._run(surf, coup, u)
                 lines.append(zl)
-                out = zl.out
                 stats_all[row] = zl.stats
                 counts_all[row] = [zl.counts[k] for k in K.COUNT_KEYS]
-            else:
-                if out is None or out.shape[1] != n:
-                    out = np.empty((K.N_OUT, n))
-                z._step(surf, coup, u, out, stats_all[row], counts_all[row])
-            ff.learn_arrays(out[2], out[0], gd, xl.x_opt_um)
-            n_fwd = n // 2
-            if idx is None or len(idx) != n_fwd:
-                idx = pixel_bins(n_fwd, pix)
-                inv_cnt = 1.0 / np.bincount(idx, None, pix)
-            K.bin_images(
-                out, n_fwd, idx, inv_cnt, sp, cant.spring_constant_n_per_m,
-                topo, err, force, row,
+                ff.learn_arrays(zl.out[2], zl.out[0], gd, x_opt)
+                K.bin_images(zl.out, n // 2, idx, inv_cnt, sp, k_n, topo, err, force, row)
+                row += 1
+                continue
+            if work is None or work.shape[1] != n:
+                work = np.empty((K.N_WORK, n))
+                zeros = np.zeros(n)
+                have_prev = False
+                x_opt_last = u_coupling = None
+            if first:
+                surf, coup = work[K.W_SURF], work[K.W_COUP]
+                K.surface_coupling_line(h, *geo, x_um, float(xl.y_um), ratio, surf, coup)
+                self._settle(ff, surf, coup, x_opt)
+                first = False
+                u = ff.drive_v(x_opt)
+            elif mode == "none":
+                u = zeros
+            elif mode == "coupling":
+                if x_opt is not x_opt_last or u_coupling is None:
+                    u_coupling = ff.drive_v(x_opt)
+                u = u_coupling
+            elif not have_prev:  # a new line length: FeedforwardState's "no previous line"
+                u = zeros if mode == "previous_line" else ff.inverse(ff.coupling(x_opt))
+            elif mode == "previous_line" or x_opt is x_opt_last:
+                u = ff.inverse(work[K.W_NEXT])
+            else:  # "both", a new plan: the estimate plus this plan's coupling
+                u = ff.inverse(work[K.W_PREV] + ff.coupling(x_opt))
+            if learn and x_opt is not x_opt_last:
+                work[K.W_COUP_PRED] = ff.coupling(x_opt)
+            x_opt_last = x_opt
+            K.frame_line(
+                z.layout, z.coefs, z.states, z.counts, z._noise(n), h, geo_v, x_um,
+                float(xl.y_um), u, work, learn, stats_all, counts_all, idx, inv_cnt, images,
+                row,
             )  # fmt: skip
+            z.samples += n
+            have_prev = learn
             row += 1
         stats_all, counts_all = stats_all[:row], counts_all[:row]
         return ZFrame(
@@ -553,8 +600,16 @@ class ConstantForceScan:
             error_nm=err[:row] / gd - sp,
             force_error_nn=force[:row],
             metrics=_metrics_from_sums(stats_all, counts_all),
-            per_line=_per_line_metrics(stats_all, counts_all),
+            line_sums=(stats_all, counts_all),
             feedforward=mode,
             line_rate_hz=rate,
             lines=lines,
         )
+
+    def _settle(self, ff, surf, coup, x_opt) -> None:
+        """Before the first line: land at the set point on its heights, then run
+        ``settle_lines`` z lines on them (the loop settles; ``ff`` learns a line)."""
+        self.z.approach(float(surf[0]), float(coup[0]))
+        for _ in range(self.settle_lines):
+            u = ff.drive_v(x_opt)
+            ff.learn(self.z.run_line(surf, coup, u), x_opt)

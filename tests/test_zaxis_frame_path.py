@@ -1,0 +1,86 @@
+"""The constant-force frame path (one compiled call per line, buffers reused) gives bit for
+bit the frame of the line-by-line reference (``keep_lines=True``: a :class:`ZLine` per
+line through :meth:`ZEngine._run` and :class:`FeedforwardState`), in every feedforward
+mode, also when the x plan or the line length changes inside the frame (the
+feedforward's fallbacks)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from afmcore.twin.sample import CollagenSample
+from afmcore.zaxis.loop import FEEDFORWARD_MODES, ZLoopSettings, z_pi_design
+from afmcore.zaxis.sim import ConstantForceScan, ZEngine, _XLine
+
+
+class _Raster:
+    pixels = 16
+
+
+class _StubX:
+    """Lines of a triangular x scan (forward then back) over a fixed rough sample: line
+    ``i`` has ``lengths[i]`` samples and, every ``plan_every`` lines, a new x plan object
+    (the same values scaled), as a drive change would."""
+
+    scan = _Raster()
+
+    def __init__(self, lengths, plan_every):
+        h = np.random.default_rng(3).normal(0.0, 10.0, (60, 60))
+        self._traced = CollagenSample(h, -1.5, -1.5, 0.05, 2.4)
+        self.lengths, self.plan_every = lengths, plan_every
+
+    def sample(self):
+        return self._traced
+
+    def scan_frame(self, max_lines=None):
+        plan = None
+        for i, n in enumerate(self.lengths[:max_lines]):
+            if plan is None or len(plan) != n or i % self.plan_every == 0:
+                t = np.arange(n) / n
+                plan = (1.0 + 0.01 * i) * 1.2 * (1.0 - 2.0 * np.abs(2.0 * t - 1.0))
+            x = plan + 0.002 * np.sin(40.0 * t + i)  # the true x lags the plan a little
+            yield _XLine(x, -1.2 + 0.15 * i, plan, 150.0)
+
+
+def _frame(mode, keep, lengths, plan_every):
+    eng = ZEngine(
+        settings=ZLoopSettings(z_pi_design(ki=3600.0, notch_hz=8000.0), 90.0, mode),
+        rng=np.random.default_rng(7),
+    )
+    fr = ConstantForceScan(_StubX(lengths, plan_every), eng).scan_frame(keep_lines=keep)
+    return fr, eng
+
+
+@pytest.mark.parametrize("mode", FEEDFORWARD_MODES)
+def test_the_frame_path_is_the_line_by_line_frame_bit_for_bit(mode):
+    # 10 lines: the length changes at line 4 (new buffers, no previous line) and back at
+    # line 7; a new plan object every 3 lines ("both" adds the new plan's coupling)
+    lengths = [667] * 4 + [500] * 3 + [667] * 3
+    (a, ea), (b, eb) = (_frame(mode, keep, lengths, 3) for keep in (False, True))
+    assert a.topography_nm.shape == (10, 16)
+    for name in ("topography_nm", "error_nm", "force_error_nn"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.metrics == b.metrics and a.per_line == b.per_line
+    assert ea.samples == eb.samples == 2 * 667 + sum(lengths)
+    assert np.array_equal(ea.counts, eb.counts) and np.array_equal(ea.states, eb.states)
+    # the frames differ between modes (the feedforward reached the loop)
+    if mode != "none":
+        c, _ = _frame("none", False, lengths, 3)
+        assert not np.array_equal(a.topography_nm, c.topography_nm)
+
+
+def test_the_packed_state_is_the_named_arrays():
+    """ZEngine's named state arrays are views of the packed vectors the frame path runs
+    on, also after new settings change the controller's size."""
+    eng = ZEngine(settings=ZLoopSettings(z_pi_design(ki=3000.0, notch_hz=8000.0), 50.0))
+    eng.run_line(np.linspace(0.0, 5.0, 300))
+    cst = eng.cst.copy()
+    assert np.shares_memory(eng.cst, eng.states) and np.shares_memory(eng.fp, eng.coefs)
+    eng.set_settings(ZLoopSettings(z_pi_design(ki=3000.0), 50.0))  # no notch: fewer sections
+    assert eng.cst.shape[0] < cst.shape[0]
+    assert np.shares_memory(eng.cst, eng.states) and np.shares_memory(eng.csec, eng.coefs)
+    eng.set_settings(ZLoopSettings(z_pi_design(ki=3000.0), 60.0))  # same shape: state kept
+    before = eng.cst.copy()
+    eng.set_settings(ZLoopSettings(z_pi_design(ki=3100.0), 60.0))
+    assert np.array_equal(eng.cst, before)
