@@ -17,7 +17,12 @@ Prints one JSON object:
   buffers), loaded from git into the same process — run interleaved (baseline, today,
   x alone, baseline, …) so that load on the shared cores hits all three alike; the frames
   of both are checked bit-for-bit equal; and today's with the x twin in a worker thread
-  (``x_ahead``: x and z on two cores); with the 1-minute load average;
+  (``x_ahead``: x and z on two cores); with the 1-minute load average; the same frames'
+  medians by the thread's CPU time (``*_cpu``: what other processes on the shared cores
+  add less to — the wall figures are the goal's, the CPU figures the comparable ones);
+  ``per_line_cpu_us``: a frame's CPU time per line by part (the x twin's lines, the z
+  kernel call(s), the feedforward's inverse filter, the rest: the frame loop's Python),
+  today's and the baseline's;
 * ``analysis``: the z loop analysis per call beside the x axis's (a gain move each call,
   the same afmcore.loop_analysis on each axis's default grid).
 
@@ -108,6 +113,67 @@ def analysis_speed(p, design, calls: int = 40) -> dict:
     }
 
 
+def _timed(fn, acc: dict, key: str):
+    """``fn`` adding its thread CPU time to ``acc[key]``."""
+
+    def wrapped(*a, **k):
+        t0 = time.thread_time()
+        try:
+            return fn(*a, **k)
+        finally:
+            acc[key] = acc.get(key, 0.0) + time.thread_time() - t0
+
+    return wrapped
+
+
+def _timed_lines(gen_fn, acc: dict, key: str):
+    """A generator function whose ``next`` calls add their thread CPU time to
+    ``acc[key]`` (the x twin's share of a frame: each line it yields)."""
+
+    def wrapped(*a, **k):
+        it = gen_fn(*a, **k)
+        while True:
+            t0 = time.thread_time()
+            try:
+                item = next(it)
+            except StopIteration:
+                acc[key] = acc.get(key, 0.0) + time.thread_time() - t0
+                return
+            acc[key] = acc.get(key, 0.0) + time.thread_time() - t0
+            yield item
+
+    return wrapped
+
+
+def breakdown(scan, hooks, frames: int = 5) -> dict:
+    """Per-line thread CPU time (µs) of a frame of ``scan`` by part: ``x`` (the x twin's
+    lines), each of ``hooks`` (name → (module, attribute): the function is timed where
+    the frame path looks it up) and ``rest`` (the frame loop's own Python: total minus
+    the parts); medians over ``frames`` frames. Timing adds ~1 µs per hooked call."""
+    per = []
+    saved = [(m, a, getattr(m, a)) for m, a in hooks.values()]
+    try:
+        for _ in range(frames):
+            acc: dict = {}
+            for name, (m, a) in hooks.items():
+                setattr(m, a, _timed(getattr(m, a), acc, name))
+            scan.x.scan_frame = _timed_lines(type(scan.x).scan_frame.__get__(scan.x), acc, "x")
+            t0 = time.thread_time()
+            fr = scan.scan_frame()
+            acc["total"] = time.thread_time() - t0
+            for m, a, f in saved:
+                setattr(m, a, f)
+            del scan.x.scan_frame
+            rows = fr.topography_nm.shape[0]
+            acc["rest"] = acc["total"] - sum(v for k, v in acc.items() if k != "total")
+            per.append({k: 1e6 * v / rows for k, v in acc.items()})
+    finally:
+        for m, a, f in saved:
+            setattr(m, a, f)
+        scan.x.__dict__.pop("scan_frame", None)
+    return {k: round(float(np.median([d[k] for d in per])), 2) for k in per[0]}
+
+
 def speed(p, design, sp):
     from _zaxis_baseline import BASELINE_COMMIT, load_baseline
 
@@ -131,23 +197,46 @@ def speed(p, design, sp):
     fr_a = scan_a.scan_frame()
     identical = identical and bool(np.array_equal(fr.topography_nm, fr_a.topography_nm))
     xz, xb, xo, xa = [], [], [], []
+    cz, cb, co = [], [], []  # thread CPU time: what the load on the shared cores adds less to
     for _ in range(REPEATS):
         t0 = time.perf_counter()
         scan_a.scan_frame()
         xa.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         scan_b.scan_frame()
         xb.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        cb.append(time.thread_time() - c0)
+        t0, c0 = time.perf_counter(), time.thread_time()
         fr = scan.scan_frame()
         xz.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        cz.append(time.thread_time() - c0)
+        t0, c0 = time.perf_counter(), time.thread_time()
         for _line in xs.scan_frame():
             pass
         xo.append(time.perf_counter() - t0)
+        co.append(time.thread_time() - c0)
     scan_s = fr.topography_nm.shape[0] / fr.line_rate_hz
     runs = (("now", xz), ("baseline", xb), ("x", xo), ("ahead", xa))
     med = {k: float(np.median(v)) for k, v in runs}
+    cpu = {k: float(np.median(v)) for k, v in (("now", cz), ("baseline", cb), ("x", co))}
+    from afmcore.zaxis import kernel as kern
+    from afmcore.zaxis.feedforward import FeedforwardState
+
+    bfe = sys.modules[base.__name__.rsplit(".", 1)[0] + ".feedforward"]
+    per_line_us = {
+        "now": breakdown(
+            scan, {"z_kernel": (kern, "frame_line"), "ff_inverse": (FeedforwardState, "_inv")}
+        ),
+        "baseline": breakdown(
+            scan_b,
+            {
+                "z_kernel": (base.K, "run_z"),
+                "ff_inverse": (bfe, "inverse_drive_v"),
+                "sampling": (base.K, "surface_line"),
+                "images": (base.K, "bin_images"),
+            },
+        ),
+    }
     return {
         "scan_s": scan_s,
         "repeats": REPEATS,
@@ -162,6 +251,12 @@ def speed(p, design, sp):
         "realtime_factor_3axis_x_ahead": scan_s / med["ahead"],
         "realtime_factor_x_only": scan_s / med["x"],
         "z_share_of_wall": (med["now"] - med["x"]) / med["now"],
+        "cpu_s_median": cpu["now"],
+        "cpu_s_median_baseline": cpu["baseline"],
+        "realtime_factor_3axis_cpu": scan_s / cpu["now"],
+        "realtime_factor_3axis_cpu_baseline": scan_s / cpu["baseline"],
+        "realtime_factor_x_only_cpu": scan_s / cpu["x"],
+        "per_line_cpu_us": per_line_us,
         "load_average_1min": os.getloadavg()[0],
     }
 

@@ -89,7 +89,10 @@ def analyze_z_loop(
     The default grid spans 1 Hz … the Nyquist frequency."""
     if not isinstance(design, ControllerDesign):
         raise ParameterError("design", "expected a ControllerDesign")
-    plant, grid = _plant_and_grid(params, bool(true))
+    try:
+        plant, grid = _plant_and_grid(params, bool(true))
+    except TypeError:  # params holding an unhashable value: built for this call
+        plant, grid = _plant_and_grid.__wrapped__(params, bool(true))
     return analyze_loop(plant, design, freq_hz=grid if freq_hz is None else freq_hz)
 
 
