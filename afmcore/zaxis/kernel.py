@@ -27,7 +27,16 @@ from numba import njit
 
 from afmcore.twin.loop import _actuate
 
-__all__ = ["run_z", "F_SLOTS", "S_SLOTS", "COUNT_KEYS", "N_OUT"]
+__all__ = [
+    "run_z",
+    "frame_line",
+    "F_SLOTS",
+    "S_SLOTS",
+    "COUNT_KEYS",
+    "N_OUT",
+    "LAYOUT_SLOTS",
+    "N_WORK",
+]
 
 #: float parameter slots
 F_SLOTS = (

@@ -4,7 +4,9 @@
 controller Tustin-discretized as a cascade bank — :func:`afmcore.twin.engine.controller_discrete`,
 the x twin's discretization — hysteresis, creep, delay line, guard) and runs the compiled
 :func:`afmcore.zaxis.kernel.run_z` one line at a time; consecutive lines are one
-continuous run. :class:`ConstantForceScan` drives it with the x twin
+continuous run. Its state lives in two packed vectors the named arrays are views of, so
+a frame runs each line as one compiled call on them
+(:func:`afmcore.zaxis.kernel.frame_line`). :class:`ConstantForceScan` drives it with the x twin
 (:class:`afmcore.twin.scanner.TwinScanner`): per x line it reads the true x position and
 the line's y, takes the tip-traced collagen height there
 (:meth:`~afmcore.twin.sample.CollagenSample.height_at` on the dilated sample the x twin
@@ -389,7 +391,7 @@ class ZFrame:
     #: the kernel's per-line sums and counters (rows of (lines × 6), (lines ×
     #: len(COUNT_KEYS))) :attr:`per_line` is formed from, on first access
     line_sums: tuple = field(default=(), repr=False)
-    _per_line: list | None = field(default=None, repr=False, compare=False)
+    _per_line: list | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def per_line(self) -> list[dict]:
