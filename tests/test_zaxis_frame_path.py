@@ -29,6 +29,7 @@ class _StubX:
         h = np.random.default_rng(3).normal(0.0, 10.0, (60, 60))
         self._traced = CollagenSample(h, -1.5, -1.5, 0.05, 2.4)
         self.lengths, self.plan_every = lengths, plan_every
+        self.fail_at = -1
 
     def sample(self):
         return self._traced
@@ -36,6 +37,8 @@ class _StubX:
     def scan_frame(self, max_lines=None):
         plan = None
         for i, n in enumerate(self.lengths[:max_lines]):
+            if i == self.fail_at:
+                raise RuntimeError("the x twin failed")
             if plan is None or len(plan) != n or i % self.plan_every == 0:
                 t = np.arange(n) / n
                 plan = (1.0 + 0.01 * i) * 1.2 * (1.0 - 2.0 * np.abs(2.0 * t - 1.0))
@@ -43,11 +46,15 @@ class _StubX:
             yield _XLine(x, -1.2 + 0.15 * i, plan, 150.0)
 
 
-def _frame(mode, keep, lengths, plan_every):
-    eng = ZEngine(
+def _engine(mode):
+    return ZEngine(
         settings=ZLoopSettings(z_pi_design(ki=3600.0, notch_hz=8000.0), 90.0, mode),
         rng=np.random.default_rng(7),
     )
+
+
+def _frame(mode, keep, lengths, plan_every):
+    eng = _engine(mode)
     fr = ConstantForceScan(_StubX(lengths, plan_every), eng).scan_frame(keep_lines=keep)
     return fr, eng
 
@@ -64,6 +71,8 @@ def test_the_frame_path_is_the_line_by_line_frame_bit_for_bit(mode):
     assert a.metrics == b.metrics and a.per_line == b.per_line
     assert ea.samples == eb.samples == 2 * 667 + sum(lengths)
     assert np.array_equal(ea.counts, eb.counts) and np.array_equal(ea.states, eb.states)
+    # the noise offsets drawn in blocks leave the generator as the line-by-line draws
+    assert ea.rng.bit_generator.state == eb.rng.bit_generator.state
     # the frames differ between modes (the feedforward reached the loop)
     if mode != "none":
         c, _ = _frame("none", False, lengths, 3)
@@ -84,3 +93,22 @@ def test_the_packed_state_is_the_named_arrays():
     before = eng.cst.copy()
     eng.set_settings(ZLoopSettings(z_pi_design(ki=3100.0), 60.0))
     assert np.array_equal(eng.cst, before)
+
+
+def test_a_frame_cut_short_leaves_the_engine_as_the_lines_it_ran():
+    """The x twin failing at line 5 of 10: the error reaches the caller, and the engine
+    (state, counters, samples, noise generator) is the line-by-line run's."""
+    engines = []
+    for keep in (False, True):
+        x = _StubX([667] * 10, 3)
+        x.fail_at = 5
+        eng = _engine("both")
+        with pytest.raises(RuntimeError, match="x twin failed"):
+            ConstantForceScan(x, eng).scan_frame(keep_lines=keep)
+        engines.append(eng)
+    a, b = engines
+    assert a.samples == b.samples == 7 * 667
+    assert np.array_equal(a.states, b.states) and np.array_equal(a.counts, b.counts)
+    assert a.rng.bit_generator.state == b.rng.bit_generator.state
+    # and the next draw is the same
+    assert np.array_equal(a._noise(667), b._noise(667))

@@ -374,6 +374,54 @@ class ZEngine:
         return v
 
 
+class _FrameNoise:
+    """The noise slices of a frame's lines (:meth:`ZEngine._noise`, bit for bit), their
+    offsets drawn in one call: ``Generator.integers(0, m, k)`` gives the ``k`` values and
+    the generator state of ``k`` scalar draws, so the offsets of all the lines left are
+    drawn when a line length is first seen; a length change, a long line (fresh draws)
+    or the frame's end (:meth:`close`) puts the unused draws back (the state before the
+    block, then the used ones drawn again): the engine's generator ends as after the
+    line-by-line draws."""
+
+    def __init__(self, engine: ZEngine, lines: int) -> None:
+        self.eng, self.left = engine, lines
+        self.offs: list | None = None
+        self.used = 0
+        self.bound = 0
+        self.state = None
+
+    def take(self, n: int) -> np.ndarray:
+        eng = self.eng
+        table = eng._noise_table
+        size = len(table)
+        bound = size - n
+        if n * 4 > size or self.offs is None or self.bound != bound:
+            self.close()
+            if n * 4 > size:
+                self.left -= 1
+                return eng._noise(n)
+            self.state = eng.rng.bit_generator.state
+            self.offs = eng.rng.integers(0, bound, self.left).tolist()
+            self.used, self.bound = 0, bound
+        if self.used >= len(self.offs):  # more lines than announced: one at a time
+            self.close()
+            self.left -= 1
+            return eng._noise(n)
+        off = self.offs[self.used]
+        self.used += 1
+        self.left -= 1
+        return table[off : off + n]
+
+    def close(self) -> None:
+        """Put the unused draws back."""
+        if self.offs is not None and self.used < len(self.offs):
+            rng = self.eng.rng
+            rng.bit_generator.state = self.state
+            if self.used:
+                rng.integers(0, self.bound, self.used)
+        self.offs = None
+
+
 @dataclass
 class ZFrame:
     """A constant-force frame: images ``topography_nm``, ``error_nm`` (measured
@@ -539,63 +587,67 @@ class ConstantForceScan:
             if self.x_ahead
             else self.x.scan_frame(max_lines=max_lines)
         )
-        for xl in x_lines:
-            x_um = np.ascontiguousarray(xl.x_um, dtype=float)
-            n = len(x_um)
-            rate = xl.scan_rate_hz
-            x_opt = xl.x_opt_um
-            if idx is None or len(idx) != n // 2:
-                idx = pixel_bins(n // 2, pix)
-                inv_cnt = 1.0 / np.bincount(idx, None, pix)
-            if keep_lines:
-                surf, coup = np.empty(n), np.empty(n)
-                K.surface_coupling_line(h, *geo, x_um, float(xl.y_um), ratio, surf, coup)
+        noise = _FrameNoise(z, n_rows)
+        try:
+            for xl in x_lines:
+                x_um = np.ascontiguousarray(xl.x_um, dtype=float)
+                n = len(x_um)
+                rate = xl.scan_rate_hz
+                x_opt = xl.x_opt_um
+                if idx is None or len(idx) != n // 2:
+                    idx = pixel_bins(n // 2, pix)
+                    inv_cnt = 1.0 / np.bincount(idx, None, pix)
+                if keep_lines:
+                    surf, coup = np.empty(n), np.empty(n)
+                    K.surface_coupling_line(h, *geo, x_um, float(xl.y_um), ratio, surf, coup)
+                    if first:
+                        self._settle(ff, surf, coup, x_opt)
+                        first = False
+                    u = ff.drive_v(x_opt)
+                    zl = z._run(surf, coup, u)
+                    lines.append(zl)
+                    stats_all[row] = zl.stats
+                    counts_all[row] = [zl.counts[k] for k in K.COUNT_KEYS]
+                    ff.learn_arrays(zl.out[2], zl.out[0], gd, x_opt)
+                    K.bin_images(zl.out, n // 2, idx, inv_cnt, sp, k_n, topo, err, force, row)
+                    row += 1
+                    continue
+                if work is None or work.shape[1] != n:
+                    work = np.empty((K.N_WORK, n))
+                    zeros = np.zeros(n)
+                    have_prev = False
+                    x_opt_last = u_coupling = None
                 if first:
+                    surf, coup = work[K.W_SURF], work[K.W_COUP]
+                    K.surface_coupling_line(h, *geo, x_um, float(xl.y_um), ratio, surf, coup)
                     self._settle(ff, surf, coup, x_opt)
                     first = False
-                u = ff.drive_v(x_opt)
-                zl = z._run(surf, coup, u)
-                lines.append(zl)
-                stats_all[row] = zl.stats
-                counts_all[row] = [zl.counts[k] for k in K.COUNT_KEYS]
-                ff.learn_arrays(zl.out[2], zl.out[0], gd, x_opt)
-                K.bin_images(zl.out, n // 2, idx, inv_cnt, sp, k_n, topo, err, force, row)
+                    u = ff.drive_v(x_opt)
+                elif mode == "none":
+                    u = zeros
+                elif mode == "coupling":
+                    if x_opt is not x_opt_last or u_coupling is None:
+                        u_coupling = ff.drive_v(x_opt)
+                    u = u_coupling
+                elif not have_prev:  # a new line length: FeedforwardState's "no previous line"
+                    u = zeros if mode == "previous_line" else ff.inverse(ff.coupling(x_opt))
+                elif mode == "previous_line" or x_opt is x_opt_last:
+                    u = ff.inverse(work[K.W_NEXT])
+                else:  # "both", a new plan: the estimate plus this plan's coupling
+                    u = ff.inverse(work[K.W_PREV] + ff.coupling(x_opt))
+                if learn and x_opt is not x_opt_last:
+                    work[K.W_COUP_PRED] = ff.coupling(x_opt)
+                x_opt_last = x_opt
+                K.frame_line(
+                    z.layout, z.coefs, z.states, z.counts, noise.take(n), h, geo_v, x_um,
+                    float(xl.y_um), u, work, learn, stats_all, counts_all, idx, inv_cnt, images,
+                    row,
+                )  # fmt: skip
+                z.samples += n
+                have_prev = learn
                 row += 1
-                continue
-            if work is None or work.shape[1] != n:
-                work = np.empty((K.N_WORK, n))
-                zeros = np.zeros(n)
-                have_prev = False
-                x_opt_last = u_coupling = None
-            if first:
-                surf, coup = work[K.W_SURF], work[K.W_COUP]
-                K.surface_coupling_line(h, *geo, x_um, float(xl.y_um), ratio, surf, coup)
-                self._settle(ff, surf, coup, x_opt)
-                first = False
-                u = ff.drive_v(x_opt)
-            elif mode == "none":
-                u = zeros
-            elif mode == "coupling":
-                if x_opt is not x_opt_last or u_coupling is None:
-                    u_coupling = ff.drive_v(x_opt)
-                u = u_coupling
-            elif not have_prev:  # a new line length: FeedforwardState's "no previous line"
-                u = zeros if mode == "previous_line" else ff.inverse(ff.coupling(x_opt))
-            elif mode == "previous_line" or x_opt is x_opt_last:
-                u = ff.inverse(work[K.W_NEXT])
-            else:  # "both", a new plan: the estimate plus this plan's coupling
-                u = ff.inverse(work[K.W_PREV] + ff.coupling(x_opt))
-            if learn and x_opt is not x_opt_last:
-                work[K.W_COUP_PRED] = ff.coupling(x_opt)
-            x_opt_last = x_opt
-            K.frame_line(
-                z.layout, z.coefs, z.states, z.counts, z._noise(n), h, geo_v, x_um,
-                float(xl.y_um), u, work, learn, stats_all, counts_all, idx, inv_cnt, images,
-                row,
-            )  # fmt: skip
-            z.samples += n
-            have_prev = learn
-            row += 1
+        finally:
+            noise.close()
         stats_all, counts_all = stats_all[:row], counts_all[:row]
         return ZFrame(
             topography_nm=topo[:row],
