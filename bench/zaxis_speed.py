@@ -145,33 +145,39 @@ def _timed_lines(gen_fn, acc: dict, key: str):
     return wrapped
 
 
-def breakdown(scan, hooks, frames: int = 5) -> dict:
-    """Per-line thread CPU time (µs) of a frame of ``scan`` by part: ``x`` (the x twin's
-    lines), each of ``hooks`` (name → (module, attribute): the function is timed where
-    the frame path looks it up) and ``rest`` (the frame loop's own Python: total minus
-    the parts); medians over ``frames`` frames. Timing adds ~1 µs per hooked call."""
-    per = []
+def _one_frame(scan, hooks) -> dict:
+    """One frame of ``scan`` with ``hooks`` timed: thread CPU µs per line by part."""
+    acc: dict = {}
     saved = [(m, a, getattr(m, a)) for m, a in hooks.values()]
     try:
-        for _ in range(frames):
-            acc: dict = {}
-            for name, (m, a) in hooks.items():
-                setattr(m, a, _timed(getattr(m, a), acc, name))
-            scan.x.scan_frame = _timed_lines(type(scan.x).scan_frame.__get__(scan.x), acc, "x")
-            t0 = time.thread_time()
-            fr = scan.scan_frame()
-            acc["total"] = time.thread_time() - t0
-            for m, a, f in saved:
-                setattr(m, a, f)
-            del scan.x.scan_frame
-            rows = fr.topography_nm.shape[0]
-            acc["rest"] = acc["total"] - sum(v for k, v in acc.items() if k != "total")
-            per.append({k: 1e6 * v / rows for k, v in acc.items()})
+        for name, (m, a) in hooks.items():
+            setattr(m, a, _timed(getattr(m, a), acc, name))
+        scan.x.scan_frame = _timed_lines(type(scan.x).scan_frame.__get__(scan.x), acc, "x")
+        t0 = time.thread_time()
+        fr = scan.scan_frame()
+        acc["total"] = time.thread_time() - t0
     finally:
         for m, a, f in saved:
             setattr(m, a, f)
         scan.x.__dict__.pop("scan_frame", None)
-    return {k: round(float(np.median([d[k] for d in per])), 2) for k in per[0]}
+    acc["rest"] = acc["total"] - sum(v for k, v in acc.items() if k != "total")
+    return {k: 1e6 * v / fr.topography_nm.shape[0] for k, v in acc.items()}
+
+
+def breakdown(cases: dict, frames: int = 7) -> dict:
+    """Per-line thread CPU time (µs) of a frame by part, for each case (name → (scan,
+    hooks)): ``x`` (the x twin's lines), each hook (name → (module, attribute): the
+    function timed where the frame path looks it up), ``rest`` (the frame loop's own
+    Python: total minus the parts); frames of the cases interleaved, medians over
+    ``frames``. Timing adds ~1 µs per hooked call."""
+    per: dict = {name: [] for name in cases}
+    for _ in range(frames):
+        for name, (scan, hooks) in cases.items():
+            per[name].append(_one_frame(scan, hooks))
+    return {
+        name: {k: round(float(np.median([d[k] for d in rows])), 2) for k in rows[0]}
+        for name, rows in per.items()
+    }
 
 
 def speed(p, design, sp):
@@ -223,20 +229,23 @@ def speed(p, design, sp):
     from afmcore.zaxis.feedforward import FeedforwardState
 
     bfe = sys.modules[base.__name__.rsplit(".", 1)[0] + ".feedforward"]
-    per_line_us = {
-        "now": breakdown(
-            scan, {"z_kernel": (kern, "frame_line"), "ff_inverse": (FeedforwardState, "_inv")}
-        ),
-        "baseline": breakdown(
-            scan_b,
-            {
-                "z_kernel": (base.K, "run_z"),
-                "ff_inverse": (bfe, "inverse_drive_v"),
-                "sampling": (base.K, "surface_line"),
-                "images": (base.K, "bin_images"),
-            },
-        ),
-    }
+    per_line_us = breakdown(
+        {
+            "now": (
+                scan,
+                {"z_kernel": (kern, "frame_line"), "ff_inverse": (FeedforwardState, "_inv")},
+            ),
+            "baseline": (
+                scan_b,
+                {
+                    "z_kernel": (base.K, "run_z"),
+                    "ff_inverse": (bfe, "inverse_drive_v"),
+                    "sampling": (base.K, "surface_line"),
+                    "images": (base.K, "bin_images"),
+                },
+            ),
+        }
+    )
     return {
         "scan_s": scan_s,
         "repeats": REPEATS,
