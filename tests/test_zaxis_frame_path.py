@@ -112,3 +112,24 @@ def test_a_frame_cut_short_leaves_the_engine_as_the_lines_it_ran():
     assert a.rng.bit_generator.state == b.rng.bit_generator.state
     # and the next draw is the same
     assert np.array_equal(a._noise(667), b._noise(667))
+
+
+def test_the_packed_inverse_is_the_scipy_fft_inverse_bit_for_bit():
+    """FeedforwardState's inverse (scipy.fftpack's real-packed spectrum, product in
+    place) gives inverse_drive_v's numbers (scipy.fft rfft → −G_opt·X → irfft) bit for
+    bit, signs of zeros included, for odd and even line lengths and any scale; and it
+    leaves its input alone."""
+    from afmcore.zaxis.feedforward import FeedforwardState, inverse_drive_v
+    from afmcore.zaxis.physics import ZTwinParams
+
+    p = ZTwinParams()
+    rng = np.random.default_rng(0)
+    for n in (4, 5, 16, 500, 667):
+        ff = FeedforwardState(p, "both")
+        for scale in (1e-3, 1.0, 1e3):
+            d = scale * rng.standard_normal(n)
+            keep = d.copy()
+            a, b = ff.inverse(d), inverse_drive_v(d, p)
+            assert np.array_equal(a, b) and np.array_equal(np.signbit(a), np.signbit(b)), n
+            assert np.array_equal(d, keep)
+    assert np.any(a != 0.0)

@@ -24,13 +24,20 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.fft as sp_fft
+import scipy.fftpack as sp_fftpack  # the real-packed transforms: packed_inverse
 
 from afmcore.errors import ParameterError
 from afmcore.inversion import InversionWeights, optimal_inverse
 from afmcore.zaxis.loop import FEEDFORWARD_MODES
 from afmcore.zaxis.physics import ZTwinParams, z_position_model
 
-__all__ = ["inverse_filter", "inverse_drive_v", "coupling_prediction_nm", "FeedforwardState"]
+__all__ = [
+    "inverse_filter",
+    "inverse_drive_v",
+    "packed_inverse",
+    "coupling_prediction_nm",
+    "FeedforwardState",
+]
 
 
 def inverse_filter(n: int, params: ZTwinParams, cutoff_frac: float = 0.5) -> np.ndarray:
@@ -60,6 +67,32 @@ def inverse_drive_v(
     return sp_fft.irfft(-g * sp_fft.rfft(d), n=len(d))
 
 
+def packed_inverse(d, neg_g, neg_g_ends, ends) -> np.ndarray:
+    """``irfft(neg_g·rfft(d), n)`` — :func:`inverse_drive_v`'s numbers bit for bit, with
+    ``neg_g`` = −G_opt — on SciPy's real-packed spectrum (``scipy.fftpack``: y₀, Re y₁,
+    Im y₁, …, and Re y_{n/2} for even n), in place: the same pocketfft plans as
+    ``scipy.fft``'s rfft/irfft (the packed spectrum holds the same values, the backward
+    transform reads only the real parts of the DC and Nyquist bins, as ``irfft`` does),
+    two calls lighter (no complex copy in and out, no backend dispatch: ~5 µs of a
+    line's ~20). The product is NumPy's complex multiply on a complex view of the packed
+    pairs (its rounding does not depend on the layout) and, for the DC and Nyquist bins,
+    on ``ends`` (a 1- or 2-element complex buffer; ``neg_g_ends`` their filter values)."""
+    n = len(d)
+    y = sp_fftpack.rfft(d)
+    m = (n - 1) // 2  # complex pairs after the DC bin
+    if m:
+        pairs = y[1 : 1 + 2 * m].view(np.complex128)
+        np.multiply(neg_g[1 : 1 + m], pairs, out=pairs)
+    ends[0] = y[0]
+    if n % 2 == 0:
+        ends[1] = y[n - 1]
+    np.multiply(neg_g_ends, ends, out=ends)
+    y[0] = ends[0].real
+    if n % 2 == 0:
+        y[n - 1] = ends[1].real
+    return sp_fftpack.irfft(y, overwrite_x=True)
+
+
 def coupling_prediction_nm(x_opt_um, params: ZTwinParams) -> np.ndarray:
     """The x→z coupling predicted from the planned x: ratio·x_opt (nm)."""
     c = params.coupling
@@ -78,19 +111,21 @@ class FeedforwardState:
         self._prev_nm: np.ndarray | None = None  # previous line's d̂ minus its coupling
         self._g: np.ndarray | None = None  # the inverse filter for the line length
         self._neg_g: np.ndarray | None = None  # −G_opt (the product's first factor)
+        self._neg_g_ends: np.ndarray | None = None  # −G_opt at DC (and Nyquist, n even)
+        self._ends: np.ndarray | None = None  # the DC/Nyquist product's buffer
         self._coup_x = None
         self._coup_nm: np.ndarray | None = None
 
     def _inv(self, d: np.ndarray) -> np.ndarray:
-        """:func:`inverse_drive_v` of ``d`` with the filter kept for its length (−G_opt
-        stored once; the product formed in the spectrum's own buffer: the same numbers)."""
+        """:func:`inverse_drive_v` of ``d``, bit for bit, with the filter kept for its
+        length (:func:`packed_inverse`)."""
         n = len(d)
         if self._g is None or len(self._g) != n // 2 + 1:
             self._g = inverse_filter(n, self.params)
             self._neg_g = -self._g
-        spec = sp_fft.rfft(d)
-        np.multiply(self._neg_g, spec, out=spec)
-        return sp_fft.irfft(spec, n=n)
+            self._ends = np.empty(2 - n % 2, complex)
+            self._neg_g_ends = self._neg_g[[0, n // 2]] if n % 2 == 0 else self._neg_g[:1]
+        return packed_inverse(d, self._neg_g, self._neg_g_ends, self._ends)
 
     def inverse(self, d: np.ndarray) -> np.ndarray:
         """u_ff (V) for the disturbance ``d`` (nm) over one line (:func:`inverse_drive_v`
