@@ -75,13 +75,14 @@ def figures(p, rate, mode, pixels, min_bw=0.25):
 
 
 REPEATS = 7
+ROUNDS = 9  # of the analysis comparison (interleaved z, x, z, …)
 
 
 def analysis_speed(p, design, calls: int = 40) -> dict:
-    """The z loop analysis against the x axis's, per call (ms, median of 5 rounds): a
-    K_I move of the z loop (a new loop shape every call) on the z plant, and a K_P move of
-    the paper's x loop on Eq. 1 — the same analysis (afmcore.loop_analysis) on each
-    axis's default grid, interleaved."""
+    """The z loop analysis against the x axis's, per call (ms, median of ``ROUNDS``
+    rounds, wall and thread CPU time): a K_I move of the z loop (a new loop shape every
+    call) on the z plant, and a K_P move of the paper's x loop on Eq. 1 — the same
+    analysis (afmcore.loop_analysis) on each axis's default grid, interleaved."""
     from dataclasses import replace as _r
 
     from afmcore.feedback import paper_design
@@ -92,22 +93,28 @@ def analysis_speed(p, design, calls: int = 40) -> dict:
     gx = paper_scanner_model()
     dx = paper_design()
     fx = np.geomspace(1.0, 1e4, 2000)
-    tz, tx = [], []
-    for r in range(5):
-        t0 = time.perf_counter()
+    tz, tx, cz, cx = [], [], [], []
+    for r in range(ROUNDS):
+        t0, c0 = time.perf_counter(), time.thread_time()
         for i in range(calls):
             pid = _r(design.pid, ki=design.pid.ki * (1 + 1e-3 * (i + r * calls + 1)))
             analyze_z_loop(p, _r(design, pid=pid))
         tz.append((time.perf_counter() - t0) / calls)
-        t0 = time.perf_counter()
+        cz.append((time.thread_time() - c0) / calls)
+        t0, c0 = time.perf_counter(), time.thread_time()
         for i in range(calls):
             pid = _r(dx.pid, kp=dx.pid.kp * (1 + 1e-3 * (i + r * calls + 1)))
             analyze_loop(gx, _r(dx, pid=pid), freq_hz=fx)
         tx.append((time.perf_counter() - t0) / calls)
+        cx.append((time.thread_time() - c0) / calls)
     return {
         "z_ms_per_call": 1e3 * float(np.median(tz)),
         "x_ms_per_call": 1e3 * float(np.median(tx)),
         "z_over_x": float(np.median(tz) / np.median(tx)),
+        "z_cpu_ms_per_call": 1e3 * float(np.median(cz)),
+        "x_cpu_ms_per_call": 1e3 * float(np.median(cx)),
+        "z_over_x_cpu": float(np.median(cz) / np.median(cx)),
+        "rounds": ROUNDS,
         "z_grid_points": 1500,
         "x_grid_points": 2000,
     }
