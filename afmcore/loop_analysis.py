@@ -948,8 +948,11 @@ def _pid_zpk(pid: PidParams) -> tuple[float, np.ndarray, np.ndarray]:
     """Gain, zeros and poles (Hz) of C₀ (Eq. 6): the very numbers of ``pid.model()`` (the
     same coefficients, roots and closed-form poles) without building the model object."""
     num, den = pid.tf_coefficients()
-    if num[0] == 0:  # K_P = 0
-        num = np.trim_zeros(num, "f")
+    if num[0] == 0:  # K_P = 0 (the z tuner's designs): np.trim_zeros(num, "f"), cheaper
+        lead = 0
+        while lead < len(num) and num[lead] == 0:
+            lead += 1
+        num = num[lead:]
     zeros_hz = _roots(num) / TWO_PI if len(num) > 1 else np.zeros(0)
     poles_hz = np.array([-pid.pi_hz, -pid.sigma_hz, -pid.sigma_hz], dtype=complex)
     return float(num[0] / den[0]), zeros_hz.astype(complex), poles_hz
