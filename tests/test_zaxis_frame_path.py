@@ -15,7 +15,7 @@ from afmcore.zaxis.sim import ConstantForceScan, ZEngine, _XLine
 
 
 class _Raster:
-    pixels = 16
+    pixels = 32
 
 
 class _StubX:
@@ -34,7 +34,7 @@ class _StubX:
     def sample(self):
         return self._traced
 
-    def scan_frame(self, max_lines=None):
+    def scan_frame(self, stop=None, max_lines=None):
         plan = None
         for i, n in enumerate(self.lengths[:max_lines]):
             if i == self.fail_at:
@@ -65,7 +65,7 @@ def test_the_frame_path_is_the_line_by_line_frame_bit_for_bit(mode):
     # line 7; a new plan object every 3 lines ("both" adds the new plan's coupling)
     lengths = [667] * 4 + [500] * 3 + [667] * 3
     (a, ea), (b, eb) = (_frame(mode, keep, lengths, 3) for keep in (False, True))
-    assert a.topography_nm.shape == (10, 16)
+    assert a.topography_nm.shape == (10, 32)
     for name in ("topography_nm", "error_nm", "force_error_nn"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert a.metrics == b.metrics and a.per_line == b.per_line
@@ -96,22 +96,36 @@ def test_the_packed_state_is_the_named_arrays():
 
 
 def test_a_frame_cut_short_leaves_the_engine_as_the_lines_it_ran():
-    """The x twin failing at line 5 of 10: the error reaches the caller, and the engine
-    (state, counters, samples, noise generator) is the line-by-line run's."""
+    """The x twin failing at line 13 of 20: the error reaches the caller, and the engine
+    (state, counters, samples, noise generator) is the line-by-line run's — also with
+    the x twin in a worker thread (x_ahead: the lines before the error still run)."""
     engines = []
-    for keep in (False, True):
-        x = _StubX([667] * 10, 3)
-        x.fail_at = 5
+    for keep, ahead in ((False, False), (True, False), (False, True)):
+        x = _StubX([667] * 20, 3)
+        x.fail_at = 13
         eng = _engine("both")
         with pytest.raises(RuntimeError, match="x twin failed"):
-            ConstantForceScan(x, eng).scan_frame(keep_lines=keep)
+            ConstantForceScan(x, eng, x_ahead=ahead).scan_frame(keep_lines=keep)
         engines.append(eng)
-    a, b = engines
-    assert a.samples == b.samples == 7 * 667
-    assert np.array_equal(a.states, b.states) and np.array_equal(a.counts, b.counts)
-    assert a.rng.bit_generator.state == b.rng.bit_generator.state
+    b = engines[1]
+    for a in (engines[0], engines[2]):
+        assert a.samples == b.samples == 15 * 667
+        assert np.array_equal(a.states, b.states) and np.array_equal(a.counts, b.counts)
+        assert a.rng.bit_generator.state == b.rng.bit_generator.state
     # and the next draw is the same
-    assert np.array_equal(a._noise(667), b._noise(667))
+    assert np.array_equal(engines[0]._noise(667), b._noise(667))
+
+
+def test_the_x_twin_ahead_in_chunks_gives_the_same_frame():
+    """x_ahead hands the x lines over in chunks (AHEAD_CHUNK_LINES): a frame of 21 lines
+    (two full chunks and a partial one, a new plan every 5 lines) is the plain frame."""
+    frames = []
+    for ahead in (False, True):
+        eng = _engine("both")
+        frames.append(ConstantForceScan(_StubX([667] * 21, 5), eng, x_ahead=ahead).scan_frame())
+    a, b = frames
+    assert a.topography_nm.shape[0] == 21
+    assert np.array_equal(a.topography_nm, b.topography_nm) and a.per_line == b.per_line
 
 
 def test_the_packed_inverse_is_the_scipy_fft_inverse_bit_for_bit():

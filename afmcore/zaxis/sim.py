@@ -460,33 +460,50 @@ class _XLine:
     scan_rate_hz: float
 
 
+#: x lines handed from the worker to the z loop at a time (``x_ahead``): one queue
+#: round trip (two lock handoffs between the threads) per chunk instead of per line
+AHEAD_CHUNK_LINES = 8
+
+
 def _x_lines_ahead(x_scanner, max_lines):
     """The x twin's lines of one frame, computed in a worker thread while the caller runs
     the z loop on the lines already out: the x twin's compiled batches release the GIL,
     so x and z use two cores. Each line's x is copied before it is handed over (a later
-    batch may reuse the buffers); x_opt is the drive's (shared between lines, read-only).
+    batch may reuse the buffers), in chunks of :data:`AHEAD_CHUNK_LINES` lines; x_opt is
+    the drive's (shared between lines, read-only).
     An exception in the x twin is raised here; closing the generator stops the worker."""
     import queue
     import threading
 
-    q: queue.Queue = queue.Queue(maxsize=64)
+    q: queue.Queue = queue.Queue(maxsize=8)
     stop = threading.Event()
     done = object()
 
+    def hand_over(chunk) -> None:
+        while not stop.is_set():
+            try:
+                q.put(chunk, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
     def work():
+        chunk = []
         try:
             for xl in x_scanner.scan_frame(stop=stop, max_lines=max_lines):
-                line = _XLine(np.array(xl.x_um, dtype=float), float(xl.y_um), xl.x_opt_um,
-                              float(xl.scan_rate_hz))  # fmt: skip
-                while not stop.is_set():
-                    try:
-                        q.put(line, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-            q.put(done)
-        except BaseException as exc:  # handed to the consumer
+                chunk.append(_XLine(np.array(xl.x_um, dtype=float), float(xl.y_um),
+                                    xl.x_opt_um, float(xl.scan_rate_hz)))  # fmt: skip
+                if len(chunk) >= AHEAD_CHUNK_LINES:
+                    hand_over(chunk)
+                    chunk = []
+        except BaseException as exc:  # the lines before it, then the error, to the consumer
+            if chunk:
+                hand_over(chunk)
             q.put(exc)
+            return
+        if chunk:
+            hand_over(chunk)
+        q.put(done)
 
     t = threading.Thread(target=work, name="x-twin-ahead", daemon=True)
     t.start()
@@ -497,7 +514,7 @@ def _x_lines_ahead(x_scanner, max_lines):
                 break
             if isinstance(item, BaseException):
                 raise item
-            yield item
+            yield from item
     finally:
         stop.set()
         while t.is_alive():  # drain so a blocked put returns
@@ -517,8 +534,10 @@ class ConstantForceScan:
     the x twin's own, ``x_scanner.sample()``): runs that share one sample pass it once
     instead of each scanner generating and dilating it again. ``x_ahead`` runs the x twin
     in a worker thread ahead of the z loop (the same lines: x does not depend on z), so
-    the two compiled loops can use two cores — off by default: on the shared 2-core
-    machine it measured 9 % slower (no free core; bench/zaxis_speed.py reports both)."""
+    the two compiled loops can use two cores — off by default: what it gains depends on
+    a free core (on the shared 2-core machine at load 7, handing lines over in chunks,
+    it measured 8–15 % faster than without, per line 9 % slower before the chunks;
+    bench/zaxis_speed.py reports both)."""
 
     def __init__(
         self,
