@@ -535,9 +535,9 @@ class ConstantForceScan:
     instead of each scanner generating and dilating it again. ``x_ahead`` runs the x twin
     in a worker thread ahead of the z loop (the same lines: x does not depend on z), so
     the two compiled loops can use two cores — off by default: what it gains depends on
-    a free core (on the shared 2-core machine at load 7, handing lines over in chunks,
-    it measured 8–15 % faster than without, per line 9 % slower before the chunks;
-    bench/zaxis_speed.py reports both)."""
+    a free core (on the shared 2-core machine at load 7, with the lines handed over in
+    chunks, it measured 8–15 % faster than the plain loop; handed over one by one it had
+    been 9 % slower; bench/zaxis_speed.py reports both)."""
 
     def __init__(
         self,
