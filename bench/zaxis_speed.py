@@ -159,14 +159,19 @@ def _one_frame(scan, hooks) -> dict:
     try:
         for name, (m, a) in hooks.items():
             setattr(m, a, _timed(getattr(m, a), acc, name))
-        scan.x.scan_frame = _timed_lines(type(scan.x).scan_frame.__get__(scan.x), acc, "x")
+        # the x twin's lines: per batch (scan_frame_blocks) where the frame path reads
+        # them so, else per line (the baseline's scan_frame)
+        blocks = hasattr(sys.modules[type(scan).__module__], "_x_chunks")
+        x_attr = "scan_frame_blocks" if blocks else "scan_frame"
+        bound = getattr(type(scan.x), x_attr).__get__(scan.x)
+        setattr(scan.x, x_attr, _timed_lines(bound, acc, "x"))
         t0 = time.thread_time()
         fr = scan.scan_frame()
         acc["total"] = time.thread_time() - t0
     finally:
         for m, a, f in saved:
             setattr(m, a, f)
-        scan.x.__dict__.pop("scan_frame", None)
+        scan.x.__dict__.pop(x_attr, None)
     acc["rest"] = acc["total"] - sum(v for k, v in acc.items() if k != "total")
     return {k: 1e6 * v / fr.topography_nm.shape[0] for k, v in acc.items()}
 

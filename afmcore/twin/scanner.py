@@ -56,6 +56,7 @@ __all__ = [
     "MIN_REFERENCE_FRACTION",
     "BATCH_LINES",
     "LineResult",
+    "XBlock",
     "FrameResult",
     "TwinScanner",
 ]
@@ -225,6 +226,26 @@ class FrameResult:
             return None
         pixel_nm = self.scan.scan_size_um * 1e3 / self.scan.pixels
         return distortion(self.image_v, self.truth_v, pixel_nm)
+
+
+@dataclass(frozen=True, slots=True)
+class XBlock:
+    """A batch of raster lines as :meth:`TwinScanner.scan_frame_blocks` yields it:
+    ``first_line`` (the frame row of its first line), ``x_um`` (lines × samples, the true
+    x of each line — row j is :attr:`LineResult.x_um` of line ``first_line + j``; a new
+    array per batch), ``y_um`` (each line's y, a list), ``x_opt_um`` (the optimal
+    trajectory shared by the lines — do not modify) and ``scan_rate_hz`` (the line rate
+    run)."""
+
+    first_line: int
+    x_um: np.ndarray
+    y_um: list
+    x_opt_um: np.ndarray
+    scan_rate_hz: float
+
+    @property
+    def lines(self) -> int:
+        return int(self.x_um.shape[0])
 
 
 class TwinScanner:
@@ -551,6 +572,31 @@ class TwinScanner:
         rewinds the twin exactly to the last line yielded (module docstring), so the
         lines, the state afterwards and :attr:`t_s` are those of a line-by-line scan.
         """
+        return self._frame(stop, before_line, max_lines, None)
+
+    def scan_frame_blocks(
+        self, max_lines: int | None = None, batch_lines: int | None = None
+    ) -> Iterator[XBlock]:
+        """Scan one frame as :meth:`scan_frame` does, yielding each kernel batch as one
+        :class:`XBlock` (the true x of its lines, their y, the drive) instead of a
+        :class:`LineResult` per line: the same lines, the same twin state afterwards and
+        the same :attr:`last_frame`, without a per-line Python object. For consumers that
+        read only x (the 3-axis twin's z loop: x does not depend on z). ``batch_lines``
+        (default the scanner's) caps the lines per batch, 1–256 (the lines do not depend
+        on it). A change requested with :meth:`update` while a block is being consumed
+        applies from the next block (the block's lines were all played); closing the
+        generator after a block leaves the twin at that block's end."""
+        batch = (
+            self.batch_lines
+            if batch_lines is None
+            else check_int(batch_lines, "batch_lines", 1, 256)
+        )
+        return self._frame(None, None, max_lines, batch)
+
+    def _frame(self, stop, before_line, max_lines, block_lines):
+        """The frame loop of :meth:`scan_frame` (``block_lines`` None: a LineResult per
+        line) and :meth:`scan_frame_blocks` (an XBlock per batch of up to
+        ``block_lines`` lines)."""
         self._apply_pending(frame_start=True)
         raster = self.scan
         traced = self.sample() if self.imaging else None
@@ -559,7 +605,11 @@ class TwinScanner:
         ys = raster.pixel_y_um().tolist()
         limit = 8192 if max_lines is None else check_int(max_lines, "max_lines", 0, 8192)
         n_lines = min(raster.pixels, limit)
-        batch = 1 if before_line is not None else self.batch_lines
+        blocks = block_lines is not None
+        if blocks:
+            batch = block_lines
+        else:
+            batch = 1 if before_line is not None else self.batch_lines
         fs = self.fs
         p: Played | None = None
         kept = 0
@@ -577,6 +627,16 @@ class TwinScanner:
                 self._apply_pending(frame_start=False)
                 p = self._run(self.scan, i, min(batch, n_lines - i), traced is not None)
                 k, n = p.lines, p.drive.samples_per_line
+                if blocks:  # the whole batch, one object
+                    for j in range(k):
+                        frame.add(p, j)
+                    kept = k
+                    d = p.drive
+                    yield XBlock(i, p.x_true_um, ys[i : i + k], d.x_opt_um, d.line_rate_hz)
+                    p.keep(kept)
+                    p = None
+                    i += kept
+                    continue
                 s_end = self.engine.samples
                 # clipped samples since creation at each line's end
                 after = np.cumsum(p.sat[::-1], axis=0)[::-1] - p.sat

@@ -465,12 +465,54 @@ class _XLine:
 AHEAD_CHUNK_LINES = 8
 
 
+def _x_chunks(x_scanner, max_lines, stop=None):
+    """The x twin's lines of one frame in chunks, each a list of ``(x_um, y_um,
+    x_opt_um, scan_rate_hz)`` per line: one chunk per compiled x batch from
+    :meth:`~afmcore.twin.scanner.TwinScanner.scan_frame_blocks` where the scanner has it
+    (rows of the batch's array: a new array per batch, so a chunk stays valid while
+    later batches run), else :data:`AHEAD_CHUNK_LINES` lines of ``scan_frame`` at a time
+    (each line's x copied: a later line may reuse the buffers). x_opt is the drive's
+    (shared between lines, read-only). ``stop`` (a threading.Event) ends a
+    line-by-line scan early; an error in the x twin comes after the lines before it."""
+    blocks = getattr(x_scanner, "scan_frame_blocks", None)
+    if blocks is not None:
+        for b in blocks(max_lines=max_lines):
+            x_opt, rate = b.x_opt_um, float(b.scan_rate_hz)
+            yield [(x, float(y), x_opt, rate) for x, y in zip(b.x_um, b.y_um, strict=True)]
+        return
+    chunk = []
+    try:
+        for xl in x_scanner.scan_frame(stop=stop, max_lines=max_lines):
+            chunk.append((np.array(xl.x_um, dtype=float), float(xl.y_um), xl.x_opt_um,
+                          float(xl.scan_rate_hz)))  # fmt: skip
+            if len(chunk) >= AHEAD_CHUNK_LINES:
+                yield chunk
+                chunk = []
+    except Exception:  # the lines before an x error first, then the error
+        if chunk:
+            yield chunk
+        raise
+    if chunk:
+        yield chunk
+
+
+def _x_lines(x_scanner, max_lines):
+    """The x twin's lines of one frame, ``(x_um, y_um, x_opt_um, scan_rate_hz)`` each,
+    in the caller's thread: per compiled x batch (:func:`_x_chunks`) where the scanner
+    has blocks — no per-line Python object on the x side — else line by line."""
+    if getattr(x_scanner, "scan_frame_blocks", None) is not None:
+        for chunk in _x_chunks(x_scanner, max_lines):
+            yield from chunk
+        return
+    for xl in x_scanner.scan_frame(max_lines=max_lines):
+        yield xl.x_um, xl.y_um, xl.x_opt_um, xl.scan_rate_hz
+
+
 def _x_lines_ahead(x_scanner, max_lines):
     """The x twin's lines of one frame, computed in a worker thread while the caller runs
     the z loop on the lines already out: the x twin's compiled batches release the GIL,
-    so x and z use two cores. Each line's x is copied before it is handed over (a later
-    batch may reuse the buffers), in chunks of :data:`AHEAD_CHUNK_LINES` lines; x_opt is
-    the drive's (shared between lines, read-only).
+    so x and z use two cores. Handed over in chunks (:func:`_x_chunks`: one queue round
+    trip, two lock handoffs between the threads, per chunk).
     An exception in the x twin is raised here; closing the generator stops the worker."""
     import queue
     import threading
@@ -488,21 +530,17 @@ def _x_lines_ahead(x_scanner, max_lines):
                 continue
 
     def work():
-        chunk = []
+        chunks = _x_chunks(x_scanner, max_lines, stop)
         try:
-            for xl in x_scanner.scan_frame(stop=stop, max_lines=max_lines):
-                chunk.append(_XLine(np.array(xl.x_um, dtype=float), float(xl.y_um),
-                                    xl.x_opt_um, float(xl.scan_rate_hz)))  # fmt: skip
-                if len(chunk) >= AHEAD_CHUNK_LINES:
-                    hand_over(chunk)
-                    chunk = []
-        except BaseException as exc:  # the lines before it, then the error, to the consumer
-            if chunk:
+            for chunk in chunks:
                 hand_over(chunk)
+                if stop.is_set():
+                    break
+        except BaseException as exc:  # the lines before it, then the error, to the consumer
             q.put(exc)
             return
-        if chunk:
-            hand_over(chunk)
+        finally:
+            chunks.close()
         q.put(done)
 
     t = threading.Thread(target=work, name="x-twin-ahead", daemon=True)
@@ -601,24 +639,20 @@ class ConstantForceScan:
         have_prev = False  # work holds the last line's previous-line estimate
         x_opt_last = u_coupling = None
         row = 0
-        x_lines = (
-            _x_lines_ahead(self.x, max_lines)
-            if self.x_ahead
-            else self.x.scan_frame(max_lines=max_lines)
-        )
+        x_lines = _x_lines_ahead(self.x, max_lines) if self.x_ahead else _x_lines(self.x, max_lines)
         noise = _FrameNoise(z, n_rows)
         try:
-            for xl in x_lines:
-                x_um = np.ascontiguousarray(xl.x_um, dtype=float)
+            for x_um, y_um, x_opt, x_rate in x_lines:
+                rate = x_rate
+                x_um = np.ascontiguousarray(x_um, dtype=float)
+                y_um = float(y_um)
                 n = len(x_um)
-                rate = xl.scan_rate_hz
-                x_opt = xl.x_opt_um
                 if idx is None or len(idx) != n // 2:
                     idx = pixel_bins(n // 2, pix)
                     inv_cnt = 1.0 / np.bincount(idx, None, pix)
                 if keep_lines:
                     surf, coup = np.empty(n), np.empty(n)
-                    K.surface_coupling_line(h, *geo, x_um, float(xl.y_um), ratio, surf, coup)
+                    K.surface_coupling_line(h, *geo, x_um, y_um, ratio, surf, coup)
                     if first:
                         self._settle(ff, surf, coup, x_opt)
                         first = False
@@ -638,7 +672,7 @@ class ConstantForceScan:
                     x_opt_last = u_coupling = None
                 if first:
                     surf, coup = work[K.W_SURF], work[K.W_COUP]
-                    K.surface_coupling_line(h, *geo, x_um, float(xl.y_um), ratio, surf, coup)
+                    K.surface_coupling_line(h, *geo, x_um, y_um, ratio, surf, coup)
                     self._settle(ff, surf, coup, x_opt)
                     first = False
                     u = ff.drive_v(x_opt)
@@ -659,7 +693,7 @@ class ConstantForceScan:
                 x_opt_last = x_opt
                 K.frame_line(
                     z.layout, z.coefs, z.states, z.counts, noise.take(n), h, geo_v, x_um,
-                    float(xl.y_um), u, work, learn, stats_all, counts_all, idx, inv_cnt, images,
+                    y_um, u, work, learn, stats_all, counts_all, idx, inv_cnt, images,
                     row,
                 )  # fmt: skip
                 z.samples += n
