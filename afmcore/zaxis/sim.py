@@ -465,7 +465,13 @@ class _XLine:
 AHEAD_CHUNK_LINES = 8
 
 
-def _x_chunks(x_scanner, max_lines, stop=None):
+#: x lines per compiled x batch when the z loop runs in the caller's thread: fewer
+#: batches, less per-batch Python (planning, checkpoint, measurement); 64 lines of 667
+#: samples keep the batch's arrays (~1.4 MB each) cache-sized (at 256 they are not)
+X_BLOCK_LINES = 64
+
+
+def _x_chunks(x_scanner, max_lines, stop=None, batch_lines=None):
     """The x twin's lines of one frame in chunks, each a list of ``(x_um, y_um,
     x_opt_um, scan_rate_hz)`` per line: one chunk per compiled x batch from
     :meth:`~afmcore.twin.scanner.TwinScanner.scan_frame_blocks` where the scanner has it
@@ -473,10 +479,11 @@ def _x_chunks(x_scanner, max_lines, stop=None):
     later batches run), else :data:`AHEAD_CHUNK_LINES` lines of ``scan_frame`` at a time
     (each line's x copied: a later line may reuse the buffers). x_opt is the drive's
     (shared between lines, read-only). ``stop`` (a threading.Event) ends a
-    line-by-line scan early; an error in the x twin comes after the lines before it."""
+    line-by-line scan early; an error in the x twin comes after the lines before it.
+    ``batch_lines``: the blocks' size (default the scanner's)."""
     blocks = getattr(x_scanner, "scan_frame_blocks", None)
     if blocks is not None:
-        for b in blocks(max_lines=max_lines):
+        for b in blocks(max_lines=max_lines, batch_lines=batch_lines):
             x_opt, rate = b.x_opt_um, float(b.scan_rate_hz)
             yield [(x, float(y), x_opt, rate) for x, y in zip(b.x_um, b.y_um, strict=True)]
         return
@@ -498,10 +505,12 @@ def _x_chunks(x_scanner, max_lines, stop=None):
 
 def _x_lines(x_scanner, max_lines):
     """The x twin's lines of one frame, ``(x_um, y_um, x_opt_um, scan_rate_hz)`` each,
-    in the caller's thread: per compiled x batch (:func:`_x_chunks`) where the scanner
-    has blocks — no per-line Python object on the x side — else line by line."""
+    in the caller's thread: per compiled x batch of :data:`X_BLOCK_LINES` lines
+    (:func:`_x_chunks`) where the scanner has blocks — no per-line Python object on the
+    x side — else line by line. (The worker of :func:`_x_lines_ahead` keeps the
+    scanner's batches: smaller, so the z loop starts sooner.)"""
     if getattr(x_scanner, "scan_frame_blocks", None) is not None:
-        for chunk in _x_chunks(x_scanner, max_lines):
+        for chunk in _x_chunks(x_scanner, max_lines, batch_lines=X_BLOCK_LINES):
             yield from chunk
         return
     for xl in x_scanner.scan_frame(max_lines=max_lines):
