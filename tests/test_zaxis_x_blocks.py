@@ -1,0 +1,80 @@
+"""The 3-axis frame reads the x twin per compiled batch (TwinScanner.scan_frame_blocks)
+and gives bit for bit the frame, the z engine and the x twin of reading it line by line
+(scan_frame's LineResults); the feedforward's direct pocketfft call is the public
+scipy.fftpack path bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from afmcore.twin.sample import CollagenSample
+from afmcore.twin.scanner import TwinScanner
+from afmcore.zaxis.loop import ZLoopSettings, z_pi_design
+from afmcore.zaxis.sim import ConstantForceScan, ZEngine
+
+
+class _LinesOnly:
+    """A TwinScanner seen without scan_frame_blocks: the frame path falls back to the
+    line-by-line scan_frame (the reference)."""
+
+    def __init__(self, xs):
+        self._xs = xs
+        self.scan = xs.scan
+
+    def sample(self):
+        return self._xs.sample()
+
+    def scan_frame(self, stop=None, max_lines=None):
+        return self._xs.scan_frame(stop=stop, max_lines=max_lines)
+
+
+def _run(wrap, ahead, keep):
+    # a small rough surface over the scan: what is tested is where x comes from
+    h = np.random.default_rng(3).normal(0.0, 10.0, (80, 80))
+    traced = CollagenSample(h, -2.0, -2.0, 0.05, 2.4)
+    xs = TwinScanner(mode="inv", scan_rate_hz=150.0, imaging=False, seed=2, pixels=20)
+    eng = ZEngine(
+        settings=ZLoopSettings(z_pi_design(ki=3600.0, notch_hz=8000.0), 90.0, "both"),
+        rng=np.random.default_rng(7),
+    )
+    scan = ConstantForceScan(_LinesOnly(xs) if wrap else xs, eng, traced=traced, x_ahead=ahead)
+    frames = [scan.scan_frame(keep_lines=keep), scan.scan_frame(max_lines=13)]
+    return frames, eng, xs
+
+
+def test_the_frame_from_x_blocks_is_the_line_by_line_frame_bit_for_bit():
+    ref_frames, ref_eng, ref_xs = _run(wrap=True, ahead=False, keep=False)
+    assert [f.topography_nm.shape[0] for f in ref_frames] == [20, 13]
+    for ahead, keep in ((False, False), (True, False), (False, True)):
+        frames, eng, xs = _run(wrap=False, ahead=ahead, keep=keep)
+        for a, b in zip(frames, ref_frames, strict=True):
+            for name in ("topography_nm", "error_nm", "force_error_nn"):
+                assert np.array_equal(getattr(a, name), getattr(b, name)), (name, ahead, keep)
+            assert a.metrics == b.metrics and a.per_line == b.per_line
+            assert a.line_rate_hz == b.line_rate_hz
+        # the z engine and the x twin end as the line-by-line run's
+        assert eng.samples == ref_eng.samples and np.array_equal(eng.states, ref_eng.states)
+        assert eng.rng.bit_generator.state == ref_eng.rng.bit_generator.state
+        assert xs.engine.samples == ref_xs.engine.samples and xs.t_s == ref_xs.t_s
+        assert np.array_equal(xs.engine.states, ref_xs.engine.states)
+        assert xs.last_frame.metrics == ref_xs.last_frame.metrics
+        assert xs.last_frame.lines == 13 and xs.frame_index == ref_xs.frame_index == 2
+
+
+def test_the_direct_pocketfft_inverse_is_the_public_path_bit_for_bit():
+    from afmcore.zaxis import feedforward as F
+    from afmcore.zaxis.physics import ZTwinParams
+
+    assert F._r2r_fftpack is not None  # the direct call is what the frame path runs
+    rng = np.random.default_rng(1)
+    for n in (667, 500, 5, 4):
+        ff = F.FeedforwardState(ZTwinParams(), "both")
+        d = rng.normal(0.0, 30.0, n)
+        d[1] = -0.0
+        a = ff.inverse(d)
+        b = F._packed_inverse_public(d, ff._neg_g, ff._neg_g_ends, ff._ends)
+        assert a.tobytes() == b.tobytes(), n  # signs of zeros included
+        # a strided or non-float64 line is taken as its contiguous float64 copy
+        strided = np.repeat(d, 2)[::2]
+        assert ff.inverse(strided).tobytes() == a.tobytes()
+        assert n < 100 or np.any(a != 0.0)  # (a 4- or 5-sample line has no band to invert)
