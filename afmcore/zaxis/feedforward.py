@@ -121,6 +121,37 @@ def _packed_inverse_public(d, neg_g, neg_g_ends, ends) -> np.ndarray:
     return sp_fftpack.irfft(y, overwrite_x=True)
 
 
+#: (params, n) → (G_opt, −G_opt, −G_opt at DC and Nyquist), read-only: a frame's
+#: FeedforwardState takes its line's filter from here instead of designing it again
+#: (:func:`inverse_filter`: ~2 ms, ~8 µs a line of a 256-line frame)
+_FILTERS: dict = {}
+_FILTERS_MAX = 16
+
+
+def _line_filter(params: ZTwinParams, n: int) -> tuple:
+    """:func:`inverse_filter` of an ``n``-sample line (default cutoff), its negative and
+    the negative's DC (and, n even, Nyquist) values, all read-only — kept per equal
+    ``params`` and ``n`` (the filter depends on nothing else); the same numbers as
+    designing it anew."""
+    key = (params, n)
+    try:
+        hit = _FILTERS.get(key)
+    except TypeError:  # params that do not hash (a field holding an array): not kept
+        key, hit = None, None
+    if hit is None:
+        g = inverse_filter(n, params)
+        neg_g = -g
+        neg_ends = neg_g[[0, n // 2]] if n % 2 == 0 else neg_g[:1].copy()
+        for a in (g, neg_g, neg_ends):
+            a.flags.writeable = False
+        hit = (g, neg_g, neg_ends)
+        if key is not None:
+            if len(_FILTERS) >= _FILTERS_MAX:
+                _FILTERS.pop(next(iter(_FILTERS)), None)
+            _FILTERS[key] = hit
+    return hit
+
+
 def coupling_prediction_nm(x_opt_um, params: ZTwinParams) -> np.ndarray:
     """The x→z coupling predicted from the planned x: ratio·x_opt (nm)."""
     c = params.coupling
@@ -141,6 +172,7 @@ class FeedforwardState:
         self._neg_g: np.ndarray | None = None  # −G_opt (the product's first factor)
         self._neg_g_ends: np.ndarray | None = None  # −G_opt at DC (and Nyquist, n even)
         self._ends: np.ndarray | None = None  # the DC/Nyquist product's buffer
+        self._n = -1  # the line length of the filter
         self._coup_x = None
         self._coup_nm: np.ndarray | None = None
 
@@ -148,11 +180,10 @@ class FeedforwardState:
         """:func:`inverse_drive_v` of ``d``, bit for bit, with the filter kept for its
         length (:func:`packed_inverse`)."""
         n = len(d)
-        if self._g is None or len(self._g) != n // 2 + 1:
-            self._g = inverse_filter(n, self.params)
-            self._neg_g = -self._g
+        if self._g is None or self._n != n:  # (n and n + 1 can share len(G_opt))
+            self._g, self._neg_g, self._neg_g_ends = _line_filter(self.params, n)
             self._ends = np.empty(2 - n % 2, complex)
-            self._neg_g_ends = self._neg_g[[0, n // 2]] if n % 2 == 0 else self._neg_g[:1]
+            self._n = n
         return packed_inverse(d, self._neg_g, self._neg_g_ends, self._ends)
 
     def inverse(self, d: np.ndarray) -> np.ndarray:

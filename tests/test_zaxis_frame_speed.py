@@ -78,3 +78,28 @@ def test_the_direct_pocketfft_inverse_is_the_public_path_bit_for_bit():
         strided = np.repeat(d, 2)[::2]
         assert ff.inverse(strided).tobytes() == a.tobytes()
         assert n < 100 or np.any(a != 0.0)  # (a 4- or 5-sample line has no band to invert)
+
+
+def test_the_kept_line_filter_is_the_filter_designed_anew_and_follows_the_length():
+    """FeedforwardState takes its filter from the per-(params, length) store: the same
+    numbers as inverse_drive_v with a filter designed for the line; read-only and shared
+    by the states; a length change to n + 1 (same len(G_opt): 666 → 667) or to another
+    params gets that line's filter."""
+    from dataclasses import replace
+
+    from afmcore.zaxis import feedforward as F
+    from afmcore.zaxis.physics import ZTwinParams
+
+    p = ZTwinParams()
+    rng = np.random.default_rng(2)
+    a, b = F.FeedforwardState(p, "both"), F.FeedforwardState(ZTwinParams(), "both")
+    for n in (666, 667, 666):
+        d = rng.normal(0.0, 30.0, n)
+        fresh = F.inverse_drive_v(d, p, g_opt=F.inverse_filter(n, p))
+        assert a.inverse(d).tobytes() == fresh.tobytes() == b.inverse(d).tobytes(), n
+    assert a._g is b._g and not a._g.flags.writeable and not a._neg_g.flags.writeable
+    other = replace(p, piezo=replace(p.piezo, delay_s=p.piezo.delay_s + 3e-5))  # 3 samples more
+    c = F.FeedforwardState(other, "both")
+    d = rng.normal(0.0, 30.0, 666)
+    assert c.inverse(d).tobytes() == F.inverse_drive_v(d, other).tobytes()
+    assert not np.array_equal(c.inverse(d), a.inverse(d))
