@@ -20,9 +20,11 @@ Prints one JSON object:
   (``x_ahead``: x and z on two cores); with the 1-minute load average; the same frames'
   medians by the thread's CPU time (``*_cpu``: what other processes on the shared cores
   add less to — the wall figures are the goal's, the CPU figures the comparable ones);
-  ``per_line_cpu_us``: a frame's CPU time per line by part (the x twin's lines, the z
-  kernel call(s), the feedforward's inverse filter, the rest: the frame loop's Python),
-  today's and the baseline's;
+  ``per_line_cpu_us``: a frame's CPU time per line by part (the x twin's lines — today's
+  read per compiled batch, ``TwinScanner.scan_frame_blocks``, ``x_kernel`` the compiled
+  batches inside them — the z kernel call(s), the feedforward's inverse filter, the
+  rest: the frame loop's Python), today's and the baseline's; ``*_ns_per_sample``:
+  today's compiled x and z loops per sample;
 * ``analysis``: the z loop analysis per call beside the x axis's (a gain move each call,
   the same afmcore.loop_analysis on each axis's default grid).
 
@@ -172,7 +174,10 @@ def _one_frame(scan, hooks) -> dict:
         for m, a, f in saved:
             setattr(m, a, f)
         scan.x.__dict__.pop(x_attr, None)
-    acc["rest"] = acc["total"] - sum(v for k, v in acc.items() if k != "total")
+    # parts named "x_…" run inside the x twin's lines (already in "x")
+    acc["rest"] = acc["total"] - sum(
+        v for k, v in acc.items() if k != "total" and not k.startswith("x_")
+    )
     return {k: 1e6 * v / fr.topography_nm.shape[0] for k, v in acc.items()}
 
 
@@ -234,9 +239,11 @@ def speed(p, design, sp):
         xo.append(time.perf_counter() - t0)
         co.append(time.thread_time() - c0)
     scan_s = fr.topography_nm.shape[0] / fr.line_rate_hz
+    n_line = round(p.sample_rate_hz / fr.line_rate_hz)
     runs = (("now", xz), ("baseline", xb), ("x", xo), ("ahead", xa))
     med = {k: float(np.median(v)) for k, v in runs}
     cpu = {k: float(np.median(v)) for k, v in (("now", cz), ("baseline", cb), ("x", co))}
+    from afmcore.twin import engine as twin_engine
     from afmcore.zaxis import kernel as kern
     from afmcore.zaxis.feedforward import FeedforwardState
 
@@ -245,7 +252,11 @@ def speed(p, design, sp):
         {
             "now": (
                 scan,
-                {"z_kernel": (kern, "frame_line"), "ff_inverse": (FeedforwardState, "_inv")},
+                {
+                    "z_kernel": (kern, "frame_line"),
+                    "ff_inverse": (FeedforwardState, "_inv"),
+                    "x_kernel": (twin_engine, "run_lines"),  # the x twin's compiled batches
+                },
             ),
             "baseline": (
                 scan_b,
@@ -278,6 +289,10 @@ def speed(p, design, sp):
         "realtime_factor_3axis_cpu_baseline": scan_s / cpu["baseline"],
         "realtime_factor_x_only_cpu": scan_s / cpu["x"],
         "per_line_cpu_us": per_line_us,
+        # the compiled loops per sample (thread CPU time): what is left of x and z
+        "samples_per_line": n_line,
+        "x_kernel_ns_per_sample": 1e3 * per_line_us["now"]["x_kernel"] / n_line,
+        "z_kernel_ns_per_sample": 1e3 * per_line_us["now"]["z_kernel"] / n_line,
         "load_average_1min": os.getloadavg()[0],
     }
 
