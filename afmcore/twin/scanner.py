@@ -585,7 +585,8 @@ class TwinScanner:
         (default the scanner's) caps the lines per batch, 1–256 (the lines do not depend
         on it). A change requested with :meth:`update` while a block is being consumed
         applies from the next block (the block's lines were all played); closing the
-        generator after a block leaves the twin at that block's end."""
+        generator after a block leaves the twin at that block's end; :attr:`t_s` while a
+        block is consumed is the time at its end."""
         batch = (
             self.batch_lines
             if batch_lines is None

@@ -584,7 +584,9 @@ class ConstantForceScan:
     the two compiled loops can use two cores — off by default: what it gains depends on
     a free core (on the shared 2-core machine at load 7, with the lines handed over in
     chunks, it measured 8–15 % faster than the plain loop; handed over one by one it had
-    been 9 % slower; bench/zaxis_speed.py reports both)."""
+    been 9 % slower; since the plain loop reads x per compiled batch,
+    :data:`X_BLOCK_LINES` lines at a time, the two measured alike at load 8–14: 37× and
+    39× real time, medians of 3 runs; bench/zaxis_speed.py reports both)."""
 
     def __init__(
         self,
