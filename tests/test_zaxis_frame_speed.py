@@ -1,7 +1,7 @@
 """The 3-axis frame reads the x twin per compiled batch (TwinScanner.scan_frame_blocks)
 and gives bit for bit the frame, the z engine and the x twin of reading it line by line
-(scan_frame's LineResults); the feedforward's direct pocketfft call is the public
-scipy.fftpack path bit for bit."""
+(scan_frame's LineResults); the feedforward's real-packed (scipy.fftpack) inverse is
+scipy.fft's rfft/irfft path bit for bit."""
 
 from __future__ import annotations
 
@@ -61,18 +61,17 @@ def test_the_frame_from_x_blocks_is_the_line_by_line_frame_bit_for_bit():
         assert xs.last_frame.lines == 13 and xs.frame_index == ref_xs.frame_index == 2
 
 
-def test_the_direct_pocketfft_inverse_is_the_public_path_bit_for_bit():
+def test_the_packed_inverse_is_scipy_fft_path_bit_for_bit():
     from afmcore.zaxis import feedforward as F
     from afmcore.zaxis.physics import ZTwinParams
 
-    assert F._r2r_fftpack is not None  # the direct call is what the frame path runs
     rng = np.random.default_rng(1)
     for n in (667, 500, 5, 4):
         ff = F.FeedforwardState(ZTwinParams(), "both")
         d = rng.normal(0.0, 30.0, n)
         d[1] = -0.0
         a = ff.inverse(d)
-        b = F._packed_inverse_public(d, ff._neg_g, ff._neg_g_ends, ff._ends)
+        b = F.inverse_drive_v(d, ff.params)  # scipy.fft's complex rfft/irfft
         assert a.tobytes() == b.tobytes(), n  # signs of zeros included
         # a strided or non-float64 line is taken as its contiguous float64 copy
         strided = np.repeat(d, 2)[::2]

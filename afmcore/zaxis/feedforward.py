@@ -26,11 +26,6 @@ import numpy as np
 import scipy.fft as sp_fft
 import scipy.fftpack as sp_fftpack  # the real-packed transforms: packed_inverse
 
-try:  # the pocketfft function scipy.fftpack's rfft/irfft end in (called directly)
-    from scipy.fft._pocketfft.pypocketfft import r2r_fftpack as _r2r_fftpack
-except ImportError:  # pragma: no cover - another SciPy layout: the public functions
-    _r2r_fftpack = None
-
 from afmcore.errors import ParameterError
 from afmcore.inversion import InversionWeights, optimal_inverse
 from afmcore.zaxis.loop import FEEDFORWARD_MODES
@@ -81,20 +76,11 @@ def packed_inverse(d, neg_g, neg_g_ends, ends) -> np.ndarray:
     two calls lighter (no complex copy in and out, no backend dispatch: ~5 µs of a
     line's ~20). The product is NumPy's complex multiply on a complex view of the packed
     pairs (its rounding does not depend on the layout) and, for the DC and Nyquist bins,
-    on ``ends`` (a 1- or 2-element complex buffer; ``neg_g_ends`` their filter values).
-
-    The two transforms call the pocketfft function ``scipy.fftpack.rfft``/``irfft`` end
-    in (``r2r_fftpack``: forward unscaled, backward scaled by 1/n in place) with the
-    arguments those pass, skipping their Python argument handling (~3 µs a line); where
-    SciPy does not have it, the public functions."""
+    on ``ends`` (a 1- or 2-element complex buffer; ``neg_g_ends`` their filter values)."""
     n = len(d)
-    if _r2r_fftpack is None:
-        return _packed_inverse_public(d, neg_g, neg_g_ends, ends)
-    if not isinstance(d, np.ndarray) or d.dtype != np.float64 or not d.flags.c_contiguous:
-        d = np.ascontiguousarray(d, dtype=np.float64)
-    y = _r2r_fftpack(d, (-1,), True, True, 0, None, 1)
+    y = sp_fftpack.rfft(d)
     _packed_product(y, n, neg_g, neg_g_ends, ends)
-    return _r2r_fftpack(y, (-1,), False, False, 2, y, 1)
+    return sp_fftpack.irfft(y, overwrite_x=True)
 
 
 def _packed_product(y, n, neg_g, neg_g_ends, ends) -> None:
@@ -111,14 +97,6 @@ def _packed_product(y, n, neg_g, neg_g_ends, ends) -> None:
     y[0] = ends[0].real
     if n % 2 == 0:
         y[n - 1] = ends[1].real
-
-
-def _packed_inverse_public(d, neg_g, neg_g_ends, ends) -> np.ndarray:
-    """:func:`packed_inverse` through ``scipy.fftpack``'s public rfft/irfft."""
-    n = len(d)
-    y = sp_fftpack.rfft(d)
-    _packed_product(y, n, neg_g, neg_g_ends, ends)
-    return sp_fftpack.irfft(y, overwrite_x=True)
 
 
 #: (params, n) → (G_opt, −G_opt, −G_opt at DC and Nyquist), read-only: a frame's
