@@ -82,7 +82,7 @@ def wait_http(url: str, timeout: float = 30.0, proc: subprocess.Popen | None = N
                 return
         except httpx.HTTPError as exc:
             last = exc
-        time.sleep(0.2)
+        time.sleep(0.05)
     raise TimeoutError(f"{url} did not answer within {timeout} s ({last})")
 
 
@@ -124,6 +124,46 @@ class Stack:
             self._tmp.cleanup()
 
 
+#: ``AFMTUNE_TEST_FORK=0`` starts each stack process with a fresh interpreter (Popen)
+FORK_ENV = "AFMTUNE_TEST_FORK"
+_FORK_SERVERS: list = []  # at most one, for the environment it was started with
+
+
+def _forkable(extra_env: dict | None) -> bool:
+    """Whether a stack may come from the fork server: only ``AFM_*`` variables differ from
+    the test process's environment (those are read when the app starts, never at import)."""
+    if os.environ.get(FORK_ENV, "1") == "0":
+        return False
+    return all(k.startswith("AFM_") for k in (extra_env or {}))
+
+
+def _fork_server(base_env: dict[str, str]):
+    """This process's fork server (:mod:`frontend.stack_forkserver`) for ``base_env``,
+    started on first use and ended at exit; a new one when the environment changed."""
+    import atexit
+
+    from frontend.stack_forkserver import ForkServer
+
+    imports_env = {k: v for k, v in base_env.items() if k != "PYTEST_CURRENT_TEST"}
+    if _FORK_SERVERS and _FORK_SERVERS[0].env != imports_env:
+        _FORK_SERVERS.pop().close()
+    if not _FORK_SERVERS:
+        server = ForkServer(imports_env)
+        atexit.register(server.close)
+        _FORK_SERVERS.append(server)
+    return _FORK_SERVERS[0]
+
+
+def _start_afmtune(forks, py: str, env: dict[str, str], log: Path, argv: list[str]):
+    """``python -m afmtune <argv>`` with ``env``, its output to ``log``: forked from
+    ``forks`` (the imports done once per test process) or, when None, a fresh Popen."""
+    if forks is not None:
+        return forks.spawn(argv, env, str(log), os.getcwd())
+    return subprocess.Popen(
+        [py, "-m", "afmtune", *argv], env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT
+    )
+
+
 def start_stack(
     *,
     speed_factor: float = 4.0,
@@ -141,9 +181,10 @@ def start_stack(
     logs = Path(log_dir) if log_dir else Path(tmp.name)
     logs.mkdir(parents=True, exist_ok=True)
     api_port, ui_port = free_port(), free_port()
-    env = {
-        k: v for k, v in os.environ.items() if not k.startswith("AFM_")
-    }  # a developer's AFM_* must not leak in
+    # a developer's AFM_* must not leak in
+    base_env = {k: v for k, v in os.environ.items() if not k.startswith("AFM_")}
+    base_env["PYTHONUNBUFFERED"] = "1"
+    env = dict(base_env)
     env.update(
         {
             "AFM_SPEED_FACTOR": str(speed_factor),
@@ -166,12 +207,11 @@ def start_stack(
         prepare(data_dir)
     api_log = logs / f"api-{api_port}.log"
     stack.logs.append(api_log)
-    api_proc = subprocess.Popen(
-        [py, "-m", "afmtune", "serve", "--no-ui", "--port", str(api_port),
-         "--data-dir", str(data_dir), "--log-level", "warning"],
-        env=env,
-        stdout=api_log.open("wb"),
-        stderr=subprocess.STDOUT,
+    forks = _fork_server(base_env) if _forkable(extra_env) else None
+    api_proc = _start_afmtune(
+        forks, py, env, api_log,
+        ["serve", "--no-ui", "--port", str(api_port), "--data-dir", str(data_dir),
+         "--log-level", "warning"],
     )  # fmt: skip
     stack.procs.append(api_proc)
     try:
@@ -179,11 +219,8 @@ def start_stack(
         if ui:
             ui_log = logs / f"ui-{ui_port}.log"
             stack.logs.append(ui_log)
-            ui_proc = subprocess.Popen(
-                [py, "-m", "afmtune", "ui", "--api", stack.api_url, "--port", str(ui_port)],
-                env=env,
-                stdout=ui_log.open("wb"),
-                stderr=subprocess.STDOUT,
+            ui_proc = _start_afmtune(
+                forks, py, env, ui_log, ["ui", "--api", stack.api_url, "--port", str(ui_port)]
             )
             stack.procs.append(ui_proc)
             wait_http(stack.ui_url, timeout=60.0, proc=ui_proc)
