@@ -50,16 +50,27 @@ def test_dockerfile_environment_builds_and_serves(tmp_path):
     assert pip_lines, "Dockerfile must pip install the project"
     extras = re.search(r'pip install "?(\.[^"\s]*)"?', pip_lines[0]).group(1)
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    # a venv without its own pip (ensurepip: seconds), filled by this interpreter's pip
+    # (`pip --python`), which resolves and installs exactly what the image's pip would;
+    # no byte-compiling of the ~30,000 installed files (half the install time): the server
+    # below compiles only the modules it imports
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
     py = venv / "bin" / "python"
     r = subprocess.run(
-        [str(py), "-m", "pip", "install", "-q", extras],
+        [sys.executable, "-m", "pip", "--python", str(py), "install", "-q", "--no-compile",
+         extras],
         cwd=app_dir,
         capture_output=True,
         text=True,
         timeout=900,
-    )
+    )  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
+    # the install went into the fresh venv (not this interpreter's environment)
+    site = subprocess.run(
+        [str(py), "-c", "import afmtune, sys; print(afmtune.__file__)"],
+        cwd=tmp_path, capture_output=True, text=True, env={"PATH": "/usr/bin:/bin"},
+    )  # fmt: skip
+    assert site.returncode == 0 and site.stdout.startswith(str(venv)), site.stdout + site.stderr
 
     cmd = json.loads(next(ln for ln in lines if ln.startswith("CMD "))[4:])
     env_lines = " ".join(ln[4:] for ln in lines if ln.startswith("ENV "))
@@ -93,7 +104,7 @@ def test_dockerfile_environment_builds_and_serves(tmp_path):
             if h.returncode == 0:
                 ok = True
                 break
-            time.sleep(1)
+            time.sleep(0.2)
         assert ok, (
             f"healthcheck never passed; server output:\n{proc.stdout.read() if proc.poll() is not None else ''}"
         )
