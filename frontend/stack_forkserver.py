@@ -138,6 +138,7 @@ def serve_forever() -> None:
                 os.kill(pid, signal.SIGTERM)
             except ProcessLookupError:
                 pass
+        os._exit(0)  # skip tearing down the preloaded modules (seconds of finalizers)
 
 
 class ForkedProcess:

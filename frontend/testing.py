@@ -154,6 +154,12 @@ def _fork_server(base_env: dict[str, str]):
     return _FORK_SERVERS[0]
 
 
+def fork_server():
+    """The fork server this process's stacks come from (for the test environment)."""
+    base_env = {k: v for k, v in os.environ.items() if not k.startswith("AFM_")}
+    return _fork_server(dict(base_env, PYTHONUNBUFFERED="1"))
+
+
 def _start_afmtune(forks, py: str, env: dict[str, str], log: Path, argv: list[str]):
     """``python -m afmtune <argv>`` with ``env``, its output to ``log``: forked from
     ``forks`` (the imports done once per test process) or, when None, a fresh Popen."""
