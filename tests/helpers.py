@@ -156,3 +156,49 @@ def x_axis(controller: dict) -> dict:
     """A controller body without its ``z`` section: what an x auto-tune certifies (its
     ``controller`` has no z; applying it keeps the active z loop, issue 21)."""
     return {k: v for k, v in controller.items() if k != "z"}
+
+
+def start_serve_forked(data_dir, env: dict, timeout_s: float, headers: dict | None = None):
+    """:func:`server.testing.start_serve` (``afmtune serve --no-ui`` on ``data_dir``, a free
+    port; (process, API base URL) once ``/health`` answers 200), the process forked from
+    this test process's fork server (:func:`frontend.testing.fork_server`: a fresh process
+    without the imports' start-up). ``env`` may differ from this process's environment in
+    ``AFM_*`` and PYTHONPATH (to this checkout) only; otherwise a plain subprocess starts."""
+    import os
+    import tempfile
+
+    import httpx
+
+    from frontend.testing import FORK_ENV, fork_server, free_port
+    from server.testing import ROOT, start_serve
+
+    def same(e: dict) -> dict:
+        skip = ("PYTEST_CURRENT_TEST", "PYTHONPATH", "PYTHONUNBUFFERED")
+        return {k: v for k, v in e.items() if not k.startswith("AFM_") and k not in skip}
+
+    if os.environ.get(FORK_ENV, "1") == "0":
+        return start_serve(data_dir, env, timeout_s, headers)
+    forks = fork_server()
+    here = os.path.abspath(forks.env.get("PYTHONPATH", "."))
+    if same(env) != same(forks.env) or os.path.abspath(env.get("PYTHONPATH", here)) != here:
+        return start_serve(data_dir, env, timeout_s, headers)
+    port = free_port()
+    log_dir = tempfile.TemporaryDirectory(prefix="afmtune-serve-")
+    log = Path(log_dir.name) / "serve.log"
+    argv = ["serve", "--no-ui", "--port", str(port), "--data-dir", str(data_dir)]
+    p = forks.spawn(argv + ["--log-level", "warning"], env, str(log), str(ROOT))
+    p.log_dir = log_dir  # removed with the process object
+    url = f"http://127.0.0.1:{port}/api/v1"
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if p.poll() is not None:
+            raise AssertionError(f"serve exited with {p.returncode}: {log.read_text()[-2000:]}")
+        try:
+            if httpx.get(url + "/health", headers=headers, timeout=2).status_code == 200:
+                return p, url
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.05)
+    p.kill()
+    p.wait()
+    raise AssertionError("server did not come up")

@@ -15,7 +15,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from server.testing import serve_env, start_serve
+from server.testing import serve_env
+from tests.helpers import start_serve_forked as start_serve
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="needs flock and SIGKILL")
 
