@@ -5,6 +5,11 @@ default 4), ``browser`` (one headless Chromium) and ``page`` (a dashboard page 1
 and ``PAGE_HEIGHT_PX`` high, default 900, live once the readout shows a margin) are
 module-scoped; a module may override any of them. Without Chromium they skip, unless ``CI``
 is set (:func:`frontend.testing.require_browser`).
+
+Each module's stack is its own: fresh ``afmtune serve`` and ``afmtune ui`` processes on a
+fresh data dir, so no module sees another's state. They are forked from one fork server per
+test process (:mod:`frontend.stack_forkserver`), which has done the imports once (≈ 2.5
+CPU-s saved per stack); ``AFMTUNE_TEST_FORK=0`` starts them as plain subprocesses instead.
 """
 
 from __future__ import annotations
