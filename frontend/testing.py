@@ -139,7 +139,8 @@ def _forkable(extra_env: dict | None) -> bool:
 
 def _fork_server(base_env: dict[str, str]):
     """This process's fork server (:mod:`frontend.stack_forkserver`) for ``base_env``,
-    started on first use and ended at exit; a new one when the environment changed."""
+    started on first use and ended at exit; a new one when the environment changed; None
+    (with a warning) when it cannot start."""
     import atexit
 
     from frontend.stack_forkserver import ForkServer
@@ -148,7 +149,13 @@ def _fork_server(base_env: dict[str, str]):
     if _FORK_SERVERS and _FORK_SERVERS[0].env != imports_env:
         _FORK_SERVERS.pop().close()
     if not _FORK_SERVERS:
-        server = ForkServer(imports_env)
+        try:
+            server = ForkServer(imports_env)
+        except (OSError, RuntimeError) as exc:  # e.g. an import failed: plain subprocesses
+            import warnings
+
+            warnings.warn(f"no fork server for the test stacks ({exc})", stacklevel=2)
+            return None
         atexit.register(server.close)
         _FORK_SERVERS.append(server)
     return _FORK_SERVERS[0]

@@ -179,8 +179,12 @@ def start_serve_forked(data_dir, env: dict, timeout_s: float, headers: dict | No
     if os.environ.get(FORK_ENV, "1") == "0":
         return start_serve(data_dir, env, timeout_s, headers)
     forks = fork_server()
-    here = os.path.abspath(forks.env.get("PYTHONPATH", "."))
-    if same(env) != same(forks.env) or os.path.abspath(env.get("PYTHONPATH", here)) != here:
+    here = os.path.abspath(forks.env.get("PYTHONPATH", ".")) if forks else ""
+    if (
+        forks is None
+        or same(env) != same(forks.env)
+        or os.path.abspath(env.get("PYTHONPATH", here)) != here
+    ):
         return start_serve(data_dir, env, timeout_s, headers)
     port = free_port()
     log_dir = tempfile.TemporaryDirectory(prefix="afmtune-serve-")

@@ -17,7 +17,9 @@ from frontend.testing import fork_server, free_port
 @pytest.fixture(scope="module")
 def forks() -> ForkServer:
     """This process's fork server, the one its test stacks come from."""
-    return fork_server()
+    server = fork_server()
+    assert server is not None, "the fork server did not start (see the warning)"
+    return server
 
 
 def test_child_runs_the_command_with_its_env_cwd_and_log(forks, tmp_path):
