@@ -130,9 +130,11 @@ _FORK_SERVERS: list = []  # at most one, for the environment it was started with
 
 
 def _forkable(extra_env: dict | None) -> bool:
-    """Whether a stack may come from the fork server: only ``AFM_*`` variables differ from
-    the test process's environment (those are read when the app starts, never at import)."""
-    if os.environ.get(FORK_ENV, "1") == "0":
+    """Whether a stack may come from the fork server: in a pytest run (the benches keep
+    plain subprocesses, whose start-up they may measure), unless ``AFMTUNE_TEST_FORK=0``,
+    and only ``AFM_*`` variables differ from the test process's environment (those are
+    read when the app starts, never at import)."""
+    if "pytest" not in sys.modules or os.environ.get(FORK_ENV, "1") == "0":
         return False
     return all(k.startswith("AFM_") for k in (extra_env or {}))
 
