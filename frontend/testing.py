@@ -31,6 +31,7 @@ __all__ = [
     "Stack",
     "approx_bytes",
     "chromium_missing_reason",
+    "fork_server",
     "free_port",
     "launch_chromium",
     "start_stack",
