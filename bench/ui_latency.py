@@ -53,6 +53,48 @@ from frontend.testing import (  # noqa: E402
     start_stack,
 )
 
+# Before the page's scripts run: log every message batch that viser's websocket worker
+# hands to the main thread (page time, count, the uPlot handles whose data it updates, and
+# whether it holds a non-GUI message, which viser applies only in a 3-D render frame), and
+# every long task (> 50 ms) of the main thread.
+INIT_JS = r"""
+(() => {
+  const Base = window.Worker;
+  const recv = [];
+  const longTasks = [];
+  window.__afmRecv = recv;
+  window.__afmLong = longTasks;
+  window.Worker = class extends Base {
+    constructor(...args) {
+      super(...args);
+      this.addEventListener('message', (ev) => {
+        const d = ev.data;
+        if (!d || d.type !== 'message_batch') return;
+        const t = performance.now();
+        const uuids = [];
+        let scene = false;
+        for (const m of d.messages) {
+          if (m.type === 'GuiUpdateMessage') {
+            if (m.updates && Object.prototype.hasOwnProperty.call(m.updates, 'data')) uuids.push(m.uuid);
+          } else if (!(m.type.startsWith('Gui') || m.type.includes('Notification'))
+                     || m.type === 'Gui3DMessage') {
+            scene = true;
+          }
+        }
+        recv.push({t, n: d.messages.length, uuids, scene});
+        if (recv.length > 4000) recv.splice(0, 2000);
+      });
+    }
+  };
+  try {
+    new PerformanceObserver((list) => {
+      for (const e of list.getEntries()) longTasks.push([e.startTime, e.duration]);
+      if (longTasks.length > 4000) longTasks.splice(0, 2000);
+    }).observe({type: 'longtask', buffered: true});
+  } catch (e) { /* no long-task timing in this browser */ }
+})();
+"""
+
 # Installs window.__afmLat: arm() snapshots the readout and the chart, then resolves with
 # the page timestamps of the mousedown, the readout change and the chart change.
 ARM_JS = r"""
@@ -69,9 +111,38 @@ ARM_JS = r"""
   const sig = (c) => c && c.data && c.data[1] ? c.data[1][0] + ':' + c.data[1][c.data[1].length >> 1] : null;
   const el = document.getElementById('afm-readout');
   const prevKc = el ? el.dataset.kc : null;
+  const uuidOf = (c) => {
+    const reg = (window.__viserTestpoints || {}).uplots || {};
+    for (const k of Object.keys(reg)) if (reg[k].chart === c) return k;
+    return null;
+  };
   const c0 = chartOf();
   const prevSig = sig(c0);
-  const state = {tKey: null, tReadout: null, tPlot: null, kc: null, rt: null};
+  const state = {tKey: null, tReadout: null, tPlot: null, kc: null, rt: null,
+                 tRecv: null, recvScene: null, recvBatchN: null, longMs: 0, epochKey: null,
+                 batches: 0, sceneBatches: 0};
+  const finish = () => {
+    // the first batch after the click that carries the chart's new data: when the page got it
+    const uuid = uuidOf(chartOf());
+    const recv = window.__afmRecv || [];
+    for (const b of recv) {
+      if (state.tKey === null || b.t < state.tKey) continue;
+      if (state.tPlot !== null && b.t > state.tPlot) break;
+      state.batches += 1;
+      if (b.scene) state.sceneBatches += 1;
+      if (state.tRecv === null && uuid !== null && b.uuids.includes(uuid)) {
+        state.tRecv = b.t; state.recvScene = b.scene; state.recvBatchN = b.n;
+      }
+    }
+    // long tasks of the main thread overlapping click → chart
+    if (state.tKey !== null && state.tPlot !== null) {
+      for (const [t, d] of (window.__afmLong || [])) {
+        const lo = Math.max(t, state.tKey), hi = Math.min(t + d, state.tPlot);
+        if (hi > lo) state.longMs += hi - lo;
+      }
+      state.epochKey = performance.timeOrigin + state.tKey;
+    }
+  };
   window.__afmLat = new Promise((resolve) => {
     const t0 = performance.now();
     document.addEventListener('mousedown', () => { if (state.tKey === null) state.tKey = performance.now(); },
@@ -89,6 +160,7 @@ ARM_JS = r"""
       if (state.tPlot === null && c && sig(c) !== prevSig) state.tPlot = now;
       if ((state.tReadout !== null && state.tPlot !== null) || now - t0 > 10000) {
         obs.disconnect();
+        finish();
         resolve(state);
         return;
       }
@@ -140,13 +212,20 @@ def run(
     width: int,
     height: int,
     watchers: int = 0,
+    details: list | None = None,
+    watcher_no_3d: bool = False,
 ) -> dict:
+    """Measure ``n`` K_C changes (see the module's docstring). ``details``, when given,
+    gets one dict per measured change: the page's timestamps (ms; ``epoch_key_ms`` is the
+    click in Unix time, for matching the dashboard's own stamps) and what the page saw."""
     from playwright.sync_api import sync_playwright
 
     readout, plot, rt, timeouts = [], [], [], 0
+    key_recv, recv_plot, long_ms, scene_batch = [], [], [], 0
     with sync_playwright() as p:
         browser = launch_chromium(p)
         page = browser.new_page(viewport={"width": width, "height": height})
+        page.add_init_script(INIT_JS)
         page.goto(ui_url)
         page.wait_for_function(READY_JS, timeout=60_000)
         open_tab(page, "Feedback")
@@ -160,10 +239,12 @@ def run(
             watching.append(w)
         for w in watching:
             w.wait_for_function(TRACE_JS, timeout=30_000)  # the traces stream to it
+        hide = "() => document.querySelectorAll('canvas').forEach(c => { if (!c.closest('.uplot')) c.style.display = 'none'; })"
         if no_3d:
-            page.evaluate(
-                "() => document.querySelectorAll('canvas').forEach(c => { if (!c.closest('.uplot')) c.style.display = 'none'; })"
-            )
+            page.evaluate(hide)
+        if watcher_no_3d:
+            for w in watching:
+                w.evaluate(hide)
         page.wait_for_timeout(2500)  # let the first render settle
         root = slider_root(page, "K_C (log₁₀)")
         track = root.bounding_box()
@@ -186,6 +267,13 @@ def run(
                 continue
             readout.append(st["tReadout"] - st["tKey"])
             plot.append(max(st["tPlot"], st["tReadout"]) - st["tKey"])
+            long_ms.append(st["longMs"])
+            if st["tRecv"] is not None:
+                key_recv.append(st["tRecv"] - st["tKey"])
+                recv_plot.append(st["tPlot"] - st["tRecv"])
+                scene_batch += bool(st["recvScene"])
+            if details is not None:
+                details.append(dict(st))
             try:
                 rt.append(float(st["rt"]))
             except (TypeError, ValueError):
@@ -199,6 +287,12 @@ def run(
         "readout": summary(readout),
         "readout_and_plot": summary(plot),
         "dashboard_roundtrip": summary(rt),
+        # the page's own split: click → the batch with the chart's data reaches the main
+        # thread, and from there → the chart holds it in an animation frame
+        "click_to_received": summary(key_recv),
+        "received_to_drawn": summary(recv_plot),
+        "received_with_scene_messages": scene_batch,
+        "long_task_ms_per_change": summary(long_ms),
         "goal_p95_ms": 100.0,
         "goal_met": bool(plot) and pct(plot, 0.95) <= 100.0 and timeouts == 0,
     }
@@ -253,7 +347,16 @@ def main(argv: list[str] | None = None) -> int:
         runs = []
         for _ in range(max(1, args.runs)):
             runs.append(
-                run(ui_url, args.n, args.no_3d, args.pause, args.width, args.height, watchers)
+                run(
+                    ui_url,
+                    args.n,
+                    args.no_3d,
+                    args.pause,
+                    args.width,
+                    args.height,
+                    watchers,
+                    watcher_no_3d=args.no_3d,
+                )
             )
         result = runs[0] if len(runs) == 1 else median_of(runs)
         if args.scan:
@@ -284,7 +387,14 @@ def median_of(runs: list[dict]) -> dict:
     out: dict = {"runs": runs, "changes": sum(r["changes"] for r in runs)}
     out["timeouts"] = sum(r["timeouts"] for r in runs)
     out["watchers_on_scan"] = runs[0]["watchers_on_scan"]
-    for key in ("readout", "readout_and_plot", "dashboard_roundtrip"):
+    for key in (
+        "readout",
+        "readout_and_plot",
+        "dashboard_roundtrip",
+        "click_to_received",
+        "received_to_drawn",
+        "long_task_ms_per_change",
+    ):
         med = {}
         for q in ("p50_ms", "p95_ms", "max_ms"):
             vals = [r[key][q] for r in runs if r[key][q] is not None]

@@ -147,6 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-scan", action="store_true")
     ap.add_argument("--tab", default="Feedback", help="main-panel tab to show")
     ap.add_argument("--no-3d", action="store_true", help="hide the 3-D canvas")
+    ap.add_argument(
+        "--no-surface", action="store_true", help="untick the Image section's 3D surface"
+    )
     ap.add_argument("--trace", default=None, help="also write the raw trace events here")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -158,6 +161,11 @@ def main(argv: list[str] | None = None) -> int:
     stack = start_stack(speed_factor=1.0, ui=False)
     dash = Dashboard(stack.api_url, port=free_port()).start()
     log = MessageLog(dash.server)
+    if args.no_surface:
+        from frontend.panels.image import ImagePanel
+
+        image = next(p for p in dash.panels if isinstance(p, ImagePanel))
+        image.show3d.value = False  # as a click would: the surface and colour bar hidden
     try:
         if not args.no_scan:
             httpx.patch(stack.api("/scan"), json={"scan_rate_hz": args.rate}, timeout=30)

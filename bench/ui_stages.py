@@ -9,7 +9,18 @@ the flush to the browsers — then runs :func:`bench.ui_latency.run` (clicks on 
 slider's track, a scan at ``--rate`` Hz, ``--watchers`` more browsers on the Scan section).
 
 Prints JSON: the page's figures (as ``ui_latency``) and per stage the calls, the median and
-p95 wall time and the median CPU time (ms).
+p95 wall time and the median CPU time (ms); and ``timeline``: each change followed from the
+click to the drawn chart, in one clock (Unix ms; the page's ``performance.timeOrigin`` +
+``now()`` and the dashboard's ``time.time()`` on the same machine), stage by stage at
+p50/p95:
+
+* click → slider callback: the browser sends the value, viser hands it to the callback;
+* callback → write answered: the coalesced ``PUT /controller`` returns;
+* write answered → Bode data queued: the analysis, the specs, ``apply_spec``;
+* queued → sent: viser's send window serializes the batch holding it (first browser);
+* sent → received: the websocket, viser's worker (decode, pacing) and the page's main
+  thread, which takes the batch;
+* received → drawn: the GUI update applied, React and uPlot, the next animation frame.
 
     .venv/bin/python bench/ui_stages.py [--n 30] [--rate 150] [--watchers 1]
 """
@@ -17,13 +28,15 @@ p95 wall time and the median CPU time (ms).
 from __future__ import annotations
 
 import argparse
+import bisect
 import os
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.ui_latency import emit, run  # noqa: E402
+from bench.ui_latency import emit, run, summary  # noqa: E402
 from bench.write_stages import CPU, SPANS, _summary, _wrap  # noqa: E402
 from frontend.testing import free_port, start_stack  # noqa: E402
 
@@ -64,11 +77,106 @@ def install() -> list[str]:
     return missing
 
 
+#: Unix-time stamps (ms) the dashboard side records, by stage (see :func:`install_stamps`)
+STAMPS: dict[str, list[float]] = {"callback": [], "write_done": [], "queued": [], "sent": []}
+
+
+def install_stamps(dash) -> None:
+    """Stamp (Unix ms) every slider callback, every answered ``PUT /controller``, and each
+    queueing and sending of the open-loop Bode chart's data (its GUI update)."""
+    from viser._messages import GuiUpdateMessage
+
+    import frontend.client as client_mod
+    import frontend.state as state_mod
+
+    uuid = dash.feedback.plots["open_loop_mag_db"]._impl.uuid
+
+    propose = state_mod.ControllerSync.propose
+
+    def stamped_propose(self, *a, **kw):
+        STAMPS["callback"].append(time.time() * 1e3)
+        return propose(self, *a, **kw)
+
+    state_mod.ControllerSync.propose = stamped_propose
+    put = client_mod.ApiClient.put_controller
+
+    def stamped_put(self, *a, **kw):
+        try:
+            return put(self, *a, **kw)
+        finally:
+            STAMPS["write_done"].append(time.time() * 1e3)
+
+    client_mod.ApiClient.put_controller = stamped_put
+    ws = dash.server._websock_server
+    queue = ws.queue_message
+
+    def stamped_queue(msg):
+        if isinstance(msg, GuiUpdateMessage) and msg.uuid == uuid and "data" in msg.updates:
+            STAMPS["queued"].append(time.time() * 1e3)
+        return queue(msg)
+
+    ws.queue_message = stamped_queue
+    serialize = GuiUpdateMessage.as_serializable_dict
+
+    def stamped_serialize(self, *a, **kw):
+        if self.uuid == uuid and "data" in self.updates:
+            STAMPS["sent"].append(time.time() * 1e3)
+        return serialize(self, *a, **kw)
+
+    GuiUpdateMessage.as_serializable_dict = stamped_serialize
+
+
+def first_after(stamps: list[float], t: float, until: float) -> float | None:
+    """The first stamp in [t, until] (stamps ascending), else None."""
+    i = bisect.bisect_left(stamps, t)
+    return stamps[i] if i < len(stamps) and stamps[i] <= until else None
+
+
+#: the timeline's stages: (label, from, to)
+TIMELINE = [
+    ("click → slider callback", "click", "callback"),
+    ("callback → write answered", "callback", "write_done"),
+    ("write answered → Bode data queued", "write_done", "queued"),
+    ("queued → sent (serialized)", "queued", "sent"),
+    ("sent → received by the page", "sent", "received"),
+    ("received → chart drawn", "received", "drawn"),
+    ("click → chart drawn (total)", "click", "drawn"),
+]  # fmt: skip
+
+
+def timeline(details: list[dict]) -> dict:
+    """Per stage of :data:`TIMELINE`: n, p50, p95, max (ms) over the changes whose every
+    stamp was found (a change is followed from its click to its drawn chart)."""
+    stamps = {k: sorted(v) for k, v in STAMPS.items()}
+    rows = []
+    for d in details:
+        if d.get("epochKey") is None or d.get("tRecv") is None or d.get("tPlot") is None:
+            continue
+        off = d["epochKey"] - d["tKey"]  # page time → Unix ms
+        t = {"click": d["epochKey"], "received": d["tRecv"] + off, "drawn": d["tPlot"] + off}
+        prev = t["click"]
+        for k in ("callback", "write_done", "queued", "sent"):
+            v = first_after(stamps[k], prev - 2.0, t["drawn"])  # 2 ms: the clocks' grain
+            if v is None:
+                break
+            t[k] = prev = v
+        else:
+            rows.append(t)
+    out: dict = {"changes_followed": len(rows), "changes": len(details)}
+    for label, a, b in TIMELINE:
+        out[label] = summary([r[b] - r[a] for r in rows])
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=30, help="slider changes (default 30)")
     ap.add_argument("--rate", type=float, default=150.0, help="scan rate (Hz); 0: no scan")
     ap.add_argument("--watchers", type=int, default=1, help="browsers on the Scan section")
+    ap.add_argument("--no-3d", action="store_true", help="hide the 3-D canvas in every page")
+    ap.add_argument(
+        "--no-surface", action="store_true", help="untick the Image section's 3D surface"
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     import httpx
@@ -78,11 +186,20 @@ def main(argv: list[str] | None = None) -> int:
 
     stack = start_stack(speed_factor=1.0, ui=False)
     dash = Dashboard(stack.api_url, port=free_port()).start()
+    install_stamps(dash)
+    if args.no_surface:
+        from frontend.panels.image import ImagePanel
+
+        image = next(p for p in dash.panels if isinstance(p, ImagePanel))
+        image.show3d.value = False  # as a click would: the surface and colour bar hidden
+    details: list[dict] = []
     try:
         if args.rate > 0:
             httpx.patch(stack.api("/scan"), json={"scan_rate_hz": args.rate}, timeout=30)
             httpx.post(stack.api("/scan/start"), timeout=30)
-        page = run(dash.url, args.n, False, 0.15, 1400, 900, args.watchers)
+        page = run(
+            dash.url, args.n, args.no_3d, 0.15, 1400, 900, args.watchers, details, args.no_3d
+        )
     finally:
         dash.stop()
         if args.rate > 0:
@@ -94,7 +211,19 @@ def main(argv: list[str] | None = None) -> int:
     out = {
         "benchmark": "ui_stages",
         "scan_rate_hz": args.rate or None,
-        "page": {k: page[k] for k in ("readout", "readout_and_plot", "dashboard_roundtrip")},
+        "page": {
+            k: page[k]
+            for k in (
+                "readout",
+                "readout_and_plot",
+                "dashboard_roundtrip",
+                "click_to_received",
+                "received_to_drawn",
+                "received_with_scene_messages",
+                "long_task_ms_per_change",
+            )
+        },
+        "timeline": timeline(details),
         "stages": {
             label: _summary(SPANS[label], CPU.get(label))
             for label, *_ in STAGES

@@ -18,6 +18,7 @@ from afmcore.colormap import COLORMAPS, value_range
 from frontend import fmt
 from frontend.client import ApiError
 from frontend.client_extra import export_frame, find_runs, get_image, image_meta, runs_page
+from frontend.glb import unlit_mesh_glb
 from frontend.panels.base import Panel, client_id
 from frontend.render import (
     ZScale,
@@ -27,7 +28,7 @@ from frontend.render import (
     side_by_side,
     z_scale,
 )
-from frontend.surface import height_mesh
+from frontend.surface import surface_geometry
 
 IMAGE_HZ = 5.0  # live image refresh cap (JPEG: small and quick to decode)
 #: 3-D surface refresh period while scanning. Each refresh makes the browser render the
@@ -455,21 +456,24 @@ class ImagePanel(Panel):
         its label (size, z range, exaggeration) and a colour bar standing beside it."""
         relief = float(self.relief.value)
         try:
-            mesh = height_mesh(
-                z,
-                size,
-                relief_fraction=relief,
-                colormap=self.cmap.value,
-                lo=lo,
-                hi=hi,
-                max_side=SURFACE_SIDE,
+            glb = unlit_mesh_glb(
+                *surface_geometry(
+                    z,
+                    size,
+                    relief_fraction=relief,
+                    colormap=self.cmap.value,
+                    lo=lo,
+                    hi=hi,
+                    max_side=SURFACE_SIDE,
+                )
             )
         except ValueError:  # fewer than two scanned rows after block-averaging
             return
         with self.server.atomic():  # one batch: the browser renders the change once
-            self._surface = self.server.scene.add_mesh_trimesh(
+            # unlit (frontend.glb): a lit surface cost a software renderer 90–430 ms a frame
+            self._surface = self.server.scene.add_glb(
                 "/afm/surface",
-                mesh,
+                glb,
                 scale=SCENE_SIDE / size,
                 visible=bool(self.show3d.value),
                 cast_shadow=False,
