@@ -9,6 +9,7 @@ and every scan line, and ships no extra JavaScript.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import weakref
@@ -22,6 +23,7 @@ __all__ = [
     "Curve",
     "UplotSpec",
     "apply_spec",
+    "data_digest",
     "bode_spec",
     "fig2_specs",
     "fig2_from_fit",
@@ -172,31 +174,50 @@ def time_spec(
     return xy_spec(t_ms, curves, title=title, x_label="t (ms)", y_label=y_label, y_range=y_range)
 
 
-#: the options last sent to each uPlot handle, by id (viser's handles are unhashable, so
-#: no WeakKeyDictionary; the weak reference tells a live handle from a new one at its id)
-_SENT_OPTS: dict[int, tuple[weakref.ref, str]] = {}
+#: the options and a digest of the data last sent to each uPlot handle, by id (viser's
+#: handles are unhashable, so no WeakKeyDictionary; the weak reference tells a live handle
+#: from a new one at its id)
+_SENT_OPTS: dict[int, tuple[weakref.ref, str, bytes]] = {}
 
 
 def _forget(key: int):
     return lambda _ref: _SENT_OPTS.pop(key, None)
 
 
-def apply_spec(handle, spec: UplotSpec, *, full: bool = False) -> None:
-    """Push ``spec`` into an existing uPlot handle.
+def data_digest(data: Sequence) -> bytes:
+    """A digest of a chart's data columns (dtype, shape and bytes of each): equal digests
+    mean the browser already holds these very values."""
+    h = hashlib.blake2b(digest_size=16)
+    for col in data:
+        a = np.ascontiguousarray(col)
+        h.update(f"{a.dtype.str}{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.digest()
+
+
+def apply_spec(handle, spec: UplotSpec, *, full: bool = False) -> bool:
+    """Push ``spec`` into an existing uPlot handle; True when anything was sent.
 
     Only the data is sent when the series, scales, axes and title are unchanged since the
-    last call for this handle (so the browser keeps its uPlot instance and just redraws);
-    ``full`` forces the options too.
+    last call for this handle (so the browser keeps its uPlot instance and just redraws),
+    and nothing at all when the data are also the same (viser re-sends a tuple of arrays
+    even when it is equal, and every browser would redraw the chart for nothing);
+    ``full`` forces the options and the data.
     """
     opts = json.dumps([spec.series, spec.scales, spec.axes, spec.title], sort_keys=True)
+    digest = data_digest(spec.data)
     sent = _SENT_OPTS.get(id(handle))
-    if full or sent is None or sent[0]() is not handle or sent[1] != opts:
+    known = sent is not None and sent[0]() is handle
+    if full or not known or sent[1] != opts:
         handle.series = spec.series
         handle.scales = spec.scales
         handle.axes = spec.axes
         handle.title = spec.title
-        _SENT_OPTS[id(handle)] = (weakref.ref(handle, _forget(id(handle))), opts)
+    elif sent[2] == digest:
+        return False
     handle.data = spec.data
+    _SENT_OPTS[id(handle)] = (weakref.ref(handle, _forget(id(handle))), opts, digest)
+    return True
 
 
 # --- Fig. 2: measured FRF against the model ----------------------------------------------

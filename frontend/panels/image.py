@@ -38,7 +38,11 @@ SURFACE_PERIOD_S = 4.0
 #: while the user tunes (K_C moving), the surface waits, at most this long
 SURFACE_MAX_DEFER_S = 12.0
 SCENE_SIDE = 2.0  # the surface spans this many scene units
-SURFACE_SIDE = 64  # vertices per side of the 3-D surface (block-averaged)
+#: vertices per side of the 3-D surface (block-averaged). Software WebGL's frame time grows
+#: with the triangles: 64 per side made a frame 208 ms (median, load ≈ 9), 32 per side
+#: 78 ms, no surface 48 ms (bench/ui_profile.py); 32 cells across a 332 px wide 3-D view
+#: (1400 px window) are ~8 px each, the 2-D image keeps every pixel.
+SURFACE_SIDE = 32
 COMPARE_PAGE = 50  # runs listed per page in the comparison's dropdowns (GET /runs limit)
 Z_PHYSICAL = "height (nm) / deflection (V)"
 Z_EQ13 = "V̂_z, normalised (Eq. 13)"
