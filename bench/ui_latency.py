@@ -15,6 +15,14 @@ Per change, in the page's own clock:
 Prints JSON with p50/p95/max of both and the dashboard-side round trip (viser callback →
 PUT /controller + GET /analysis → GUI update queued). Goal: plot p95 ≤ 100 ms.
 
+The page also splits each change (a script installed before viser's own wraps its
+websocket worker and observes long tasks): ``click_to_received`` (mousedown → the batch
+holding the chart's new data reaches the page's main thread), ``received_to_drawn`` (→ the
+chart holds it in an animation frame), ``received_with_scene_messages`` (how many such
+batches also carried 3-D scene messages, which viser applies only in a render frame) and
+``long_task_ms_per_change`` (main-thread tasks over 50 ms inside click → chart).
+``bench/ui_stages.py`` joins these with the dashboard's own stamps into a stage table.
+
     .venv/bin/python bench/ui_latency.py [--n 50] [--ui URL --api URL]
                                          [--scan [--rate HZ] [--watchers N]]
                                          [--runs R] [--no-3d] [--out FILE]
