@@ -15,7 +15,13 @@ no user input. Prints JSON:
   (viser's websocket runs in a Web Worker, which the page's CDP Network domain
   does not see; the counts are taken where the messages are queued).
 
+``--no-surface`` unticks the Image section's 3D surface, ``--no-3d`` hides the canvas:
+with ``--trace FILE`` the renderer's ``Commit`` events (the main thread waiting for the
+WebGL frame) tell what one 3-D frame costs (stop 23: lit 64² surface 165–435 ms a frame at
+load 6–9, unlit 32² ~78 ms, no surface ~48 ms, no canvas ≈ 0).
+
     .venv/bin/python bench/ui_profile.py [--rate 150] [--seconds 10] [--no-scan]
+                                         [--no-surface] [--no-3d] [--trace FILE]
 """
 
 from __future__ import annotations
