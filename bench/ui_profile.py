@@ -15,7 +15,13 @@ no user input. Prints JSON:
   (viser's websocket runs in a Web Worker, which the page's CDP Network domain
   does not see; the counts are taken where the messages are queued).
 
+``--no-surface`` unticks the Image section's 3D surface, ``--no-3d`` hides the canvas:
+with ``--trace FILE`` the renderer's ``Commit`` events (the main thread waiting for the
+WebGL frame) tell what one 3-D frame costs (stop 23: lit 64² surface 165–435 ms a frame at
+load 6–9, unlit 32² ~78 ms, no surface ~48 ms, no canvas ≈ 0).
+
     .venv/bin/python bench/ui_profile.py [--rate 150] [--seconds 10] [--no-scan]
+                                         [--no-surface] [--no-3d] [--trace FILE]
 """
 
 from __future__ import annotations
@@ -147,6 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-scan", action="store_true")
     ap.add_argument("--tab", default="Feedback", help="main-panel tab to show")
     ap.add_argument("--no-3d", action="store_true", help="hide the 3-D canvas")
+    ap.add_argument(
+        "--no-surface", action="store_true", help="untick the Image section's 3D surface"
+    )
     ap.add_argument("--trace", default=None, help="also write the raw trace events here")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -158,6 +167,11 @@ def main(argv: list[str] | None = None) -> int:
     stack = start_stack(speed_factor=1.0, ui=False)
     dash = Dashboard(stack.api_url, port=free_port()).start()
     log = MessageLog(dash.server)
+    if args.no_surface:
+        from frontend.panels.image import ImagePanel
+
+        image = next(p for p in dash.panels if isinstance(p, ImagePanel))
+        image.show3d.value = False  # as a click would: the surface and colour bar hidden
     try:
         if not args.no_scan:
             httpx.patch(stack.api("/scan"), json={"scan_rate_hz": args.rate}, timeout=30)
