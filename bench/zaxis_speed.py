@@ -200,7 +200,8 @@ def breakdown(cases: dict, frames: int = 7) -> dict:
 def speed(p, design, sp):
     from _zaxis_baseline import BASELINE_COMMIT, load_baseline
 
-    base = load_baseline()
+    commit = os.environ.get("ZAXIS_BASELINE", BASELINE_COMMIT)
+    base = load_baseline(commit)
     settings = ZLoopSettings(design, setpoint_nm=sp, feedforward="both")
     xs = _xs(150.0, "inv", 256)
     scan = ConstantForceScan(xs, ZEngine(p, settings, rng=np.random.default_rng(4)))
@@ -214,6 +215,15 @@ def speed(p, design, sp):
         and fr.metrics == fr_b.metrics
         and fr.per_line == fr_b.per_line
     )
+    # today's kernel contracts a·b + c into FMAs (afmcore.zaxis.kernel.FMA_ONLY): the
+    # frames then differ from the baseline's at rounding level only
+    rel_diff = {
+        name: float(
+            np.max(np.abs(getattr(fr, name) - getattr(fr_b, name)))
+            / np.max(np.abs(getattr(fr_b, name)))
+        )
+        for name in ("topography_nm", "force_error_nn")
+    }
     scan_a = ConstantForceScan(
         _xs(150.0, "inv", 256), ZEngine(p, settings, rng=np.random.default_rng(4)), x_ahead=True
     )
@@ -261,6 +271,12 @@ def speed(p, design, sp):
             "baseline": (
                 scan_b,
                 {
+                    "z_kernel": (base.K, "frame_line"),
+                    "ff_inverse": (bfe.FeedforwardState, "_inv"),
+                    "x_kernel": (twin_engine, "run_lines"),
+                }
+                if hasattr(base.K, "frame_line")  # a baseline with the frame path
+                else {
                     "z_kernel": (base.K, "run_z"),
                     "ff_inverse": (bfe, "inverse_drive_v"),
                     "sampling": (base.K, "surface_line"),
@@ -272,9 +288,17 @@ def speed(p, design, sp):
     return {
         "scan_s": scan_s,
         "repeats": REPEATS,
-        "baseline": f"z engine of commit {BASELINE_COMMIT} (afmcore/zaxis/kernel, "
+        "baseline": f"z engine of commit {commit} (afmcore/zaxis/kernel, "
         "feedforward, sim), same process, interleaved",
         "first_frames_identical_to_baseline_and_x_ahead": identical,
+        "first_frame_max_rel_diff_to_baseline": rel_diff,
+        # rounding-level only: 1e-9 is a million times the 1e-15 FMA/ordering differences
+        # and far below one ADC/DAC step (~3e-4 V), which a flipped quantization would show
+        "first_frame_within_1e-9_rel_of_baseline": max(rel_diff.values()) <= 1e-9,
+        "first_frame_same_metrics_counts_as_baseline": {
+            k: fr.metrics[k] == fr_b.metrics[k]
+            for k in ("contact_lost_samples", "stopped_lines", "counts")
+        },
         "wall_s_median": med["now"],
         "wall_s_median_baseline": med["baseline"],
         "realtime_factor_3axis": scan_s / med["now"],

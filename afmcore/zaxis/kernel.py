@@ -18,14 +18,19 @@ Per sample k (state owned by :class:`afmcore.zaxis.sim.ZEngine`):
 
 ``out`` rows: z (nm), δ (nm, ≥ 0), measured deflection (V), applied drive (V),
 contact (1/0), stopped (1/0).
+
+Arithmetic (:data:`FMA_ONLY`): a·b + c is contracted into fused multiply-adds, the
+converters multiply by 1/LSB (as the x loop does) instead of dividing by the LSB, and the
+actuator's sums are split (:func:`_actuate_z`): rounding-level differences from the
+plain-order arithmetic of the 3c918ac/s23-int kernel (measured ≤ 5e-15 relative on a
+150 Hz frame, the same counters and stopped lines: ``bench/zaxis_speed.py``), never
+NaN/inf assumptions.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
-
-from afmcore.twin.loop import _actuate
 
 __all__ = [
     "run_z",
@@ -93,9 +98,60 @@ COUNT_KEYS = (
     "stopped_samples",
 )
 N_OUT = 6
+#: numba's fastmath flags of the per-sample kernel: FMA contraction only (a·b + c in one
+#: rounding: the dependent chains of the sections, controller and creep get shorter). No
+#: reassociation and no NaN/inf assumptions, so the guards (np.isfinite, comparisons)
+#: still see NaN and inf.
+FMA_ONLY = {"contract"}
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=FMA_ONLY, inline="always")
+def _actuate_z(ud, w0, h_r, h_w, h_y, c_a, c_b, c_z, psec, pst):  # pragma: no cover - compiled
+    """The x loop's actuator step (:func:`afmcore.twin.loop._actuate`: Prandtl–Ishlinskii
+    hysteresis, creep, the plant sections' update) in fewer instructions and a shorter
+    dependency chain: the play operators in a loop of their own (independent of each
+    other: numba vectorizes it), their weighted sum in four partial sums added pairwise
+    (the z twin has 16 operators: 4 + 2 dependent additions, not 16), the creep outputs
+    summed before they join the hysteresis output. The same terms, added in another
+    order (rounding-level differences from the x loop's step). Section rows as
+    :func:`afmcore.discretize._pack` writes them (a11, a12, a21, a22, b1, b2, c1, c2, d),
+    by column number as in :func:`run_z`: the compiled z loop reads nothing from another
+    file, so numba's on-disk cache (keyed on this file) never serves a stale build.
+    Returns the plant input v (V)."""
+    nh = h_r.shape[0]
+    # the play operators first (independent of each other: vectorizable), then their
+    # weighted sum in four partial sums
+    for i in range(nh):
+        h_y[i] = min(max(h_y[i], ud - h_r[i]), ud + h_r[i])
+    a0 = w0 * ud
+    a1 = 0.0
+    a2 = 0.0
+    a3 = 0.0
+    i = 0
+    while i + 4 <= nh:
+        a0 += h_w[i] * h_y[i]
+        a1 += h_w[i + 1] * h_y[i + 1]
+        a2 += h_w[i + 2] * h_y[i + 2]
+        a3 += h_w[i + 3] * h_y[i + 3]
+        i += 4
+    while i < nh:
+        a0 += h_w[i] * h_y[i]
+        i += 1
+    vh = (a0 + a1) + (a2 + a3)
+    cz = 0.0
+    for j in range(c_a.shape[0]):
+        cz += c_z[j]
+        c_z[j] = c_a[j] * c_z[j] + c_b[j] * vh
+    v = vh + cz
+    for i in range(pst.shape[0]):
+        s1 = pst[i, 0]
+        s2 = pst[i, 1]
+        pst[i, 0] = psec[i, 0] * s1 + psec[i, 1] * s2 + psec[i, 4] * v
+        pst[i, 1] = psec[i, 2] * s1 + psec[i, 3] * s2 + psec[i, 5] * v
+    return v
+
+
+@njit(cache=True, nogil=True, fastmath=FMA_ONLY)
 def run_z(
     surface_nm,
     coupling_nm,
@@ -130,8 +186,10 @@ def run_z(
     gd = fp[F_GD]
     sig_n = fp[F_NOISE]
     adc_lsb = fp[F_ADC_LSB]
+    adc_inv = 1.0 / adc_lsb if adc_lsb > 0.0 else 0.0
     adc_rng = fp[F_ADC_RANGE]
     dac_lsb = fp[F_DAC_LSB]
+    dac_inv = 1.0 / dac_lsb if dac_lsb > 0.0 else 0.0
     slew = fp[F_SLEW]
     vmin = fp[F_VMIN]
     vmax = fp[F_VMAX]
@@ -173,7 +231,7 @@ def run_z(
         # 3. sensor
         v = gd * (d + sig_n * noise[k])
         if adc_lsb > 0.0:
-            v = np.floor(v / adc_lsb + 0.5) * adc_lsb
+            v = np.floor(v * adc_inv + 0.5) * adc_lsb
         if v > adc_rng:
             v = adc_rng
             counts[5] += 1
@@ -208,7 +266,7 @@ def run_z(
             u = u_ff[k] + cgain * sig
             # 6. DAC, slew, rails
             if dac_lsb > 0.0:
-                u = np.floor(u / dac_lsb + 0.5) * dac_lsb
+                u = np.floor(u * dac_inv + 0.5) * dac_lsb
             du = u - u_prev
             if du > slew:
                 u = u_prev + slew
@@ -253,8 +311,8 @@ def run_z(
                 dpos = 0
         else:
             ud = u
-        # 7. hysteresis, creep, plant (the x loop's actuator step)
-        _actuate(ud, w0, h_r, h_w, h_y, c_a, c_b, c_z, psec, pst)
+        # 7. hysteresis, creep, plant (the x loop's actuator step, short sums)
+        _actuate_z(ud, w0, h_r, h_w, h_y, c_a, c_b, c_z, psec, pst)
     st[S_UPREV] = u_prev
     st[S_STOPPED] = 1.0 if stopped else 0.0
     st[S_DPOS] = dpos
