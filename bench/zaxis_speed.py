@@ -15,8 +15,11 @@ Prints one JSON object:
   twin alone (same frame, no z) and beside the **baseline** — the z engine of commit
   ``bench/_zaxis_baseline.BASELINE_COMMIT`` (3c918ac, before the frame path reused its
   buffers), loaded from git into the same process — run interleaved (baseline, today,
-  x alone, baseline, …) so that load on the shared cores hits all three alike; the frames
-  of both are checked bit-for-bit equal; and today's with the x twin in a worker thread
+  x alone, baseline, …) so that load on the shared cores hits all three alike (another
+  baseline commit: ``ZAXIS_BASELINE=<commit>``); the frames of both compared: bit for bit
+  (``first_frames_identical_…``), by their largest relative difference (today's kernel
+  contracts FMAs: rounding level, ``first_frame_within_1e-9_rel_of_baseline``) and by the
+  same counters and stopped lines; and today's with the x twin in a worker thread
   (``x_ahead``: x and z on two cores); with the 1-minute load average; the same frames'
   medians by the thread's CPU time (``*_cpu``: what other processes on the shared cores
   add less to — the wall figures are the goal's, the CPU figures the comparable ones);
