@@ -15,8 +15,11 @@ Prints one JSON object:
   twin alone (same frame, no z) and beside the **baseline** — the z engine of commit
   ``bench/_zaxis_baseline.BASELINE_COMMIT`` (3c918ac, before the frame path reused its
   buffers), loaded from git into the same process — run interleaved (baseline, today,
-  x alone, baseline, …) so that load on the shared cores hits all three alike; the frames
-  of both are checked bit-for-bit equal; and today's with the x twin in a worker thread
+  x alone, baseline, …) so that load on the shared cores hits all three alike (another
+  baseline commit: ``ZAXIS_BASELINE=<commit>``); the frames of both compared: bit for bit
+  (``first_frames_identical_…``), by their largest relative difference (today's kernel
+  contracts FMAs: rounding level, ``first_frame_within_1e-9_rel_of_baseline``) and by the
+  same counters and stopped lines; and today's with the x twin in a worker thread
   (``x_ahead``: x and z on two cores); with the 1-minute load average; the same frames'
   medians by the thread's CPU time (``*_cpu``: what other processes on the shared cores
   add less to — the wall figures are the goal's, the CPU figures the comparable ones);
@@ -200,7 +203,8 @@ def breakdown(cases: dict, frames: int = 7) -> dict:
 def speed(p, design, sp):
     from _zaxis_baseline import BASELINE_COMMIT, load_baseline
 
-    base = load_baseline()
+    commit = os.environ.get("ZAXIS_BASELINE", BASELINE_COMMIT)
+    base = load_baseline(commit)
     settings = ZLoopSettings(design, setpoint_nm=sp, feedforward="both")
     xs = _xs(150.0, "inv", 256)
     scan = ConstantForceScan(xs, ZEngine(p, settings, rng=np.random.default_rng(4)))
@@ -214,6 +218,15 @@ def speed(p, design, sp):
         and fr.metrics == fr_b.metrics
         and fr.per_line == fr_b.per_line
     )
+    # today's kernel contracts a·b + c into FMAs (afmcore.zaxis.kernel.FMA_ONLY): the
+    # frames then differ from the baseline's at rounding level only
+    rel_diff = {
+        name: float(
+            np.max(np.abs(getattr(fr, name) - getattr(fr_b, name)))
+            / np.max(np.abs(getattr(fr_b, name)))
+        )
+        for name in ("topography_nm", "force_error_nn")
+    }
     scan_a = ConstantForceScan(
         _xs(150.0, "inv", 256), ZEngine(p, settings, rng=np.random.default_rng(4)), x_ahead=True
     )
@@ -261,6 +274,12 @@ def speed(p, design, sp):
             "baseline": (
                 scan_b,
                 {
+                    "z_kernel": (base.K, "frame_line"),
+                    "ff_inverse": (bfe.FeedforwardState, "_inv"),
+                    "x_kernel": (twin_engine, "run_lines"),
+                }
+                if hasattr(base.K, "frame_line")  # a baseline with the frame path
+                else {
                     "z_kernel": (base.K, "run_z"),
                     "ff_inverse": (bfe, "inverse_drive_v"),
                     "sampling": (base.K, "surface_line"),
@@ -272,9 +291,17 @@ def speed(p, design, sp):
     return {
         "scan_s": scan_s,
         "repeats": REPEATS,
-        "baseline": f"z engine of commit {BASELINE_COMMIT} (afmcore/zaxis/kernel, "
+        "baseline": f"z engine of commit {commit} (afmcore/zaxis/kernel, "
         "feedforward, sim), same process, interleaved",
         "first_frames_identical_to_baseline_and_x_ahead": identical,
+        "first_frame_max_rel_diff_to_baseline": rel_diff,
+        # rounding-level only: 1e-9 is a million times the 1e-15 FMA/ordering differences
+        # and far below one ADC/DAC step (~3e-4 V), which a flipped quantization would show
+        "first_frame_within_1e-9_rel_of_baseline": max(rel_diff.values()) <= 1e-9,
+        "first_frame_same_metrics_counts_as_baseline": {
+            k: fr.metrics[k] == fr_b.metrics[k]
+            for k in ("contact_lost_samples", "stopped_lines", "counts")
+        },
         "wall_s_median": med["now"],
         "wall_s_median_baseline": med["baseline"],
         "realtime_factor_3axis": scan_s / med["now"],
