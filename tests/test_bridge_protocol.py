@@ -179,6 +179,10 @@ def test_heartbeats_stop_outputs_ramp_to_zero(daemon):
         assert elapsed < 0.3 + 0.075 + 0.02 + 1.5
         # the last recorded samples descend to exactly 0 V and stay there
         assert driver.log[-1][1:] == (0.0, 0.0, 0.0)
+        # the daemon marks itself safe on its loop once the ramp's thread has returned,
+        # just after the driver's last sample: wait for that (bounded), not for a sleep
+        while not d.safe and time.monotonic() < deadline + 1.0:
+            time.sleep(0.01)
         assert d.safe and d.failsafe_count == 1
         # after a fail-safe the link must configure again: no stale state is replayed
         reply, _ = _raw_request(s, {"type": P.RUN_BLOCK, "seq": 20}, block)
