@@ -268,3 +268,38 @@ def test_a_pick_follows_the_run_when_its_label_changes():
     assert label_run_id("#12 · inv · 90 Hz") == 12
     assert label_run_id("—") is None and label_run_id("#x ·") is None
     assert p._run_for("—") is None
+
+
+def test_an_export_names_its_own_frame_when_the_run_stored_a_newer_one(client):
+    """The race a CI clone hit: GET /image/export read the scanner's latest frame (F), the
+    scan then stored F + 1 in the same run, and the metadata (file name, PNG and .gsf
+    text) came from the run's record, so it named F + 1 over F's pixels. Replayed here
+    without timing: the scanner's latest frame is set back to an older frame of its run."""
+    assert client.post(API + "/scan/start", json={"frames": 2}).status_code == 200
+    scanner = client.app.state.scanner
+    t0 = time.monotonic()
+    while scanner.state != "idle" or scanner.latest_frame is None:  # ≤ 30 s
+        assert time.monotonic() - t0 < 30, "two frames not scanned"
+        time.sleep(0.02)
+    newest = scanner.latest_frame
+    run_id = newest["run_id"]
+    frames = client.get(API + f"/runs/{run_id}/frames").json()["frames"]
+    older = min(f["frame_id"] for f in frames)
+    assert older < newest["frame_id"]  # the session's run holds both frames
+    img = client.get(
+        API + f"/runs/{run_id}/image", params={"format": "npy", "frame": older}
+    ).content
+    record = client.get(API + f"/runs/{run_id}/frames/{older}").json()
+    scanner.latest_frame = {**newest, "image": np.load(io.BytesIO(img)), "frame_id": older}
+    try:
+        r = client.get(API + "/image/export")
+    finally:
+        scanner.latest_frame = newest
+    stem = r.headers["content-disposition"].split('"')[1][: -len(".zip")]
+    assert stem == f"run-{run_id}-frame-{older}"  # was run-R-frame-(F + 1)
+    meta = _same_frame(_zip(r), stem)
+    assert meta["frame_id"] == older
+    # F's record describes it (here both frames have the designed figures)
+    assert meta["e_max_pct"] == record["metrics"]["frame_e_max_pct"]
+    assert meta["e_max_last_line_pct"] == record["metrics"]["e_max_pct"]
+    assert meta["controller"] == record["controller"]

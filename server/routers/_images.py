@@ -126,7 +126,8 @@ def frame_metadata(
     out = {
         "source": source,
         "run_id": frame.get("run_id"),
-        "frame_id": run.get("frame_id", frame.get("frame_id")),
+        # the frame's own id: a run's record may already describe a newer frame
+        "frame_id": frame.get("frame_id", run.get("frame_id")),
         "mode": ctrl.get("mode") or frame.get("mode"),
         "scan_rate_hz": scan.get("scan_rate_hz", frame.get("scan_rate_hz")),
         "scan_size_um": float(frame["scan_size_um"]),

@@ -129,6 +129,13 @@ def _frame(source: str, scanner, store, live) -> tuple[dict, dict | None]:
     frame = scanner.latest_frame
     run_id = frame.get("run_id") if frame else store.latest_run_id()
     run = store.get_run(run_id) if run_id is not None else None
+    if frame is not None and run is not None:
+        # the run's record describes its newest frame, and a scan may have stored a newer
+        # one since ``latest_frame`` was read: describe this frame with its own record
+        record = store.get_frame(run_id, frame["frame_id"])
+        if record is not None:
+            run = {**run, **{k: record[k] for k in ("frame_id", "controller", "scan", "metrics")}}
+            run["info"] = record["info"]
     if frame is None:
         img = store.get_run_image(run_id) if run is not None else None
         if run is None or img is None:
