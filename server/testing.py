@@ -86,13 +86,21 @@ def start_serve(
     cmd += ["--data-dir", str(data_dir), "--log-level", "warning"]
     p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     url = f"http://127.0.0.1:{port}/api/v1"
+    wait_for_health(p, url, timeout_s, headers, lambda: p.stderr.read()[-2000:])
+    return p, url
+
+
+def wait_for_health(p, url: str, timeout_s: float, headers: dict | None, log_tail) -> None:
+    """Return once ``url``'s ``/health`` answers 200; an early exit of the server process
+    ``p`` (with ``log_tail()``, the end of its log) or no answer within ``timeout_s`` (the
+    process killed) is an AssertionError."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if p.poll() is not None:
-            raise AssertionError(f"serve exited with {p.returncode}: {p.stderr.read()[-2000:]}")
+            raise AssertionError(f"serve exited with {p.returncode}: {log_tail()}")
         try:
             if httpx.get(url + "/health", headers=headers, timeout=2).status_code == 200:
-                return p, url
+                return
         except httpx.HTTPError:
             pass
         time.sleep(0.05)

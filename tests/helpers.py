@@ -228,10 +228,8 @@ def start_serve_forked(data_dir, env: dict, timeout_s: float, headers: dict | No
     import os
     import tempfile
 
-    import httpx
-
     from frontend.testing import FORK_ENV, fork_server, free_port
-    from server.testing import ROOT, start_serve
+    from server.testing import ROOT, start_serve, wait_for_health
 
     def same(e: dict) -> dict:
         skip = ("PYTEST_CURRENT_TEST", "PYTHONPATH", "PYTHONUNBUFFERED")
@@ -254,16 +252,5 @@ def start_serve_forked(data_dir, env: dict, timeout_s: float, headers: dict | No
     p = forks.spawn(argv + ["--log-level", "warning"], env, str(log), str(ROOT))
     p.log_dir = log_dir  # removed with the process object
     url = f"http://127.0.0.1:{port}/api/v1"
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if p.poll() is not None:
-            raise AssertionError(f"serve exited with {p.returncode}: {log.read_text()[-2000:]}")
-        try:
-            if httpx.get(url + "/health", headers=headers, timeout=2).status_code == 200:
-                return p, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.05)
-    p.kill()
-    p.wait()
-    raise AssertionError("server did not come up")
+    wait_for_health(p, url, timeout_s, headers, lambda: log.read_text()[-2000:])
+    return p, url

@@ -10,41 +10,19 @@ through (101) where it should.
 from __future__ import annotations
 
 import base64
-import os
-import socket
 
 import pytest
 
 from frontend.testing import free_port
+from tests.helpers import ws_handshake
 
 
-def _handshake(port: int, host: str, origin: str | None, cookie: str | None = None) -> str:
-    """A raw WebSocket opening handshake of viser's client; the status line answered."""
-    import viser
-
-    key = base64.b64encode(os.urandom(16)).decode()
-    lines = [
-        "GET / HTTP/1.1",
-        f"Host: {host}",
-        "Upgrade: websocket",
-        "Connection: Upgrade",
-        f"Sec-WebSocket-Key: {key}",
-        "Sec-WebSocket-Version: 13",
-        f"Sec-WebSocket-Protocol: viser-v{viser.__version__}",
-    ]
-    if origin is not None:
-        lines.append(f"Origin: {origin}")
-    if cookie is not None:
-        lines.append(f"Cookie: {cookie}")
-    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
-        s.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
-        data = b""
-        while b"\r\n" not in data:
-            chunk = s.recv(4096)
-            if not chunk:
-                break
-            data += chunk
-    return data.split(b"\r\n", 1)[0].decode()
+def _handshake(port: int, host: str, origin: str, cookie: str | None = None) -> str:
+    """A raw WebSocket opening handshake of viser's client
+    (:func:`tests.helpers.ws_handshake`); the status line answered."""
+    sock, answer = ws_handshake(port, host=host, origin=origin, cookie=cookie)
+    sock.close()
+    return answer.split("\n", 1)[0]
 
 
 def _page_status(port: int, host: str) -> int:
