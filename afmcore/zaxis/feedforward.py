@@ -22,6 +22,8 @@ What d is predicted from:
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import scipy.fft as sp_fft
 import scipy.fftpack as sp_fftpack  # the real-packed transforms: packed_inverse
@@ -99,35 +101,29 @@ def _packed_product(y, n, neg_g, neg_g_ends, ends) -> None:
         y[n - 1] = ends[1].real
 
 
-#: (params, n) → (G_opt, −G_opt, −G_opt at DC and Nyquist), read-only: a frame's
-#: FeedforwardState takes its line's filter from here instead of designing it again
-#: (:func:`inverse_filter`: ~2 ms, ~8 µs a line of a 256-line frame)
-_FILTERS: dict = {}
-_FILTERS_MAX = 16
-
-
 def _line_filter(params: ZTwinParams, n: int) -> tuple:
     """:func:`inverse_filter` of an ``n``-sample line (default cutoff), its negative and
     the negative's DC (and, n even, Nyquist) values, all read-only — kept per equal
-    ``params`` and ``n`` (the filter depends on nothing else); the same numbers as
-    designing it anew."""
-    key = (params, n)
+    ``params`` and ``n`` (:func:`_kept_line_filter`: a frame's FeedforwardState takes its
+    line's filter from there instead of designing it again, ~2 ms, ~8 µs a line of a
+    256-line frame); params that do not hash (a field holding an array) are designed anew.
+    The same numbers either way."""
     try:
-        hit = _FILTERS.get(key)
-    except TypeError:  # params that do not hash (a field holding an array): not kept
-        key, hit = None, None
-    if hit is None:
-        g = inverse_filter(n, params)
-        neg_g = -g
-        neg_ends = neg_g[[0, n // 2]] if n % 2 == 0 else neg_g[:1].copy()
-        for a in (g, neg_g, neg_ends):
-            a.flags.writeable = False
-        hit = (g, neg_g, neg_ends)
-        if key is not None:
-            if len(_FILTERS) >= _FILTERS_MAX:
-                _FILTERS.pop(next(iter(_FILTERS)), None)
-            _FILTERS[key] = hit
-    return hit
+        return _kept_line_filter(params, n)
+    except TypeError:  # unhashable params: not kept
+        return _design_line_filter(params, n)
+
+
+def _design_line_filter(params: ZTwinParams, n: int) -> tuple:
+    g = inverse_filter(n, params)
+    neg_g = -g
+    neg_ends = neg_g[[0, n // 2]] if n % 2 == 0 else neg_g[:1].copy()
+    for a in (g, neg_g, neg_ends):
+        a.flags.writeable = False
+    return g, neg_g, neg_ends
+
+
+_kept_line_filter = functools.lru_cache(maxsize=16)(_design_line_filter)
 
 
 def coupling_prediction_nm(x_opt_um, params: ZTwinParams) -> np.ndarray:
