@@ -6,7 +6,7 @@ import numpy as np
 
 from afmcore.colormap import to_rgb, value_range
 
-__all__ = ["downsample", "height_mesh", "surface_geometry"]
+__all__ = ["downsample", "surface_geometry"]
 
 
 def downsample(z: np.ndarray, max_side: int = 96) -> np.ndarray:
@@ -70,12 +70,3 @@ def surface_geometry(
     faces = np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)]).astype(np.uint32)
     colors = to_rgb(zd, lo, hi, colormap).reshape(-1, 3)
     return vertices, faces, colors
-
-
-def height_mesh(z: np.ndarray, size_um: float, **kw):
-    """A :class:`trimesh.Trimesh` of :func:`surface_geometry` with per-vertex colours."""
-    import trimesh
-
-    vertices, faces, colors = surface_geometry(z, size_um, **kw)
-    rgba = np.concatenate([colors, np.full((len(colors), 1), 255, np.uint8)], axis=1)
-    return trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=rgba, process=False)
