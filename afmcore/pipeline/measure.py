@@ -2,14 +2,19 @@
 
 :func:`measure_line` measures one block; :func:`measure_lines` the lines of a batch (k
 lines of one drive, as 2-D arrays) in a few vectorized operations, with the same results
-per line (the same formulas, applied row-wise).
+per line (the same formulas, applied row-wise). Per line, max|e| and Σe² come from one
+compiled pass over the readings (:func:`_error_stats`: no error array is formed; the
+positions and errors themselves are formed only when read, :attr:`LinesMeasurement.x_um`
+and :attr:`LinesMeasurement.error_um`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
+from numba import njit
 
 from afmcore.errors import ParameterError
 from afmcore.metrics import TrackingMetrics, tracking_metrics
@@ -25,6 +30,26 @@ __all__ = [
     "measure_line",
     "measure_lines",
 ]
+
+
+@njit(cache=True, nogil=True)
+def _error_stats(x_opt, x, scale, e_abs_max, e_sumsq):  # pragma: no cover - compiled
+    """Per row j of ``x`` (k, n): e = x_opt − scale·x[j] (each sample rounded as numpy
+    forms ``x_opt - x * scale``: no fast-math, no fused multiply-add, so max|e| is the
+    numpy one bit for bit), into ``e_abs_max[j]`` = max|e| and ``e_sumsq[j]`` = Σe²
+    (summed in sample order: within rounding of numpy's pairwise sums)."""
+    k, n = x.shape
+    for j in range(k):
+        m = 0.0
+        ss = 0.0
+        for i in range(n):
+            e = x_opt[i] - x[j, i] * scale
+            a = abs(e)
+            if a > m or a != a:  # NaN propagates as numpy's max does
+                m = a
+            ss += e * e
+        e_abs_max[j] = m
+        e_sumsq[j] = ss
 
 
 def bin_row(v_z_v: np.ndarray, n_forward: int, pixels: int) -> np.ndarray:
@@ -86,22 +111,35 @@ def _check_lines(name: str, a, k: int | None, n: int) -> np.ndarray:
     return arr
 
 
-@dataclass
+@dataclass(eq=False)
 class LinesMeasurement:
     """``k`` measured lines of one drive as arrays (row j is line j): ``x_um`` and
-    ``error_um`` (k, n), ``row_v`` (k, pixels) or None, ``e_max_pct``, ``e_rms_pct``,
-    ``e_sumsq_norm`` (k,) — per line exactly :class:`LineMeasurement`'s quantities;
-    :meth:`line` gives line j as one."""
+    ``error_um`` (k, n; formed on first access from the readings), ``row_v`` (k, pixels)
+    or None, ``e_max_pct``, ``e_rms_pct``, ``e_sumsq_norm`` (k,) — per line exactly
+    :class:`LineMeasurement`'s quantities; :meth:`line` gives line j as one. ``readings``
+    is what ``x_um`` is formed from: ``readings_scale`` · readings (the sensor's
+    x̂ in V times its µm/V, or the true position in µm with scale None)."""
 
     drive: LineDrive
-    x_um: np.ndarray
-    error_um: np.ndarray
+    readings: np.ndarray
+    readings_scale: float | None
     row_v: np.ndarray | None
     e_max_pct: np.ndarray
     e_rms_pct: np.ndarray
     e_sumsq_norm: np.ndarray
     resonance_hz: float
     on_true_position: bool
+
+    @cached_property
+    def x_um(self) -> np.ndarray:
+        """The position the metrics use (µm), (k, n)."""
+        r = self.readings
+        return r if self.readings_scale is None else r * self.readings_scale
+
+    @cached_property
+    def error_um(self) -> np.ndarray:
+        """x_opt − x (µm), (k, n)."""
+        return self.drive.x_opt_um - self.x_um
 
     @property
     def lines(self) -> int:
@@ -144,18 +182,15 @@ def measure_batch(
     xh = _check_lines("x_hat_v", x_hat_v, None, n)
     k = xh.shape[0]
     if use_true_position and x_true_um is not None:
-        x = _check_lines("x_true_um", x_true_um, k, n)
-        on_true = True
+        x, scale = _check_lines("x_true_um", x_true_um, k, n), None
     else:
-        x = xh * float(sensor_um_per_v)
-        on_true = False
-    err = drive.x_opt_um - x
+        x, scale = xh, float(sensor_um_per_v)
     a = drive.a_pp_um
+    e_abs_max = np.zeros(k)
+    ss = np.zeros(k)
     if n:
-        e_abs_max = np.abs(err).max(axis=1)
-        ss = np.einsum("ij,ij->i", err, err)
-    else:
-        e_abs_max = ss = np.zeros(k)
+        x_opt = np.ascontiguousarray(drive.x_opt_um, dtype=float)
+        _error_stats(x_opt, np.ascontiguousarray(x), 1.0 if scale is None else scale, e_abs_max, ss)
     if row_v is not None:
         rows = np.asarray(row_v, dtype=float)
         if rows.ndim == 1:
@@ -170,14 +205,14 @@ def measure_batch(
         rows = None
     return LinesMeasurement(
         drive=drive,
-        x_um=x,
-        error_um=err,
+        readings=x,
+        readings_scale=scale,
         row_v=rows,
         e_max_pct=100.0 * e_abs_max / a,
         e_rms_pct=100.0 * np.sqrt(ss / n) / a if n else np.zeros(k),
         e_sumsq_norm=ss / a / a,  # a² alone may underflow for a tiny A_x,opt
         resonance_hz=float(resonance_hz),
-        on_true_position=on_true,
+        on_true_position=scale is None,
     )
 
 

@@ -154,6 +154,37 @@ class FrameAccumulator:
         for q, v in enumerate(sat[j]):
             acc[q] += v
 
+    def add_block(self, played: Played, k: int | None = None) -> None:
+        """Add the first ``k`` lines of ``played`` (default all) at once: the same
+        frame, bit for bit, as :meth:`add` of each line in order (the sums and maxima
+        taken in line order; the image rows and clipped counts as one slice each)."""
+        k = played.lines if k is None else int(k)
+        if k <= 0:
+            return
+        m = played.measured
+        rows = m.row_v
+        if rows is not None:
+            self.image[played.first_line : played.first_line + k] = rows[:k]
+        self.lines += k
+        e_max = self.e_max_pct
+        for v in m.e_max_pct[:k].tolist():
+            if v > e_max:
+                e_max = v
+        self.e_max_pct = e_max
+        ss = self._ss
+        for v in m.e_sumsq_norm[:k].tolist():
+            ss += v
+        self._ss = ss
+        self._n += k * played.drive.samples_per_line
+        mode = played.drive.mode
+        if not self.modes or self.modes[-1] != mode:
+            self.modes.append(mode)
+        acc = self._sat.get(played.sat_keys)
+        if acc is None:
+            acc = self._sat[played.sat_keys] = [0] * len(played.sat_keys)
+        for q, v in enumerate(played.sat[:k].sum(axis=0).tolist()):
+            acc[q] += v
+
     @property
     def saturation(self) -> dict[str, int]:
         out: dict[str, int] = {}
@@ -219,6 +250,8 @@ class RasterRunner:
         self._learned_end = -1
         self._shape: tuple | None = None  # (samples per line, scan size) last played
         self._last_fp: tuple = (None, None)
+        self._last_plan: tuple = (None, None, None, None, None)  # see plan()
+        self._last_y: tuple = (None, None)  # (raster, its pixel_y_um())
         # what was planned last, and counts (for tests and diagnostics)
         self.last_drive: LineDrive | None = None
         self.configures = 0
@@ -306,8 +339,18 @@ class RasterRunner:
 
     def plan(self, *, model, reference_scale: float, mode: str, weights, raster) -> LineDrive:
         """The line's drive (Eqs. 9–12) with the calibrated k; refuses a reference that
-        spans less than MIN_REFERENCE_FRACTION of the scan or a non-finite feedforward."""
+        spans less than MIN_REFERENCE_FRACTION of the scan or a non-finite feedforward.
+        The same objects as the last call (models, weights and rasters are frozen) with
+        the same k give the last call's drive without asking the planner again."""
         k = self.dc_gain(model, raster.scan_size_um)
+        last = self._last_plan
+        if (
+            last[0] is model
+            and last[2] is weights
+            and last[3] is raster
+            and last[1] == (reference_scale, mode, k)
+        ):
+            return last[4]
         d = self.planner.plan(
             model=model,
             reference_scale=reference_scale,
@@ -326,7 +369,17 @@ class RasterRunner:
             )
         if not np.all(np.isfinite(d.u_ff_v)):
             raise ParameterError("weights", "the feedforward is not finite")
+        self._last_plan = (model, (reference_scale, mode, k), weights, raster, d)
         return d
+
+    def _pixel_y_um(self, raster: RasterScan) -> np.ndarray:
+        """``raster.pixel_y_um()``, kept for the last raster (read-only)."""
+        last = self._last_y
+        if last[0] is not raster:
+            ys = raster.pixel_y_um()
+            ys.setflags(write=False)
+            last = self._last_y = (raster, ys)
+        return last[1]
 
     # --- playing ---------------------------------------------------------------------------
     def position(self, drive: LineDrive, y0_v: float) -> None:
@@ -380,7 +433,7 @@ class RasterRunner:
             self.positioned, self._shape = False, shape
         y_um_per_v = self.device.y_um_per_v
         if not self.positioned:
-            self.position(drive, float(raster.pixel_y_um()[line]) / y_um_per_v)
+            self.position(drive, float(self._pixel_y_um(raster)[line]) / y_um_per_v)
         contiguous = self.clock_samples == self._learned_end
         batch = self._batching
         z_on = self._z_axis and self.device.z_enabled
@@ -414,7 +467,7 @@ class RasterRunner:
         rewind = None
         if batch:  # each row's y held over its line (a batching device reads y per line)
             dev = self.device
-            ys = np.ascontiguousarray(raster.pixel_y_um()[line : line + k] / dev.y_um_per_v)
+            ys = np.ascontiguousarray(self._pixel_y_um(raster)[line : line + k] / dev.y_um_per_v)
             cp = dev.checkpoint() if k > 1 else None
             ln = dev.run_lines(
                 drive.x_ref_v,

@@ -629,8 +629,7 @@ class TwinScanner:
                 p = self._run(self.scan, i, min(batch, n_lines - i), traced is not None)
                 k, n = p.lines, p.drive.samples_per_line
                 if blocks:  # the whole batch, one object
-                    for j in range(k):
-                        frame.add(p, j)
+                    frame.add_block(p, k)
                     kept = k
                     d = p.drive
                     yield XBlock(i, p.x_true_um, ys[i : i + k], d.x_opt_um, d.line_rate_hz)
