@@ -36,19 +36,35 @@ __all__ = [
 def _error_stats(x_opt, x, scale, e_abs_max, e_sumsq):  # pragma: no cover - compiled
     """Per row j of ``x`` (k, n): e = x_opt − scale·x[j] (each sample rounded as numpy
     forms ``x_opt - x * scale``: no fast-math, no fused multiply-add, so max|e| is the
-    numpy one bit for bit), into ``e_abs_max[j]`` = max|e| and ``e_sumsq[j]`` = Σe²
-    (summed in sample order: within rounding of numpy's pairwise sums)."""
+    numpy one bit for bit, NaN if any e is), into ``e_abs_max[j]`` = max|e| and
+    ``e_sumsq[j]`` = Σe² (four interleaved partial sums, samples i ≡ 0…3 mod 4, added
+    at the end: within rounding of numpy's own pairwise order, and four times shorter a
+    chain of dependent additions than one running sum)."""
     k, n = x.shape
+    n4 = n - n % 4
     for j in range(k):
-        m = 0.0
-        ss = 0.0
-        for i in range(n):
-            e = x_opt[i] - x[j, i] * scale
-            a = abs(e)
-            if a > m or a != a:  # NaN propagates as numpy's max does
-                m = a
-            ss += e * e
-        e_abs_max[j] = m
+        m0 = m1 = m2 = m3 = 0.0
+        s0 = s1 = s2 = s3 = 0.0
+        for i in range(0, n4, 4):
+            e0 = x_opt[i] - x[j, i] * scale
+            e1 = x_opt[i + 1] - x[j, i + 1] * scale
+            e2 = x_opt[i + 2] - x[j, i + 2] * scale
+            e3 = x_opt[i + 3] - x[j, i + 3] * scale
+            m0 = max(m0, abs(e0))
+            m1 = max(m1, abs(e1))
+            m2 = max(m2, abs(e2))
+            m3 = max(m3, abs(e3))
+            s0 += e0 * e0
+            s1 += e1 * e1
+            s2 += e2 * e2
+            s3 += e3 * e3
+        for i in range(n4, n):
+            e0 = x_opt[i] - x[j, i] * scale
+            m0 = max(m0, abs(e0))
+            s0 += e0 * e0
+        ss = (s0 + s1) + (s2 + s3)
+        # a NaN error leaves Σe² NaN (max() would not carry it)
+        e_abs_max[j] = np.nan if ss != ss else max(max(m0, m1), max(m2, m3))
         e_sumsq[j] = ss
 
 

@@ -264,6 +264,11 @@ def _loop_core(ctx, out_x, out_e, out_u, out_s, row):  # pragma: no cover - comp
     n_adc = 0
     n_defl = 0
     use_delay = dint > 0 or dfrac > 0.0
+    # a whole-sample delay of one (the twin's 10 µs at 100 kHz): the delayed drive is the
+    # one written the sample before, kept in a register instead of read back from the
+    # line (the same value: (1 − 0)·a + 0·b is a for the finite drives the DAC gives)
+    delay_one = dint == 1 and dfrac == 0.0 and nbuf >= 2
+    u_w = dbuf[widx - 1 if widx > 0 else nbuf - 1] if delay_one else 0.0
     cb_tot = p_direct
     for i in range(nps):
         cb_tot += psec[i, L.PSEC_CB]
@@ -361,7 +366,14 @@ def _loop_core(ctx, out_x, out_e, out_u, out_s, row):  # pragma: no cover - comp
         u_prev = u
         out_u[k] = u
         # 6. delay line
-        if use_delay:
+        if delay_one:
+            dbuf[widx] = u
+            ud = u_w
+            u_w = u
+            widx += 1
+            if widx == nbuf:
+                widx = 0
+        elif use_delay:
             dbuf[widx] = u
             j0 = widx - dint
             if j0 < 0:
