@@ -32,14 +32,15 @@ __all__ = [
 ]
 
 
-@njit(cache=True, nogil=True)
-def _error_stats(x_opt, x, scale, e_abs_max, e_sumsq):  # pragma: no cover - compiled
-    """Per row j of ``x`` (k, n): e = x_opt − scale·x[j] (each sample rounded as numpy
-    forms ``x_opt - x * scale``: no fast-math, no fused multiply-add, so max|e| is the
-    numpy one bit for bit, NaN if any e is), into ``e_abs_max[j]`` = max|e| and
-    ``e_sumsq[j]`` = Σe² (four interleaved partial sums, samples i ≡ 0…3 mod 4, added
-    at the end: within rounding of numpy's own pairwise order, and four times shorter a
-    chain of dependent additions than one running sum)."""
+@njit(cache=True, nogil=True, error_model="numpy")
+def _error_stats(x_opt, x, scale, a_pp, e_max_pct, e_rms_pct, e_sumsq_norm):  # pragma: no cover
+    """Per row j of ``x`` (k, n ≥ 1): e = x_opt − scale·x[j] (each sample rounded as
+    numpy forms ``x_opt - x * scale``: no fast-math, no fused multiply-add, so max|e| is
+    numpy's bit for bit, NaN if any e is), and Σe² (four interleaved partial sums,
+    samples i ≡ 0…3 mod 4, added at the end: within rounding of numpy's own pairwise
+    order, and a four times shorter chain of dependent additions than one running sum);
+    written as Eqs. 14–15 with A_x,opt = ``a_pp`` (the same operations as numpy's
+    ``100 * max / a``, ``100 * sqrt(ss / n) / a``, ``ss / a / a``)."""
     k, n = x.shape
     n4 = n - n % 4
     for j in range(k):
@@ -64,8 +65,10 @@ def _error_stats(x_opt, x, scale, e_abs_max, e_sumsq):  # pragma: no cover - com
             s0 += e0 * e0
         ss = (s0 + s1) + (s2 + s3)
         # a NaN error leaves Σe² NaN (max() would not carry it)
-        e_abs_max[j] = np.nan if ss != ss else max(max(m0, m1), max(m2, m3))
-        e_sumsq[j] = ss
+        e_abs_max = np.nan if ss != ss else max(max(m0, m1), max(m2, m3))
+        e_max_pct[j] = 100.0 * e_abs_max / a_pp
+        e_rms_pct[j] = 100.0 * np.sqrt(ss / n) / a_pp
+        e_sumsq_norm[j] = ss / a_pp / a_pp  # a² alone may underflow for a tiny A_x,opt
 
 
 def bin_row(v_z_v: np.ndarray, n_forward: int, pixels: int) -> np.ndarray:
@@ -201,12 +204,12 @@ def measure_batch(
         x, scale = _check_lines("x_true_um", x_true_um, k, n), None
     else:
         x, scale = xh, float(sensor_um_per_v)
-    a = drive.a_pp_um
-    e_abs_max = np.zeros(k)
-    ss = np.zeros(k)
+    e_max, e_rms, ss_norm = np.zeros(k), np.zeros(k), np.zeros(k)
     if n:
         x_opt = np.ascontiguousarray(drive.x_opt_um, dtype=float)
-        _error_stats(x_opt, np.ascontiguousarray(x), 1.0 if scale is None else scale, e_abs_max, ss)
+        scale_x = 1.0 if scale is None else scale
+        a = float(drive.a_pp_um)
+        _error_stats(x_opt, np.ascontiguousarray(x), scale_x, a, e_max, e_rms, ss_norm)
     if row_v is not None:
         rows = np.asarray(row_v, dtype=float)
         if rows.ndim == 1:
@@ -224,9 +227,9 @@ def measure_batch(
         readings=x,
         readings_scale=scale,
         row_v=rows,
-        e_max_pct=100.0 * e_abs_max / a,
-        e_rms_pct=100.0 * np.sqrt(ss / n) / a if n else np.zeros(k),
-        e_sumsq_norm=ss / a / a,  # a² alone may underflow for a tiny A_x,opt
+        e_max_pct=e_max,
+        e_rms_pct=e_rms,
+        e_sumsq_norm=ss_norm,
         resonance_hz=float(resonance_hz),
         on_true_position=scale is None,
     )
