@@ -13,11 +13,16 @@ interleaved, one of each per round, the order alternating; every figure is the m
 over ``--runs`` rounds of the CPU time (``time.process_time``) per line.
 
 Printed (JSON): ``per_line_us`` {now, baseline} and ``ratio`` (now / baseline) of the
-plain frames; ``parts_us`` per line of each from separately instrumented frames (spans
+plain frames; ``kernel_per_line_us`` and ``kernel_ratio`` the same for the compiled
+batch alone (``TwinEngine.run_lines``, 64 lines a call, 3 × ``--runs`` interleaved
+calls); ``parts_us`` per line of each from separately instrumented frames (spans
 around the compiled batch calls, the measurement and the frame accumulation; the spans'
 own cost lands in ``python_other``); ``same_lines`` whether both trees give the same x
 of every line bit for bit, ``frame_metrics`` both frames' metrics and their largest
-relative difference.
+relative difference. ``--probe`` adds ``kernel_probe_ns_per_sample``: today's
+compiled batch with parts of the loop switched off through its packed parameters
+(hysteresis, creep, feedback, noise, converters, all but one plant section) — where the
+kernel's time goes, not a twin result.
 """
 
 from __future__ import annotations
@@ -139,6 +144,55 @@ def _parts_us(mod, sc, frames: int) -> dict:
     return {k: round(v, 2) for k, v in out.items()}
 
 
+def _kernel_cpu_s(sc, lines: int) -> float:
+    """CPU time of ``lines`` lines of the scanner's last drive in one compiled batch of
+    its engine (the kernel and the engine's wrapper; imaging off, no measurement)."""
+    d = sc.runner.last_drive
+    y = np.zeros(lines)
+    t = time.process_time()
+    sc.engine.run_lines(d.x_ref_v, d.u_ff_v, d.closed_loop, y, 0, 0)
+    return time.process_time() - t
+
+
+#: ``--probe``: the compiled batch with parts of the loop switched off through its packed
+#: parameters (not the twin any more: where the time goes, not a result)
+_PROBES = {
+    "as_is": {},
+    "no_hysteresis": {"I_NH": 0},
+    "no_creep": {"I_NCR": 0},
+    "feedback_off": {"I_FB": 0},
+    "no_sensor_noise": {"F_SENS_SIGMA": 0.0},
+    "no_converters": {"F_ADC_LSB": 0.0, "F_DAC_LSB": 0.0},
+    "one_plant_section": {"I_NPS": 1},
+    "all_off_but_plant": {
+        "I_NH": 0,
+        "I_NCR": 0,
+        "I_FB": 0,
+        "F_SENS_SIGMA": 0.0,
+        "F_ADC_LSB": 0.0,
+        "F_DAC_LSB": 0.0,
+    },  # fmt: skip
+}
+
+
+def _probe_ns(sc, rounds: int) -> dict:
+    """ns per sample of 64-line batches of ``sc``'s engine with each probe's slots set
+    (restored after each call), the probes interleaved round by round."""
+    from afmcore.twin import loop_layout as L
+
+    eng = sc.engine
+    out: dict[str, list[float]] = {k: [] for k in _PROBES}
+    n = sc.runner.last_drive.samples_per_line
+    for _ in range(rounds):
+        for name, slots in _PROBES.items():
+            saved = (eng.int_params.copy(), eng.float_params.copy(), eng.states.copy())
+            for slot, v in slots.items():
+                (eng.float_params if slot[0] == "F" else eng.int_params)[getattr(L, slot)] = v
+            out[name].append(_kernel_cpu_s(sc, 64) / (64 * n) * 1e9)
+            eng.int_params[:], eng.float_params[:], eng.states[:] = saved
+    return {k: round(statistics.median(v), 1) for k, v in out.items()}
+
+
 def _frame_x(sc) -> tuple:
     x = np.concatenate([b.x_um for b in sc.scan_frame_blocks()])
     return x, dict(sc.last_frame.metrics)
@@ -149,6 +203,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--runs", type=int, default=15, help="interleaved rounds (default 15)")
     ap.add_argument("--batch-lines", type=int, default=16, help="lines per batch (16)")
     ap.add_argument("--baseline", default=BASELINE_COMMIT, help="commit to compare with")
+    ap.add_argument("--probe", action="store_true", help="also time the kernel's parts")
     args = ap.parse_args(argv)
     from afmcore.twin import scanner as now_mod
 
@@ -168,6 +223,12 @@ def main(argv=None) -> dict:
         for k in order if r % 2 == 0 else order[::-1]:
             runs[k].append(_frame_cpu_s(scs[k]) / 256 * 1e6)
     med = {k: statistics.median(v) for k, v in runs.items()}
+    # the compiled batch alone, 64 lines a call, interleaved the same way
+    kruns: dict[str, list[float]] = {k: [] for k in scs}
+    for r in range(3 * args.runs):
+        for k in order if r % 2 == 0 else order[::-1]:
+            kruns[k].append(_kernel_cpu_s(scs[k], 64) / 64 * 1e6)
+    kmed = {k: statistics.median(v) for k, v in kruns.items()}
     parts = {k: _parts_us(mods[k], scs[k], max(3, args.runs // 3)) for k in scs}
     out = {
         "workload": "TwinScanner(mode='inv', 150 Hz, 256 lines, imaging off, seed 1)"
@@ -178,10 +239,14 @@ def main(argv=None) -> dict:
         "per_line_us": {k: round(v, 2) for k, v in med.items()},
         "ratio": round(med["now"] / med["baseline"], 3),
         "per_line_us_runs": {k: [round(x, 2) for x in v] for k, v in runs.items()},
+        "kernel_per_line_us": {k: round(v, 2) for k, v in kmed.items()},
+        "kernel_ratio": round(kmed["now"] / kmed["baseline"], 3),
         "parts_us": parts,
         "same_lines": bool(xa.shape == xb.shape and np.array_equal(xa, xb)),
         "frame_metrics": {"now": ma, "baseline": mb, "max_rel_diff": rel},
     }
+    if args.probe:
+        out["kernel_probe_ns_per_sample"] = _probe_ns(scs["now"], args.runs)
     print(json.dumps(out, indent=1))
     return out
 
