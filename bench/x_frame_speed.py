@@ -13,11 +13,11 @@ interleaved, one of each per round, the order alternating; every figure is the m
 over ``--runs`` rounds of the CPU time (``time.process_time``) per line.
 
 Printed (JSON): ``per_line_us`` {now, baseline} and ``ratio`` (now / baseline) of the
-plain frames; ``kernel_per_line_us`` and ``kernel_ratio`` the same for the compiled
+plain frames (medians); ``kernel_per_line_us`` and ``kernel_ratio`` the same for the compiled
 batch alone (``TwinEngine.run_lines``, 64 lines a call, 3 × ``--runs`` interleaved
-calls); ``parts_us`` per line of each from separately instrumented frames (spans
-around the compiled batch calls, the measurement and the frame accumulation; the spans'
-own cost lands in ``python_other``); ``same_lines`` whether both trees give the same x
+calls); ``parts_us`` per line of each (sums) from separately instrumented frames, interleaved
+too (spans around the compiled batch calls, the measurement and the frame accumulation;
+the spans' own cost lands in ``python_other``); ``same_lines`` whether both trees give the same x
 of every line bit for bit, ``frame_metrics`` both frames' metrics and their largest
 relative difference. ``--probe`` adds ``kernel_probe_ns_per_sample``: today's
 compiled batch with parts of the loop switched off through its packed parameters
@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -55,7 +56,8 @@ def load_baseline(commit: str = BASELINE_COMMIT):
     base = Path(tempfile.gettempdir()) / "afmtune_bench" / "x_baseline" / commit
     done = base / ".complete"
     if not done.exists():
-        base.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(base, ignore_errors=True)  # a copy cut short before
+        base.mkdir(parents=True)
         tar = subprocess.run(
             ["git", "-C", str(ROOT), "archive", commit, "afmcore"],
             check=True,
@@ -124,24 +126,36 @@ class _Spans:
         self._undo.clear()
 
 
-def _parts_us(mod, sc, frames: int) -> dict:
-    """Per-line CPU µs of the parts of ``frames`` blocks frames of ``sc``."""
-    runner_mod = sys.modules[type(sc.runner).__module__]
-    spans = _Spans()
-    spans.wrap(sc.engine, "_call", "kernel")
-    spans.wrap(runner_mod, "measure_batch", "measure")
-    acc_cls = runner_mod.FrameAccumulator
-    name = "add_block" if hasattr(acc_cls, "add_block") else "add"
-    spans.wrap(acc_cls, name, "frame_accumulate")
+def _parts_us(scs: dict, rounds: int) -> dict:
+    """Per-line CPU µs of the parts of each scanner's blocks frames: ``rounds`` frames
+    each, the scanners interleaved (the order alternating), under timing spans."""
+    spans, totals = {}, {}
+    for key, sc in scs.items():
+        runner_mod = sys.modules[type(sc.runner).__module__]
+        sp = spans[key] = _Spans()
+        sp.wrap(sc.engine, "_call", "kernel")
+        sp.wrap(runner_mod, "measure_batch", "measure")
+        acc_cls = runner_mod.FrameAccumulator
+        sp.wrap(
+            acc_cls, "add_block" if hasattr(acc_cls, "add_block") else "add", "frame_accumulate"
+        )
+        totals[key] = 0.0
+    order = list(scs)
     try:
-        total = sum(_frame_cpu_s(sc) for _ in range(frames))
+        for r in range(rounds):
+            for key in order if r % 2 == 0 else order[::-1]:
+                totals[key] += _frame_cpu_s(scs[key])
     finally:
-        spans.undo()
-    lines = 256 * frames
-    out = {k: v / lines * 1e6 for k, v in spans.s.items()}
-    out["python_other"] = total / lines * 1e6 - sum(out.values())
-    out["total"] = total / lines * 1e6
-    return {k: round(v, 2) for k, v in out.items()}
+        for sp in spans.values():
+            sp.undo()
+    lines = 256 * rounds
+    res = {}
+    for key, sp in spans.items():
+        out = {k: v / lines * 1e6 for k, v in sp.s.items()}
+        out["python_other"] = totals[key] / lines * 1e6 - sum(out.values())
+        out["total"] = totals[key] / lines * 1e6
+        res[key] = {k: round(v, 2) for k, v in out.items()}
+    return res
 
 
 def _kernel_cpu_s(sc, lines: int) -> float:
@@ -229,7 +243,7 @@ def main(argv=None) -> dict:
         for k in order if r % 2 == 0 else order[::-1]:
             kruns[k].append(_kernel_cpu_s(scs[k], 64) / 64 * 1e6)
     kmed = {k: statistics.median(v) for k, v in kruns.items()}
-    parts = {k: _parts_us(mods[k], scs[k], max(3, args.runs // 3)) for k in scs}
+    parts = _parts_us(scs, max(4, args.runs // 2))
     out = {
         "workload": "TwinScanner(mode='inv', 150 Hz, 256 lines, imaging off, seed 1)"
         ".scan_frame_blocks(), warm; CPU µs per line",
