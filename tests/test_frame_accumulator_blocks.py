@@ -10,6 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from afmcore.errors import ParameterError
 from afmcore.pipeline.measure import measure_batch
 from afmcore.pipeline.runner import FrameAccumulator
 from afmcore.twin.scanner import TwinScanner
@@ -70,6 +71,12 @@ def test_add_block_of_a_prefix_and_a_nan_line(played):
     assert _frame_state(by_block) == _frame_state(by_line)
     assert by_block.lines == 3 and by_block.e_max_pct == max(e_nan[0], e_nan[2])
     assert np.array_equal(by_block.image, by_line.image, equal_nan=True)
+    before = _frame_state(by_block)
+    for bad in (-1, 6, 2.0, True):
+        with pytest.raises(ParameterError) as ei:
+            by_block.add_block(q, bad)
+        assert ei.value.field == "k"
+    assert _frame_state(by_block) == before  # refused: nothing added
 
 
 def test_measure_batch_stats_are_numpys():

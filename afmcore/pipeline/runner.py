@@ -158,8 +158,12 @@ class FrameAccumulator:
         """Add the first ``k`` lines of ``played`` (default all) at once: the same
         frame, bit for bit, as :meth:`add` of each line in order (the sums and maxima
         taken in line order; the image rows and clipped counts as one slice each)."""
-        k = played.lines if k is None else int(k)
-        if k <= 0:
+        n_lines = played.lines
+        if k is None:
+            k = n_lines
+        elif isinstance(k, bool) or not isinstance(k, int | np.integer) or not 0 <= k <= n_lines:
+            raise ParameterError("k", f"must be an int in [0, {n_lines}], got {k!r}")
+        if k == 0:
             return
         m = played.measured
         rows = m.row_v
