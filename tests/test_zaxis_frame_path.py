@@ -128,11 +128,12 @@ def test_the_x_twin_ahead_in_chunks_gives_the_same_frame():
     assert np.array_equal(a.topography_nm, b.topography_nm) and a.per_line == b.per_line
 
 
-def test_the_packed_inverse_is_the_scipy_fft_inverse_bit_for_bit():
-    """FeedforwardState's inverse (scipy.fftpack's real-packed spectrum, product in
-    place) gives inverse_drive_v's numbers (scipy.fft rfft → −G_opt·X → irfft) bit for
-    bit, signs of zeros included, for odd and even line lengths and any scale; and it
-    leaves its input alone."""
+def test_the_compiled_inverse_is_the_scipy_fft_inverse_to_rounding():
+    """FeedforwardState's inverse (compiled: numpy.fft in numba through rocket-fft, on
+    DUCC0) gives inverse_drive_v's numbers (scipy.fft rfft → −G_opt·X → irfft) to
+    rounding — within 1e-13 of the largest value (measured ~3e-16: two FFT
+    implementations of the same algorithms) — for odd and even line lengths and any
+    scale; and it leaves its input alone."""
     from afmcore.zaxis.feedforward import FeedforwardState, inverse_drive_v
     from afmcore.zaxis.physics import ZTwinParams
 
@@ -144,6 +145,6 @@ def test_the_packed_inverse_is_the_scipy_fft_inverse_bit_for_bit():
             d = scale * rng.standard_normal(n)
             keep = d.copy()
             a, b = ff.inverse(d), inverse_drive_v(d, p)
-            assert np.array_equal(a, b) and np.array_equal(np.signbit(a), np.signbit(b)), n
+            assert np.max(np.abs(a - b)) <= 1e-13 * np.max(np.abs(b)), (n, scale)
             assert np.array_equal(d, keep)
     assert np.any(a != 0.0)

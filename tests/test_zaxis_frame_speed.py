@@ -1,7 +1,7 @@
 """The 3-axis frame reads the x twin per compiled batch (TwinScanner.scan_frame_blocks)
 and gives bit for bit the frame, the z engine and the x twin of reading it line by line
-(scan_frame's LineResults); the feedforward's real-packed (scipy.fftpack) inverse is
-scipy.fft's rfft/irfft path bit for bit."""
+(scan_frame's LineResults); the feedforward's compiled inverse (DUCC0 through
+rocket-fft) is scipy.fft's rfft/irfft path to rounding."""
 
 from __future__ import annotations
 
@@ -61,7 +61,13 @@ def test_the_frame_from_x_blocks_is_the_line_by_line_frame_bit_for_bit():
         assert xs.last_frame.lines == 13 and xs.frame_index == ref_xs.frame_index == 2
 
 
-def test_the_packed_inverse_is_scipy_fft_path_bit_for_bit():
+def _close(a, b) -> bool:
+    """Equal to rounding: within 1e-13 of the largest value (two FFT implementations,
+    DUCC0 and scipy.fft's pocketfft, differ by ~3e-16)."""
+    return bool(np.max(np.abs(a - b)) <= 1e-13 * np.max(np.abs(b)))
+
+
+def test_the_compiled_inverse_is_scipy_fft_path_to_rounding():
     from afmcore.zaxis import feedforward as F
     from afmcore.zaxis.physics import ZTwinParams
 
@@ -72,7 +78,7 @@ def test_the_packed_inverse_is_scipy_fft_path_bit_for_bit():
         d[1] = -0.0
         a = ff.inverse(d)
         b = F.inverse_drive_v(d, ff.params)  # scipy.fft's complex rfft/irfft
-        assert a.tobytes() == b.tobytes(), n  # signs of zeros included
+        assert _close(a, b), n
         # a strided or non-float64 line is taken as its contiguous float64 copy
         strided = np.repeat(d, 2)[::2]
         assert ff.inverse(strided).tobytes() == a.tobytes()
@@ -81,7 +87,8 @@ def test_the_packed_inverse_is_scipy_fft_path_bit_for_bit():
 
 def test_the_kept_line_filter_is_the_filter_designed_anew_and_follows_the_length():
     """FeedforwardState takes its filter from the per-(params, length) store: the same
-    numbers as inverse_drive_v with a filter designed for the line; read-only and shared
+    numbers (to rounding: DUCC0's FFT, scipy.fft's) as inverse_drive_v with a filter
+    designed for the line, and the same bits in every state; read-only and shared
     by the states; a length change to n + 1 (same len(G_opt): 666 → 667) or to another
     params gets that line's filter."""
     from dataclasses import replace
@@ -95,10 +102,11 @@ def test_the_kept_line_filter_is_the_filter_designed_anew_and_follows_the_length
     for n in (666, 667, 666):
         d = rng.normal(0.0, 30.0, n)
         fresh = F.inverse_drive_v(d, p, g_opt=F.inverse_filter(n, p))
-        assert a.inverse(d).tobytes() == fresh.tobytes() == b.inverse(d).tobytes(), n
+        assert a.inverse(d).tobytes() == b.inverse(d).tobytes(), n
+        assert _close(a.inverse(d), fresh), n
     assert a._g is b._g and not a._g.flags.writeable and not a._neg_g.flags.writeable
     other = replace(p, piezo=replace(p.piezo, delay_s=p.piezo.delay_s + 3e-5))  # 3 samples more
     c = F.FeedforwardState(other, "both")
     d = rng.normal(0.0, 30.0, 666)
-    assert c.inverse(d).tobytes() == F.inverse_drive_v(d, other).tobytes()
+    assert _close(c.inverse(d), F.inverse_drive_v(d, other))
     assert not np.array_equal(c.inverse(d), a.inverse(d))

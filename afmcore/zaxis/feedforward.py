@@ -26,17 +26,16 @@ import functools
 
 import numpy as np
 import scipy.fft as sp_fft
-import scipy.fftpack as sp_fftpack  # the real-packed transforms: packed_inverse
 
 from afmcore.errors import ParameterError
 from afmcore.inversion import InversionWeights, optimal_inverse
+from afmcore.zaxis import kernel as K
 from afmcore.zaxis.loop import FEEDFORWARD_MODES
 from afmcore.zaxis.physics import ZTwinParams, z_position_model
 
 __all__ = [
     "inverse_filter",
     "inverse_drive_v",
-    "packed_inverse",
     "coupling_prediction_nm",
     "FeedforwardState",
 ]
@@ -63,47 +62,17 @@ def inverse_drive_v(
     disturbance_nm, params: ZTwinParams, cutoff_frac: float = 0.5, g_opt=None
 ) -> np.ndarray:
     """u_ff (V) over one period with G_z·u_ff ≈ −(d − d̄) (:func:`inverse_filter`;
-    ``g_opt`` a precomputed filter for this length)."""
+    ``g_opt`` a precomputed filter for this length), through scipy.fft. The reference the
+    compiled inverse of :class:`FeedforwardState` and the frame path
+    (:func:`afmcore.zaxis.kernel.inverse_line`, DUCC0) is checked against."""
     d = np.asarray(disturbance_nm, float)
     g = inverse_filter(len(d), params, cutoff_frac) if g_opt is None else g_opt
     return sp_fft.irfft(-g * sp_fft.rfft(d), n=len(d))
 
 
-def packed_inverse(d, neg_g, neg_g_ends, ends) -> np.ndarray:
-    """``irfft(neg_g·rfft(d), n)`` — :func:`inverse_drive_v`'s numbers bit for bit, with
-    ``neg_g`` = −G_opt — on SciPy's real-packed spectrum (``scipy.fftpack``: y₀, Re y₁,
-    Im y₁, …, and Re y_{n/2} for even n), in place: the same pocketfft plans as
-    ``scipy.fft``'s rfft/irfft (the packed spectrum holds the same values, the backward
-    transform reads only the real parts of the DC and Nyquist bins, as ``irfft`` does),
-    two calls lighter (no complex copy in and out, no backend dispatch: ~5 µs of a
-    line's ~20). The product is NumPy's complex multiply on a complex view of the packed
-    pairs (its rounding does not depend on the layout) and, for the DC and Nyquist bins,
-    on ``ends`` (a 1- or 2-element complex buffer; ``neg_g_ends`` their filter values)."""
-    n = len(d)
-    y = sp_fftpack.rfft(d)
-    _packed_product(y, n, neg_g, neg_g_ends, ends)
-    return sp_fftpack.irfft(y, overwrite_x=True)
-
-
-def _packed_product(y, n, neg_g, neg_g_ends, ends) -> None:
-    """−G_opt times the real-packed spectrum ``y`` of an ``n``-sample line, in place
-    (:func:`packed_inverse`)."""
-    m = (n - 1) // 2  # complex pairs after the DC bin
-    if m:
-        pairs = y[1 : 1 + 2 * m].view(np.complex128)
-        np.multiply(neg_g[1 : 1 + m], pairs, out=pairs)
-    ends[0] = y[0]
-    if n % 2 == 0:
-        ends[1] = y[n - 1]
-    np.multiply(neg_g_ends, ends, out=ends)
-    y[0] = ends[0].real
-    if n % 2 == 0:
-        y[n - 1] = ends[1].real
-
-
 def _line_filter(params: ZTwinParams, n: int) -> tuple:
-    """:func:`inverse_filter` of an ``n``-sample line (default cutoff), its negative and
-    the negative's DC (and, n even, Nyquist) values, all read-only — kept per equal
+    """:func:`inverse_filter` of an ``n``-sample line (default cutoff) and its negative,
+    both read-only — kept per equal
     ``params`` and ``n`` (:func:`_kept_line_filter`: a frame's FeedforwardState takes its
     line's filter from there instead of designing it again, ~2 ms, ~8 µs a line of a
     256-line frame); params that do not hash (a field holding an array) are designed anew.
@@ -117,10 +86,9 @@ def _line_filter(params: ZTwinParams, n: int) -> tuple:
 def _design_line_filter(params: ZTwinParams, n: int) -> tuple:
     g = inverse_filter(n, params)
     neg_g = -g
-    neg_ends = neg_g[[0, n // 2]] if n % 2 == 0 else neg_g[:1].copy()
-    for a in (g, neg_g, neg_ends):
+    for a in (g, neg_g):
         a.flags.writeable = False
-    return g, neg_g, neg_ends
+    return g, neg_g
 
 
 _kept_line_filter = functools.lru_cache(maxsize=16)(_design_line_filter)
@@ -144,21 +112,27 @@ class FeedforwardState:
         self._prev_nm: np.ndarray | None = None  # previous line's d̂ minus its coupling
         self._g: np.ndarray | None = None  # the inverse filter for the line length
         self._neg_g: np.ndarray | None = None  # −G_opt (the product's first factor)
-        self._neg_g_ends: np.ndarray | None = None  # −G_opt at DC (and Nyquist, n even)
-        self._ends: np.ndarray | None = None  # the DC/Nyquist product's buffer
         self._n = -1  # the line length of the filter
         self._coup_x = None
         self._coup_nm: np.ndarray | None = None
 
-    def _inv(self, d: np.ndarray) -> np.ndarray:
-        """:func:`inverse_drive_v` of ``d``, bit for bit, with the filter kept for its
-        length (:func:`packed_inverse`)."""
-        n = len(d)
+    def neg_filter(self, n: int) -> np.ndarray:
+        """−G_opt on the rfft grid of an ``n``-sample line (read-only, kept for the last
+        length): what :func:`afmcore.zaxis.kernel.inverse_line` multiplies by."""
         if self._g is None or self._n != n:  # (n and n + 1 can share len(G_opt))
-            self._g, self._neg_g, self._neg_g_ends = _line_filter(self.params, n)
-            self._ends = np.empty(2 - n % 2, complex)
+            self._g, self._neg_g = _line_filter(self.params, n)
             self._n = n
-        return packed_inverse(d, self._neg_g, self._neg_g_ends, self._ends)
+        return self._neg_g
+
+    def _inv(self, d: np.ndarray) -> np.ndarray:
+        """:func:`inverse_drive_v` of ``d`` with the filter kept for its length, compiled
+        (:func:`afmcore.zaxis.kernel.inverse_line`: DUCC0's FFT, within rounding of
+        scipy.fft's) — the same function the frame path's :func:`~afmcore.zaxis.kernel.frame_block`
+        calls, so a line-by-line frame and the frame path agree bit for bit."""
+        d = np.ascontiguousarray(d, dtype=float)
+        out = np.empty(len(d))
+        K.inverse_line(d, self.neg_filter(len(d)), out)
+        return out
 
     def inverse(self, d: np.ndarray) -> np.ndarray:
         """u_ff (V) for the disturbance ``d`` (nm) over one line (:func:`inverse_drive_v`

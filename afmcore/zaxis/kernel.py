@@ -30,11 +30,15 @@ NaN/inf assumptions.
 from __future__ import annotations
 
 import numpy as np
+import rocket_fft  # noqa: F401  (numba overloads of numpy.fft: the feedforward's inverse)
 from numba import njit
 
 __all__ = [
     "run_z",
     "frame_line",
+    "frame_block",
+    "inverse_line",
+    "FF_CODES",
     "F_SLOTS",
     "S_SLOTS",
     "COUNT_KEYS",
@@ -431,9 +435,11 @@ LAYOUT_SLOTS = (
 #: rows of the frame path's per-line work block (:func:`frame_line`): the :func:`run_z`
 #: ``out`` rows, then the sampled surface and coupling, the coupling predicted from the
 #: planned x (feedforward), the previous-line estimate minus that coupling, and that
-#: estimate with the coupling added back (the next line's feedforward disturbance)
-W_SURF, W_COUP, W_COUP_PRED, W_PREV, W_NEXT = range(N_OUT, N_OUT + 5)
-N_WORK = N_OUT + 5
+#: estimate with the coupling added back (the next line's feedforward disturbance); then
+#: :func:`frame_block`'s: the line's drive, the "coupling" mode's drive (one per plan)
+#: and the "both" mode's disturbance after a plan change
+W_SURF, W_COUP, W_COUP_PRED, W_PREV, W_NEXT, W_U, W_UCOUP, W_D = range(N_OUT, N_OUT + 8)
+N_WORK = N_OUT + 8
 
 
 @njit(cache=True, nogil=True)
@@ -490,3 +496,87 @@ def frame_line(
             work[W_NEXT, k] = prev + work[W_COUP_PRED, k]
     bin_images(out, n // 2, idx, inv_cnt, geo[5], geo[6], images[0], images[1], images[2], row)
     return stop
+
+
+@njit(cache=True, nogil=True)
+def inverse_line(d, neg_g, out):  # pragma: no cover - compiled
+    """``out`` = irfft(neg_g·rfft(d), n), n = len(d): the feedforward's inverse filter
+    (:func:`afmcore.zaxis.feedforward.inverse_drive_v` with ``neg_g`` = −G_opt on the rfft
+    grid of n samples) in compiled code — numpy.fft inside numba through rocket-fft, on
+    DUCC0 (the successor of the pocketfft SciPy runs: the same algorithms, rounding-level
+    differences from scipy.fft, ~3e-16 relative). The product is the plain complex
+    multiply (no FMA contraction), −G_opt first, as NumPy's. ``out`` may not be ``d``."""
+    y = np.fft.rfft(d)
+    for i in range(y.shape[0]):
+        y[i] = neg_g[i] * y[i]
+    out[:] = np.fft.irfft(y, d.shape[0])
+
+
+#: feedforward modes as :func:`frame_block` takes them (the names of
+#: :data:`afmcore.zaxis.loop.FEEDFORWARD_MODES` → code)
+FF_CODES = {"none": 0, "coupling": 1, "previous_line": 2, "both": 3}
+
+
+@njit(cache=True, nogil=True)
+def frame_block(
+    lay, coefs, states, counts, table, offs, h, geo, x_lines, ys, mode, new_plan, have_prev,
+    first_u, neg_g, cp, work, stats_all, counts_all, idx, inv_cnt, images, row0,
+):  # fmt: skip  # pragma: no cover - compiled
+    """The lines of one x block of a constant-force frame in one call, holding no GIL:
+    per line (``x_lines[j]``, ``ys[j]``) the feedforward drive, then :func:`frame_line`
+    (sampling, the z loop, counters, sums, the previous-line estimate, the image row
+    ``row0 + j``) — :meth:`afmcore.zaxis.sim.ConstantForceScan.scan_frame`'s per-line
+    steps with the same arithmetic in the same order. The noise of line j is
+    ``table[offs[j] : offs[j] + n]``.
+
+    The drive (``mode`` :data:`FF_CODES`; ``cp`` the coupling predicted from the block's
+    planned x, ``neg_g`` −G_opt for the line length, :func:`inverse_line`):
+
+    * ``first_u`` of length n: line 0's drive as given (the frame's first line, after
+      the settle lines the caller ran);
+    * "none": 0; "coupling": inverse(cp), once per block;
+    * no previous line in ``work`` (``have_prev`` false: the frame's start or a new line
+      length): 0 ("previous_line") or inverse(cp) ("both");
+    * "previous_line", or "both" with the plan of the previous line: inverse of the
+      previous line's estimate ``work[W_NEXT]``;
+    * "both" on line 0 when the block brings a new plan (``new_plan``):
+      inverse(``work[W_PREV]`` + cp) — and then ``cp`` becomes the predicted coupling
+      (``work[W_COUP_PRED]``) the estimates subtract.
+
+    ``work`` is (N_WORK, n); the rows of ``work`` the estimate lives in carry over
+    between calls. Returns the number of lines run (all of them: a tripped guard stops
+    the z loop, not the frame — the lines after it run stopped, as line by line)."""
+    k = x_lines.shape[0]
+    n = x_lines.shape[1]
+    learn = mode >= 2
+    u = work[W_U]
+    if mode == 1:
+        inverse_line(cp, neg_g, work[W_UCOUP])
+    for j in range(k):
+        if j == 0 and first_u.shape[0] == n:
+            u[:] = first_u
+        elif mode == 0:
+            u[:] = 0.0
+        elif mode == 1:
+            u[:] = work[W_UCOUP]
+        elif not have_prev:
+            if mode == 2:
+                u[:] = 0.0
+            else:
+                inverse_line(cp, neg_g, u)
+        elif mode == 2 or not (j == 0 and new_plan):
+            inverse_line(work[W_NEXT], neg_g, u)
+        else:
+            d = work[W_D]
+            for i in range(n):
+                d[i] = work[W_PREV, i] + cp[i]
+            inverse_line(d, neg_g, u)
+        if learn and j == 0 and new_plan:
+            work[W_COUP_PRED, :] = cp
+        o = offs[j]
+        frame_line(
+            lay, coefs, states, counts, table[o : o + n], h, geo, x_lines[j], ys[j], u,
+            work, learn, stats_all, counts_all, idx, inv_cnt, images, row0 + j,
+        )  # fmt: skip
+        have_prev = learn
+    return k

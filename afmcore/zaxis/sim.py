@@ -385,32 +385,51 @@ class _FrameNoise:
 
     def __init__(self, engine: ZEngine, lines: int) -> None:
         self.eng, self.left = engine, lines
-        self.offs: list | None = None
+        self.offs: np.ndarray | None = None
         self.used = 0
         self.bound = 0
         self.state = None
 
     def take(self, n: int) -> np.ndarray:
+        """The next line's ``n`` draws."""
         eng = self.eng
-        table = eng._noise_table
-        size = len(table)
-        bound = size - n
-        if n * 4 > size or self.offs is None or self.bound != bound:
-            self.close()
-            if n * 4 > size:
-                self.left -= 1
-                return eng._noise(n)
-            self.state = eng.rng.bit_generator.state
-            self.offs = eng.rng.integers(0, bound, self.left).tolist()
-            self.used, self.bound = 0, bound
-        if self.used >= len(self.offs):  # more lines than announced: one at a time
+        if n * 4 > len(eng._noise_table):
             self.close()
             self.left -= 1
             return eng._noise(n)
-        off = self.offs[self.used]
-        self.used += 1
+        off = self._offset(n)
+        return eng._noise_table[off : off + n]
+
+    def _offset(self, n: int) -> int:
+        """The next line's offset into the table (a line of at most a quarter of it)."""
+        eng = self.eng
+        bound = len(eng._noise_table) - n
+        if self.offs is None or self.bound != bound:
+            self.close()
+            self.state = eng.rng.bit_generator.state
+            self.offs = eng.rng.integers(0, bound, self.left)
+            self.used, self.bound = 0, bound
         self.left -= 1
-        return table[off : off + n]
+        if self.used >= len(self.offs):  # more lines than announced: one at a time
+            self.close()
+            return int(eng.rng.integers(0, bound))
+        self.used += 1
+        return int(self.offs[self.used - 1])
+
+    def block(self, n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The draws of the next ``k`` lines of ``n`` samples as (``buffer``,
+        ``offsets``): line j's are ``buffer[offsets[j] : offsets[j] + n]`` — :meth:`take`
+        ``k`` times, the same draws and the same generator afterwards."""
+        table = self.eng._noise_table
+        if n * 4 > len(table):  # fresh draws per line, side by side
+            return np.concatenate([self.take(n) for _ in range(k)]), np.arange(k) * n
+        offs = self.offs
+        if offs is not None and self.bound == len(table) - n and self.used + k <= len(offs):
+            out = offs[self.used : self.used + k]
+            self.used += k
+            self.left -= k
+            return table, out
+        return table, np.array([self._offset(n) for _ in range(k)], np.int64)
 
     def close(self) -> None:
         """Put the unused draws back."""
@@ -460,9 +479,9 @@ class _XLine:
     scan_rate_hz: float
 
 
-#: x lines handed from the worker to the z loop at a time (``x_ahead``): one queue
-#: round trip (two lock handoffs between the threads) per chunk instead of per line
-AHEAD_CHUNK_LINES = 8
+#: x lines the frame groups into one block when the x scanner has no
+#: ``scan_frame_blocks`` (line by line: lines of one length, plan and rate)
+GROUP_LINES = 8
 
 
 #: x lines per compiled x batch when the z loop runs in the caller's thread: fewer
@@ -470,86 +489,90 @@ AHEAD_CHUNK_LINES = 8
 #: samples keep the batch's arrays (~1.4 MB each) cache-sized (at 256 they are not)
 X_BLOCK_LINES = 64
 
+#: x lines per compiled x batch with the x twin in a worker thread (``x_ahead``): the z
+#: loop waits for the first block only, then runs block k while x plays block k + 1
+AHEAD_BLOCK_LINES = 16
 
-def _x_chunks(x_scanner, max_lines, stop=None, batch_lines=None):
-    """The x twin's lines of one frame in chunks, each a list of ``(x_um, y_um,
-    x_opt_um, scan_rate_hz)`` per line: one chunk per compiled x batch from
-    :meth:`~afmcore.twin.scanner.TwinScanner.scan_frame_blocks` where the scanner has it
-    (rows of the batch's array: a new array per batch, so a chunk stays valid while
-    later batches run), else :data:`AHEAD_CHUNK_LINES` lines of ``scan_frame`` at a time
-    (each line's x copied: a later line may reuse the buffers). x_opt is the drive's
-    (shared between lines, read-only). ``stop`` (a threading.Event) ends a
-    line-by-line scan early; an error in the x twin comes after the lines before it.
-    ``batch_lines``: the blocks' size (default the scanner's)."""
+
+def _stack(group) -> tuple:
+    """One block from a group of lines ``(x_um, y_um, x_opt_um, rate)`` alike in length,
+    plan and rate."""
+    x = np.array([g[0] for g in group], dtype=float)
+    return x, np.array([g[1] for g in group], dtype=float), group[0][2], group[0][3]
+
+
+def _x_blocks(x_scanner, max_lines, stop=None, batch_lines=None):
+    """The x twin's lines of one frame in blocks ``(x_um, y_um, x_opt_um, scan_rate_hz)``:
+    ``x_um`` (lines × samples, C-contiguous: the true x of each line), ``y_um`` (each
+    line's y), the drive's planned x shared by the block's lines (read-only) and the line
+    rate. One block per compiled x batch of
+    :meth:`~afmcore.twin.scanner.TwinScanner.scan_frame_blocks` (``batch_lines`` lines;
+    a new array per batch, valid while later batches run) where the scanner has it, else
+    :data:`GROUP_LINES` lines of ``scan_frame`` at a time, cut where the length, the
+    plan or the rate changes (each line's x copied). ``stop`` (a threading.Event) ends a
+    line-by-line scan early; an error in the x twin comes after the lines before it."""
     blocks = getattr(x_scanner, "scan_frame_blocks", None)
     if blocks is not None:
         for b in blocks(max_lines=max_lines, batch_lines=batch_lines):
-            x_opt, rate = b.x_opt_um, float(b.scan_rate_hz)
-            yield [(x, float(y), x_opt, rate) for x, y in zip(b.x_um, b.y_um, strict=True)]
+            x = np.ascontiguousarray(b.x_um, dtype=float)
+            yield x, np.asarray(b.y_um, dtype=float), b.x_opt_um, float(b.scan_rate_hz)
         return
-    chunk = []
+    group: list = []
     try:
         for xl in x_scanner.scan_frame(stop=stop, max_lines=max_lines):
-            chunk.append((np.array(xl.x_um, dtype=float), float(xl.y_um), xl.x_opt_um,
-                          float(xl.scan_rate_hz)))  # fmt: skip
-            if len(chunk) >= AHEAD_CHUNK_LINES:
-                yield chunk
-                chunk = []
+            x = np.array(xl.x_um, dtype=float)
+            rate = float(xl.scan_rate_hz)
+            if group and (
+                len(x) != len(group[0][0]) or xl.x_opt_um is not group[0][2] or rate != group[0][3]
+            ):
+                yield _stack(group)
+                group = []
+            group.append((x, float(xl.y_um), xl.x_opt_um, rate))
+            if len(group) >= GROUP_LINES:
+                yield _stack(group)
+                group = []
     except Exception:  # the lines before an x error first, then the error
-        if chunk:
-            yield chunk
+        if group:
+            yield _stack(group)
         raise
-    if chunk:
-        yield chunk
+    if group:
+        yield _stack(group)
 
 
-def _x_lines(x_scanner, max_lines):
-    """The x twin's lines of one frame, ``(x_um, y_um, x_opt_um, scan_rate_hz)`` each,
-    in the caller's thread: per compiled x batch of :data:`X_BLOCK_LINES` lines
-    (:func:`_x_chunks`) where the scanner has blocks — no per-line Python object on the
-    x side — else line by line. (The worker of :func:`_x_lines_ahead` keeps the
-    scanner's batches: smaller, so the z loop starts sooner.)"""
-    if getattr(x_scanner, "scan_frame_blocks", None) is not None:
-        for chunk in _x_chunks(x_scanner, max_lines, batch_lines=X_BLOCK_LINES):
-            yield from chunk
-        return
-    for xl in x_scanner.scan_frame(max_lines=max_lines):
-        yield xl.x_um, xl.y_um, xl.x_opt_um, xl.scan_rate_hz
-
-
-def _x_lines_ahead(x_scanner, max_lines):
-    """The x twin's lines of one frame, computed in a worker thread while the caller runs
-    the z loop on the lines already out: the x twin's compiled batches release the GIL,
-    so x and z use two cores. Handed over in chunks (:func:`_x_chunks`: one queue round
-    trip, two lock handoffs between the threads, per chunk).
-    An exception in the x twin is raised here; closing the generator stops the worker."""
+def _x_blocks_ahead(x_scanner, max_lines):
+    """:func:`_x_blocks` computed in a worker thread (blocks of
+    :data:`AHEAD_BLOCK_LINES` lines) while the caller runs the z loop on the blocks
+    already out: the x twin's compiled batches and the z loop's block call
+    (:func:`afmcore.zaxis.kernel.frame_block`) release the GIL, so x and z use two cores.
+    An exception in the x twin is raised here after the blocks before it; closing the
+    generator stops the worker."""
     import queue
     import threading
 
-    q: queue.Queue = queue.Queue(maxsize=8)
+    q: queue.Queue = queue.Queue(maxsize=4)
     stop = threading.Event()
     done = object()
 
-    def hand_over(chunk) -> None:
+    def hand_over(block) -> None:
         while not stop.is_set():
             try:
-                q.put(chunk, timeout=0.1)
+                q.put(block, timeout=0.1)
                 return
             except queue.Full:
                 continue
 
     def work():
-        chunks = _x_chunks(x_scanner, max_lines, stop)
+        blocks = _x_blocks(x_scanner, max_lines, stop, AHEAD_BLOCK_LINES)
         try:
-            for chunk in chunks:
-                hand_over(chunk)
+            for block in blocks:
+                hand_over(block)
                 if stop.is_set():
                     break
-        except BaseException as exc:  # the lines before it, then the error, to the consumer
+        except BaseException as exc:  # the blocks before it, then the error, to the consumer
             q.put(exc)
             return
         finally:
-            chunks.close()
+            blocks.close()
         q.put(done)
 
     t = threading.Thread(target=work, name="x-twin-ahead", daemon=True)
@@ -561,7 +584,7 @@ def _x_lines_ahead(x_scanner, max_lines):
                 break
             if isinstance(item, BaseException):
                 raise item
-            yield from item
+            yield item
     finally:
         stop.set()
         while t.is_alive():  # drain so a blocked put returns
@@ -615,12 +638,15 @@ class ConstantForceScan:
         """One frame (``max_lines`` lines, default all); ``keep_lines`` keeps each
         :class:`ZLine` in the result (memory: ~10 arrays per line).
 
-        Without ``keep_lines`` each line is one compiled call
-        (:func:`afmcore.zaxis.kernel.frame_line`: surface and coupling sampling, the z
-        loop, the line's counters and sums, the previous-line estimate for the
-        feedforward, the image row) into buffers reused from line to line, and one
-        inverse-filter step (:meth:`FeedforwardState.inverse`) — the same arithmetic as
-        running :meth:`ZEngine.run_line` line by line (``keep_lines``), bit for bit."""
+        Without ``keep_lines`` each x block (:func:`_x_blocks`: a compiled x batch) is one
+        compiled call that holds no GIL (:func:`afmcore.zaxis.kernel.frame_block`: per
+        line the feedforward drive, surface and coupling sampling, the z loop, the line's
+        counters and sums, the previous-line estimate, the image row) into buffers
+        allocated per frame — the same arithmetic as running :meth:`ZEngine.run_line`
+        line by line with :class:`FeedforwardState` (``keep_lines``), bit for bit. The
+        frame's first line lands and settles in Python first (:meth:`_settle`). A tripped
+        guard does not end the frame: the lines after it run stopped (retracting), as
+        line by line; nothing changes the z settings during a frame."""
         from afmcore.zaxis.feedforward import FeedforwardState
 
         traced = self.traced if self.traced is not None else self.x.sample()
@@ -628,6 +654,7 @@ class ConstantForceScan:
         ratio = z.params.coupling.ratio if z.params.coupling.enabled else 0.0
         mode = z.settings.feedforward
         ff = FeedforwardState(z.params, mode)
+        code = K.FF_CODES[mode]
         learn = mode in ("previous_line", "both")
         lines = []
         first = True
@@ -646,72 +673,63 @@ class ConstantForceScan:
         h = traced.height_nm
         geo = (float(traced.x0_um), float(traced.y0_um), float(traced.dx_um))
         geo_v = np.array([*geo, ratio, gd, sp, k_n])
-        work = zeros = None
+        work = None
+        no_u = np.zeros(0)
         have_prev = False  # work holds the last line's previous-line estimate
-        x_opt_last = u_coupling = None
+        x_opt_last = None
         row = 0
-        x_lines = _x_lines_ahead(self.x, max_lines) if self.x_ahead else _x_lines(self.x, max_lines)
+        if self.x_ahead:
+            blocks = _x_blocks_ahead(self.x, max_lines)
+        else:
+            blocks = _x_blocks(self.x, max_lines, batch_lines=X_BLOCK_LINES)
         noise = _FrameNoise(z, n_rows)
         try:
-            for x_um, y_um, x_opt, x_rate in x_lines:
+            for x_block, ys, x_opt, x_rate in blocks:
                 rate = x_rate
-                x_um = np.ascontiguousarray(x_um, dtype=float)
-                y_um = float(y_um)
-                n = len(x_um)
+                k, n = x_block.shape
                 if idx is None or len(idx) != n // 2:
                     idx = pixel_bins(n // 2, pix)
                     inv_cnt = 1.0 / np.bincount(idx, None, pix)
                 if keep_lines:
-                    surf, coup = np.empty(n), np.empty(n)
-                    K.surface_coupling_line(h, *geo, x_um, y_um, ratio, surf, coup)
-                    if first:
-                        self._settle(ff, surf, coup, x_opt)
-                        first = False
-                    u = ff.drive_v(x_opt)
-                    zl = z._run(surf, coup, u)
-                    lines.append(zl)
-                    stats_all[row] = zl.stats
-                    counts_all[row] = [zl.counts[k] for k in K.COUNT_KEYS]
-                    ff.learn_arrays(zl.out[2], zl.out[0], gd, x_opt)
-                    K.bin_images(zl.out, n // 2, idx, inv_cnt, sp, k_n, topo, err, force, row)
-                    row += 1
+                    for x_um, y_um in zip(x_block, ys.tolist(), strict=True):
+                        surf, coup = np.empty(n), np.empty(n)
+                        K.surface_coupling_line(h, *geo, x_um, y_um, ratio, surf, coup)
+                        if first:
+                            self._settle(ff, surf, coup, x_opt)
+                            first = False
+                        zl = z._run(surf, coup, ff.drive_v(x_opt))
+                        lines.append(zl)
+                        stats_all[row] = zl.stats
+                        counts_all[row] = [zl.counts[c] for c in K.COUNT_KEYS]
+                        ff.learn_arrays(zl.out[2], zl.out[0], gd, x_opt)
+                        K.bin_images(zl.out, n // 2, idx, inv_cnt, sp, k_n, topo, err, force, row)
+                        row += 1
                     continue
-                if work is None or work.shape[1] != n:
+                if work is None or work.shape[1] != n:  # a new line length: no previous line
                     work = np.empty((K.N_WORK, n))
-                    zeros = np.zeros(n)
                     have_prev = False
-                    x_opt_last = u_coupling = None
+                    x_opt_last = None
+                first_u = no_u
                 if first:
                     surf, coup = work[K.W_SURF], work[K.W_COUP]
-                    K.surface_coupling_line(h, *geo, x_um, y_um, ratio, surf, coup)
+                    K.surface_coupling_line(h, *geo, x_block[0], float(ys[0]), ratio, surf, coup)
                     self._settle(ff, surf, coup, x_opt)
+                    first_u = ff.drive_v(x_opt)
                     first = False
-                    u = ff.drive_v(x_opt)
-                elif mode == "none":
-                    u = zeros
-                elif mode == "coupling":
-                    if x_opt is not x_opt_last or u_coupling is None:
-                        u_coupling = ff.drive_v(x_opt)
-                    u = u_coupling
-                elif not have_prev:  # a new line length: FeedforwardState's "no previous line"
-                    u = zeros if mode == "previous_line" else ff.inverse(ff.coupling(x_opt))
-                elif mode == "previous_line" or x_opt is x_opt_last:
-                    u = ff.inverse(work[K.W_NEXT])
-                else:  # "both", a new plan: the estimate plus this plan's coupling
-                    u = ff.inverse(work[K.W_PREV] + ff.coupling(x_opt))
-                if learn and x_opt is not x_opt_last:
-                    work[K.W_COUP_PRED] = ff.coupling(x_opt)
-                x_opt_last = x_opt
-                K.frame_line(
-                    z.layout, z.coefs, z.states, z.counts, noise.take(n), h, geo_v, x_um,
-                    y_um, u, work, learn, stats_all, counts_all, idx, inv_cnt, images,
-                    row,
+                cp = ff.coupling(x_opt) if code else no_u
+                table, offs = noise.block(n, k)
+                K.frame_block(
+                    z.layout, z.coefs, z.states, z.counts, table, offs, h, geo_v, x_block, ys,
+                    code, x_opt is not x_opt_last, have_prev, first_u, ff.neg_filter(n), cp,
+                    work, stats_all, counts_all, idx, inv_cnt, images, row,
                 )  # fmt: skip
-                z.samples += n
+                z.samples += k * n
                 have_prev = learn
-                row += 1
+                x_opt_last = x_opt
+                row += k
         finally:
             noise.close()
+            blocks.close()
         stats_all, counts_all = stats_all[:row], counts_all[:row]
         return ZFrame(
             topography_nm=topo[:row],
