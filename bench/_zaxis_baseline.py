@@ -14,6 +14,9 @@ from pathlib import Path
 
 #: the commit the speed work started from (main at 3c918ac: "zaxis_speed 3-axis 76.3×")
 BASELINE_COMMIT = "3c918ac"
+#: main before the fused block path (kernel.frame_block) and the compiled FFT: the
+#: per-line frame path with scipy's FFT, the frames the fused path must equal to 1e-12
+MAIN_COMMIT = "6a3dbbd"
 _FILES = ("kernel", "feedforward", "sim")
 
 

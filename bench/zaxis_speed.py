@@ -166,7 +166,8 @@ def _one_frame(scan, hooks) -> dict:
             setattr(m, a, _timed(getattr(m, a), acc, name))
         # the x twin's lines: per batch (scan_frame_blocks) where the frame path reads
         # them so, else per line (the baseline's scan_frame)
-        blocks = hasattr(sys.modules[type(scan).__module__], "_x_chunks")
+        mod = sys.modules[type(scan).__module__]
+        blocks = hasattr(mod, "_x_blocks") or hasattr(mod, "_x_chunks")
         x_attr = "scan_frame_blocks" if blocks else "scan_frame"
         bound = getattr(type(scan.x), x_attr).__get__(scan.x)
         setattr(scan.x, x_attr, _timed_lines(bound, acc, "x"))
@@ -200,126 +201,208 @@ def breakdown(cases: dict, frames: int = 7) -> dict:
     }
 
 
-def speed(p, design, sp):
-    from _zaxis_baseline import BASELINE_COMMIT, load_baseline
-
-    commit = os.environ.get("ZAXIS_BASELINE", BASELINE_COMMIT)
-    base = load_baseline(commit)
-    settings = ZLoopSettings(design, setpoint_nm=sp, feedforward="both")
-    xs = _xs(150.0, "inv", 256)
-    scan = ConstantForceScan(xs, ZEngine(p, settings, rng=np.random.default_rng(4)))
-    xs_b = _xs(150.0, "inv", 256)
-    scan_b = base.ConstantForceScan(xs_b, base.ZEngine(p, settings, rng=np.random.default_rng(4)))
-    fr = scan.scan_frame()  # warm: compiles / loads the caches, generates the sample
-    fr_b = scan_b.scan_frame()
-    identical = bool(
-        np.array_equal(fr.topography_nm, fr_b.topography_nm)
-        and np.array_equal(fr.force_error_nn, fr_b.force_error_nn)
-        and fr.metrics == fr_b.metrics
-        and fr.per_line == fr_b.per_line
-    )
-    # today's kernel contracts a·b + c into FMAs (afmcore.zaxis.kernel.FMA_ONLY): the
-    # frames then differ from the baseline's at rounding level only
-    rel_diff = {
+def _rel_diff(fr, fr_b) -> dict:
+    """The largest difference of each image from the baseline's, relative to its largest
+    value."""
+    return {
         name: float(
             np.max(np.abs(getattr(fr, name) - getattr(fr_b, name)))
             / np.max(np.abs(getattr(fr_b, name)))
         )
         for name in ("topography_nm", "force_error_nn")
     }
-    scan_a = ConstantForceScan(
-        _xs(150.0, "inv", 256), ZEngine(p, settings, rng=np.random.default_rng(4)), x_ahead=True
+
+
+def _same_counts(fr, fr_b) -> dict:
+    return {
+        k: fr.metrics[k] == fr_b.metrics[k]
+        for k in ("contact_lost_samples", "stopped_lines", "counts")
+    }
+
+
+def _fft_pair_us(p, n: int, calls: int = 2000) -> float:
+    """One compiled feedforward inverse (rfft → −G_opt product → irfft of ``n``
+    samples, :func:`afmcore.zaxis.kernel.inverse_line`) called from Python: thread CPU
+    µs per call, median of 5 rounds (in the frame it runs inside the block call)."""
+    from afmcore.zaxis import kernel as kern
+    from afmcore.zaxis.feedforward import FeedforwardState
+
+    neg_g = FeedforwardState(p, "both").neg_filter(n)
+    d = np.random.default_rng(0).normal(0.0, 30.0, n)
+    out = np.empty(n)
+    kern.inverse_line(d, neg_g, out)
+    t = []
+    for _ in range(5):
+        c0 = time.thread_time()
+        for _ in range(calls):
+            kern.inverse_line(d, neg_g, out)
+        t.append((time.thread_time() - c0) / calls)
+    return 1e6 * float(np.median(t))
+
+
+def speed(p, design, sp):
+    from _zaxis_baseline import BASELINE_COMMIT, MAIN_COMMIT, load_baseline
+
+    commit = os.environ.get("ZAXIS_BASELINE", BASELINE_COMMIT)
+    main_commit = os.environ.get("ZAXIS_MAIN", MAIN_COMMIT)
+    base = load_baseline(commit)
+    base_m = load_baseline(main_commit)
+    settings = ZLoopSettings(design, setpoint_nm=sp, feedforward="both")
+
+    def engine(mod=None):
+        return (mod or sys.modules[ZEngine.__module__]).ZEngine(
+            p, settings, rng=np.random.default_rng(4)
+        )
+
+    xs = _xs(150.0, "inv", 256)
+    scan = ConstantForceScan(xs, engine())
+    scan_b = base.ConstantForceScan(_xs(150.0, "inv", 256), engine(base))
+    scan_m = base_m.ConstantForceScan(_xs(150.0, "inv", 256), engine(base_m))
+    fr = scan.scan_frame()  # warm: compiles / loads the caches, generates the sample
+    fr_b = scan_b.scan_frame()
+    fr_m = scan_m.scan_frame()
+    identical = bool(
+        np.array_equal(fr.topography_nm, fr_b.topography_nm)
+        and np.array_equal(fr.force_error_nn, fr_b.force_error_nn)
+        and fr.metrics == fr_b.metrics
+        and fr.per_line == fr_b.per_line
     )
+    # today's kernel contracts a·b + c into FMAs (afmcore.zaxis.kernel.FMA_ONLY) and its
+    # feedforward FFT is DUCC0's (rocket-fft) where main's was scipy.fft's pocketfft: the
+    # frames differ from the baselines' at rounding level only
+    rel_diff = _rel_diff(fr, fr_b)
+    rel_diff_m = _rel_diff(fr, fr_m)
+    scan_a = ConstantForceScan(_xs(150.0, "inv", 256), engine(), x_ahead=True)
     fr_a = scan_a.scan_frame()
-    identical = identical and bool(np.array_equal(fr.topography_nm, fr_a.topography_nm))
-    xz, xb, xo, xa = [], [], [], []
-    cz, cb, co = [], [], []  # thread CPU time: what the load on the shared cores adds less to
+    scan_am = base_m.ConstantForceScan(_xs(150.0, "inv", 256), engine(base_m), x_ahead=True)
+    scan_am.scan_frame()
+    ahead_identical = bool(
+        np.array_equal(fr.topography_nm, fr_a.topography_nm)
+        and np.array_equal(fr.force_error_nn, fr_a.force_error_nn)
+        and fr.metrics == fr_a.metrics
+    )
+    # wall (perf_counter), the calling thread's CPU (thread_time) and, for x ahead, the
+    # process's CPU (process_time: both threads)
+    wall: dict = {k: [] for k in ("now", "baseline", "main", "x", "ahead", "ahead_main")}
+    cpu: dict = {k: [] for k in ("now", "baseline", "main", "x")}
+    cpu_ahead: dict = {"ahead": [], "ahead_main": []}
     for _ in range(REPEATS):
-        t0 = time.perf_counter()
-        scan_a.scan_frame()
-        xa.append(time.perf_counter() - t0)
-        t0, c0 = time.perf_counter(), time.thread_time()
-        scan_b.scan_frame()
-        xb.append(time.perf_counter() - t0)
-        cb.append(time.thread_time() - c0)
-        t0, c0 = time.perf_counter(), time.thread_time()
-        fr = scan.scan_frame()
-        xz.append(time.perf_counter() - t0)
-        cz.append(time.thread_time() - c0)
-        t0, c0 = time.perf_counter(), time.thread_time()
-        for _line in xs.scan_frame():
-            pass
-        xo.append(time.perf_counter() - t0)
-        co.append(time.thread_time() - c0)
+        for key, sc in (("ahead", scan_a), ("ahead_main", scan_am)):
+            t0, c0 = time.perf_counter(), time.process_time()
+            sc.scan_frame()
+            wall[key].append(time.perf_counter() - t0)
+            cpu_ahead[key].append(time.process_time() - c0)
+        for key, run in (
+            ("baseline", scan_b.scan_frame),
+            ("main", scan_m.scan_frame),
+            ("now", scan.scan_frame),
+            ("x", lambda: [None for _line in xs.scan_frame()]),
+        ):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            run()
+            wall[key].append(time.perf_counter() - t0)
+            cpu[key].append(time.thread_time() - c0)
     scan_s = fr.topography_nm.shape[0] / fr.line_rate_hz
     n_line = round(p.sample_rate_hz / fr.line_rate_hz)
-    runs = (("now", xz), ("baseline", xb), ("x", xo), ("ahead", xa))
-    med = {k: float(np.median(v)) for k, v in runs}
-    cpu = {k: float(np.median(v)) for k, v in (("now", cz), ("baseline", cb), ("x", co))}
+    n_rows = fr.topography_nm.shape[0]
+    med = {k: float(np.median(v)) for k, v in wall.items()}
+    cpu_med = {k: float(np.median(v)) for k, v in cpu.items()}
+    cpu_a = {k: float(np.median(v)) for k, v in cpu_ahead.items()}
     from afmcore.twin import engine as twin_engine
     from afmcore.zaxis import kernel as kern
     from afmcore.zaxis.feedforward import FeedforwardState
 
-    bfe = sys.modules[base.__name__.rsplit(".", 1)[0] + ".feedforward"]
+    def old_hooks(b):
+        bfe = sys.modules[b.__name__.rsplit(".", 1)[0] + ".feedforward"]
+        if hasattr(b.K, "frame_line"):  # a baseline with the per-line frame path
+            return {
+                "z_kernel": (b.K, "frame_line"),
+                "ff_inverse": (bfe.FeedforwardState, "_inv"),
+                "x_kernel": (twin_engine, "run_lines"),
+            }
+        return {
+            "z_kernel": (b.K, "run_z"),
+            "ff_inverse": (bfe, "inverse_drive_v"),
+            "sampling": (b.K, "surface_line"),
+            "images": (b.K, "bin_images"),
+        }
+
     per_line_us = breakdown(
         {
             "now": (
                 scan,
                 {
-                    "z_kernel": (kern, "frame_line"),
-                    "ff_inverse": (FeedforwardState, "_inv"),
+                    # the fused block call: the z loop and the feedforward's FFTs
+                    "z_block": (kern, "frame_block"),
+                    "ff_inverse": (FeedforwardState, "_inv"),  # the settle lines' only
                     "x_kernel": (twin_engine, "run_lines"),  # the x twin's compiled batches
                 },
             ),
-            "baseline": (
-                scan_b,
-                {
-                    "z_kernel": (base.K, "frame_line"),
-                    "ff_inverse": (bfe.FeedforwardState, "_inv"),
-                    "x_kernel": (twin_engine, "run_lines"),
-                }
-                if hasattr(base.K, "frame_line")  # a baseline with the frame path
-                else {
-                    "z_kernel": (base.K, "run_z"),
-                    "ff_inverse": (bfe, "inverse_drive_v"),
-                    "sampling": (base.K, "surface_line"),
-                    "images": (base.K, "bin_images"),
-                },
-            ),
+            "main": (scan_m, old_hooks(base_m)),
+            "baseline": (scan_b, old_hooks(base)),
         }
     )
+    fft_us = _fft_pair_us(p, n_line)
+
+    def per_line(t):
+        return 1e6 * t / n_rows
+
     return {
         "scan_s": scan_s,
+        "lines": n_rows,
         "repeats": REPEATS,
         "baseline": f"z engine of commit {commit} (afmcore/zaxis/kernel, "
         "feedforward, sim), same process, interleaved",
-        "first_frames_identical_to_baseline_and_x_ahead": identical,
+        "main": f"z engine of commit {main_commit} (main before the fused block path), "
+        "same process, interleaved",
+        "first_frames_identical_to_baseline": identical,
+        "first_frames_identical_x_ahead": ahead_identical,
         "first_frame_max_rel_diff_to_baseline": rel_diff,
         # rounding-level only: 1e-9 is a million times the 1e-15 FMA/ordering differences
         # and far below one ADC/DAC step (~3e-4 V), which a flipped quantization would show
         "first_frame_within_1e-9_rel_of_baseline": max(rel_diff.values()) <= 1e-9,
-        "first_frame_same_metrics_counts_as_baseline": {
-            k: fr.metrics[k] == fr_b.metrics[k]
-            for k in ("contact_lost_samples", "stopped_lines", "counts")
-        },
+        "first_frame_same_metrics_counts_as_baseline": _same_counts(fr, fr_b),
+        "first_frame_max_rel_diff_to_main": rel_diff_m,
+        # main and today differ only in the feedforward FFT's implementation (scipy's
+        # pocketfft, DUCC0): ~1e-16 per transform
+        "first_frame_within_1e-12_rel_of_main": max(rel_diff_m.values()) <= 1e-12,
+        "first_frame_same_metrics_counts_as_main": _same_counts(fr, fr_m),
         "wall_s_median": med["now"],
+        "wall_s_median_main": med["main"],
         "wall_s_median_baseline": med["baseline"],
         "realtime_factor_3axis": scan_s / med["now"],
+        "realtime_factor_3axis_main": scan_s / med["main"],
         "realtime_factor_3axis_baseline": scan_s / med["baseline"],
+        "speedup_over_main": med["main"] / med["now"],
         "speedup_over_baseline": med["baseline"] / med["now"],
+        # x in a worker thread: the goal's figure on a 2-core machine (wall time)
+        "wall_s_median_x_ahead": med["ahead"],
+        "wall_s_median_x_ahead_main": med["ahead_main"],
         "realtime_factor_3axis_x_ahead": scan_s / med["ahead"],
+        "realtime_factor_3axis_x_ahead_main": scan_s / med["ahead_main"],
+        "wall_us_per_line_x_ahead": per_line(med["ahead"]),
+        "process_cpu_us_per_line_x_ahead": per_line(cpu_a["ahead"]),
+        "process_cpu_us_per_line_x_ahead_main": per_line(cpu_a["ahead_main"]),
         "realtime_factor_x_only": scan_s / med["x"],
         "z_share_of_wall": (med["now"] - med["x"]) / med["now"],
-        "cpu_s_median": cpu["now"],
-        "cpu_s_median_baseline": cpu["baseline"],
-        "realtime_factor_3axis_cpu": scan_s / cpu["now"],
-        "realtime_factor_3axis_cpu_baseline": scan_s / cpu["baseline"],
-        "realtime_factor_x_only_cpu": scan_s / cpu["x"],
+        # one core: the calling thread's CPU time (x and z one after the other)
+        "cpu_s_median": cpu_med["now"],
+        "cpu_s_median_main": cpu_med["main"],
+        "cpu_s_median_baseline": cpu_med["baseline"],
+        "cpu_us_per_line": per_line(cpu_med["now"]),
+        "cpu_us_per_line_main": per_line(cpu_med["main"]),
+        "cpu_us_per_line_baseline": per_line(cpu_med["baseline"]),
+        "realtime_factor_3axis_cpu": scan_s / cpu_med["now"],
+        "realtime_factor_3axis_cpu_main": scan_s / cpu_med["main"],
+        "realtime_factor_3axis_cpu_baseline": scan_s / cpu_med["baseline"],
+        "realtime_factor_x_only_cpu": scan_s / cpu_med["x"],
         "per_line_cpu_us": per_line_us,
+        "ff_fft_pair_cpu_us": fft_us,
         # the compiled loops per sample (thread CPU time): what is left of x and z
         "samples_per_line": n_line,
         "x_kernel_ns_per_sample": 1e3 * per_line_us["now"]["x_kernel"] / n_line,
-        "z_kernel_ns_per_sample": 1e3 * per_line_us["now"]["z_kernel"] / n_line,
+        "z_block_ns_per_sample": 1e3 * per_line_us["now"]["z_block"] / n_line,
+        "z_block_less_fft_ns_per_sample": 1e3 * (per_line_us["now"]["z_block"] - fft_us) / n_line,
         "load_average_1min": os.getloadavg()[0],
     }
 
