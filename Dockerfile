@@ -7,7 +7,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     AFM_DATA_DIR=/data \
     NUMBA_CACHE_DIR=/tmp/numba-cache
 
-# gcc is not needed: numpy, scipy, numba and friends ship wheels.
+# gcc is not needed: numpy, scipy, numba, rocket-fft and friends ship wheels.
 RUN useradd --create-home --uid 10001 afm \
     && mkdir -p /data /tmp/numba-cache \
     && chown afm:afm /data /tmp/numba-cache
