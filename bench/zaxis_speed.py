@@ -12,22 +12,28 @@ Prints one JSON object:
   (its objective alone: the smallest force-error bound);
 * ``speed``: simulated scan time / wall time of a warm full 256-line 150 Hz frame (x twin
   + z loop + "both" feedforward + per-line images), median of ``REPEATS``, beside the x
-  twin alone (same frame, no z) and beside the **baseline** — the z engine of commit
-  ``bench/_zaxis_baseline.BASELINE_COMMIT`` (3c918ac, before the frame path reused its
-  buffers), loaded from git into the same process — run interleaved (baseline, today,
-  x alone, baseline, …) so that load on the shared cores hits all three alike (another
-  baseline commit: ``ZAXIS_BASELINE=<commit>``); the frames of both compared: bit for bit
-  (``first_frames_identical_…``), by their largest relative difference (today's kernel
-  contracts FMAs: rounding level, ``first_frame_within_1e-9_rel_of_baseline``) and by the
-  same counters and stopped lines; and today's with the x twin in a worker thread
-  (``x_ahead``: x and z on two cores); with the 1-minute load average; the same frames'
-  medians by the thread's CPU time (``*_cpu``: what other processes on the shared cores
-  add less to — the wall figures are the goal's, the CPU figures the comparable ones);
-  ``per_line_cpu_us``: a frame's CPU time per line by part (the x twin's lines — today's
-  read per compiled batch, ``TwinScanner.scan_frame_blocks``, ``x_kernel`` the compiled
-  batches inside them — the z kernel call(s), the feedforward's inverse filter, the
-  rest: the frame loop's Python), today's and the baseline's; ``*_ns_per_sample``:
-  today's compiled x and z loops per sample;
+  twin alone (same frame, no z) and beside two earlier z engines loaded from git into the
+  same process — the **baseline** (``bench/_zaxis_baseline.BASELINE_COMMIT``, 3c918ac,
+  before the frame path reused its buffers; another: ``ZAXIS_BASELINE=<commit>``) and
+  **main** (``MAIN_COMMIT``, 6a3dbbd: a compiled call per line, the feedforward FFT in
+  scipy; another: ``ZAXIS_MAIN=<commit>``) — run interleaved (x ahead, main x ahead,
+  baseline, main, today, x alone, …) so that load on the shared cores hits all alike;
+  today's first frame against each: bit for bit (``first_frames_identical_…``), by the
+  largest relative difference (≤ 1e-9 of the baseline: today's kernel contracts FMAs;
+  ≤ 1e-12 of main: DUCC0's FFT in place of scipy's pocketfft) and by the same counters,
+  contact lost and stopped lines. Three figures, labelled: the plain frame's **wall**
+  time (x and z one after the other in the caller's thread), its **one-core CPU** time
+  (``*_cpu``, ``cpu_us_per_line*``: the calling thread's CPU time, what the load on the
+  shared cores adds less to) and, with the x twin in a worker thread (``x_ahead``: x
+  plays block k + 1 while the z block call, holding no GIL, runs block k), the **wall**
+  time on this 2-core machine — the goal's figure — with the process's CPU time (both
+  threads) beside it; the 1-minute load average. ``per_line_cpu_us``: a frame's CPU time
+  per line by part (the x twin's lines, read per compiled batch, ``x_kernel`` the
+  compiled batches inside them; today's ``z_block`` the fused block calls — z loop,
+  sampling, learning, images and the feedforward FFTs — main's and the baseline's
+  ``z_kernel`` calls and ``ff_inverse``; the rest: the frame loop's Python);
+  ``ff_fft_pair_cpu_us``: one compiled rfft → product → irfft of a line alone;
+  ``*_ns_per_sample``: today's compiled x loop and z block per sample;
 * ``analysis``: the z loop analysis per call beside the x axis's (a gain move each call,
   the same afmcore.loop_analysis on each axis's default grid).
 

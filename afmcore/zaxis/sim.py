@@ -5,13 +5,15 @@ controller Tustin-discretized as a cascade bank — :func:`afmcore.twin.engine.c
 the x twin's discretization — hysteresis, creep, delay line, guard) and runs the compiled
 :func:`afmcore.zaxis.kernel.run_z` one line at a time; consecutive lines are one
 continuous run. Its state lives in two packed vectors the named arrays are views of, so
-a frame runs each line as one compiled call on them
-(:func:`afmcore.zaxis.kernel.frame_line`). :class:`ConstantForceScan` drives it with the x twin
-(:class:`afmcore.twin.scanner.TwinScanner`): per x line it reads the true x position and
-the line's y, takes the tip-traced collagen height there
+a frame runs each block of x lines as one compiled call on them
+(:func:`afmcore.zaxis.kernel.frame_block`). :class:`ConstantForceScan` drives it with the
+x twin (:class:`afmcore.twin.scanner.TwinScanner`): per x line it reads the true x
+position and the line's y, takes the tip-traced collagen height there
 (:meth:`~afmcore.twin.sample.CollagenSample.height_at` on the dilated sample the x twin
 images), adds the x→z coupling, forms the feedforward (:mod:`afmcore.zaxis.feedforward`)
-and runs the z line. Constant-height mode stays the x twin's own imaging.
+and runs the z line — all lines of an x block in one call that holds no GIL, so with
+``x_ahead`` the x twin plays the next block on the other core meanwhile. Constant-height
+mode stays the x twin's own imaging.
 """
 
 from __future__ import annotations
