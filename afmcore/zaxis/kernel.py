@@ -30,8 +30,8 @@ NaN/inf assumptions.
 from __future__ import annotations
 
 import numpy as np
-import rocket_fft  # noqa: F401  (numba overloads of numpy.fft: the feedforward's inverse)
 from numba import njit
+from rocket_fft import c2r, r2c  # DUCC0's transforms in numba: the feedforward's inverse
 
 __all__ = [
     "run_z",
@@ -502,14 +502,20 @@ def frame_line(
 def inverse_line(d, neg_g, out):  # pragma: no cover - compiled
     """``out`` = irfft(neg_g·rfft(d), n), n = len(d): the feedforward's inverse filter
     (:func:`afmcore.zaxis.feedforward.inverse_drive_v` with ``neg_g`` = −G_opt on the rfft
-    grid of n samples) in compiled code — numpy.fft inside numba through rocket-fft, on
-    DUCC0 (the successor of the pocketfft SciPy runs: the same algorithms, rounding-level
-    differences from scipy.fft, ~3e-16 relative). The product is the plain complex
-    multiply (no FMA contraction), −G_opt first, as NumPy's. ``out`` may not be ``d``."""
-    y = np.fft.rfft(d)
+    grid of n samples) in compiled code — DUCC0's real transforms (the successor of the
+    pocketfft SciPy runs: the same algorithms, rounding-level differences from scipy.fft,
+    ~3e-16 relative) through rocket-fft's low-level calls, which write into our buffers
+    and scale by exactly 1/n on the way back, as numpy.fft.irfft does (the same bits as
+    rocket-fft's numpy.fft overloads, a fifth of their compile time). The product is the
+    plain complex multiply (no FMA contraction), −G_opt first, as NumPy's. ``out`` may not
+    be ``d``."""
+    n = d.shape[0]
+    axes = np.zeros(1, np.int64)
+    y = np.empty(n // 2 + 1, np.complex128)
+    r2c(d, y, axes, True, 1.0, 1)
     for i in range(y.shape[0]):
         y[i] = neg_g[i] * y[i]
-    out[:] = np.fft.irfft(y, d.shape[0])
+    c2r(y, out, axes, False, 1.0 / n, 1)
 
 
 #: feedforward modes as :func:`frame_block` takes them (the names of
