@@ -447,8 +447,7 @@ def frame_line(
     lay, coefs, states, counts, noise, h, geo, x_um, y_um, u_ff, work, learn,
     stats_all, counts_all, idx, inv_cnt, images, row,
 ):  # fmt: skip  # pragma: no cover - compiled
-    """One line of a constant-force frame in one call (what
-    :meth:`afmcore.zaxis.sim.ConstantForceScan.scan_frame` did in five): the traced
+    """One line of a constant-force frame (:func:`frame_block` runs it per line): the traced
     surface and x→z coupling along ``x_um`` at ``y_um`` (:func:`surface_coupling_line`;
     ``geo`` = x0, y0, dx, coupling ratio, sensor V/nm, set point nm, spring constant N/m),
     :func:`run_z` on the engine's packed ``coefs``/``states`` (layout ``lay``,
