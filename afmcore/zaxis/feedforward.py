@@ -136,8 +136,7 @@ class FeedforwardState:
 
     def inverse(self, d: np.ndarray) -> np.ndarray:
         """u_ff (V) for the disturbance ``d`` (nm) over one line (:func:`inverse_drive_v`
-        with this state's filter): the frame path's step after
-        :func:`afmcore.zaxis.kernel.frame_line` learnt the line."""
+        with this state's filter, compiled: :meth:`_inv`)."""
         return self._inv(d)
 
     def coupling(self, x_opt_um) -> np.ndarray:
