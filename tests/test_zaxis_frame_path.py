@@ -1,4 +1,4 @@
-"""The constant-force frame path (one compiled call per line, buffers reused) gives bit for
+"""The constant-force frame path (one compiled call per x block, buffers reused) gives bit for
 bit the frame of the line-by-line reference (``keep_lines=True``: a :class:`ZLine` per
 line through :meth:`ZEngine._run` and :class:`FeedforwardState`), in every feedforward
 mode, also when the x plan or the line length changes inside the frame (the
@@ -117,8 +117,8 @@ def test_a_frame_cut_short_leaves_the_engine_as_the_lines_it_ran():
 
 
 def test_the_x_twin_ahead_in_chunks_gives_the_same_frame():
-    """x_ahead hands the x lines over in chunks (AHEAD_CHUNK_LINES): a frame of 21 lines
-    (two full chunks and a partial one, a new plan every 5 lines) is the plain frame."""
+    """x_ahead hands the x lines over in blocks (GROUP_LINES, cut at a new plan): a
+    frame of 21 lines (a new plan every 5 lines) is the plain frame."""
     frames = []
     for ahead in (False, True):
         eng = _engine("both")
