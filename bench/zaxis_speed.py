@@ -389,6 +389,9 @@ def speed(p, design, sp):
         "wall_us_per_line_x_ahead": per_line(med["ahead"]),
         "process_cpu_us_per_line_x_ahead": per_line(cpu_a["ahead"]),
         "process_cpu_us_per_line_x_ahead_main": per_line(cpu_a["ahead_main"]),
+        # both threads' CPU time over the wall time: 2 when x and z ran side by side on two
+        # free cores the whole frame, ≤ 1 when the shared cores had none to spare
+        "x_ahead_cpu_over_wall": cpu_a["ahead"] / med["ahead"],
         "realtime_factor_x_only": scan_s / med["x"],
         "z_share_of_wall": (med["now"] - med["x"]) / med["now"],
         # one core: the calling thread's CPU time (x and z one after the other)
