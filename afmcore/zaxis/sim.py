@@ -492,8 +492,11 @@ GROUP_LINES = 8
 X_BLOCK_LINES = 64
 
 #: x lines per compiled x batch with the x twin in a worker thread (``x_ahead``): the z
-#: loop waits for the first block only, then runs block k while x plays block k + 1
-AHEAD_BLOCK_LINES = 16
+#: loop waits for the first block only, then runs block k while x plays block k + 1.
+#: Smaller blocks shorten that wait but cost the x twin per-batch Python (and both
+#: threads GIL handoffs): at 16 lines the x-ahead frame took ~15 % more CPU time than
+#: the plain one, at 32 ~7 % (load ~25, medians of 5)
+AHEAD_BLOCK_LINES = 32
 
 
 def _stack(group) -> tuple:
