@@ -292,12 +292,15 @@ def speed(p, design, sp):
     wall: dict = {k: [] for k in ("now", "baseline", "main", "x", "ahead", "ahead_main")}
     cpu: dict = {k: [] for k in ("now", "baseline", "main", "x")}
     cpu_ahead: dict = {"ahead": [], "ahead_main": []}
+    z_thread: list = []  # x ahead: the calling thread's CPU time (the z side)
     for _ in range(REPEATS):
         for key, sc in (("ahead", scan_a), ("ahead_main", scan_am)):
-            t0, c0 = time.perf_counter(), time.process_time()
+            t0, c0, z0 = time.perf_counter(), time.process_time(), time.thread_time()
             sc.scan_frame()
             wall[key].append(time.perf_counter() - t0)
             cpu_ahead[key].append(time.process_time() - c0)
+            if key == "ahead":
+                z_thread.append(time.thread_time() - z0)
         for key, run in (
             ("baseline", scan_b.scan_frame),
             ("main", scan_m.scan_frame),
@@ -392,6 +395,10 @@ def speed(p, design, sp):
         # both threads' CPU time over the wall time: 2 when x and z ran side by side on two
         # free cores the whole frame, ≤ 1 when the shared cores had none to spare
         "x_ahead_cpu_over_wall": cpu_a["ahead"] / med["ahead"],
+        # x ahead by thread (CPU µs per line): the z side (the calling thread: the block
+        # calls and the frame's Python) and the x worker (the process's CPU less that)
+        "x_ahead_z_thread_cpu_us_per_line": per_line(float(np.median(z_thread))),
+        "x_ahead_x_thread_cpu_us_per_line": per_line(cpu_a["ahead"] - float(np.median(z_thread))),
         "realtime_factor_x_only": scan_s / med["x"],
         "z_share_of_wall": (med["now"] - med["x"]) / med["now"],
         # one core: the calling thread's CPU time (x and z one after the other)
