@@ -191,6 +191,54 @@ def _one_frame(scan, hooks) -> dict:
     return {k: 1e6 * v / fr.topography_nm.shape[0] for k, v in acc.items()}
 
 
+def _spans(fn, out: list):
+    """``fn`` appending the (start, end) wall times of each call to ``out``."""
+
+    def wrapped(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return fn(*a, **k)
+        finally:
+            out.append((t0, time.perf_counter()))
+
+    return wrapped
+
+
+def ahead_overlap(scan, frames: int = 5) -> dict:
+    """How much of the z side's compiled block calls (``kernel.frame_block``, the calling
+    thread) ran while the x worker was inside its compiled batches
+    (``afmcore.twin.engine.run_lines``), by wall time, over ``frames`` x-ahead frames:
+    the overlap the released GIL allows (0 if one waited for the other; whether the two
+    then run at once is the cores' matter: ``x_ahead_cpu_over_wall``)."""
+    from afmcore.twin import engine as twin_engine
+    from afmcore.zaxis import kernel as kern
+
+    z_spans: list = []
+    x_spans: list = []
+    saved = (kern.frame_block, twin_engine.run_lines)
+    kern.frame_block = _spans(saved[0], z_spans)
+    twin_engine.run_lines = _spans(saved[1], x_spans)
+    try:
+        for _ in range(frames):
+            scan.scan_frame()
+    finally:
+        kern.frame_block, twin_engine.run_lines = saved
+    both = 0.0
+    for a0, a1 in z_spans:
+        for b0, b1 in x_spans:
+            both += max(0.0, min(a1, b1) - max(a0, b0))
+    z_total = sum(b - a for a, b in z_spans)
+    x_total = sum(b - a for a, b in x_spans)
+    return {
+        "z_block_calls": len(z_spans),
+        "x_batches": len(x_spans),
+        "z_block_wall_s": z_total,
+        "x_batch_wall_s": x_total,
+        "overlap_wall_s": both,
+        "share_of_x_batches_overlapped": both / x_total if x_total else 0.0,
+    }
+
+
 def breakdown(cases: dict, frames: int = 7) -> dict:
     """Per-line thread CPU time (µs) of a frame by part, for each case (name → (scan,
     hooks)): ``x`` (the x twin's lines), each hook (name → (module, attribute): the
@@ -352,6 +400,7 @@ def speed(p, design, sp):
         }
     )
     fft_us = _fft_pair_us(p, n_line)
+    overlap = ahead_overlap(scan_a)
 
     def per_line(t):
         return 1e6 * t / n_rows
@@ -397,6 +446,7 @@ def speed(p, design, sp):
         "x_ahead_cpu_over_wall": cpu_a["ahead"] / med["ahead"],
         # x ahead by thread (CPU µs per line): the z side (the calling thread: the block
         # calls and the frame's Python) and the x worker (the process's CPU less that)
+        "x_ahead_overlap": overlap,
         "x_ahead_z_thread_cpu_us_per_line": per_line(float(np.median(z_thread))),
         "x_ahead_x_thread_cpu_us_per_line": per_line(cpu_a["ahead"] - float(np.median(z_thread))),
         "realtime_factor_x_only": scan_s / med["x"],
