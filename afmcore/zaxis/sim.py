@@ -608,13 +608,13 @@ class ConstantForceScan:
     feedforward gets its first line). ``traced`` is the tip-traced sample to scan (default
     the x twin's own, ``x_scanner.sample()``): runs that share one sample pass it once
     instead of each scanner generating and dilating it again. ``x_ahead`` runs the x twin
-    in a worker thread ahead of the z loop (the same lines: x does not depend on z), so
-    the two compiled loops can use two cores — off by default: what it gains depends on
-    a free core (on the shared 2-core machine at load 7, with the lines handed over in
-    chunks, it measured 8–15 % faster than the plain loop; handed over one by one it had
-    been 9 % slower; since the plain loop reads x per compiled batch,
-    :data:`X_BLOCK_LINES` lines at a time, the two measured alike at load 8–14: 37× and
-    39× real time, medians of 3 runs; bench/zaxis_speed.py reports both)."""
+    in a worker thread ahead of the z loop (the same lines: x does not depend on z) in
+    batches of :data:`AHEAD_BLOCK_LINES`: the z block call holds no GIL, so x plays
+    block k + 1 while z runs block k, on two cores when two are free. Off by default:
+    what it gains depends on a free core — on the shared 2-core machine at load 14–15
+    the x worker's compiled batches ran 55 % of their wall time inside a z block call,
+    but the two threads got 0.35–0.6 of a core each, and the x-ahead frame took longer
+    than the plain one (bench/zaxis_speed.py reports both, and the overlap)."""
 
     def __init__(
         self,
