@@ -130,6 +130,8 @@ class FeedforwardState:
         scipy.fft's) — the same function the frame path's :func:`~afmcore.zaxis.kernel.frame_block`
         calls, so a line-by-line frame and the frame path agree bit for bit."""
         d = np.ascontiguousarray(d, dtype=float)
+        if not d.flags.writeable:  # one compiled signature: a read-only line is copied
+            d = d.copy()
         out = np.empty(len(d))
         K.inverse_line(d, self.neg_filter(len(d)), out)
         return out
