@@ -508,13 +508,18 @@ def inverse_line(d, neg_g, out):  # pragma: no cover - compiled
     rocket-fft's numpy.fft overloads, a fifth of their compile time). The product is the
     plain complex multiply (no FMA contraction), −G_opt first, as NumPy's. ``out`` may not
     be ``d``."""
-    n = d.shape[0]
+    _inverse_into(d, neg_g, out, np.empty(d.shape[0] // 2 + 1, np.complex128))
+
+
+@njit(cache=True, nogil=True)
+def _inverse_into(d, neg_g, out, y):  # pragma: no cover - compiled
+    """:func:`inverse_line` with the spectrum's buffer ``y`` (n // 2 + 1 complex) given:
+    :func:`frame_block` allocates it once per call, not per line."""
     axes = np.zeros(1, np.int64)
-    y = np.empty(n // 2 + 1, np.complex128)
     r2c(d, y, axes, True, 1.0, 1)
     for i in range(y.shape[0]):
         y[i] = neg_g[i] * y[i]
-    c2r(y, out, axes, False, 1.0 / n, 1)
+    c2r(y, out, axes, False, 1.0 / d.shape[0], 1)
 
 
 #: feedforward modes as :func:`frame_block` takes them (the names of
@@ -555,8 +560,9 @@ def frame_block(
     n = x_lines.shape[1]
     learn = mode >= 2
     u = work[W_U]
+    y = np.empty(n // 2 + 1, np.complex128)  # the FFTs' spectrum, for all lines
     if mode == 1:
-        inverse_line(cp, neg_g, work[W_UCOUP])
+        _inverse_into(cp, neg_g, work[W_UCOUP], y)
     for j in range(k):
         if j == 0 and first_u.shape[0] == n:
             u[:] = first_u
@@ -568,14 +574,14 @@ def frame_block(
             if mode == 2:
                 u[:] = 0.0
             else:
-                inverse_line(cp, neg_g, u)
+                _inverse_into(cp, neg_g, u, y)
         elif mode == 2 or not (j == 0 and new_plan):
-            inverse_line(work[W_NEXT], neg_g, u)
+            _inverse_into(work[W_NEXT], neg_g, u, y)
         else:
             d = work[W_D]
             for i in range(n):
                 d[i] = work[W_PREV, i] + cp[i]
-            inverse_line(d, neg_g, u)
+            _inverse_into(d, neg_g, u, y)
         if learn and j == 0 and new_plan:
             work[W_COUP_PRED, :] = cp
         o = offs[j]
