@@ -31,10 +31,14 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+from rocket_fft import c2r, r2c  # DUCC0's transforms in numba: the feedforward's inverse
 
 __all__ = [
     "run_z",
     "frame_line",
+    "frame_block",
+    "inverse_line",
+    "FF_CODES",
     "F_SLOTS",
     "S_SLOTS",
     "COUNT_KEYS",
@@ -431,9 +435,11 @@ LAYOUT_SLOTS = (
 #: rows of the frame path's per-line work block (:func:`frame_line`): the :func:`run_z`
 #: ``out`` rows, then the sampled surface and coupling, the coupling predicted from the
 #: planned x (feedforward), the previous-line estimate minus that coupling, and that
-#: estimate with the coupling added back (the next line's feedforward disturbance)
-W_SURF, W_COUP, W_COUP_PRED, W_PREV, W_NEXT = range(N_OUT, N_OUT + 5)
-N_WORK = N_OUT + 5
+#: estimate with the coupling added back (the next line's feedforward disturbance); then
+#: :func:`frame_block`'s: the line's drive, the "coupling" mode's drive (one per plan)
+#: and the "both" mode's disturbance after a plan change
+W_SURF, W_COUP, W_COUP_PRED, W_PREV, W_NEXT, W_U, W_UCOUP, W_D = range(N_OUT, N_OUT + 8)
+N_WORK = N_OUT + 8
 
 
 @njit(cache=True, nogil=True)
@@ -441,8 +447,7 @@ def frame_line(
     lay, coefs, states, counts, noise, h, geo, x_um, y_um, u_ff, work, learn,
     stats_all, counts_all, idx, inv_cnt, images, row,
 ):  # fmt: skip  # pragma: no cover - compiled
-    """One line of a constant-force frame in one call (what
-    :meth:`afmcore.zaxis.sim.ConstantForceScan.scan_frame` did in five): the traced
+    """One line of a constant-force frame (:func:`frame_block` runs it per line): the traced
     surface and x→z coupling along ``x_um`` at ``y_um`` (:func:`surface_coupling_line`;
     ``geo`` = x0, y0, dx, coupling ratio, sensor V/nm, set point nm, spring constant N/m),
     :func:`run_z` on the engine's packed ``coefs``/``states`` (layout ``lay``,
@@ -490,3 +495,99 @@ def frame_line(
             work[W_NEXT, k] = prev + work[W_COUP_PRED, k]
     bin_images(out, n // 2, idx, inv_cnt, geo[5], geo[6], images[0], images[1], images[2], row)
     return stop
+
+
+@njit(cache=True, nogil=True)
+def inverse_line(d, neg_g, out):  # pragma: no cover - compiled
+    """``out`` = irfft(neg_g·rfft(d), n), n = len(d): the feedforward's inverse filter
+    (:func:`afmcore.zaxis.feedforward.inverse_drive_v` with ``neg_g`` = −G_opt on the rfft
+    grid of n samples) in compiled code — DUCC0's real transforms (the successor of the
+    pocketfft SciPy runs: the same algorithms, rounding-level differences from scipy.fft,
+    ~3e-16 relative) through rocket-fft's low-level calls, which write into our buffers
+    and scale by exactly 1/n on the way back, as numpy.fft.irfft does (the same bits as
+    rocket-fft's numpy.fft overloads, a fifth of their compile time). The product is the
+    plain complex multiply (no FMA contraction), −G_opt first, as NumPy's. ``out`` may not
+    be ``d``."""
+    _inverse_into(d, neg_g, out, np.empty(d.shape[0] // 2 + 1, np.complex128))
+
+
+@njit(cache=True, nogil=True)
+def _inverse_into(d, neg_g, out, y):  # pragma: no cover - compiled
+    """:func:`inverse_line` with the spectrum's buffer ``y`` (n // 2 + 1 complex) given:
+    :func:`frame_block` allocates it once per call, not per line."""
+    axes = np.zeros(1, np.int64)
+    r2c(d, y, axes, True, 1.0, 1)
+    for i in range(y.shape[0]):
+        y[i] = neg_g[i] * y[i]
+    c2r(y, out, axes, False, 1.0 / d.shape[0], 1)
+
+
+#: feedforward modes as :func:`frame_block` takes them (the names of
+#: :data:`afmcore.zaxis.loop.FEEDFORWARD_MODES` → code)
+FF_CODES = {"none": 0, "coupling": 1, "previous_line": 2, "both": 3}
+
+
+@njit(cache=True, nogil=True)
+def frame_block(
+    lay, coefs, states, counts, table, offs, h, geo, x_lines, ys, mode, new_plan, have_prev,
+    first_u, neg_g, cp, work, stats_all, counts_all, idx, inv_cnt, images, row0,
+):  # fmt: skip  # pragma: no cover - compiled
+    """The lines of one x block of a constant-force frame in one call, holding no GIL:
+    per line (``x_lines[j]``, ``ys[j]``) the feedforward drive, then :func:`frame_line`
+    (sampling, the z loop, counters, sums, the previous-line estimate, the image row
+    ``row0 + j``) — :meth:`afmcore.zaxis.sim.ConstantForceScan.scan_frame`'s per-line
+    steps with the same arithmetic in the same order. The noise of line j is
+    ``table[offs[j] : offs[j] + n]``.
+
+    The drive (``mode`` :data:`FF_CODES`; ``cp`` the coupling predicted from the block's
+    planned x, ``neg_g`` −G_opt for the line length, :func:`inverse_line`):
+
+    * ``first_u`` of length n: line 0's drive as given (the frame's first line, after
+      the settle lines the caller ran);
+    * "none": 0; "coupling": inverse(cp), once per block;
+    * no previous line in ``work`` (``have_prev`` false: the frame's start or a new line
+      length): 0 ("previous_line") or inverse(cp) ("both");
+    * "previous_line", or "both" with the plan of the previous line: inverse of the
+      previous line's estimate ``work[W_NEXT]``;
+    * "both" on line 0 when the block brings a new plan (``new_plan``):
+      inverse(``work[W_PREV]`` + cp) — and then ``cp`` becomes the predicted coupling
+      (``work[W_COUP_PRED]``) the estimates subtract.
+
+    ``work`` is (N_WORK, n); the rows of ``work`` the estimate lives in carry over
+    between calls. Returns the number of lines run (all of them: a tripped guard stops
+    the z loop, not the frame — the lines after it run stopped, as line by line)."""
+    k = x_lines.shape[0]
+    n = x_lines.shape[1]
+    learn = mode >= 2
+    u = work[W_U]
+    y = np.empty(n // 2 + 1, np.complex128)  # the FFTs' spectrum, for all lines
+    if mode == 1:
+        _inverse_into(cp, neg_g, work[W_UCOUP], y)
+    for j in range(k):
+        if j == 0 and first_u.shape[0] == n:
+            u[:] = first_u
+        elif mode == 0:
+            u[:] = 0.0
+        elif mode == 1:
+            u[:] = work[W_UCOUP]
+        elif not have_prev:
+            if mode == 2:
+                u[:] = 0.0
+            else:
+                _inverse_into(cp, neg_g, u, y)
+        elif mode == 2 or not (j == 0 and new_plan):
+            _inverse_into(work[W_NEXT], neg_g, u, y)
+        else:
+            d = work[W_D]
+            for i in range(n):
+                d[i] = work[W_PREV, i] + cp[i]
+            _inverse_into(d, neg_g, u, y)
+        if learn and j == 0 and new_plan:
+            work[W_COUP_PRED, :] = cp
+        o = offs[j]
+        frame_line(
+            lay, coefs, states, counts, table[o : o + n], h, geo, x_lines[j], ys[j], u,
+            work, learn, stats_all, counts_all, idx, inv_cnt, images, row0 + j,
+        )  # fmt: skip
+        have_prev = learn
+    return k
