@@ -7,6 +7,7 @@ Only subprocesses and HTTP: nothing here imports the server.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import os
 import re
@@ -28,9 +29,13 @@ __all__ = [
     "CHROMIUM",
     "CHROMIUM_FLAGS",
     "MessageLog",
+    "BrowserLease",
+    "SharedChromium",
     "Stack",
     "approx_bytes",
+    "chromium",
     "chromium_missing_reason",
+    "close_shared_chromium",
     "fork_server",
     "free_port",
     "launch_chromium",
@@ -290,9 +295,142 @@ def browser_stack(speed_factor: float, artifacts: Path):
         stack.stop()
 
 
+#: ``AFMTUNE_TEST_SHARED_BROWSER=0``: each :func:`chromium` launches a Chromium of its own
+SHARED_BROWSER_ENV = "AFMTUNE_TEST_SHARED_BROWSER"
+
+
+class BrowserLease:
+    """A test module's use of the test process's one Chromium (:class:`SharedChromium`):
+    ``new_page`` and ``new_context`` as on a Playwright ``Browser``, each page in a fresh
+    context (cookies, storage, routes and cache of its own); ``close()`` closes every context
+    it opened. Other attributes are the browser's."""
+
+    def __init__(self, browser):
+        self._browser = browser
+        self._contexts: list = []
+
+    def new_context(self, **options):
+        ctx = self._browser.new_context(**options)
+        self._contexts.append(ctx)
+        return ctx
+
+    def new_page(self, **options):
+        page = self._browser.new_page(**options)  # its own context, closed with the page
+        self._contexts.append(page.context)
+        return page
+
+    def close(self) -> None:
+        from playwright.sync_api import Error
+
+        while self._contexts:
+            try:
+                self._contexts.pop().close()
+            except Error:  # closed already (with its page, or the browser went away)
+                pass
+
+    def __getattr__(self, name: str):
+        return getattr(self._browser, name)
+
+
+class SharedChromium:
+    """One headless Chromium per test process (an xdist worker), lent to the browser test
+    modules in turn (:meth:`lease`): launching Playwright's driver and Chromium once per
+    process instead of once per module.
+
+    Playwright's sync API keeps its event loop marked as this thread's running loop between
+    calls, which makes ``asyncio.run`` (and anyio's test runner) refuse to start. So the mark
+    is set only while a lease is out (as a module's own ``sync_playwright`` had it for the
+    module's duration) and cleared when the last lease ends: the tests in between see no
+    running loop, and nothing runs on Playwright's loop until the next lease."""
+
+    def __init__(self):
+        from playwright.sync_api import sync_playwright
+
+        if asyncio._get_running_loop() is not None:
+            raise RuntimeError("the shared Chromium cannot start inside a running event loop")
+        self._manager = sync_playwright()
+        self._playwright = self._manager.start()
+        self._loop = asyncio._get_running_loop()  # the sync API's loop, marked by its calls
+        self._leases = 0
+        try:
+            self._browser = launch_chromium(self._playwright)
+        except BaseException:
+            self._manager.__exit__()
+            raise
+        self._park()
+
+    def _park(self) -> None:
+        """No lease out: clear the running-loop mark (see the class docstring)."""
+        if asyncio._get_running_loop() is self._loop:
+            asyncio._set_running_loop(None)
+
+    def _unpark(self) -> None:
+        running = asyncio._get_running_loop()
+        if running is None:
+            asyncio._set_running_loop(self._loop)
+        elif running is not self._loop:
+            raise RuntimeError("a browser test cannot run inside another running event loop")
+
+    @contextlib.contextmanager
+    def lease(self):
+        """A :class:`BrowserLease` on this Chromium (relaunched first if it went away)."""
+        self._unpark()
+        self._leases += 1
+        lease = None
+        try:
+            if not self._browser.is_connected():
+                self._browser = launch_chromium(self._playwright)
+            lease = BrowserLease(self._browser)
+            yield lease
+        finally:
+            try:
+                if lease is not None:
+                    lease.close()
+            finally:
+                self._leases -= 1
+                if self._leases == 0:
+                    self._park()
+
+    def close(self) -> None:
+        """Close Chromium and stop Playwright's driver."""
+        self._unpark()
+        try:
+            self._browser.close()
+        finally:
+            self._manager.__exit__()
+            asyncio._set_running_loop(None)
+
+
+_SHARED_CHROMIUM: list[SharedChromium] = []  # at most one per process
+
+
+def _shared_chromium() -> SharedChromium | None:
+    """This process's :class:`SharedChromium` in a pytest run (started on first use), None
+    outside pytest or with ``AFMTUNE_TEST_SHARED_BROWSER=0``."""
+    if "pytest" not in sys.modules or os.environ.get(SHARED_BROWSER_ENV, "1") == "0":
+        return None
+    if not _SHARED_CHROMIUM:
+        _SHARED_CHROMIUM.append(SharedChromium())
+    return _SHARED_CHROMIUM[0]
+
+
+def close_shared_chromium() -> None:
+    """Close this process's shared Chromium, if one started (the test session's end)."""
+    while _SHARED_CHROMIUM:
+        _SHARED_CHROMIUM.pop().close()
+
+
 @contextlib.contextmanager
 def chromium():
-    """One headless Chromium (Playwright) for a test module; closed on exit."""
+    """A headless Chromium (Playwright) for a test module: in a pytest run a lease on the
+    test process's one Chromium (:class:`SharedChromium`; the contexts it opened are closed
+    on exit), else (or with ``AFMTUNE_TEST_SHARED_BROWSER=0``) a Chromium of its own,
+    closed on exit."""
+    shared = _shared_chromium()
+    if shared is not None:
+        with shared.lease() as lease:
+            yield lease
+        return
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:

@@ -1,10 +1,16 @@
 """Shared module fixtures of the browser tests (tests/test_browser_*.py).
 
 ``stack`` (one API + dashboard; speed factor from the module's ``STACK_SPEED_FACTOR``,
-default 4), ``browser`` (one headless Chromium) and ``page`` (a dashboard page 1400 px wide
+default 4), ``browser`` (headless Chromium) and ``page`` (a dashboard page 1400 px wide
 and ``PAGE_HEIGHT_PX`` high, default 900, live once the readout shows a margin) are
 module-scoped; a module may override any of them. Without Chromium they skip, unless ``CI``
 is set (:func:`frontend.testing.require_browser`).
+
+Chromium itself is launched once per test process (xdist worker) and lent to each module
+in turn (:class:`frontend.testing.SharedChromium`, closed at the session's end): a module's
+``browser`` opens its pages in contexts of its own and closes them when the module ends,
+so no module sees another's cookies, storage or routes. ``AFMTUNE_TEST_SHARED_BROWSER=0``
+gives each module a Chromium of its own again.
 
 Each module's stack is its own: fresh ``afmtune serve`` and ``afmtune ui`` processes on a
 fresh data dir, so no module sees another's state. They are forked from one fork server per
@@ -23,7 +29,18 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import pytest  # noqa: E402
 
-from frontend.testing import ARTIFACTS_DIR, browser_stack, chromium, open_dashboard  # noqa: E402
+from frontend.testing import (  # noqa: E402
+    ARTIFACTS_DIR,
+    browser_stack,
+    chromium,
+    close_shared_chromium,
+    open_dashboard,
+)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Close this process's shared Chromium (:func:`frontend.testing.chromium`), if any."""
+    close_shared_chromium()
 
 
 @pytest.fixture(scope="module")
