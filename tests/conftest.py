@@ -73,3 +73,11 @@ def auth_stack():
 
     with start() as s:
         yield s
+
+
+def pytest_configure(config):
+    """With xdist: the modules longest first (:class:`tests.schedule.LongestFirstPlugin`)."""
+    if config.pluginmanager.hasplugin("xdist"):
+        from tests.schedule import LongestFirstPlugin
+
+        config.pluginmanager.register(LongestFirstPlugin(), "afmtune-longest-first")

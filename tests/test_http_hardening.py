@@ -298,28 +298,17 @@ def _health_s(port: int) -> float:
 
 @pytest.mark.slow
 def test_stalled_clients_are_dropped_and_health_still_answers(tmp_path):
-    port = _free_port()
+    from tests.helpers import start_serve_forked
+
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     env.pop("AFM_API_TOKEN", None)
-    p = subprocess.Popen(
-        [sys.executable, "-m", "afmtune", "serve", "--no-ui", "--port", str(port)]
-        + ["--data-dir", str(tmp_path)],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-    )
+    # forked from this process's fork server (the imports done once); a plain subprocess
+    # when the environment differs; /health answered 200 before it returns
+    p, url = start_serve_forked(tmp_path, env, 60.0)
+    port = int(url.split(":")[2].split("/")[0])
     socks: list[socket.socket] = []
     try:
-        for _ in range(600):
-            try:
-                _health_s(port)
-                break
-            except (httpx.HTTPError, AssertionError):
-                if p.poll() is not None:
-                    raise AssertionError(p.stdout.read().decode()) from None
-                time.sleep(0.1)
-        else:
-            raise AssertionError("server did not come up")
+        _health_s(port)
 
         # the DNS-rebinding reproduction of the issue
         r = httpx.post(
