@@ -50,7 +50,7 @@ def test_longest_first_keeps_each_module_whole_and_ties_in_order():
         "tests/test_browser_b.py": {"tests/test_browser_b.py::t": False},
     }
     ordered = longest_first(queue)
-    # docker env (table, 50 s) > browser guesses (30 s each, in their order) > 30 × 0.1 s > 0.1 s
+    # docker env (the table, 42 s) > browser guesses (30 s each, in their order) > 30 × 0.1 s > 0.1 s
     assert list(ordered) == [
         "tests/test_docker_env.py",
         "tests/test_browser_a.py",

@@ -168,9 +168,11 @@ def test_cli_refuses_a_report_path_in_no_folder_before_tuning(tmp_path, capsys):
     assert "--report" in err and "no folder" in err and not bad.exists()
 
 
-def test_write_tuning_report_returns_the_path(tmp_path, tuned):
+def test_write_tuning_report_returns_the_path(tmp_path, tuned, page):
     p = write_tuning_report(tmp_path / "r.html", *tuned)
-    assert p.read_text(encoding="utf-8") == tuning_report_html(*tuned)
+    # ``page`` is tuning_report_html(*tuned), rendered once for the module (the rendering is
+    # a pure function: test_the_page_is_a_pure_function_of_certificate_and_spec)
+    assert p.read_text(encoding="utf-8") == page
 
 
 def test_the_api_serves_a_finished_tunes_report(tmp_path):
