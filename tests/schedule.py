@@ -99,18 +99,21 @@ def longest_first(workqueue: dict, cache=None) -> dict:
 
 
 def make_scheduler(config, log):
-    """xdist's ``--dist loadfile`` scheduler, taking the modules longest first."""
+    """xdist's ``--dist loadfile`` scheduler, taking the modules longest first (it reorders
+    xdist's ``workqueue``; an xdist without one keeps its own order: only the order
+    changes, never which tests run)."""
     from xdist.scheduler import LoadFileScheduling
 
     class LongestModulesFirst(LoadFileScheduling):
         _ordered = False
 
         def _assign_work_unit(self, node):
-            if not self._ordered:  # the queue is complete before the first assignment
+            queue = getattr(self, "workqueue", None)
+            if not self._ordered and queue is not None:  # complete before the first assignment
                 self._ordered = True
-                ordered = longest_first(dict(self.workqueue), getattr(config, "cache", None))
-                self.workqueue.clear()
-                self.workqueue.update(ordered)
+                ordered = longest_first(dict(queue), getattr(config, "cache", None))
+                queue.clear()
+                queue.update(ordered)
             super()._assign_work_unit(node)
 
     return LongestModulesFirst(config, log)
