@@ -37,7 +37,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.ui_latency import emit, run, summary  # noqa: E402
-from bench.write_stages import CPU, SPANS, _summary, _wrap  # noqa: E402
+from bench.write_stages import CPU, SPANS, Sampler, _summary, _wrap  # noqa: E402
 from frontend.testing import free_port, start_stack  # noqa: E402
 
 #: (label, module, attribute path), outermost first
@@ -177,6 +177,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--no-surface", action="store_true", help="untick the Image section's 3D surface"
     )
+    ap.add_argument(
+        "--sample",
+        type=float,
+        default=0.0,
+        help="also sample the dashboard's threads every SAMPLE s and print where each was (0: off)",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     import httpx
@@ -193,13 +199,19 @@ def main(argv: list[str] | None = None) -> int:
         image = next(p for p in dash.panels if isinstance(p, ImagePanel))
         image.show3d.value = False  # as a click would: the surface and colour bar hidden
     details: list[dict] = []
+    sampler = None
     try:
         if args.rate > 0:
             httpx.patch(stack.api("/scan"), json={"scan_rate_hz": args.rate}, timeout=30)
             httpx.post(stack.api("/scan/start"), timeout=30)
+        sampler = Sampler(args.sample) if args.sample > 0 else None
+        if sampler is not None:
+            sampler.start()
         page = run(
             dash.url, args.n, args.no_3d, 0.15, 1400, 900, args.watchers, details, args.no_3d
         )
+        if sampler is not None:
+            sampler.stop()
     finally:
         dash.stop()
         if args.rate > 0:
@@ -232,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
         "stages_missing": missing,
         "load_avg_1m": round(os.getloadavg()[0], 2),
     }
+    if sampler is not None:
+        out["samples"] = sampler.report()
     return emit(out, args.out)
 
 

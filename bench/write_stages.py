@@ -55,6 +55,9 @@ STAGES = [
     ("route _applied", "server.routers.controller", "_applied"),
     ("route > Live.apply_controller", "server.live", "Live.apply_controller"),
     ("route > apply > evaluate (gate)", "server.live", "evaluate"),
+    ("route > apply > evaluate > analyze", "server.safety", "analyze"),
+    ("route > apply > evaluate > reference_reason", "server.safety", "reference_reason"),
+    ("route > apply > evaluate > predict_tracking", "server.safety", "predict_tracking"),
     ("route > apply > switch_reason", "server.live", "switch_reason"),
     ("route > apply > switch_transient", "afmcore.twin.switch", "switch_transient"),
     ("route > apply > store write", "server.live", "Live._write_and_commit"),
@@ -271,6 +274,13 @@ def main(argv: list[str] | None = None) -> int:
         "print where each thread was (0: off)",
     )
     ap.add_argument("--depth", type=int, default=3, help="frames per sampled stack")
+    ap.add_argument(
+        "--fresh",
+        action="store_true",
+        help="a new K_C on every write (log10 K_C stepping from -0.3 to -0.1), so no "
+        "cached verdict or switch prediction serves it: a hand's drag; default: two "
+        "values alternating, as the dashboard benchmark's clicks",
+    )
     args = ap.parse_args(argv)
     global DEPTH
     DEPTH = args.depth
@@ -360,7 +370,10 @@ def main(argv: list[str] | None = None) -> int:
     if sampler is not None:
         sampler.start()
     for i in range(args.n):
-        kc = float(f"{10 ** (-0.3 if i % 2 == 0 else -0.1):.4g}")
+        if args.fresh:
+            kc = float(f"{10 ** (-0.3 + 0.2 * (i + 0.5) / args.n):.6g}")
+        else:
+            kc = float(f"{10 ** (-0.3 if i % 2 == 0 else -0.1):.4g}")
         t0 = time.perf_counter()
         r = client.put("/controller", json={**ctrl, "kc": kc})
         rt.append((time.perf_counter() - t0) * 1e3)
@@ -385,6 +398,7 @@ def main(argv: list[str] | None = None) -> int:
         "watchers": args.watchers,
         "watcher_messages": watcher_msgs,
         "writes": args.n,
+        "fresh_kc": args.fresh,
         "errors": errors,
         "client_roundtrip": _summary(rt),
         "stages": {

@@ -10,12 +10,14 @@ transaction) and only then committed in memory and broadcast: a change acknowled
 200 survives a SIGKILL right after, and a write that fails raises
 :class:`~server.persist.NotSaved` (503) with nothing changed. The write happens outside the
 lock the scanner worker takes every line.
-Verdicts are cached by configuration (:class:`VerdictCache`); the broadcast messages are
+Verdicts are cached by configuration (:class:`VerdictCache`), switch-transient checks by
+switch (:class:`SwitchCache`); the broadcast messages are
 the typed models of :mod:`server.schemas.stream`.
 """
 
 from __future__ import annotations
 
+import copy
 import threading
 import time
 from collections.abc import Callable
@@ -44,7 +46,15 @@ from server.schemas.controller import ControllerConfig, paper_controller
 from server.schemas.scan import ScanSettings
 from server.schemas.stream import ControllerMessage, ModelMessage, ScanSettingsMessage
 
-__all__ = ["Live", "LiveState", "VerdictCache", "default_scan", "model_bode", "analysis_body"]
+__all__ = [
+    "Live",
+    "LiveState",
+    "SwitchCache",
+    "VerdictCache",
+    "default_scan",
+    "model_bode",
+    "analysis_body",
+]
 
 ANALYSIS_POINTS = 400
 
@@ -104,6 +114,33 @@ class VerdictCache:
             return len(self._lru)
 
 
+class SwitchCache:
+    """Switch-transient reasons (a reason dict, or None: the switch stays in range) by
+    switch key, least recently used out; each caller gets its own copy of a reason."""
+
+    def __init__(self, size: int = 64):
+        self._lru: cachetools.LRUCache = cachetools.LRUCache(maxsize=size)
+        self._lock = threading.Lock()
+
+    def get_or_compute(self, key: tuple, compute: Callable[[], dict | None]) -> dict | None:
+        with self._lock:
+            hit = key in self._lru
+            reason = self._lru.get(key)
+        if not hit:
+            reason = compute()
+            with self._lock:
+                self._lru[key] = reason
+        return None if reason is None else copy.deepcopy(reason)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._lru.clear()
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._lru)
+
+
 class Live:
     """Locks: ``_lock`` guards the fields and is only ever held briefly (the scanner
     worker snapshots under it every line); analyses run outside it, one at a time
@@ -136,6 +173,7 @@ class Live:
         self._apply_lock = threading.Lock()
         self._model_info: tuple[int, dict] | None = None
         self._policy: cachetools.LRUCache = cachetools.LRUCache(maxsize=32)
+        self._switches = SwitchCache()
         self._restore()
 
     # --- persistence ----------------------------------------------------------------------
@@ -187,6 +225,7 @@ class Live:
             self.limits = limits
             self._cache.clear()
             self._policy.clear()
+            self._switches.clear()
 
     def _evaluate(self, key, profile, controller, scan) -> Verdict:
         def compute():
@@ -398,7 +437,7 @@ class Live:
                     verdict = evaluate(new_p, new_c, new_s, self.limits, n_points=ANALYSIS_POINTS)
             if verdict.ok and controller is not None and new_c != active and self.scanning():
                 # a change made mid-scan: its switch must stay in range too
-                switch = switch_reason(new_p, active, new_c, new_s, self.limits)
+                switch = self._switch_reason(new_p, new_pv, active, new_c, new_s)
                 if switch is not None:
                     verdict = Verdict(verdict.analysis, dict(verdict.drive), [switch])
             if not verdict.ok:
@@ -419,6 +458,28 @@ class Live:
             if version is not None:
                 return verdict, version, new_p, new_pv
             # changed meanwhile: check against the new state
+
+    def _switch_reason(self, profile, profile_version, active, controller, scan) -> dict | None:
+        """:func:`server.safety.switch_reason` of the switch from ``active`` to
+        ``controller`` in ``scan`` on model ``profile_version``, kept per switch
+        (:class:`SwitchCache`): the prediction is deterministic (the ideal twin, no noise),
+        so a switch checked before (a slider moved back and forth between two values) is
+        answered with the very reason a new computation gives, without its ≈ 50,000
+        simulated samples. A model or limits change starts a new cache."""
+        lim = self.limits
+        key = (
+            int(profile_version),
+            active.model_dump_json(),
+            controller.model_dump_json(),
+            float(scan.scan_size_um),
+            float(scan.scan_rate_hz),
+            int(scan.pixels),
+            float(lim.amp_limit_v),
+            float(lim.sample_rate_hz),
+        )
+        return self._switches.get_or_compute(
+            key, lambda: switch_reason(profile, active, controller, scan, lim)
+        )
 
     def _write_and_commit(self, base, verdict, controller, scan, profile, profile_source, fit):
         """Write the change evaluated on state ``base`` to the store, then commit it in
