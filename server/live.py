@@ -21,6 +21,7 @@ import copy
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import cachetools
 
@@ -136,9 +137,18 @@ class SwitchCache:
         with self._lock:
             self._lru.clear()
 
+    def __contains__(self, key: tuple) -> bool:
+        with self._lock:
+            return key in self._lru
+
     def __len__(self) -> int:
         with self._lock:
             return len(self._lru)
+
+
+#: the threads that run a write's switch check beside its gate analysis (shared by every
+#: :class:`Live`; a check holds one while its compiled loop runs, a few ms)
+_SWITCH_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="afmtune-switch")
 
 
 class Live:
@@ -430,14 +440,28 @@ class Live:
             new_pv = st.profile_version + (1 if profile is not None else 0)
             active = st.controller
             key = self._key(controller=new_c, scan=new_s, profile_version=new_pv)
+            switch_key, lim = None, self.limits
+            if controller is not None and new_c != active and self.scanning():
+                switch_key = self._switch_key(new_pv, active, new_c, new_s, lim, profile is None)
+            # the switch check is started beside the gate's analysis when both are to be
+            # computed: its compiled loop runs without the GIL, on the other core
+            job = None
+            if switch_key is not None and switch_key not in self._switches:
+                if profile is not None or self._cache.get(key) is None:
+                    job = _SWITCH_POOL.submit(
+                        self._switch_reason, new_p, switch_key, active, new_c, new_s, lim
+                    )
             if profile is None:
                 verdict = self._evaluate(key, new_p, new_c, new_s)
             else:
                 with self._compute:
                     verdict = evaluate(new_p, new_c, new_s, self.limits, n_points=ANALYSIS_POINTS)
-            if verdict.ok and controller is not None and new_c != active and self.scanning():
+            if verdict.ok and switch_key is not None:
                 # a change made mid-scan: its switch must stay in range too
-                switch = self._switch_reason(new_p, new_pv, active, new_c, new_s)
+                if job is not None:
+                    switch = job.result()
+                else:
+                    switch = self._switch_reason(new_p, switch_key, active, new_c, new_s, lim)
                 if switch is not None:
                     verdict = Verdict(verdict.analysis, dict(verdict.drive), [switch])
             if not verdict.ok:
@@ -459,16 +483,14 @@ class Live:
                 return verdict, version, new_p, new_pv
             # changed meanwhile: check against the new state
 
-    def _switch_reason(self, profile, profile_version, active, controller, scan) -> dict | None:
-        """:func:`server.safety.switch_reason` of the switch from ``active`` to
-        ``controller`` in ``scan`` on model ``profile_version``, kept per switch
-        (:class:`SwitchCache`): the prediction is deterministic (the ideal twin, no noise),
-        so a switch checked before (a slider moved back and forth between two values) is
-        answered with the very reason a new computation gives, without its ≈ 50,000
-        simulated samples. A model or limits change starts a new cache."""
-        lim = self.limits
-        key = (
-            int(profile_version),
+    @staticmethod
+    def _switch_key(profile_version, active, controller, scan, lim, cacheable) -> tuple:
+        """The :class:`SwitchCache` key of the switch from ``active`` to ``controller`` in
+        ``scan`` on model ``profile_version`` with the limits ``lim``; ``cacheable`` False
+        (a model given with the change, whose version number is not yet its own) makes a
+        key no other check shares."""
+        return (
+            int(profile_version) if cacheable else object(),
             active.model_dump_json(),
             controller.model_dump_json(),
             float(scan.scan_size_um),
@@ -477,6 +499,14 @@ class Live:
             float(lim.amp_limit_v),
             float(lim.sample_rate_hz),
         )
+
+    def _switch_reason(self, profile, key, active, controller, scan, lim) -> dict | None:
+        """:func:`server.safety.switch_reason` of the switch from ``active`` to
+        ``controller`` in ``scan`` on ``profile``, kept under ``key`` (:meth:`_switch_key`,
+        :class:`SwitchCache`): the prediction is deterministic (the ideal twin, no noise),
+        so a switch checked before (a slider moved back and forth between two values) is
+        answered with the very reason a new computation gives, without its ≈ 50,000
+        simulated samples. A model or limits change starts a new key."""
         return self._switches.get_or_compute(
             key, lambda: switch_reason(profile, active, controller, scan, lim)
         )
