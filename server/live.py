@@ -21,7 +21,6 @@ import copy
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 
 import cachetools
 
@@ -137,18 +136,9 @@ class SwitchCache:
         with self._lock:
             self._lru.clear()
 
-    def __contains__(self, key: tuple) -> bool:
-        with self._lock:
-            return key in self._lru
-
     def __len__(self) -> int:
         with self._lock:
             return len(self._lru)
-
-
-#: the threads that run a write's switch check beside its gate analysis (shared by every
-#: :class:`Live`; a check holds one while its compiled loop runs, a few ms)
-_SWITCH_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="afmtune-switch")
 
 
 class Live:
@@ -440,28 +430,20 @@ class Live:
             new_pv = st.profile_version + (1 if profile is not None else 0)
             active = st.controller
             key = self._key(controller=new_c, scan=new_s, profile_version=new_pv)
-            switch_key, lim = None, self.limits
-            if controller is not None and new_c != active and self.scanning():
-                switch_key = self._switch_key(new_pv, active, new_c, new_s, lim, profile is None)
-            # the switch check is started beside the gate's analysis when both are to be
-            # computed: its compiled loop runs without the GIL, on the other core
-            job = None
-            if switch_key is not None and switch_key not in self._switches:
-                if profile is not None or self._cache.get(key) is None:
-                    job = _SWITCH_POOL.submit(
-                        self._switch_reason, new_p, switch_key, active, new_c, new_s, lim
-                    )
+            # a change made mid-scan: its switch must stay in range too
+            lim = self.limits
+            check_switch = controller is not None and new_c != active and self.scanning()
             if profile is None:
                 verdict = self._evaluate(key, new_p, new_c, new_s)
             else:
                 with self._compute:
                     verdict = evaluate(new_p, new_c, new_s, self.limits, n_points=ANALYSIS_POINTS)
-            if verdict.ok and switch_key is not None:
-                # a change made mid-scan: its switch must stay in range too
-                if job is not None:
-                    switch = job.result()
-                else:
-                    switch = self._switch_reason(new_p, switch_key, active, new_c, new_s, lim)
+            if verdict.ok and check_switch:
+                if profile is None:
+                    skey = self._switch_key(new_pv, active, new_c, new_s, lim)
+                    switch = self._switch_reason(new_p, skey, active, new_c, new_s, lim)
+                else:  # a new model: its version number is not yet its own, nothing kept
+                    switch = switch_reason(new_p, active, new_c, new_s, lim)
                 if switch is not None:
                     verdict = Verdict(verdict.analysis, dict(verdict.drive), [switch])
             if not verdict.ok:
@@ -484,13 +466,11 @@ class Live:
             # changed meanwhile: check against the new state
 
     @staticmethod
-    def _switch_key(profile_version, active, controller, scan, lim, cacheable) -> tuple:
+    def _switch_key(profile_version, active, controller, scan, lim) -> tuple:
         """The :class:`SwitchCache` key of the switch from ``active`` to ``controller`` in
-        ``scan`` on model ``profile_version`` with the limits ``lim``; ``cacheable`` False
-        (a model given with the change, whose version number is not yet its own) makes a
-        key no other check shares."""
+        ``scan`` on the active model ``profile_version`` with the limits ``lim``."""
         return (
-            int(profile_version) if cacheable else object(),
+            int(profile_version),
             active.model_dump_json(),
             controller.model_dump_json(),
             float(scan.scan_size_um),

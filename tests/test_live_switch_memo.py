@@ -103,23 +103,10 @@ def test_an_idle_scanner_does_not_check_the_switch(monkeypatch):
     assert lv.controller == new and calls == []
 
 
-def test_a_new_switch_is_checked_beside_the_gate_analysis(live, monkeypatch):
-    """Both to compute (a new K_C): the switch check runs on a thread of its own while the
-    gate analyses; the verdict is what the check computed. A change the gate refuses is
-    refused for the gate's reasons alone."""
-    import threading
-
-    threads = []
-    monkeypatch.setattr(
-        live_mod, "switch_reason", lambda *a: threads.append(threading.current_thread()) or REFUSAL
-    )
-    new = live.controller.model_copy(update={"kc": 0.6123})
-    with pytest.raises(Refused) as exc:
-        live.apply(controller=new)
-    assert [r["code"] for r in exc.value.body["reasons"]] == ["switch_transient"]
-    assert len(threads) == 1 and threads[0] is not threading.current_thread()
-    assert threads[0].name.startswith("afmtune-switch")
-    with pytest.raises(Refused) as exc:  # unstable: the gate refuses, whatever the switch
+def test_a_change_the_gate_refuses_is_refused_for_the_gate_reasons_alone(live, monkeypatch):
+    calls = _counting(monkeypatch, lambda *a: dict(REFUSAL))
+    with pytest.raises(Refused) as exc:  # unstable: the gate refuses, no switch is checked
         live.apply(controller=live.controller.model_copy(update={"kc": 50.0}))
-    assert "switch_transient" not in [r["code"] for r in exc.value.body["reasons"]]
-    assert "unstable" in [r["code"] for r in exc.value.body["reasons"]]
+    codes = [r["code"] for r in exc.value.body["reasons"]]
+    assert "unstable" in codes and "switch_transient" not in codes
+    assert calls == []
