@@ -183,8 +183,17 @@ def main(argv: list[str] | None = None) -> int:
         default=0.0,
         help="also sample the dashboard's threads every SAMPLE s and print where each was (0: off)",
     )
+    ap.add_argument(
+        "--switch-interval",
+        type=float,
+        default=0.0,
+        help="sys.setswitchinterval of this (the dashboard's) process (s; 0: as the "
+        "dashboard leaves it)",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    if args.switch_interval > 0:
+        sys.setswitchinterval(args.switch_interval)
     import httpx
 
     missing = install()
@@ -243,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
         },
         "stages_missing": missing,
         "load_avg_1m": round(os.getloadavg()[0], 2),
+        "switch_interval_s": sys.getswitchinterval(),
     }
     if sampler is not None:
         out["samples"] = sampler.report()
