@@ -6,7 +6,8 @@ serves it with uvicorn on a free loopback port in a thread of this process (the 
 middlewares, the route, the gate's steady-state evaluation, the switch-transient check,
 the margin policy, the store write, the commit and broadcast, the audit views and entry,
 the answer's encoding) and then sends ``--n`` ``PUT /controller`` requests, K_C alternating
-between 10^−0.3 and 10^−0.1 as the dashboard benchmark's clicks do, ``--pause`` s apart,
+between 10^−0.3 and 10^−0.1 as the dashboard benchmark's clicks do (``--fresh``: a new K_C
+on every write, as a drag makes them: nothing cached serves it), ``--pause`` s apart,
 while a ``--rate`` Hz scan runs, with ``--watchers`` stream clients reading ``/stream``.
 
 Prints JSON: per stage the calls and the median/p95 ms (inclusive: a stage's time includes
@@ -14,7 +15,7 @@ the stages it calls; the nesting is in the name, ``a > b``), and the client's ro
 A stage the tree under test lacks is left out, so the same script measures an older tree
 (``PYTHONPATH=OLD_TREE python bench/write_stages.py``).
 
-    .venv/bin/python bench/write_stages.py [--n 60] [--rate 150] [--watchers 1]
+    .venv/bin/python bench/write_stages.py [--n 60] [--rate 150] [--watchers 1] [--fresh]
 """
 
 from __future__ import annotations
