@@ -6,7 +6,8 @@ serves it with uvicorn on a free loopback port in a thread of this process (the 
 middlewares, the route, the gate's steady-state evaluation, the switch-transient check,
 the margin policy, the store write, the commit and broadcast, the audit views and entry,
 the answer's encoding) and then sends ``--n`` ``PUT /controller`` requests, K_C alternating
-between 10^−0.3 and 10^−0.1 as the dashboard benchmark's clicks do, ``--pause`` s apart,
+between 10^−0.3 and 10^−0.1 as the dashboard benchmark's clicks do (``--fresh``: a new K_C
+on every write, as a drag makes them: nothing cached serves it), ``--pause`` s apart,
 while a ``--rate`` Hz scan runs, with ``--watchers`` stream clients reading ``/stream``.
 
 Prints JSON: per stage the calls and the median/p95 ms (inclusive: a stage's time includes
@@ -14,7 +15,7 @@ the stages it calls; the nesting is in the name, ``a > b``), and the client's ro
 A stage the tree under test lacks is left out, so the same script measures an older tree
 (``PYTHONPATH=OLD_TREE python bench/write_stages.py``).
 
-    .venv/bin/python bench/write_stages.py [--n 60] [--rate 150] [--watchers 1]
+    .venv/bin/python bench/write_stages.py [--n 60] [--rate 150] [--watchers 1] [--fresh]
 """
 
 from __future__ import annotations
@@ -55,6 +56,9 @@ STAGES = [
     ("route _applied", "server.routers.controller", "_applied"),
     ("route > Live.apply_controller", "server.live", "Live.apply_controller"),
     ("route > apply > evaluate (gate)", "server.live", "evaluate"),
+    ("route > apply > evaluate > analyze", "server.safety", "analyze"),
+    ("route > apply > evaluate > reference_reason", "server.safety", "reference_reason"),
+    ("route > apply > evaluate > predict_tracking", "server.safety", "predict_tracking"),
     ("route > apply > switch_reason", "server.live", "switch_reason"),
     ("route > apply > switch_transient", "afmcore.twin.switch", "switch_transient"),
     ("route > apply > store write", "server.live", "Live._write_and_commit"),
@@ -271,6 +275,13 @@ def main(argv: list[str] | None = None) -> int:
         "print where each thread was (0: off)",
     )
     ap.add_argument("--depth", type=int, default=3, help="frames per sampled stack")
+    ap.add_argument(
+        "--fresh",
+        action="store_true",
+        help="a new K_C on every write (log10 K_C stepping from -0.3 to -0.1), so no "
+        "cached verdict or switch prediction serves it: a hand's drag; default: two "
+        "values alternating, as the dashboard benchmark's clicks",
+    )
     args = ap.parse_args(argv)
     global DEPTH
     DEPTH = args.depth
@@ -360,7 +371,10 @@ def main(argv: list[str] | None = None) -> int:
     if sampler is not None:
         sampler.start()
     for i in range(args.n):
-        kc = float(f"{10 ** (-0.3 if i % 2 == 0 else -0.1):.4g}")
+        if args.fresh:
+            kc = float(f"{10 ** (-0.3 + 0.2 * (i + 0.5) / args.n):.6g}")
+        else:
+            kc = float(f"{10 ** (-0.3 if i % 2 == 0 else -0.1):.4g}")
         t0 = time.perf_counter()
         r = client.put("/controller", json={**ctrl, "kc": kc})
         rt.append((time.perf_counter() - t0) * 1e3)
@@ -385,6 +399,7 @@ def main(argv: list[str] | None = None) -> int:
         "watchers": args.watchers,
         "watcher_messages": watcher_msgs,
         "writes": args.n,
+        "fresh_kc": args.fresh,
         "errors": errors,
         "client_roundtrip": _summary(rt),
         "stages": {
