@@ -4,7 +4,11 @@ updated Fig. 4 plot arriving in that browser.
 It starts the real API (``afmtune serve --no-ui``) and the dashboard (``afmtune ui``) on
 free loopback ports (or uses ``--ui URL`` of a running one), opens the dashboard in
 headless Chromium (Playwright, ``/usr/bin/chromium``) and clicks the K_C slider's track N
-times, alternating between two positions (log₁₀ K_C ≈ −0.3 and −0.1), as a hand does.
+times, alternating between two positions (log₁₀ K_C ≈ −0.3 and −0.1), as a hand does, or
+(``--fresh``) at a new K_C each time: 41 slider steps (log₁₀ K_C −0.45 … −0.05, 0.01 apart,
+visited 17 steps apart so that consecutive clicks differ), so no change finds its design
+already checked by the server (the gate's and the mid-scan switch check's caches,
+``server.live``); ``--n`` above 41 starts the cycle again.
 (Arrow keys would also turn viser's 3-D camera, which is not what a user does.)
 Per change, in the page's own clock:
 
@@ -212,6 +216,15 @@ TRACE_JS = r"""
 """
 
 
+FRESH_STEPS = 41  # log₁₀ K_C −0.45 … −0.05, 0.01 apart (the slider's step)
+
+
+def fresh_position(i: int) -> float:
+    """The ``i``-th ``--fresh`` click: log₁₀ K_C = −0.45 + 0.01·((17·i) mod 41) — every
+    step once per 41 clicks (17 and 41 are coprime), consecutive ones 0.17 or 0.24 apart."""
+    return -0.45 + 0.01 * ((17 * i) % FRESH_STEPS)
+
+
 def run(
     ui_url: str,
     n: int,
@@ -222,6 +235,7 @@ def run(
     watchers: int = 0,
     details: list | None = None,
     watcher_no_3d: bool = False,
+    fresh: bool = False,
 ) -> dict:
     """Measure ``n`` K_C changes (see the module's docstring). ``details``, when given,
     gets one dict per measured change: the page's timestamps (ms; ``epoch_key_ms`` is the
@@ -268,7 +282,8 @@ def run(
             armed = page.evaluate(ARM_JS)
             if not armed["hasChart"]:
                 raise RuntimeError("the Fig. 4 open-loop chart is not on the page")
-            page.mouse.click(x_of(-0.3 if i % 2 == 0 else -0.1), y)
+            v = fresh_position(i) if fresh else (-0.3 if i % 2 == 0 else -0.1)
+            page.mouse.click(x_of(v), y)
             st = page.evaluate("() => window.__afmLat")
             if st["tKey"] is None or st["tReadout"] is None or st["tPlot"] is None:
                 timeouts += 1
@@ -323,6 +338,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--runs", type=int, default=1, help="measurements (the median is reported)")
     ap.add_argument("--no-3d", action="store_true", help="hide the 3-D canvas in the page")
+    ap.add_argument(
+        "--fresh",
+        action="store_true",
+        help="a new K_C each click (no server cache hit) instead of two alternating ones",
+    )
     ap.add_argument("--pause", type=float, default=0.15, help="seconds between changes")
     ap.add_argument("--width", type=int, default=1400)
     ap.add_argument("--height", type=int, default=900)
@@ -364,6 +384,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.height,
                     watchers,
                     watcher_no_3d=args.no_3d,
+                    fresh=args.fresh,
                 )
             )
         result = runs[0] if len(runs) == 1 else median_of(runs)
@@ -378,6 +399,7 @@ def main(argv: list[str] | None = None) -> int:
             "ui": ui_url if args.ui else "started (loopback)",
             "viewport": [args.width, args.height],
             "hide_3d": args.no_3d,
+            "fresh_kc_each_click": args.fresh,
             "scanning": args.scan,
             "scan_rate_hz": args.rate if args.scan else None,
             "load_avg_1m_before": load_before,
