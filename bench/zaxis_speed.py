@@ -54,7 +54,7 @@ from afmcore.jsonout import dumps_text  # NaN/∞ → null, NumPy native
 from afmcore.twin.scanner import TwinScanner
 from afmcore.zaxis.loop import ZLoopSettings
 from afmcore.zaxis.physics import ZTwinParams
-from afmcore.zaxis.sim import ConstantForceScan, ZEngine
+from afmcore.zaxis.sim import ConstantForceScan, ZEngine, second_core_free
 from afmcore.zaxis.tune import frame_spectrum, tune_z, z_certificate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/_zaxis_baseline
@@ -77,7 +77,7 @@ def figures(p, rate, mode, pixels, min_bw=0.25):
     res = {"x_mode": mode, "pixels": pixels, "certificate": cert}
     for ff in MODES:
         eng = ZEngine(p, ZLoopSettings(tuned.design, setpoint_nm=sp, feedforward=ff))
-        m = ConstantForceScan(_xs(rate, mode, pixels), eng).scan_frame().metrics
+        m = ConstantForceScan(_xs(rate, mode, pixels), eng, x_ahead=False).scan_frame().metrics
         res[ff] = {k: m[k] for k in KEYS}
     res["both_over_none_force_error_max"] = (
         res["both"]["force_error_max_nN"] / res["none"]["force_error_max_nN"]
@@ -309,7 +309,7 @@ def speed(p, design, sp):
         )
 
     xs = _xs(150.0, "inv", 256)
-    scan = ConstantForceScan(xs, engine())
+    scan = ConstantForceScan(xs, engine(), x_ahead=False)  # one core (the default decides)
     scan_b = base.ConstantForceScan(_xs(150.0, "inv", 256), engine(base))
     scan_m = base_m.ConstantForceScan(_xs(150.0, "inv", 256), engine(base_m))
     fr = scan.scan_frame()  # warm: compiles / loads the caches, generates the sample
@@ -470,6 +470,9 @@ def speed(p, design, sp):
         "z_block_ns_per_sample": 1e3 * per_line_us["now"]["z_block"] / n_line,
         "z_block_less_fft_ns_per_sample": 1e3 * (per_line_us["now"]["z_block"] - fft_us) / n_line,
         "load_average_1min": os.getloadavg()[0],
+        # what ConstantForceScan's default (x_ahead=None) picks on this machine now: the
+        # x-ahead figure when true, the one-core figure when false
+        "default_runs_x_ahead_now": second_core_free(),
     }
 
 

@@ -499,6 +499,29 @@ X_BLOCK_LINES = 64
 AHEAD_BLOCK_LINES = 32
 
 
+def second_core_free() -> bool:
+    """Whether a frame should run its x twin ahead on another core
+    (:class:`ConstantForceScan`'s ``x_ahead=None``): this process may use two or more
+    CPUs, the 1-minute load average leaves one of them free (on a loaded machine the two
+    threads share a core and the frame gets slower: the class's docstring), and this is
+    not a daemonic worker process (a process pool's: its siblings use the other cores).
+    Either way the frame is the same, bit for bit; only its speed depends on it."""
+    import multiprocessing
+    import os
+
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not on Linux
+        cpus = os.cpu_count() or 1
+    if cpus < 2 or multiprocessing.current_process().daemon:
+        return False
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # not available: do not guess
+        return False
+    return load <= cpus - 1
+
+
 def _stack(group) -> tuple:
     """One block from a group of lines ``(x_um, y_um, x_opt_um, rate)`` alike in length,
     plan and rate."""
@@ -610,11 +633,14 @@ class ConstantForceScan:
     instead of each scanner generating and dilating it again. ``x_ahead`` runs the x twin
     in a worker thread ahead of the z loop (the same lines: x does not depend on z) in
     batches of :data:`AHEAD_BLOCK_LINES`: the z block call holds no GIL, so x plays
-    block k + 1 while z runs block k, on two cores when two are free. Off by default:
-    what it gains depends on a free core — on the shared 2-core machine at load 14–15
-    the x worker's compiled batches ran 55 % of their wall time inside a z block call,
-    but the two threads got 0.35–0.6 of a core each, and the x-ahead frame took longer
-    than the plain one (bench/zaxis_speed.py reports both, and the overlap)."""
+    block k + 1 while z runs block k, on two cores when two are free. What it gains
+    depends on a free core — on the shared 2-core machine at load 14–15 the x worker's
+    compiled batches ran 55 % of their wall time inside a z block call, but the two
+    threads got 0.35–0.6 of a core each, and the x-ahead frame took longer than the plain
+    one; at load ≤ 0.6 the x-ahead frame ran at 111–114× real time where the plain one
+    ran at 71–78× (bench/zaxis_speed.py reports both, and the overlap). So the default,
+    ``x_ahead=None``, decides per frame (:func:`second_core_free`); ``True``/``False``
+    force it. The frame is the same bit for bit either way."""
 
     def __init__(
         self,
@@ -622,13 +648,13 @@ class ConstantForceScan:
         engine: ZEngine | None = None,
         settle_lines: int = 2,
         traced=None,
-        x_ahead: bool = False,
+        x_ahead: bool | None = None,
     ):
         self.x = x_scanner
         self.z = engine or ZEngine()
         self.settle_lines = check_int(settle_lines, "settle_lines", 1, 100)
         self.traced = traced
-        self.x_ahead = bool(x_ahead)
+        self.x_ahead = None if x_ahead is None else bool(x_ahead)
 
     @staticmethod
     def _surface(traced, x_um, y_um) -> np.ndarray:
@@ -683,7 +709,8 @@ class ConstantForceScan:
         have_prev = False  # work holds the last line's previous-line estimate
         x_opt_last = None
         row = 0
-        if self.x_ahead:
+        ahead = second_core_free() if self.x_ahead is None else self.x_ahead
+        if ahead:
             blocks = _x_blocks_ahead(self.x, max_lines)
         else:
             blocks = _x_blocks(self.x, max_lines, batch_lines=X_BLOCK_LINES)
