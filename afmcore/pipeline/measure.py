@@ -162,7 +162,7 @@ class LinesMeasurement:
 
     @property
     def lines(self) -> int:
-        return int(self.x_um.shape[0])
+        return int(self.readings.shape[0])  # not x_um: that would form it
 
     def line(self, j: int) -> LineMeasurement:
         return LineMeasurement(

@@ -145,14 +145,7 @@ class FrameAccumulator:
             self.e_max_pct = e_max[j]
         self._ss += ss[j]
         self._n += played.drive.samples_per_line
-        mode = played.drive.mode
-        if not self.modes or self.modes[-1] != mode:
-            self.modes.append(mode)
-        acc = self._sat.get(played.sat_keys)
-        if acc is None:
-            acc = self._sat[played.sat_keys] = [0] * len(played.sat_keys)
-        for q, v in enumerate(sat[j]):
-            acc[q] += v
+        self._count(played, sat[j])
 
     def add_block(self, played: Played, k: int | None = None) -> None:
         """Add the first ``k`` lines of ``played`` (default all) at once: the same
@@ -180,13 +173,18 @@ class FrameAccumulator:
             ss += v
         self._ss = ss
         self._n += k * played.drive.samples_per_line
+        self._count(played, played.sat[:k].sum(axis=0).tolist())
+
+    def _count(self, played: Played, clipped) -> None:
+        """:meth:`add`'s and :meth:`add_block`'s common step: the drive's mode (once per
+        run of lines in one mode) and ``clipped`` samples by kind (``played.sat_keys``)."""
         mode = played.drive.mode
         if not self.modes or self.modes[-1] != mode:
             self.modes.append(mode)
         acc = self._sat.get(played.sat_keys)
         if acc is None:
             acc = self._sat[played.sat_keys] = [0] * len(played.sat_keys)
-        for q, v in enumerate(played.sat[:k].sum(axis=0).tolist()):
+        for q, v in enumerate(clipped):
             acc[q] += v
 
     @property
