@@ -114,31 +114,17 @@ class VerdictCache:
             return len(self._lru)
 
 
-class SwitchCache:
+class SwitchCache(VerdictCache):
     """Switch-transient reasons (a reason dict, or None: the switch stays in range) by
-    switch key, least recently used out; each caller gets its own copy of a reason."""
+    switch key: :class:`VerdictCache`'s LRU, each key computed once; each caller gets its
+    own copy of a reason."""
 
     def __init__(self, size: int = 64):
-        self._lru: cachetools.LRUCache = cachetools.LRUCache(maxsize=size)
-        self._lock = threading.Lock()
+        super().__init__(size)
 
     def get_or_compute(self, key: tuple, compute: Callable[[], dict | None]) -> dict | None:
-        with self._lock:
-            hit = key in self._lru
-            reason = self._lru.get(key)
-        if not hit:
-            reason = compute()
-            with self._lock:
-                self._lru[key] = reason
+        reason = super().get_or_compute(key, compute)
         return None if reason is None else copy.deepcopy(reason)
-
-    def clear(self) -> None:
-        with self._lock:
-            self._lru.clear()
-
-    def __len__(self) -> int:
-        with self._lock:
-            return len(self._lru)
 
 
 class Live:
