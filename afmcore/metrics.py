@@ -12,7 +12,8 @@ and at ω_n, the odd harmonic of ω_s nearest the first resonance.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import math
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -36,10 +37,12 @@ class TrackingMetrics:
     scan_rate_hz: float
 
     def to_dict(self) -> dict:
-        return {
-            k: (None if isinstance(v, float) and not np.isfinite(v) else v)
-            for k, v in asdict(self).items()
-        }
+        """The fields by name; a non-finite float is None (every field is a scalar)."""
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = None if isinstance(v, float) and not math.isfinite(v) else v
+        return out
 
 
 def nearest_odd_harmonic(scan_rate_hz: float, resonance_hz: float, max_harmonic: int) -> int:

@@ -4,6 +4,7 @@ worker and the routers read (``Live.snapshot()``), and what :mod:`server.persist
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 from afmcore.jsonout import jsonable
@@ -36,9 +37,10 @@ class LiveState:
     profile_version: int = 0
     version: int = 0
 
-    @property
+    @functools.cached_property
     def key(self) -> tuple:
-        """:func:`config_key` of this state."""
+        """:func:`config_key` of this state (computed once: the record is immutable; the
+        scanner reads it every line)."""
         return config_key(self.profile_version, self.controller, self.scan)
 
     def record(self) -> dict:

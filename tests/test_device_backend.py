@@ -8,6 +8,7 @@ agrees with TwinScanner at 150 Hz in mode "inv".
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import threading
@@ -370,3 +371,23 @@ def test_sim_without_the_twin_fails_loudly(monkeypatch):
     monkeypatch.setattr(sim, "twin_import_error", lambda: "ImportError: no numba")
     with pytest.raises(RuntimeError, match="digital twin cannot be loaded.*no numba"):
         make_backend(ServerSettings(scanner="sim"))
+
+
+def test_the_same_settings_objects_are_derived_once_and_new_ones_again():
+    """The live state hands the same (immutable) controller and profile objects to every
+    line until a change: the model, weights and design are derived once for them, so the
+    runner's identity caches hold (the same drive object line after line); a new
+    controller object with other inversion weights gives a new drive."""
+    b = _backend()
+    cmd = _cmd(FRAME, 0)
+    b.run_line(cmd)
+    drive = b.runner.last_drive
+    for line in (1, 2, 3):
+        b.run_line(dataclasses.replace(cmd, line=line))
+        assert b.runner.last_drive is drive
+    inv = cmd.controller.inversion.model_copy(update={"cutoff_hz": 300.0})  # 650 Hz before
+    other = cmd.controller.model_copy(update={"inversion": inv})
+    b.run_line(dataclasses.replace(cmd, line=4, controller=other))
+    assert b.runner.last_drive is not drive
+    assert b.last_weights == other.weights() != cmd.controller.weights()
+    assert not np.allclose(b.runner.last_drive.u_ff_v, drive.u_ff_v)

@@ -97,10 +97,20 @@ class LinePlanner:
         self._lock = threading.Lock()
         self.hits = 0
         self.misses = 0
+        self._last_raster: tuple | None = None
 
     def raster(self, scan_size_um: float, scan_rate_hz: float, pixels: int) -> RasterScan:
-        """The raster at this planner's sample rate (validates the combination)."""
-        return RasterScan(scan_size_um, scan_rate_hz, pixels, self.sample_rate_hz)
+        """The raster at this planner's sample rate (validates the combination). The same
+        arguments as the last call give the same (frozen) raster object, so the runner's
+        caches, which compare by identity, hold from line to line."""
+        # typed, so that 256.0 pixels is validated again rather than taken for 256
+        key = tuple((type(a), a) for a in (scan_size_um, scan_rate_hz, pixels))
+        last = self._last_raster
+        if last is not None and last[0] == key:
+            return last[1]
+        r = RasterScan(scan_size_um, scan_rate_hz, pixels, self.sample_rate_hz)
+        self._last_raster = (key, r)
+        return r
 
     def plan(
         self,

@@ -133,6 +133,10 @@ class DeviceBackend:
         self._frame: FrameAccumulator | None = None
         self._frame_info: dict = {}
         self._resonance: tuple | None = None  # (profile_version, f_r)
+        # what a line is planned from, derived once per (controller, profile) object: the
+        # live state's records are immutable, so the same objects give the same derivation
+        # (and the runner's own caches, which compare by identity, then hold across lines)
+        self._derived: tuple | None = None
         # what the last line was planned from (for tests and diagnostics)
         self.last_model = None
         self.last_weights = None
@@ -223,6 +227,17 @@ class DeviceBackend:
             r = self._resonance = (cmd.profile_version, cmd.profile.g_sensor.resonance_hz())
         return r[1]
 
+    def _derive(self, cmd: LineCommand) -> tuple:
+        """(G_x of Eq. 4, the inversion weights, the feedback design, the learning
+        settings or None) of the command's profile and controller, built once per pair of
+        objects (they are immutable records of the live state)."""
+        c, p = cmd.controller, cmd.profile
+        d = self._derived
+        if d is None or d[0] is not c or d[1] is not p:
+            ilc = c.ilc_settings() if c.mode == "ilc" else None
+            d = self._derived = (c, p, p.g_position, c.weights(), c.design(), ilc)
+        return d[2:]
+
     def run_line(self, cmd: LineCommand) -> LineData:
         with self._lock:
             if not self._open:
@@ -236,21 +251,20 @@ class DeviceBackend:
                 raster = self.planner.raster(
                     cmd.frame.scan_size_um, cmd.scan.scan_rate_hz, cmd.frame.pixels
                 )
-                if c.mode == "ilc":
-                    settings = c.ilc_settings()
-                    if settings != self.ilc_learner.settings:
-                        self.ilc_learner.configure(settings=settings)
+                model, weights, design, ilc_settings = self._derive(cmd)
+                if ilc_settings is not None and ilc_settings != self.ilc_learner.settings:
+                    self.ilc_learner.configure(settings=ilc_settings)
                 played = self.runner.run(
-                    model=cmd.profile.g_position,
+                    model=model,
                     reference_scale=cmd.profile.reference_scale,
                     mode=c.mode,
-                    weights=c.weights(),
-                    design=c.design(),
+                    weights=weights,
+                    design=design,
                     raster=raster,
                     line=cmd.line,
                     resonance_hz=self._resonance_hz(cmd),
                 )
-            self.last_model, self.last_weights = cmd.profile.g_position, c.weights()
+            self.last_model, self.last_weights = model, weights
             fr = self._frame
             if fr is None or fr.raster.pixels != raster.pixels:
                 fr = self._frame = FrameAccumulator(raster)

@@ -27,6 +27,7 @@ traceback for it, and the status carries the link (``up``, ``since``, ``reason``
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import threading
 import time
@@ -46,7 +47,13 @@ from server.scanner.base import (
     LinkLost,
     ScannerBackend,
 )
-from server.schemas.stream import FrameMessage, LineMessage, LinkMessage, ScanMessage
+from server.schemas.stream import (
+    FrameMessage,
+    IlcLineStatus,
+    LinkMessage,
+    ScanMessage,
+    ZLineTraces,
+)
 from server.store import StorageFull
 
 __all__ = ["ScannerService", "FrameBuffer", "check_imaging"]
@@ -81,18 +88,84 @@ def check_imaging(backend, scan) -> None:
     )
 
 
+@functools.lru_cache(maxsize=32)
+def _decimation_index(size: int, n: int) -> np.ndarray:
+    """The ``n`` sample indices a trace of ``size`` samples is shown at (evenly spaced,
+    first and last included; read-only, kept per (size, n))."""
+    idx = np.linspace(0, size - 1, n).round().astype(int)
+    idx.setflags(write=False)
+    return idx
+
+
 def _decimate(a: np.ndarray, n: int) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     if a.size <= n:
         return a
-    idx = np.linspace(0, a.size - 1, n).round().astype(int)
-    return a[idx]
+    return a[_decimation_index(a.size, n)]
 
 
-def _rounded(a: np.ndarray, decimals: int = 6) -> list:
+def _rounded_array(a: np.ndarray, decimals: int = 6) -> np.ndarray:
+    """``a`` rounded to ``decimals`` with non-finite values as 0 (a float array: the
+    hub's encoder writes it as the same JSON list as :func:`_rounded`'s)."""
     a = np.asarray(a, dtype=float)
-    a = np.where(np.isfinite(a), a, 0.0)
-    return np.round(a, decimals).tolist()
+    if not np.isfinite(a).all():
+        a = np.where(np.isfinite(a), a, 0.0)
+    return np.round(a, decimals)
+
+
+#: the traces a constant-force line must carry (ZLineTraces' required fields)
+_Z_TRACES = frozenset(k for k, f in ZLineTraces.model_fields.items() if f.is_required())
+
+
+def line_payload(
+    *,
+    line_seq: int,
+    frame_id: int,
+    line: int,
+    lines_total: int,
+    mode: str,
+    scan_rate_hz: float,
+    scan_size_um: float,
+    d: LineData,
+    points: int,
+) -> dict:
+    """The :class:`~server.schemas.stream.LineMessage` of line ``d`` as the dict the hub
+    encodes: the traces decimated to ``points`` and rounded (non-finite → 0) as NumPy
+    arrays, which the hub's encoder writes as JSON lists without a Python float per
+    sample; the learner's status through :class:`IlcLineStatus` (its defaults filled in).
+    ``LineMessage.model_validate`` of it gives the message field for field
+    (``tests/test_line_payload.py``)."""
+    metrics = d.metrics
+    ilc = (metrics or {}).get("ilc")
+    if ilc is not None:
+        ilc = IlcLineStatus.model_validate(ilc).model_dump()
+    z = None
+    if d.z is not None:
+        z = {k: _rounded_array(_decimate(v, points), 4) for k, v in d.z.items()}
+        missing = _Z_TRACES.difference(z)
+        if missing:
+            raise BackendError(f"the backend's z line lacks the traces {sorted(missing)}")
+    return {
+        "seq": None,
+        "type": "line",
+        "line_seq": int(line_seq),
+        "frame_id": int(frame_id),
+        "line": int(line),
+        "lines_total": int(lines_total),
+        "t0_s": float(d.t0_s),
+        "line_period_s": float(d.line_period_s),
+        "mode": str(mode),
+        "scan_rate_hz": float(scan_rate_hz),
+        "scan_size_um": float(scan_size_um),
+        "x_um": _rounded_array(_decimate(d.x_um, points)),
+        "x_opt_um": _rounded_array(_decimate(d.x_opt_um, points)),
+        "error_um": _rounded_array(_decimate(d.error_um, points)),
+        "deflection": _rounded_array(np.asarray(d.deflection, dtype=np.float32), 7),
+        "metrics": metrics,
+        "saturation": d.saturation,
+        "ilc": ilc,
+        "z": z,
+    }
 
 
 def frame_e_max(per_line: list) -> dict:
@@ -534,25 +607,16 @@ class ScannerService:
         fr.line_e_max[i] = (metrics or {}).get("e_max_pct")
         fr.saturated_samples += int((sat or {}).get("samples", 0) or 0)
         self.lines_total += 1
-        n = self.stream_points
-        msg = LineMessage(
+        msg = line_payload(
             line_seq=self.hub.next_line_seq(),
             frame_id=fr.spec.frame_id,
             line=i,
             lines_total=fr.spec.pixels,
-            t0_s=float(d.t0_s),
-            line_period_s=float(d.line_period_s),
             mode=cmd.controller.mode,
             scan_rate_hz=cmd.scan.scan_rate_hz,
             scan_size_um=fr.spec.scan_size_um,
-            x_um=_rounded(_decimate(d.x_um, n)),
-            x_opt_um=_rounded(_decimate(d.x_opt_um, n)),
-            error_um=_rounded(_decimate(d.error_um, n)),
-            deflection=_rounded(row, 7),
-            metrics=metrics,
-            saturation=sat,
-            ilc=(metrics or {}).get("ilc"),
-            z=None if d.z is None else {k: _rounded(_decimate(v, n), 4) for k, v in d.z.items()},
+            d=d,
+            points=self.stream_points,
         )
         with self._lock:
             self._last_line = {"metrics": metrics, "saturation": sat}
