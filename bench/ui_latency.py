@@ -242,7 +242,7 @@ def run(
     click in Unix time, for matching the dashboard's own stamps) and what the page saw."""
     from playwright.sync_api import sync_playwright
 
-    readout, plot, rt, timeouts = [], [], [], 0
+    readout, plot, chart, rt, timeouts = [], [], [], [], 0
     key_recv, recv_plot, long_ms, scene_batch = [], [], [], 0
     with sync_playwright() as p:
         browser = launch_chromium(p)
@@ -290,6 +290,7 @@ def run(
                 continue
             readout.append(st["tReadout"] - st["tKey"])
             plot.append(max(st["tPlot"], st["tReadout"]) - st["tKey"])
+            chart.append(st["tPlot"] - st["tKey"])
             long_ms.append(st["longMs"])
             if st["tRecv"] is not None:
                 key_recv.append(st["tRecv"] - st["tKey"])
@@ -309,6 +310,7 @@ def run(
         "timeouts": timeouts,
         "readout": summary(readout),
         "readout_and_plot": summary(plot),
+        "chart": summary(chart),
         "dashboard_roundtrip": summary(rt),
         # the page's own split: click → the batch with the chart's data reaches the main
         # thread, and from there → the chart holds it in an animation frame
@@ -317,7 +319,9 @@ def run(
         "received_with_scene_messages": scene_batch,
         "long_task_ms_per_change": summary(long_ms),
         "goal_p95_ms": 100.0,
-        "goal_met": bool(plot) and pct(plot, 0.95) <= 100.0 and timeouts == 0,
+        # issue 19: slider → updated Bode chart; the gate's verdict (readout) beside it
+        "goal_met": bool(chart) and pct(chart, 0.95) <= 100.0 and timeouts == 0,
+        "verdict_within_goal": bool(plot) and pct(plot, 0.95) <= 100.0 and timeouts == 0,
     }
 
 
@@ -420,6 +424,7 @@ def median_of(runs: list[dict]) -> dict:
     for key in (
         "readout",
         "readout_and_plot",
+        "chart",
         "dashboard_roundtrip",
         "click_to_received",
         "received_to_drawn",
@@ -430,9 +435,11 @@ def median_of(runs: list[dict]) -> dict:
             vals = [r[key][q] for r in runs if r[key][q] is not None]
             med[f"median_{q}"] = round(statistics.median(vals), 1) if vals else None
         out[key] = med
-    p95 = out["readout_and_plot"]["median_p95_ms"]
+    p95 = out["chart"]["median_p95_ms"]
     out["goal_p95_ms"] = 100.0
     out["goal_met"] = p95 is not None and p95 <= 100.0 and out["timeouts"] == 0
+    v95 = out["readout_and_plot"]["median_p95_ms"]
+    out["verdict_within_goal"] = v95 is not None and v95 <= 100.0 and out["timeouts"] == 0
     return out
 
 

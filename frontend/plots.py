@@ -475,6 +475,55 @@ def _bode_arrays(analysis: dict) -> dict[str, np.ndarray]:
     }
 
 
+def kc_preview(analysis: dict | None, kc: float) -> dict | None:
+    """The Fig. 4 curves of the analysed loop with K_C set to ``kc``, from ``analysis``
+    (the server's, with its Bode arrays) alone: L = K_C·C₀·D·G_x̂ is linear in K_C, so
+    L' = L·kc/K_C exactly, and T' = L'/(1 + L') as the server forms T
+    (:func:`afmcore.loop_analysis.analyze_open_loop`). Only the curves: the margins, their
+    markers and the verdict are the gate's (None here, ``preview`` True) until the server
+    answers for ``kc``. None when ``analysis`` has no Bode arrays or no positive K_C."""
+    if not isinstance(analysis, dict):
+        return None
+    kc0 = analysis.get("kc")
+    if kc0 is None:
+        kc0 = (analysis.get("controller") or {}).get("kc")
+    a = _bode_arrays(analysis)
+    f = a["freq_hz"]
+    if not (
+        isinstance(kc0, int | float)
+        and isinstance(kc, int | float)
+        and math.isfinite(kc0)
+        and math.isfinite(kc)
+        and kc0 > 0
+        and kc > 0
+        and f.size >= 2
+        and a["open_loop_mag_db"].size == f.size == a["open_loop_phase_deg"].size
+    ):
+        return None
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        lw = 10.0 ** (a["open_loop_mag_db"] / 20.0) * np.exp(1j * np.radians(a["open_loop_phase_deg"]))
+        lw = lw * (float(kc) / float(kc0))
+        tw = lw / (1.0 + lw)
+        bode = {
+            "freq_hz": f,
+            "open_loop_mag_db": 20.0 * np.log10(np.abs(lw)),
+            "open_loop_phase_deg": a["open_loop_phase_deg"],  # K_C > 0 leaves ∠L as it is
+            "closed_loop_mag_db": 20.0 * np.log10(np.abs(tw)),
+            "closed_loop_phase_deg": np.degrees(np.unwrap(np.angle(tw))),
+        }
+    return {
+        "kc": float(kc),
+        "preview": True,
+        "bode": bode,
+        "gain_margin_db": None,
+        "gain_margin_freq_hz": None,
+        "phase_margin_deg": None,
+        "phase_margin_freq_hz": None,
+        "gain_margin_curve": analysis.get("gain_margin_curve"),  # a function of the shape
+        "policy": analysis.get("policy"),
+    }
+
+
 def _wrap_phase(p: np.ndarray) -> np.ndarray:
     """Shift an unwrapped phase by whole turns so that it starts in (−360°, 0°]."""
     p = finite(p)

@@ -17,7 +17,7 @@ from frontend.limits import Limits, apply_bounds, decade_marks, paper_hint
 from frontend.modelinfo import model_row
 from frontend.panels.autotune import suggestion_buttons
 from frontend.panels.base import Panel, client_id, user_event
-from frontend.plots import apply_spec, fig4_specs, gain_margin_curve_spec
+from frontend.plots import apply_spec, fig4_specs, gain_margin_curve_spec, kc_preview
 from frontend.suggestion import suggestion_html
 from frontend.viser_ext import set_slider_marks
 
@@ -271,6 +271,15 @@ def warning_html(title: str, message: str, extra: str = "", severity: str = "err
     )
 
 
+#: under Fig. 4 (static: a note that came and went with every K_C change cost each
+#: browser a re-layout of the panel per change)
+PREVIEW_NOTE = (
+    "<div id='afm-kc-preview' style='font-size:0.74em;color:#555'>While K_C moves, Fig. 4 "
+    "redraws at once from the active loop (L = K_C·C₀·D·G_x̂ is linear in K_C); the margin "
+    "marks and the verdict above come with the safety gate's answer.</div>"
+)
+
+
 class FeedbackPanel(Panel):
     title = "Feedback"
 
@@ -284,6 +293,9 @@ class FeedbackPanel(Panel):
         self._last_active: dict | None = None
         self._last_ev = None
         self._proposal: dict | None = None  # analysis of a refused proposal (preview)
+        # the K_C of a slider/text change not yet answered by the server: Fig. 4 shows its
+        # curves at once (plots.kc_preview), the margins and the verdict when the gate answers
+        self._preview_kc: float | None = None
         self._warned_msg: str | None = None
         self._invalid: dict[str, str] = {}  # control label -> why its input is invalid
         self._kc_bounds: tuple[float | None, float | None] = (None, None)
@@ -336,6 +348,7 @@ class FeedbackPanel(Panel):
             "closed loop T, or the gain margin against K_C with the gate's threshold. "
             "Only the plots shown are redrawn.",
         )
+        gui.add_html(PREVIEW_NOTE)
         self.plots = {}
         empty = fig4_specs({})
         for key in (
@@ -370,6 +383,7 @@ class FeedbackPanel(Panel):
             self._set_invalid("K_C (V/V)", None)
             self.kc_number.value = f"{kc:g}"
             self.app.hold_live(self)
+            self._show_preview(kc)  # before the write: the chart does not wait for it
             self.app.controller.propose({"kc": kc}, client_id(event))
 
         @self.kc_number.on_update
@@ -418,6 +432,7 @@ class FeedbackPanel(Panel):
         self._set_invalid("K_C (V/V)", None)
         self.kc_slider.value = kc_to_slider(kc, self._kc_log)
         self.app.hold_live(self)
+        self._show_preview(kc)
         self.app.controller.propose({"kc": kc}, cid)
 
     def _set_invalid(self, label: str, why: str | None) -> None:
@@ -661,6 +676,7 @@ class FeedbackPanel(Panel):
         if ev.analysis is not None:
             self._last_analysis = ev.analysis
         self._proposal = ev.proposal if ev.refusal is not None else None
+        self._settle_preview(ev)
         # the controls follow the server after a remote change or a revert; after a local
         # edit they hold what the user set (a refused value stays, marked as a preview)
         if ev.source != "local":
@@ -793,23 +809,65 @@ class FeedbackPanel(Panel):
             status, _banner = self._status(self._last_ev)
             self._render_readout(status)
 
+    # --- the K_C preview ------------------------------------------------------------------
+
+    def _previewable(self, kc: float) -> dict | None:
+        """The preview of K_C = ``kc`` (:func:`frontend.plots.kc_preview`) when the controls
+        differ from the analysed controller in K_C alone (else the curves would not be
+        the loop's: no preview)."""
+        a = self._last_analysis
+        ctrl = (a or {}).get("controller")
+        shown = self.app.controller.snapshot()
+        if not isinstance(ctrl, dict) or not isinstance(shown, dict):
+            return None
+        if {**ctrl, "kc": None} != {**shown, "kc": None}:
+            return None
+        return kc_preview(a, kc)
+
+    def _show_preview(self, kc: float) -> None:
+        """Draw Fig. 4 at the new K_C now (the write is on its way to the gate)."""
+        if self._previewable(kc) is None:
+            return
+        self._preview_kc = kc
+        with self.server.atomic():
+            self._draw_bode()
+        self.server.flush()
+
+    def _settle_preview(self, ev) -> None:
+        """After an answer: the server's figure replaces the preview once it is for the
+        previewed K_C (applied or refused), or when the state changed otherwise; an answer
+        for an older K_C (a newer one is still on its way) keeps the newer preview."""
+        kc = self._preview_kc
+        if kc is None:
+            return
+        answered = (ev.controller or {}).get("kc")
+        newer_pending = ev.source == "local" and answered != kc and self.app.controller.busy
+        if newer_pending and self._previewable(kc) is not None:
+            return
+        self._preview_kc = None
+
     def _draw_bode(self) -> None:
         if self._last_analysis is None:
             return
         shown = PLOT_KEYS[self._view]
         active = self._last_active or self._last_controller or {}
+        preview = None if self._preview_kc is None else self._previewable(self._preview_kc)
         if "gm_curve" in shown:
             apply_spec(
                 self.plots["gm_curve"],
-                gain_margin_curve_spec(self._last_analysis, active.get("kc")),
+                gain_margin_curve_spec(
+                    self._last_analysis, active.get("kc") if preview is None else preview["kc"]
+                ),
             )
             return
         on = bool(active.get("notch_enabled", True))
         # static labels: a changing label would make every browser rebuild its chart
         label = f"active: {'with' if on else 'without'} notch (solid)"
         cmp_label = f"{'without' if on else 'with'} notch, K_C = {fmt.num(self.cmp_kc.value, '.4g')} (dashed)"
+        if preview is not None:  # K_C > 0 leaves ∠L as it is: that plot waits for its mark
+            shown = [k for k in shown if k != "open_loop_phase_deg"]
         specs = fig4_specs(
-            self._last_analysis,
+            self._last_analysis if preview is None else preview,
             self._comparison,
             label=label,
             comparison_label=cmp_label,
