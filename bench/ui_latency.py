@@ -12,12 +12,19 @@ already checked by the server (the gate's and the mid-scan switch check's caches
 (Arrow keys would also turn viser's 3-D camera, which is not what a user does.)
 Per change, in the page's own clock:
 
-* ``readout``: mousedown → the readout's ``data-kc`` shows the new K_C (MutationObserver);
-* ``plot``: mousedown → the open-loop Bode chart holds the new data (uPlot test point,
-  checked every animation frame, i.e. when it can be on screen).
+* ``readout``: mousedown → the readout's ``data-kc`` shows the new K_C (MutationObserver):
+  the safety gate's answer;
+* ``chart``: mousedown → the open-loop Bode chart holds the new data (uPlot test point,
+  checked every animation frame, i.e. when it can be on screen). Since stop 25 the
+  dashboard draws |L| at the new K_C before the gate answers (``frontend.plots.kc_preview``,
+  exact: L is linear in K_C), so this is the curve following the hand;
+* ``readout_and_plot``: the later of the two — the chart and the gate's verdict both shown
+  (before stop 25 this was the only figure, and the chart waited for the answer).
 
-Prints JSON with p50/p95/max of both and the dashboard-side round trip (viser callback →
-PUT /controller + GET /analysis → GUI update queued). Goal: plot p95 ≤ 100 ms.
+Prints JSON with p50/p95/max of these and the dashboard-side round trip (viser callback →
+PUT /controller → GUI update queued). Goal (issue 19 item 9, slider → updated Bode chart):
+``chart`` p95 ≤ 100 ms (``goal_met``); ``verdict_within_goal`` says the same of
+``readout_and_plot``.
 
 The page also splits each change (a script installed before viser's own wraps its
 websocket worker and observes long tasks): ``click_to_received`` (mousedown → the batch

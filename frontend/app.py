@@ -534,6 +534,10 @@ class Dashboard:
             # the state changed between that load and this connection)
             v = msg.state_version
             newer = isinstance(v, int) and v > self.controller.version
+            # the scan's state as of this connection, even when the reload is skipped: a
+            # scan started between the boot load and the connection sends no other message
+            # (starting a scan changes no state version), so the status would say "idle"
+            self.set_scan_status(msg.scan.model_dump())
             if newer or time.monotonic() - self._last_load > 1.0:
                 self.pool.submit(self._load_all)
         elif isinstance(msg, ControllerMessage):

@@ -63,3 +63,31 @@ def test_suggest_a_safe_design_reaches_the_autotune_panel(dash, monkeypatch):
         dash.pool.submit(lambda: None).result()
     assert asked == [None]  # no refusal yet: the panel asks with the form's margins
     assert dash.autotune in dash.panels
+
+
+def test_a_scan_started_before_the_stream_connected_is_shown_running(dash):
+    """Starting a scan changes no state version, so a scan started between the boot load
+    and the stream's connection is told only by the connection's snapshot: the dashboard
+    takes the scan state from it even when it skips the reload (seen: "scanner idle" while
+    the twin ran)."""
+    import time
+
+    from server.schemas.stream import SnapshotMessage
+
+    dash.scan_status = {"state": "idle"}
+    dash._last_load = time.monotonic()  # just loaded: the snapshot's reload is skipped
+    dash.controller.version = 7
+    scan = {
+        "scan_rate_hz": 150.0, "scan_size_um": 2.4, "pixels": 256, "seed": 0,
+        "state": "running", "sample_rate_hz": 1e5, "speed_factor": 1.0, "backend": "twin",
+    }  # fmt: skip
+    msg = SnapshotMessage(
+        state_version=7,
+        controller={},
+        scan=scan,
+        model={"profile": {}, "source": "paper", "version": 0},
+        safety={"safe": True, "stable": True},
+    )
+    dash._on_stream(msg)
+    assert dash.scan_status["state"] == "running"
+    assert "scanner <b>running</b>" in dash.conn.content

@@ -271,15 +271,6 @@ def warning_html(title: str, message: str, extra: str = "", severity: str = "err
     )
 
 
-#: under Fig. 4 (static: a note that came and went with every K_C change cost each
-#: browser a re-layout of the panel per change)
-PREVIEW_NOTE = (
-    "<div id='afm-kc-preview' style='font-size:0.74em;color:#555'>While K_C moves, Fig. 4 "
-    "redraws at once from the active loop (L = K_C·C₀·D·G_x̂ is linear in K_C); the margin "
-    "marks and the verdict above come with the safety gate's answer.</div>"
-)
-
-
 class FeedbackPanel(Panel):
     title = "Feedback"
 
@@ -346,9 +337,10 @@ class FeedbackPanel(Panel):
             PLOT_VIEWS,
             hint="Which loop plots to show: open loop L (Bode, with the margins marked), "
             "closed loop T, or the gain margin against K_C with the gate's threshold. "
-            "Only the plots shown are redrawn.",
+            "Only the plots shown are redrawn. While K_C moves, |L| and T redraw at once from "
+            "the active loop (L = K_C·C₀·D·G_x̂ is linear in K_C); the margin marks and the "
+            "verdict come with the safety gate's answer.",
         )
-        gui.add_html(PREVIEW_NOTE)
         self.plots = {}
         empty = fig4_specs({})
         for key in (
