@@ -76,8 +76,15 @@ def run_tree(tree: Path, seconds: float, rate: float) -> dict:
     env["PYTHONPATH"] = str(tree)
     env.setdefault("OPENBLAS_NUM_THREADS", "1")
     out = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "scan_line_cpu.py"), "--child",
-         "--seconds", str(seconds), "--rate", str(rate)],  # fmt: skip
+        [
+            sys.executable,
+            str(ROOT / "bench" / "scan_line_cpu.py"),
+            "--child",
+            "--seconds",
+            str(seconds),
+            "--rate",
+            str(rate),
+        ],  # fmt: skip
         cwd=tree,
         env=env,
         capture_output=True,

@@ -501,7 +501,9 @@ def kc_preview(analysis: dict | None, kc: float) -> dict | None:
     ):
         return None
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        lw = 10.0 ** (a["open_loop_mag_db"] / 20.0) * np.exp(1j * np.radians(a["open_loop_phase_deg"]))
+        lw = 10.0 ** (a["open_loop_mag_db"] / 20.0) * np.exp(
+            1j * np.radians(a["open_loop_phase_deg"])
+        )
         lw = lw * (float(kc) / float(kc0))
         tw = lw / (1.0 + lw)
         bode = {

@@ -53,12 +53,35 @@ def test_preview_curves_are_the_servers_at_that_kc(api, factor):
         (None, 1.0),
         ({}, 1.0),
         ({"kc": 1.0}, 1.0),  # no Bode arrays
-        ({"kc": 0.0, "bode": {"freq_hz": [1, 2], "open_loop_mag_db": [0, 0],
-                              "open_loop_phase_deg": [0, 0]}}, 1.0),  # fmt: skip
-        ({"kc": 1.0, "bode": {"freq_hz": [1, 2], "open_loop_mag_db": [0, 0],
-                              "open_loop_phase_deg": [0, 0]}}, float("nan")),  # fmt: skip
-        ({"kc": 1.0, "bode": {"freq_hz": [1, 2], "open_loop_mag_db": [0],
-                              "open_loop_phase_deg": [0, 0]}}, 2.0),  # fmt: skip
+        (
+            {
+                "kc": 0.0,
+                "bode": {
+                    "freq_hz": [1, 2],
+                    "open_loop_mag_db": [0, 0],
+                    "open_loop_phase_deg": [0, 0],
+                },
+            },
+            1.0,
+        ),  # fmt: skip
+        (
+            {
+                "kc": 1.0,
+                "bode": {
+                    "freq_hz": [1, 2],
+                    "open_loop_mag_db": [0, 0],
+                    "open_loop_phase_deg": [0, 0],
+                },
+            },
+            float("nan"),
+        ),  # fmt: skip
+        (
+            {
+                "kc": 1.0,
+                "bode": {"freq_hz": [1, 2], "open_loop_mag_db": [0], "open_loop_phase_deg": [0, 0]},
+            },
+            2.0,
+        ),  # fmt: skip
     ],
 )
 def test_no_preview_without_what_it_needs(analysis, kc):
