@@ -284,9 +284,9 @@ class FeedbackPanel(Panel):
         self._last_active: dict | None = None
         self._last_ev = None
         self._proposal: dict | None = None  # analysis of a refused proposal (preview)
-        # the K_C of a slider/text change not yet answered by the server: Fig. 4 shows its
-        # curves at once (plots.kc_preview), the margins and the verdict when the gate answers
-        self._preview_kc: float | None = None
+        # Fig. 4 at the K_C of a slider/text change the server has not answered yet
+        # (plots.kc_preview): its curves at once, the margins and verdict with the answer
+        self._preview: dict | None = None
         self._warned_msg: str | None = None
         self._invalid: dict[str, str] = {}  # control label -> why its input is invalid
         self._kc_bounds: tuple[float | None, float | None] = (None, None)
@@ -803,24 +803,26 @@ class FeedbackPanel(Panel):
 
     # --- the K_C preview ------------------------------------------------------------------
 
-    def _previewable(self, kc: float) -> dict | None:
-        """The preview of K_C = ``kc`` (:func:`frontend.plots.kc_preview`) when the controls
-        differ from the analysed controller in K_C alone (else the curves would not be
-        the loop's: no preview)."""
-        a = self._last_analysis
-        ctrl = (a or {}).get("controller")
+    def _kc_only(self) -> bool:
+        """True when the controls differ from the analysed controller in K_C alone (else a
+        curve scaled from the analysis would not be the loop's)."""
+        ctrl = (self._last_analysis or {}).get("controller")
         shown = self.app.controller.snapshot()
         if not isinstance(ctrl, dict) or not isinstance(shown, dict):
-            return None
-        if {**ctrl, "kc": None} != {**shown, "kc": None}:
-            return None
-        return kc_preview(a, kc)
+            return False
+        return {**ctrl, "kc": None} == {**shown, "kc": None}
+
+    def _previewable(self, kc: float) -> dict | None:
+        """The preview of K_C = ``kc`` (:func:`frontend.plots.kc_preview`), when
+        :meth:`_kc_only`."""
+        return kc_preview(self._last_analysis, kc) if self._kc_only() else None
 
     def _show_preview(self, kc: float) -> None:
         """Draw Fig. 4 at the new K_C now (the write is on its way to the gate)."""
-        if self._previewable(kc) is None:
+        preview = self._previewable(kc)
+        if preview is None:
             return
-        self._preview_kc = kc
+        self._preview = preview
         with self.server.atomic():
             self._draw_bode()
         self.server.flush()
@@ -829,21 +831,23 @@ class FeedbackPanel(Panel):
         """After an answer: the server's figure replaces the preview once it is for the
         previewed K_C (applied or refused), or when the state changed otherwise; an answer
         for an older K_C (a newer one is still on its way) keeps the newer preview."""
-        kc = self._preview_kc
-        if kc is None:
+        if self._preview is None:
             return
+        kc = self._preview["kc"]
         answered = (ev.controller or {}).get("kc")
-        newer_pending = ev.source == "local" and answered != kc and self.app.controller.busy
-        if newer_pending and self._previewable(kc) is not None:
-            return
-        self._preview_kc = None
+        if ev.source == "local" and answered != kc and self.app.controller.busy:
+            # scaled again from the analysis this answer brought
+            self._preview = self._previewable(kc)
+            if self._preview is not None:
+                return
+        self._preview = None
 
     def _draw_bode(self) -> None:
         if self._last_analysis is None:
             return
         shown = PLOT_KEYS[self._view]
         active = self._last_active or self._last_controller or {}
-        preview = None if self._preview_kc is None else self._previewable(self._preview_kc)
+        preview = self._preview if self._preview is not None and self._kc_only() else None
         if "gm_curve" in shown:
             apply_spec(
                 self.plots["gm_curve"],

@@ -105,8 +105,8 @@ def _decimate(a: np.ndarray, n: int) -> np.ndarray:
 
 
 def _rounded_array(a: np.ndarray, decimals: int = 6) -> np.ndarray:
-    """``a`` rounded to ``decimals`` with non-finite values as 0 (a float array: the
-    hub's encoder writes it as the same JSON list as :func:`_rounded`'s)."""
+    """``a`` rounded to ``decimals`` with non-finite values as 0, as a float array: the
+    hub's encoder writes it as the same JSON list as ``.tolist()`` would give."""
     a = np.asarray(a, dtype=float)
     if not np.isfinite(a).all():
         a = np.where(np.isfinite(a), a, 0.0)
