@@ -515,3 +515,29 @@ def slider_root(page, label: str):
     """The Mantine slider root of viser's slider labelled ``label``."""
     uid = page.locator("label", has_text=label).first.get_attribute("for")
     return page.locator(f"[id='{uid}']")
+
+
+#: JS: the uPlot whose title starts with ``prefix``: its title, scales, series labels, data
+#: and the data's extent (what the dashboard sent, from viser's test points)
+UPLOT_CHART_JS = r"""
+(prefix) => {
+  const reg = (window.__viserTestpoints || {}).uplots || {};
+  for (const k of Object.keys(reg)) {
+    const c = reg[k].chart;
+    const t = c && c.root && c.root.querySelector('.u-title');
+    if (!t || !t.textContent.startsWith(prefix)) continue;
+    const d = c.data.map((s) => Array.from(s));
+    const ext = (a) => a.length ? [Math.min(...a), Math.max(...a)] : null;
+    return {title: t.textContent, x: [c.scales.x.min, c.scales.x.max],
+            y: [c.scales.y.min, c.scales.y.max], n: d[0].length, xs: ext(d[0]),
+            series: c.series.map((s) => s.label), data: d,
+            ext: d.slice(1).map(ext)};
+  }
+  return null;
+}
+"""
+
+
+def uplot_chart(page, prefix: str) -> dict | None:
+    """The chart titled ``prefix…`` on ``page`` (:data:`UPLOT_CHART_JS`), None if none."""
+    return page.evaluate(UPLOT_CHART_JS, prefix)

@@ -30,6 +30,7 @@ from frontend.testing import (
     slider_root,
     start_stack,
     text_box,
+    uplot_chart,
 )
 
 N_SEEDED = 60  # more than the comparison's first page (50)
@@ -183,19 +184,6 @@ def test_a_run_older_than_the_newest_50_can_be_compared(page, dash):
 HOLD_S = 1.5  # the K_C preview test: the write's extra delay
 TITLE = "Open loop |L"
 
-CHART_JS = r"""
-(prefix) => {
-  const reg = (window.__viserTestpoints || {}).uplots || {};
-  for (const k of Object.keys(reg)) {
-    const c = reg[k].chart;
-    const t = c && c.root && c.root.querySelector('.u-title');
-    if (t && t.textContent.startsWith(prefix))
-      return {labels: c.series.map((s) => s.label), data: c.data.map((d) => Array.from(d))};
-  }
-  return null;
-}
-"""
-
 
 def _readout_kc(page) -> float:
     return float(page.evaluate("() => document.getElementById('afm-readout').dataset.kc"))
@@ -227,7 +215,7 @@ def test_the_bode_curve_follows_kc_at_once_and_the_gate_answers_after(
             f" < {1e-3 * kc0}",
             timeout=15_000,
         )
-        before = page.evaluate(CHART_JS, TITLE)
+        before = uplot_chart(page, TITLE)
         assert before is not None and _readout_kc(page) == pytest.approx(kc0, rel=1e-3)
         root = slider_root(page, "K_C (log₁₀)")
         box = root.bounding_box()
@@ -245,7 +233,7 @@ def test_the_bode_curve_follows_kc_at_once_and_the_gate_answers_after(
             timeout=HOLD_S * 1000 * 0.8,
         )  # the marks left the chart: its x grid lost the marker's points
         waited = time.monotonic() - t0
-        shown = page.evaluate(CHART_JS, TITLE)
+        shown = uplot_chart(page, TITLE)
         kc1 = float(text_box(page, "K_C (V/V)").input_value())
         page.screenshot(path=str(ARTIFACTS_DIR / "kc-preview-1-before-the-gate.png"))
         # the write is still held: the readout is the gate's last answer, the old K_C
@@ -272,7 +260,7 @@ def test_the_bode_curve_follows_kc_at_once_and_the_gate_answers_after(
             timeout=15_000,
         )
         page.wait_for_timeout(300)
-        after = page.evaluate(CHART_JS, TITLE)
+        after = uplot_chart(page, TITLE)
         page.screenshot(path=str(ARTIFACTS_DIR / "kc-preview-2-gate-answered.png"))
         assert len(after["data"][0]) == len(f) + 3  # the marker's three points
         assert min(after["data"][-1]) < 0  # the spike down to |L| at the phase crossover

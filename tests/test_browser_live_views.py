@@ -14,7 +14,7 @@ import httpx
 import pytest
 
 from afmcore.scan_rules import line_rate_hz
-from frontend.testing import open_dashboard, open_tab, pick_option, slider_root
+from frontend.testing import open_dashboard, open_tab, pick_option, slider_root, uplot_chart
 from tests.helpers import put_scan, screenshot
 
 pytestmark = pytest.mark.browser
@@ -22,29 +22,6 @@ pytestmark = pytest.mark.browser
 STACK_SPEED_FACTOR = 1.0  # real time (tests/conftest.py builds the stack)
 PAGE_HEIGHT_PX = 1600
 SAMPLE_RATE_HZ = 100_000.0  # the server's default AFM_SAMPLE_RATE_HZ
-
-#: JS: the uPlot whose title starts with ``prefix``: title, scales and the data's extent
-CHART_JS = r"""
-(prefix) => {
-  const reg = (window.__viserTestpoints || {}).uplots || {};
-  for (const k of Object.keys(reg)) {
-    const c = reg[k].chart;
-    const t = c && c.root && c.root.querySelector('.u-title');
-    if (!t || !t.textContent.startsWith(prefix)) continue;
-    const d = c.data.map((s) => Array.from(s));
-    const ext = (a) => a.length ? [Math.min(...a), Math.max(...a)] : null;
-    return {title: t.textContent, x: [c.scales.x.min, c.scales.x.max],
-            y: [c.scales.y.min, c.scales.y.max], n: d[0].length, xs: ext(d[0]),
-            series: c.series.map((s) => s.label), data: d,
-            ext: d.slice(1).map(ext)};
-  }
-  return null;
-}
-"""
-
-
-def chart(page, prefix: str) -> dict | None:
-    return page.evaluate(CHART_JS, prefix)
 
 
 def wait_chart(page, prefix: str, title_has: str, timeout_ms: int = 20_000) -> dict:
@@ -57,7 +34,7 @@ def wait_chart(page, prefix: str, title_has: str, timeout_ms: int = 20_000) -> d
         timeout=timeout_ms,
     )
     page.wait_for_timeout(300)  # a few lines more: the chart holds a settled line
-    return chart(page, prefix)
+    return uplot_chart(page, prefix)
 
 
 def check_trace_axes(c: dict, rate_hz: float, size_um: float, *, position: bool) -> None:
@@ -130,7 +107,7 @@ def test_mode_and_rate_change_mid_scan_redraw_the_traces(stack, browser, page):
             arg="Position x vs x_opt",
         )
         page.wait_for_timeout(300)
-        check_trace_axes(chart(page, "Position x vs x_opt"), 300.0, 5.0, position=True)
+        check_trace_axes(uplot_chart(page, "Position x vs x_opt"), 300.0, 5.0, position=True)
         page.evaluate("() => document.getElementById('afm-metrics').scrollIntoView()")
         page.wait_for_timeout(800)
         screenshot(page, "live-02-fb-300hz-5um")
@@ -152,7 +129,7 @@ def test_ilc_plot_holds_the_learning_and_marks_a_reseed(stack, page):
             timeout=30_000,
         )
         page.wait_for_timeout(400)
-        c = chart(page, "Learning (ILC)")
+        c = uplot_chart(page, "Learning (ILC)")
         assert c["series"][1].startswith("e_max")
         xs = sorted(set(c["data"][0]))
         assert len(xs) >= 30  # every line of the learning, not the latest point
@@ -176,7 +153,7 @@ def test_ilc_plot_holds_the_learning_and_marks_a_reseed(stack, page):
             timeout=30_000,
         )
         page.wait_for_timeout(400)
-        c = chart(page, "Learning (ILC)")
+        c = uplot_chart(page, "Learning (ILC)")
         marker = c["data"][3]
         spikes = [x for x, m in zip(c["data"][0], marker, strict=True) if m > 0]
         assert len(spikes) == 1  # one re-seed, marked once
