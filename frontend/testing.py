@@ -541,3 +541,29 @@ UPLOT_CHART_JS = r"""
 def uplot_chart(page, prefix: str) -> dict | None:
     """The chart titled ``prefix…`` on ``page`` (:data:`UPLOT_CHART_JS`), None if none."""
     return page.evaluate(UPLOT_CHART_JS, prefix)
+
+
+#: JS: the texts of viser's notifications (toasts) on the page now
+NOTIFICATIONS_JS = (
+    "() => Array.from(document.querySelectorAll('.mantine-Notification-root'))"
+    ".map((e) => e.innerText.trim()).filter((t) => t)"
+)
+
+
+def download(page, click: Callable[[], None], *, timeout_ms: float = 20_000, stack=None):
+    """The download that ``click()`` starts on ``page`` (Playwright's ``Download``). When
+    none comes within ``timeout_ms``, an AssertionError that says what the page showed
+    instead (its toasts: an export's refusal or error is one) and the tail of the
+    ``stack``'s logs, rather than a bare timeout."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        with page.expect_download(timeout=timeout_ms) as dl:
+            click()
+        return dl.value
+    except PlaywrightTimeout:
+        toasts = page.evaluate(NOTIFICATIONS_JS)
+        logs = stack.log_tail(20) if stack is not None else ""
+        raise AssertionError(
+            f"no download within {timeout_ms / 1e3:g} s; the page's toasts: {toasts!r}\n{logs}"
+        ) from None

@@ -21,7 +21,14 @@ import httpx
 import numpy as np
 import pytest
 
-from frontend.testing import open_dashboard, open_tab, section_button, slider_root, text_box
+from frontend.testing import (
+    download,
+    open_dashboard,
+    open_tab,
+    section_button,
+    slider_root,
+    text_box,
+)
 from tests.helpers import fit_example_frf_in_the_page, screenshot
 
 pytestmark = pytest.mark.browser
@@ -330,9 +337,8 @@ def test_paper_tab_and_exports(page, stack):
     page.locator("#afm-report").wait_for(state="visible", timeout=120_000)
     text = page.locator("#afm-report").inner_text()
     assert "Table 1" in text and "§3.1" in text and "-17.05" in text
-    with page.expect_download(timeout=20_000) as dl:
-        page.get_by_role("button", name="Controller SOS (JSON)").click()
-    path = dl.value.path()
+    dl = download(page, page.get_by_role("button", name="Controller SOS (JSON)").click)
+    path = dl.path()
     import json
 
     doc = json.loads(Path(path).read_text())

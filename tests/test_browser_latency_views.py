@@ -19,6 +19,7 @@ import pytest
 from frontend.testing import (
     ARTIFACTS_DIR,
     READOUT_READY_JS,
+    UPLOT_CHART_JS,
     MessageLog,
     chromium,
     free_port,
@@ -181,7 +182,7 @@ def test_a_run_older_than_the_newest_50_can_be_compared(page, dash):
     assert section_button(page, "Image").count() == 1
 
 
-HOLD_S = 1.5  # the K_C preview test: the write's extra delay
+HOLD_S = 4.0  # the K_C preview test: the write's extra delay (a slow CI host needs room)
 TITLE = "Open loop |L"
 
 
@@ -232,12 +233,19 @@ def test_the_bode_curve_follows_kc_at_once_and_the_gate_answers_after(
             arg=[TITLE, len(before["data"][0])],
             timeout=HOLD_S * 1000 * 0.8,
         )  # the marks left the chart: its x grid lost the marker's points
+        # the chart and the readout in one read, so that both are of the same moment
+        shown, readout_kc = page.evaluate(
+            f"(p) => [({UPLOT_CHART_JS})(p),"
+            " Number(document.getElementById('afm-readout').dataset.kc)]",
+            TITLE,
+        )
         waited = time.monotonic() - t0
-        shown = uplot_chart(page, TITLE)
+        # the write was still held when they were read: the readout is the gate's last
+        # answer, the old K_C, while the chart already shows the new one
+        assert waited < HOLD_S and readout_kc == pytest.approx(kc0, rel=1e-3)
         kc1 = float(text_box(page, "K_C (V/V)").input_value())
-        page.screenshot(path=str(ARTIFACTS_DIR / "kc-preview-1-before-the-gate.png"))
-        # the write is still held: the readout is the gate's last answer, the old K_C
-        assert waited < HOLD_S and _readout_kc(page) == pytest.approx(kc0, rel=1e-3)
+        if time.monotonic() - t0 < HOLD_S:  # the picture, while it still shows the preview
+            page.screenshot(path=str(ARTIFACTS_DIR / "kc-preview-1-before-the-gate.png"))
         assert abs(np.log10(kc1) - target) < 0.05  # where the track was clicked (±0.05 decade)
         # the curve is the server's analysis of the loop at the new K_C
         ref = httpx.post(

@@ -24,6 +24,7 @@ from PIL import Image
 from frontend.testing import (
     ARTIFACTS_DIR,
     chromium,
+    download,
     open_dashboard,
     open_tab,
     require_browser,
@@ -132,11 +133,14 @@ def test_an_export_while_scanning_is_one_frame(page, stack):
         while httpx.get(stack.api("/runs"), timeout=10).json()["total"] < N_RUNS + 1:
             assert time.monotonic() < deadline, "no new frames in 30 s"
             time.sleep(0.2)
-        with page.expect_download(timeout=20_000) as dl:
-            page.get_by_role("button", name="Export the latest frame (.zip)").click()
-        name = dl.value.suggested_filename
+        dl = download(
+            page,
+            page.get_by_role("button", name="Export the latest frame (.zip)").click,
+            stack=stack,
+        )
+        name = dl.suggested_filename
         run_id, frame_id = _stem(name)
-        with zipfile.ZipFile(dl.value.path()) as zf:
+        with zipfile.ZipFile(dl.path()) as zf:
             files = {n: zf.read(n) for n in zf.namelist()}
         stem = name[: -len(".zip")]
         assert sorted(files) == sorted(f"{stem}.{x}" for x in ("gsf", "json", "npy", "png"))
@@ -162,17 +166,21 @@ def test_an_export_while_scanning_is_one_frame(page, stack):
         screenshot(page, "runs-exports-02-exported-while-scanning", full_page=False)
         # Paper & export: the single files are named after their run and frame too
         open_tab(page, "Paper & export")
-        with page.expect_download(timeout=20_000) as dl2:
-            page.get_by_role("button", name="Image (PNG)", exact=True).click()
-        m = re.fullmatch(r"run-(\d+)-frame-(\d+)\.png", dl2.value.suggested_filename)
-        assert m, dl2.value.suggested_filename
-        pic = Image.open(dl2.value.path())
+        dl2 = download(
+            page, page.get_by_role("button", name="Image (PNG)", exact=True).click, stack=stack
+        )
+        m = re.fullmatch(r"run-(\d+)-frame-(\d+)\.png", dl2.suggested_filename)
+        assert m, dl2.suggested_filename
+        pic = Image.open(dl2.path())
         assert (pic.text["run_id"], pic.text["frame_id"]) == m.groups()
-        with page.expect_download(timeout=20_000) as dl3:
-            page.get_by_role("button", name="Image: PNG + .gsf + metadata (.zip)").click()
-        run3, frame3 = _stem(dl3.value.suggested_filename)
-        with zipfile.ZipFile(dl3.value.path()) as zf:
-            stem3 = dl3.value.suggested_filename[: -len(".zip")]
+        dl3 = download(
+            page,
+            page.get_by_role("button", name="Image: PNG + .gsf + metadata (.zip)").click,
+            stack=stack,
+        )
+        run3, frame3 = _stem(dl3.suggested_filename)
+        with zipfile.ZipFile(dl3.path()) as zf:
+            stem3 = dl3.suggested_filename[: -len(".zip")]
             png3 = Image.open(io.BytesIO(zf.read(f"{stem3}.png")))
             gsf3 = read_gsf(zf.read(f"{stem3}.gsf"))[1]
         assert png3.text["frame_id"] == gsf3["frame_id"] == frame3

@@ -33,7 +33,7 @@ import httpx
 import pytest
 
 from afmcore.identification.frf import EXAMPLE_FRF_NAME
-from frontend.testing import open_tab, set_number, text_box
+from frontend.testing import download, open_tab, set_number, text_box
 from tests.helpers import screenshot
 
 pytestmark = pytest.mark.browser
@@ -258,10 +258,9 @@ def test_the_report_button_delivers_the_last_tunes_html_report(page, stack, smal
     )
     button = page.get_by_role("button", name="Download the tuning report (HTML)", exact=True)
     assert button.is_enabled()
-    with page.expect_download(timeout=60_000) as dl:
-        button.click()
-    assert dl.value.suggested_filename == f"tuning-report-{job}.html"
-    html = open(dl.value.path(), encoding="utf-8").read()
+    dl = download(page, button.click, timeout_ms=60_000, stack=stack)
+    assert dl.suggested_filename == f"tuning-report-{job}.html"
+    html = open(dl.path(), encoding="utf-8").read()
     assert html.lstrip().lower().startswith("<!doctype html")
     assert "<h2 id='spec'>1. Spec</h2>" in html
     spec = html[html.index("<h2 id='spec'>") : html.index("<h2 id='plant'>")]

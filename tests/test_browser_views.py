@@ -14,7 +14,7 @@ import httpx
 import numpy as np
 import pytest
 
-from frontend.testing import ARTIFACTS_DIR, open_tab
+from frontend.testing import ARTIFACTS_DIR, download, open_tab
 from tests.helpers import put_scan
 
 pytestmark = pytest.mark.browser
@@ -121,11 +121,10 @@ def test_runs_paging_name_pin_and_export(page, stack):
     assert run["name"] == "first light" and run["pinned"] is True
     assert "first light" in table.inner_text()
     _shot(page, "04-runs-page-2-named-pinned")
-    with page.expect_download(timeout=20_000) as dl:
-        page.get_by_role("button", name="Run image (PNG)").click()
+    dl = download(page, page.get_by_role("button", name="Run image (PNG)").click, stack=stack)
     from PIL import Image
 
-    pic = Image.open(dl.value.path())
+    pic = Image.open(dl.path())
     assert pic.text["run_id"] == str(target) and pic.text["mode"] == run["controller"]["mode"]
     assert float(pic.text["scan_rate_hz"]) == 100.0 and "controller" in pic.text
     assert pic.size[0] == 256  # 32 px × 8
