@@ -243,10 +243,13 @@ def run(
     details: list | None = None,
     watcher_no_3d: bool = False,
     fresh: bool = False,
+    section: str = "Feedback",
 ) -> dict:
     """Measure ``n`` K_C changes (see the module's docstring). ``details``, when given,
     gets one dict per measured change: the page's timestamps (ms; ``epoch_key_ms`` is the
-    click in Unix time, for matching the dashboard's own stamps) and what the page saw."""
+    click in Unix time, for matching the dashboard's own stamps) and what the page saw.
+    ``section``: the section the measured browser opens (the watchers then open Scan, which
+    every browser shows, as the section is the dashboard's, not the browser's)."""
     from playwright.sync_api import sync_playwright
 
     readout, plot, chart, rt, timeouts = [], [], [], [], 0
@@ -257,7 +260,7 @@ def run(
         page.add_init_script(INIT_JS)
         page.goto(ui_url)
         page.wait_for_function(READY_JS, timeout=60_000)
-        open_tab(page, "Feedback")
+        open_tab(page, section)
         watching = []
         for _ in range(watchers):  # another browser, watching the Scan section
             ctx = browser.new_context(viewport={"width": width, "height": height})
