@@ -38,6 +38,18 @@ class Panel:
         self.gui = app.server.gui
         self.api = app.api
 
+    def coalesced(self, fn: Callable[[], Any], name: str):
+        """A :class:`frontend.coalesce.Coalescer` that runs ``fn()`` on the dashboard's pool,
+        one call at a time, once more after the submits that came while it ran. For
+        refreshes that an event triggers (a completed frame: up to tens a second at a fast
+        line rate and a small image): one task each would queue on the pool faster than
+        they finish, and every click behind them (an export) would wait longer and longer.
+        ``fn`` is looked up on each call (``getattr(self, fn.__name__)``)."""
+        from frontend.coalesce import Coalescer
+
+        attr = fn.__name__
+        return Coalescer(lambda _value: getattr(self, attr)(), executor=self.app.pool, name=name)
+
     @property
     def shown(self) -> bool:
         """True while this panel's section is the one the dashboard shows."""

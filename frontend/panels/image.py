@@ -161,6 +161,7 @@ class ImagePanel(Panel):
         self._older: list[dict] = []  # runs beyond the newest page, listed on demand
         self._next_before: int | None = None  # GET /runs cursor of the next older page
         self._total: int | None = None  # runs stored (GET /runs total)
+        self._runs_refresh = self.coalesced(self.refresh_runs, "image-runs")
         self._surface = None
         self._cbar_key: tuple | None = None  # what the colour bar in the scene shows
         self.scale = ZScale()  # from GET /image/meta at start-up
@@ -520,9 +521,9 @@ class ImagePanel(Panel):
         if kind == "initial" and self.still is None:
             self.app.pool.submit(self.load_still)
         if kind == "runs" and isinstance(payload, list):
-            self.app.pool.submit(self.refresh_runs)  # with the cursor to older pages
+            self._runs_refresh.submit(None)  # with the cursor to older pages
         elif kind == "frame":
-            self.app.pool.submit(self.refresh_runs)
+            self._runs_refresh.submit(None)  # coalesced: frames can come faster than this
 
     def refresh_runs(self) -> None:
         """The newest page of runs (and the older pages listed so far) in both lists."""

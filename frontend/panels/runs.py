@@ -84,6 +84,7 @@ class RunsPanel(Panel):
         self._cursors: list[int | None] = [None]  # before_id of each page shown so far
         self._page: dict = {"runs": [], "total": 0, "next_before_id": None}
         self._by_option: dict[str, dict] = {}
+        self._reload = self.coalesced(self.load, "runs-on-frame")
 
     def build(self) -> None:
         gui = self.gui
@@ -213,4 +214,4 @@ class RunsPanel(Panel):
         if kind == "initial":
             self.app.pool.submit(self.load)
         elif kind == "frame" and len(self._cursors) == 1:
-            self.app.pool.submit(self.load)  # a new run arrived: refresh the newest page
+            self._reload.submit(None)  # a new frame: the newest page again (coalesced)

@@ -77,6 +77,7 @@ class ZAxisPanel(Panel):
     def __init__(self, app) -> None:
         super().__init__(app)
         self.zapi = ZApi(app.api)
+        self._images_c = self.coalesced(self.load_images, "z-images")
         self._specs: dict[str, dict] = {}
         self._ki_log: tuple[float, float] | None = None
         self._active_z: dict | None = None
@@ -169,7 +170,7 @@ class ZAxisPanel(Panel):
         self.imaging.on_update(self._on_imaging)
         start.on_click(lambda e: self.app.pool.submit(self._start_stop, True, client_id(e)))
         stop.on_click(lambda e: self.app.pool.submit(self._start_stop, False, client_id(e)))
-        refresh.on_click(lambda e: self.app.pool.submit(self.load_images))
+        refresh.on_click(lambda e: self._images_c.submit(None))
 
         @self.ki_slider.on_update
         def _(event) -> None:
@@ -340,14 +341,14 @@ class ZAxisPanel(Panel):
             self.apply_limits(payload)
         elif kind == "initial":
             self._active_c.submit("initial")
-            self.app.pool.submit(self.load_images)
+            self._images_c.submit(None)
         elif kind in ("scan", "scan_settings") and isinstance(payload, dict):
             mode = payload.get("imaging")
             if mode in IMAGING_LABELS and mode != self._imaging:
                 self._show_imaging(mode, None)
         elif kind == "frame":
             if self.shown:
-                self.app.pool.submit(self.load_images)
+                self._images_c.submit(None)
             else:
                 self._images_dirty = True  # loaded when the section is shown
 
@@ -469,7 +470,7 @@ class ZAxisPanel(Panel):
         live = self.app.live
         if self._images_dirty:
             self._images_dirty = False
-            self.app.pool.submit(self.load_images)
+            self._images_c.submit(None)
         if self._images is not None:
             rgb, note = self._images
             self._images = None
