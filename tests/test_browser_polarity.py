@@ -43,8 +43,13 @@ def test_real_frf_flip_fit_tune_refused_then_activate_and_apply(page, stack):
     open_tab(page, "Model")
     page.locator("input[type=file]").first.set_input_files(str(csv))
     page.get_by_text("Uploaded cubespec", exact=False).wait_for()
-    page.get_by_label("Poles (count)", exact=True).fill("4")
-    page.get_by_label("Zeros (count)", exact=True).fill("2")
+    # the order 4/2, given: untick "Choose the order" (ticked, the fit ignores the counts and
+    # runs order selection, ~12 s a fit, twice) and commit each count (Tab), as a user would
+    page.get_by_label("Choose the order", exact=True).uncheck()
+    for label, value in (("Poles (count)", "4"), ("Zeros (count)", "2")):
+        box = page.get_by_label(label, exact=True)
+        box.fill(value)
+        box.press("Tab")
     page.get_by_role("button", name="Fit", exact=True).click()
     page.get_by_text("The fitted gain is negative", exact=False).wait_for(timeout=60_000)
     flip = page.get_by_role("button", name="Flip sign and fit again", exact=True)
@@ -59,6 +64,7 @@ def test_real_frf_flip_fit_tune_refused_then_activate_and_apply(page, stack):
     stored = httpx.get(stack.api("/model/stored"), timeout=10).json()
     fit = next(m for m in stored if m["source"] == "fit" and m["profile"]["sensor_sign"] == -1)
     assert fit["profile"]["g_sensor"]["gain"] < 0  # the measured model, as fitted
+    assert len(fit["profile"]["g_sensor"]["poles_hz"]) == 4  # the order given, not chosen
     # nothing active changed by fitting
     assert httpx.get(stack.api("/model"), timeout=10).json()["profile"] == before_model["profile"]
 
