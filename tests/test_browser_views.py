@@ -14,7 +14,7 @@ import httpx
 import numpy as np
 import pytest
 
-from frontend.testing import ARTIFACTS_DIR, download, open_tab
+from frontend.testing import ARTIFACTS_DIR, download, open_tab, text_box
 from tests.helpers import put_scan
 
 pytestmark = pytest.mark.browser
@@ -67,6 +67,14 @@ def test_3d_view_and_image_show_the_sample_before_any_scan(page, stack):
 
 def test_try_the_example_frf_refusal_names_the_next_step(page, stack):
     open_tab(page, "Model")
+    # a given order (9/9, as the Auto-tune panel's example): with "Choose the order" ticked
+    # each click runs order selection (~12 s a fit), which nothing here asserts on (that
+    # path in the browser: test_browser_one_fit; its choice: tests/test_one_fit.py)
+    page.get_by_label("Choose the order", exact=True).uncheck()
+    for label, value in (("Poles (count)", "9"), ("Zeros (count)", "9")):
+        box = text_box(page, label)
+        box.fill(value)
+        box.press("Tab")
     page.get_by_label("Make active", exact=True).check()
     page.get_by_role("button", name="Try the example FRF").click()
     status = page.get_by_text("Fit failed (409)", exact=False)
