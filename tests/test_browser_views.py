@@ -1,8 +1,12 @@
 """End-to-end (issue 12 items 6-9): the 3-D view and the image from the start, runs paging,
-naming, pinning and export, /docs offline, the first-run guide and the example FRF.
+naming, pinning and export, /docs offline, the first-run guide and the example FRF; the
+Model panel's fit progress, Cancel and notes (issue 18 item 7, once
+test_browser_one_fit.py) and "Rehearse on a twin of this model" (issue 18 item 1, once
+test_browser_twin.py), which share this module's stack instead of starting two more.
 
 One API + dashboard (fresh data dir) and one Chromium for the module (frontend.testing);
-screenshots go to ``test-artifacts/views-*.png``. Skips without Chromium unless CI is set.
+screenshots go to ``test-artifacts/views-*.png``, ``one_fit_*.png`` and ``twin-*.png``.
+Skips without Chromium unless CI is set.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ import numpy as np
 import pytest
 
 from frontend.testing import ARTIFACTS_DIR, download, open_tab, text_box
-from tests.helpers import put_scan
+from tests.helpers import put_scan, screenshot
 
 pytestmark = pytest.mark.browser
 
@@ -65,11 +69,95 @@ def test_3d_view_and_image_show_the_sample_before_any_scan(page, stack):
     _shot(page, "01-sample-preview-3d")
 
 
+# --- the Model panel's fit: progress, Cancel, notes (was test_browser_one_fit.py) ---------
+
+ONE_FIT_PAGE_HEIGHT_PX = 1600  # the progress box and the notes on one screen
+
+
+def _data(page, elem_id: str) -> dict | None:
+    return page.evaluate(
+        "(id) => { const e = document.getElementById(id); if (!e) return null;"
+        " return {...e.dataset, text: e.innerText}; }",
+        elem_id,
+    )
+
+
+def _wait(page, js: str, timeout_ms: float = 240_000) -> None:
+    page.wait_for_function(js, timeout=timeout_ms)  # liveness bound: a loaded 2-core box
+
+
+@pytest.mark.slow
+def test_fit_progress_cancel_and_notes_in_the_browser(page, stack):
+    """Before the example-FRF test below: its notes and status must come from this test's
+    fit, not from an earlier one (the Model panel's state is the server's)."""
+    page.set_viewport_size({"width": 1400, "height": ONE_FIT_PAGE_HEIGHT_PX})
+    try:
+        _fit_progress_cancel_and_notes(page, stack)
+    finally:
+        page.set_viewport_size({"width": 1400, "height": 900})  # the module's page
+
+
+def _fit_progress_cancel_and_notes(page, stack) -> None:
+    before = httpx.get(stack.api("/model"), timeout=10).json()
+    open_tab(page, "Model")
+    page.get_by_label("Choose the order", exact=True).check()  # shared state: as at start
+    page.get_by_role("button", name="Try the example FRF", exact=True).click()
+    _wait(
+        page,
+        "() => { const e = document.getElementById('afm-fit-progress');"
+        " return e && e.dataset.stage === 'select' && Number(e.dataset.done) > 0; }",
+    )
+    running = _data(page, "afm-fit-progress")
+    assert running["state"] == "running" and running["total"] == "188"
+    assert "Fitting: select" in running["text"]
+    screenshot(page, "one_fit_progress")
+    page.get_by_role("button", name="Cancel fit", exact=True).click()
+    _wait(page, "() => document.getElementById('afm-fit-progress').dataset.state === 'cancelled'")
+    assert httpx.get(stack.api("/model"), timeout=10).json()["profile"] == before["profile"]
+    assert "cancelled; the active model is unchanged" in page.inner_text("body")
+
+    # a given order: untick "Choose the order", 9 poles / 9 zeros
+    page.get_by_label("Choose the order", exact=True).uncheck()
+    for label, value in (("Poles (count)", "9"), ("Zeros (count)", "9")):
+        box = text_box(page, label)
+        box.fill(value)
+        box.press("Tab")
+    page.get_by_role("button", name="Try the example FRF", exact=True).click()
+    # a new job has started (the box left 'cancelled'), then it ends: done, or say why not
+    _wait(
+        page,
+        "() => document.getElementById('afm-fit-progress').dataset.state !== 'cancelled'"
+        " || document.body.innerText.includes('Fit failed')",
+    )
+    _wait(
+        page,
+        "() => ['done', 'failed', 'cancelled']"
+        ".includes(document.getElementById('afm-fit-progress').dataset.state)",
+    )
+    ended = _data(page, "afm-fit-progress")
+    assert ended["state"] == "done", (ended, page.inner_text("body")[:3000])
+    _wait(
+        page,
+        "() => { const e = document.getElementById('afm-fit-notes');"
+        " return e && e.dataset.used === '800'; }",
+        30_000,
+    )
+    notes = _data(page, "afm-fit-notes")
+    assert notes["given"] == "3200" and notes["polarity"] == "-1"
+    assert "fitted on 800 of 3200 points given" in notes["text"]
+    assert "polarity: negative" in notes["text"]
+    page.locator("#afm-fit-notes").scroll_into_view_if_needed()
+    screenshot(page, "one_fit_notes")
+    # the panel's state is the server's, shared with the tests that follow: as at start
+    page.get_by_label("Choose the order", exact=True).check()
+
+
 def test_try_the_example_frf_refusal_names_the_next_step(page, stack):
     open_tab(page, "Model")
     # a given order (9/9, as the Auto-tune panel's example): with "Choose the order" ticked
     # each click runs order selection (~12 s a fit), which nothing here asserts on (that
-    # path in the browser: test_browser_one_fit; its choice: tests/test_one_fit.py)
+    # path in the browser: test_fit_progress_cancel_and_notes_in_the_browser; its choice:
+    # tests/test_one_fit.py)
     page.get_by_label("Choose the order", exact=True).uncheck()
     for label, value in (("Poles (count)", "9"), ("Zeros (count)", "9")):
         box = text_box(page, label)
@@ -182,3 +270,54 @@ def test_docs_render_with_other_hosts_blocked(browser, stack):
         assert set(blocked) <= {"https://cdn.redoc.ly/redoc/logo-mini.svg"}, blocked
     finally:
         ctx.close()
+
+
+# --- "Rehearse on a twin of this model" (was test_browser_twin.py) ------------------------
+
+TRUTH_JS = (
+    "([given, truth]) => { const e = document.getElementById('afm-twin-truth');"
+    " return !!e && e.dataset.given === given && e.dataset.truth === truth; }"
+)
+
+
+def _show_readout(page) -> None:
+    page.evaluate("() => document.getElementById('afm-twin-truth').scrollIntoView()")
+    page.wait_for_timeout(800)
+
+
+def test_rehearse_on_a_twin_of_the_active_model_and_back(stack, page):
+    default = httpx.get(stack.api("/twin"), timeout=10).json()
+    assert default["in_process"] and default["plant"] is None
+    paper = httpx.get(stack.api("/model"), timeout=10).json()["profile"]
+    lab = {**paper, "name": "lab-scanner"}
+    lab["g_sensor"] = {**paper["g_sensor"], "gain": 0.9 * paper["g_sensor"]["gain"]}
+    r = httpx.put(stack.api("/model"), json=lab, timeout=20)
+    assert r.status_code == 200, r.text
+    try:
+        open_tab(page, "Scan")
+        page.wait_for_function(TRUTH_JS, arg=["0", "nominal with the linear mismatch"])
+        _show_readout(page)
+        before = page.locator("#afm-twin-truth").inner_text()
+        assert "default: nominal with the linear mismatch" in before
+        assert "5.178 µm/V" in before
+        screenshot(page, "twin-01-default")
+
+        page.get_by_role("button", name="Rehearse on a twin of this model").click()
+        page.wait_for_function(TRUTH_JS, arg=["1", "lab-scanner"], timeout=30_000)
+        twin = httpx.get(stack.api("/twin"), timeout=10).json()
+        assert twin["plant"]["name"] == "lab-scanner"
+        assert twin["plant"]["g_sensor"] == lab["g_sensor"]
+        dc = twin["truth"]["dc_gain_um_per_v"]
+        assert dc == pytest.approx(0.9 * default["truth"]["dc_gain_um_per_v"], rel=1e-9)
+        _show_readout(page)
+        text = page.locator("#afm-twin-truth").inner_text()
+        assert "lab-scanner" in text and f"{dc:.4g} µm/V" in text and "default" not in text
+        assert "The next scan calibrates the DC gain on this plant." in text
+        screenshot(page, "twin-02-rehearse")
+
+        page.get_by_role("button", name="Back to the default twin").click()
+        page.wait_for_function(TRUTH_JS, arg=["0", "nominal with the linear mismatch"])
+        assert httpx.get(stack.api("/twin"), timeout=10).json()["plant"] is None
+    finally:
+        httpx.delete(stack.api("/twin/plant"), timeout=20)
+        httpx.post(stack.api("/model/reset"), timeout=20)
