@@ -60,9 +60,12 @@ def test_3d_view_and_image_show_the_sample_before_any_scan(page, stack):
     assert meta["imaging"]["height_known"] and meta["imaging"]["deflection_v_per_nm"] == 0.02
     open_tab(page, "Image")
     page.get_by_text("Showing a preview of the sample", exact=False).wait_for(timeout=60_000)
-    page.wait_for_timeout(2500)  # the mesh reaches the scene, SwiftShader draws it
+    # the mesh reaches the scene and SwiftShader draws it: look until it shows (was a fixed
+    # 2.5 s wait, then one look), at most 20 s
     canvas = page.locator("canvas").first
-    warm = _warm_fraction(canvas.screenshot())
+    deadline = time.monotonic() + 20.0
+    while (warm := _warm_fraction(canvas.screenshot())) <= 0.01 and time.monotonic() < deadline:
+        page.wait_for_timeout(250)
     assert warm > 0.01, f"3-D view shows no colour-mapped surface ({warm:.4f})"
     img = page.get_by_text("Live image", exact=True).locator("xpath=following-sibling::div//img")
     assert _warm_fraction(img.screenshot()) > 0.02
