@@ -19,6 +19,7 @@ on end of input it terminates the ones still running and exits. The client side 
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import signal
@@ -100,6 +101,12 @@ def serve_forever() -> None:
     from numba.core.registry import cpu_target
 
     cpu_target.target_context.refresh()
+    # the imports' objects into the permanent generation, inherited by every child: the API's
+    # start-up collection (server.heavyreads.freeze_startup_heap) and any child's full pass
+    # then walk only what the child made (≈ 0.2–0.7 s less per child), and no pass writes
+    # to the shared pages (no copy-on-write of the whole heap)
+    gc.collect()
+    gc.freeze()
     if threading.active_count() != 1:  # forking a threaded process is not safe
         raise SystemExit(f"fork server: {threading.active_count()} threads after the imports")
     done: dict[int, int] = {}

@@ -77,18 +77,26 @@ def free_port() -> int:
 
 
 def wait_http(url: str, timeout: float = 30.0, proc: subprocess.Popen | None = None) -> None:
+    """Poll ``url`` every 50 ms until it answers below 500 (or ``proc`` exits).
+
+    One client for the whole wait: ``httpx.get`` builds a TLS context per call (≈ 35 ms of
+    CPU, even for http://), which at this rate took ~40 % of a core from the very process
+    start-up being waited for."""
     deadline = time.monotonic() + timeout
     last = None
-    while time.monotonic() < deadline:
-        if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"process exited with code {proc.returncode} before {url} answered")
-        try:
-            r = httpx.get(url, timeout=1.0)
-            if r.status_code < 500:
-                return
-        except httpx.HTTPError as exc:
-            last = exc
-        time.sleep(0.05)
+    with httpx.Client(timeout=1.0) as client:
+        while time.monotonic() < deadline:
+            if proc is not None and proc.poll() is not None:
+                raise RuntimeError(
+                    f"process exited with code {proc.returncode} before {url} answered"
+                )
+            try:
+                r = client.get(url)
+                if r.status_code < 500:
+                    return
+            except httpx.HTTPError as exc:
+                last = exc
+            time.sleep(0.05)
     raise TimeoutError(f"{url} did not answer within {timeout} s ({last})")
 
 

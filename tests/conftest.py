@@ -29,6 +29,37 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import pytest  # noqa: E402
 
+
+def _share_httpx_default_tls_context() -> None:
+    """``httpx.get``/``post``/… open a client per call, and each client builds a fresh TLS
+    context (the CA bundle parsed again: ≈ 35 ms of CPU, even for the http:// URLs every
+    test uses) — CPU taken from the servers under test on a two-core host. The default
+    context (verify=True, no client cert) is the same every time: build it once per test
+    process and lend it to every client (an ``ssl.SSLContext`` may be shared). Any other
+    ``verify``/``cert`` builds its own as before; an httpx without this hook is left alone."""
+    try:
+        from httpx._transports import default as transports
+    except ImportError:
+        return
+    build = getattr(transports, "create_ssl_context", None)
+    if build is None or getattr(build, "_afmtune_shared", False):
+        return
+    shared: dict[bool, object] = {}  # by trust_env (SSL_CERT_FILE/DIR are read then)
+
+    def create_ssl_context(verify=True, cert=None, trust_env=True):
+        if verify is not True or cert is not None:
+            return build(verify=verify, cert=cert, trust_env=trust_env)
+        key = bool(trust_env)
+        if key not in shared:
+            shared[key] = build(verify=True, cert=None, trust_env=trust_env)
+        return shared[key]
+
+    create_ssl_context._afmtune_shared = True
+    transports.create_ssl_context = create_ssl_context
+
+
+_share_httpx_default_tls_context()
+
 from frontend.testing import (  # noqa: E402
     ARTIFACTS_DIR,
     browser_stack,

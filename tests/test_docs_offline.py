@@ -75,14 +75,22 @@ def api_url(live_app):
     t.join(10)
 
 
-@pytest.mark.browser
-def test_docs_render_in_chromium_with_every_other_host_blocked(api_url):
+SWAGGER_VIEWPORT = {"width": 1280, "height": 1000}
+
+
+@pytest.fixture(scope="module")
+def docs_page(api_url):
+    """One Chromium page on ``/docs`` for the module's browser tests, every host but this
+    server's blocked from its first request on: yields (page, blocked URLs, CSP console
+    violations), both lists gathered over every test that uses the page. The Swagger page is
+    loaded (and its screenshot taken) once: a second load cost a browser context, Swagger's
+    whole render and a second /openapi.json (which the heavy-read lane spaces out)."""
     from frontend.testing import ARTIFACTS_DIR, chromium, require_browser
 
     require_browser()
     ARTIFACTS_DIR.mkdir(exist_ok=True)
     with chromium() as browser:
-        ctx = browser.new_context()
+        ctx = browser.new_context(viewport=SWAGGER_VIEWPORT)
         blocked: list[str] = []
         violations: list[str] = []
 
@@ -96,38 +104,39 @@ def test_docs_render_in_chromium_with_every_other_host_blocked(api_url):
                 r.abort()
 
         ctx.route("**/*", route)
-        pg = ctx.new_page()
-        pg.on(
-            "console",
-            lambda m: violations.append(m.text) if "Content Security Policy" in m.text else None,
-        )
         try:
-            pg.goto(f"{api_url}/docs")
-            pg.locator(".opblock").first.wait_for(timeout=30_000)
-            assert pg.locator(".opblock").count() > 20
+            pg = ctx.new_page()
+            pg.on(
+                "console",
+                lambda m: (
+                    violations.append(m.text) if "Content Security Policy" in m.text else None
+                ),
+            )
+            _open_swagger(pg, api_url)
             pg.screenshot(path=str(ARTIFACTS_DIR / "docs-offline-swagger.png"))
-            pg.goto(f"{api_url}/redoc")
-            pg.locator("h1", has_text="AFMTune API").first.wait_for(timeout=30_000)
-            pg.get_by_text("API docs by Redocly").first.wait_for(state="attached")
-            pg.screenshot(path=str(ARTIFACTS_DIR / "docs-offline-redoc.png"))
+            yield pg, blocked, violations
         finally:
             ctx.close()
-        assert blocked == [], blocked
-        assert violations == [], violations
+
+
+def _open_swagger(pg, api_url: str) -> None:
+    """``/docs`` in ``pg`` (unless it is there), once its operations are drawn."""
+    if not pg.url.endswith("/docs"):
+        pg.goto(f"{api_url}/docs")
+    pg.locator(".opblock").first.wait_for(timeout=30_000)
 
 
 @pytest.mark.browser
-def test_swagger_try_it_out_bodies_are_the_examples(api_url, live_app):
+def test_swagger_try_it_out_bodies_are_the_examples(docs_page, api_url, live_app):
     """For a JSON write operation of every tag, the body Swagger's "Try it out" shows is
     the first request example (which tests/test_openapi_examples.py proves accepted); and executing
     POST /autotune's as it stands gets 202 (the stub tuner: the request is checked as for a
-    real tune)."""
+    real tune). (Before the render test: both use one page, and that one leaves /docs.)"""
     import json
 
-    from frontend.testing import ARTIFACTS_DIR, chromium, require_browser
+    from frontend.testing import ARTIFACTS_DIR
     from server.autotune_jobs import AutotuneJobs
 
-    require_browser()
     live_app.state.autotune_jobs = AutotuneJobs(
         publish=live_app.state.hub.publish, runner="server.autotune_jobs:stub_tune"
     )
@@ -151,25 +160,39 @@ def test_swagger_try_it_out_bodies_are_the_examples(api_url, live_app):
         or (o[0] not in walked and not walked.add(o[0]))
     ]
     shown: dict[str, object] = {}
-    with chromium() as browser:
-        pg = browser.new_page(viewport={"width": 1280, "height": 1000})
-        pg.goto(f"{api_url}/docs")
-        pg.locator(".opblock").first.wait_for(timeout=30_000)
-        for tag, op_id, method, path, _content in ops:
-            block = pg.locator(f"#operations-{tag}-{op_id}")
-            block.locator(".opblock-summary").first.click()
-            block.locator(".try-out__btn").click()
-            text = block.locator("textarea.body-param__text")
-            text.wait_for(timeout=10_000)
-            shown[f"{method} {path}"] = json.loads(text.input_value())
-            if path.endswith("/autotune") and method == "post":
-                block.locator(".execute").click()
-                status = block.locator(
-                    ".live-responses-table tr.response .response-col_status"
-                ).first
-                status.wait_for(timeout=30_000)
-                assert status.inner_text().strip().startswith("202"), status.inner_text()
-                block.screenshot(path=str(ARTIFACTS_DIR / "docs-try-it-out-autotune.png"))
+    pg = docs_page[0]
+    _open_swagger(pg, api_url)
+    for tag, op_id, method, path, _content in ops:
+        block = pg.locator(f"#operations-{tag}-{op_id}")
+        block.locator(".opblock-summary").first.click()
+        block.locator(".try-out__btn").click()
+        text = block.locator("textarea.body-param__text")
+        text.wait_for(timeout=10_000)
+        shown[f"{method} {path}"] = json.loads(text.input_value())
+        if path.endswith("/autotune") and method == "post":
+            block.locator(".execute").click()
+            status = block.locator(".live-responses-table tr.response .response-col_status").first
+            status.wait_for(timeout=30_000)
+            assert status.inner_text().strip().startswith("202"), status.inner_text()
+            block.screenshot(path=str(ARTIFACTS_DIR / "docs-try-it-out-autotune.png"))
     for _tag, _op_id, method, path, content in ops:
         first = next(iter(content["examples"].values()))["value"]
         assert shown[f"{method} {path}"] == first, (method, path)
+
+
+@pytest.mark.browser
+def test_docs_render_in_chromium_with_every_other_host_blocked(docs_page, api_url):
+    """/docs (drawn by the module's page, blocked from its first request) and /redoc render
+    completely, with no request off the machine and no CSP violation in either, nor in
+    anything the other browser test did on the page."""
+    from frontend.testing import ARTIFACTS_DIR
+
+    pg, blocked, violations = docs_page
+    _open_swagger(pg, api_url)
+    assert pg.locator(".opblock").count() > 20
+    pg.goto(f"{api_url}/redoc")
+    pg.locator("h1", has_text="AFMTune API").first.wait_for(timeout=30_000)
+    pg.get_by_text("API docs by Redocly").first.wait_for(state="attached")
+    pg.screenshot(path=str(ARTIFACTS_DIR / "docs-offline-redoc.png"))
+    assert blocked == [], blocked
+    assert violations == [], violations
