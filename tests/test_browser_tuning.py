@@ -118,7 +118,10 @@ def test_model_changed_elsewhere_refreshes_the_readouts(page, stack):
     assert _range_text(paper["kc_range"]) in _readout(page)["text"]
     # the identified model's limit is ≈ 1.7: K_C = 0.5 keeps the 6 dB margin on it
     _set_active_kc_rest(stack, page, 0.5)
-    r = _api(stack, "POST", "/model/identify", json={"activate": True})
+    # the order given: the one order selection chooses for the default twin (8/6, the same
+    # model to the last digit, checked against {"activate": true}), so the route fits once
+    # instead of 188 fold fits (≈ 5 s); what changed elsewhere is the subject here
+    r = _api(stack, "POST", "/model/identify", json={"activate": True, "n_poles": 8, "n_zeros": 6})
     assert r.status_code == 200, r.text
     t0 = time.monotonic()
     ident = _api(stack, "GET", "/analysis").json()
