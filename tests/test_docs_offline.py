@@ -18,9 +18,19 @@ from server.docs_offline import DOCS_CSP, REDOC_LOGO_CDN
 from server.testing import make_app
 
 
+def _app_with_its_document(data_dir):
+    """The app, its API document built (in-process, once): the pages' /openapi.json reads
+    are then the cached document, and the heavy-read lane (server.heavyreads) does not
+    space the next read by three times a first build — the pages and their answers are the
+    same either way."""
+    app = make_app(data_dir)
+    assert app.openapi()["paths"]
+    return app
+
+
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
-    with TestClient(make_app(tmp_path_factory.mktemp("docs"))) as c:
+    with TestClient(_app_with_its_document(tmp_path_factory.mktemp("docs"))) as c:
         yield c
 
 
@@ -51,7 +61,7 @@ def test_swagger_ui_has_no_online_validator(client):
 
 @pytest.fixture(scope="module")
 def live_app(tmp_path_factory):
-    return make_app(tmp_path_factory.mktemp("docs-live"))
+    return _app_with_its_document(tmp_path_factory.mktemp("docs-live"))
 
 
 @pytest.fixture(scope="module")
