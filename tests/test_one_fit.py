@@ -57,9 +57,13 @@ def _same_model(a: dict, b: dict) -> None:
             assert abs(x - y) <= REL * abs(y), (key, x, y)
 
 
-@pytest.fixture()
-def client(tmp_path):
-    with TestClient(make_app(tmp_path)) as c:
+@pytest.fixture(scope="module")
+def client(tmp_path_factory):
+    """One app for the module's TestClient tests, so its fit worker process (spawned on the
+    first fit: a fresh interpreter importing the numeric stack) serves them all. No test
+    here activates a fit (the cancelled job's activation is the one asserted not to
+    happen), and those that read the active model assert it is the paper's first."""
+    with TestClient(make_app(tmp_path_factory.mktemp("one-fit"))) as c:
         yield c
 
 
