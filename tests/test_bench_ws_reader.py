@@ -11,6 +11,27 @@ import pytest
 watchers = pytest.importorskip("bench.ui_latency_watchers")
 
 
+def _messages(frame: bytes) -> list[dict]:
+    """The messages of one frame of viser's wire format: two little-endian uint64 (the
+    msgpack's size, its compressed size), then the zstd-compressed msgpack (binary
+    buffers, which follow it, are not needed here)."""
+    import msgspec
+    import zstandard
+
+    n = int.from_bytes(frame[:8], "little")
+    packed = int.from_bytes(frame[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(frame[16 : 16 + packed], max_output_size=n)
+    return list(msgspec.msgpack.decode(inner)["messages"])
+
+
+def _updated_to(frames: list, text: str) -> bool:
+    return any(
+        m.get("type") == "GuiUpdateMessage" and text in (m.get("updates") or {}).values()
+        for f in list(frames)
+        for m in _messages(f)
+    )
+
+
 def test_the_ws_reader_receives_the_servers_gui_updates():
     import viser
 
@@ -27,7 +48,7 @@ def test_the_ws_reader_receives_the_servers_gui_updates():
             marker = "ws-reader-marker-7f3a"
             note.content = marker  # an update broadcast to every client
             while time.monotonic() < deadline:
-                if any(marker.encode() in m for m in got["kept"] if isinstance(m, bytes)):
+                if _updated_to(got["kept"], marker):
                     break
                 time.sleep(0.05)
             else:
