@@ -17,6 +17,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+from playwright.sync_api import expect
 
 from frontend.testing import ARTIFACTS_DIR, download, open_tab, text_box
 from tests.helpers import put_scan, screenshot
@@ -161,9 +162,14 @@ def test_try_the_example_frf_refusal_names_the_next_step(page, stack):
     # each click runs order selection (~12 s a fit), which nothing here asserts on (that
     # path in the browser: test_fit_progress_cancel_and_notes_in_the_browser; its choice:
     # tests/test_one_fit.py)
+    # while the order is chosen the counts are not used, so they cannot be edited; unticked,
+    # they can (a user once typed 4/2 with the box ticked and got order selection)
+    for label in ("Poles (count)", "Zeros (count)"):
+        expect(text_box(page, label)).to_be_disabled()
     page.get_by_label("Choose the order", exact=True).uncheck()
     for label, value in (("Poles (count)", "9"), ("Zeros (count)", "9")):
         box = text_box(page, label)
+        expect(box).to_be_enabled()
         box.fill(value)
         box.press("Tab")
     page.get_by_label("Make active", exact=True).check()

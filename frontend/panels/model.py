@@ -26,8 +26,8 @@ from frontend.plots import (
     fig2_specs,
 )
 
-POLES_HINT = "Model order: number of poles of G_x̂ (Eq. 1)."
-ZEROS_HINT = "Number of zeros of G_x̂ (Eq. 1)."
+POLES_HINT = "Model order: number of poles of G_x̂ (Eq. 1), when the order is not chosen."
+ZEROS_HINT = "Number of zeros of G_x̂ (Eq. 1), when the order is not chosen."
 FMIN_HINT = "Lowest frequency used in the fit (Hz); 0 = from the file's first point."
 FMAX_HINT = "Highest frequency used in the fit (Hz); 0 = up to the file's last point."
 AUTO_HINT = (
@@ -232,6 +232,7 @@ class ModelPanel(Panel):
             # bounds, defaults and the paper's orders arrive with GET /limits
             self.n_poles = gui.add_number("Poles (count)", 1, step=1, hint=POLES_HINT)
             self.n_zeros = gui.add_number("Zeros (count)", 0, step=1, hint=ZEROS_HINT)
+            self._show_counts_in_use()
             self.fmin = _fit_band_edge(gui, "Fit f_min (Hz)", 0.01, FMIN_HINT)
             self.fmax = _fit_band_edge(gui, "Fit f_max (Hz)", 1.0, FMAX_HINT)
             self.activate = gui.add_checkbox(
@@ -286,6 +287,10 @@ class ModelPanel(Panel):
             hint="POST /model/reset: the published G_x̂ (409 if the controller is unsafe on it).",
         )
         reset_btn.on_click(lambda e: self.app.pool.submit(self._reset, client_id(e)))
+
+        @self.auto_order.on_update
+        def _(event) -> None:
+            self._show_counts_in_use()
 
         @self.upload.on_upload
         def _(event) -> None:
@@ -512,6 +517,14 @@ class ModelPanel(Panel):
                 apply_spec(self.e_pha, specs["e_pha"])
             self.e_mag.visible = has_err
             self.e_pha.visible = has_err
+
+    def _show_counts_in_use(self) -> None:
+        """The pole and zero counts can be edited only when they are used: while "Choose
+        the order" is ticked the fit and the identification choose the order and ignore
+        the counts (a user typed 4/2, pressed Fit and got order selection)."""
+        chosen = bool(self.auto_order.value)
+        with self.server.atomic():
+            self.n_poles.disabled = self.n_zeros.disabled = chosen
 
     def apply_limits(self, limits: Limits) -> None:
         """Bounds and defaults of the identify/fit inputs and the paper's model order."""
