@@ -34,7 +34,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.ui_latency import run  # noqa: E402
+from bench.ui_latency import emit, run  # noqa: E402
 from frontend.testing import chromium_missing_reason, start_stack  # noqa: E402
 
 CONFIGS = ("alone", "ws_reader", "browser")
@@ -162,11 +162,7 @@ def main(argv: list[str] | None = None) -> int:
         "cpus": os.cpu_count(),
         "browser": "/usr/bin/chromium headless (software WebGL)",
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
-    return 0
+    return emit(result, args.out)
 
 
 if __name__ == "__main__":
