@@ -267,11 +267,18 @@ class ControllerSync:
                 if version <= self.version:
                     return  # already rendered (e.g. the echo of our own PUT)
                 self.announced = max(self.announced, version)
-        self._remote.submit(controller)
+        self._remote.submit(version)
 
-    def _refresh_remote(self, _controller) -> None:
+    def _refresh_remote(self, version: int | None) -> None:
+        """``GET /analysis`` and render it, for a change announced at ``version`` (None:
+        a change without one, or :meth:`_catch_up`'s)."""
         if self._put.busy:
             return  # the request in flight renders the newer state when it returns
+        with self._lock:
+            if isinstance(version, int) and version <= self.version:
+                # rendered meanwhile: our own PUT's answer carried this state (its echo
+                # came before the answer was adopted), so there is nothing newer to fetch
+                return
         analysis = self.api.get_analysis()  # carries the controller it analysed
         ctrl = analysis["controller"]
         with self._lock:

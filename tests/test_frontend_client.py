@@ -294,3 +294,54 @@ def test_identify_from_the_live_scanner(api):
     from frontend.plots import fig2_from_fit, fig2_specs
 
     assert "e_mag" in fig2_specs(fig2_from_fit(out))
+
+
+class _HeldExecutor:
+    """Runs what is submitted only when told (the order of a race, made deterministic)."""
+
+    def __init__(self) -> None:
+        self.held: list = []
+
+    def submit(self, fn, *args, **kwargs):
+        self.held.append(lambda: fn(*args, **kwargs))
+
+    def run_all(self) -> None:
+        while self.held:
+            self.held.pop(0)()
+
+
+class _AnalysisApi:
+    """``get_analysis`` of a server at state version ``version``, counted."""
+
+    def __init__(self, version: int) -> None:
+        self.version = version
+        self.calls = 0
+
+    def get_analysis(self) -> dict:
+        self.calls += 1
+        return {"state_version": self.version, "kc": 0.5, "controller": {"kc": 0.5}}
+
+
+def test_a_change_announced_and_rendered_before_its_refresh_runs_is_not_fetched_again():
+    """The stream's echo of our own PUT can arrive before the PUT's answer is adopted: the
+    refresh it queues then finds the announced state already rendered and fetches nothing
+    (a CI run saw that extra GET /analysis after a K_C move); a newer announcement, or one
+    without a version, is still fetched and rendered."""
+    api, pool = _AnalysisApi(4), _HeldExecutor()
+    sync = ControllerSync(api, executor=pool)
+    events = []
+    sync.subscribe(events.append)
+    sync.load()
+    assert (sync.version, api.calls) == (4, 1)
+    sync.remote_changed(None, 5)  # the echo of version 5 …
+    with sync._lock:  # … and then our PUT's answer, which carried version 5, is adopted
+        sync._adopt({"state_version": 5, "kc": 0.6, "controller": {"kc": 0.6}})
+    pool.run_all()
+    assert api.calls == 1 and events[-1].source == "initial"  # nothing fetched again
+    api.version = 6
+    sync.remote_changed(None, 6)  # another client's change: fetched and rendered
+    pool.run_all()
+    assert api.calls == 2 and events[-1].source == "remote" and sync.version == 6
+    sync.remote_changed(None, None)  # no version given: fetched
+    pool.run_all()
+    assert api.calls == 3
